@@ -1,0 +1,527 @@
+//! The exploration map: five packed layers plus the frontier blacklist and the
+//! collision layer, updated from depth images.
+
+use glam::{Vec2, Vec3};
+
+use crate::bitgrid::{dilate_row3, BitGrid};
+use crate::geometry::{CameraPose, GridGeometry, Intrinsics};
+use crate::MapError;
+
+/// Map parameters. Defaults: 512 x 512 cells of 5 cm (25.6 m square), obstacles
+/// between 0.2 m above the floor and 1.5 m, depth used up to 3.2 m.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MapConfig {
+    /// Cells per side (the map is square).
+    pub size: usize,
+    /// Cell edge, metres.
+    pub cell_m: f32,
+    /// Points at least this high above the floor are obstacles, metres.
+    pub obstacle_min_height_m: f32,
+    /// Points above this height (the agent's height) are not obstacles, metres.
+    pub obstacle_max_height_m: f32,
+    /// Depth beyond this horizontal distance from the camera is clipped: the ray
+    /// counts as free up to it and marks no obstacle, metres.
+    pub max_range_m: f32,
+    /// Radius of the disk marked in the current-location layer, cells.
+    pub location_radius_cells: u32,
+}
+
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self {
+            size: 512,
+            cell_m: 0.05,
+            obstacle_min_height_m: 0.2,
+            obstacle_max_height_m: 1.5,
+            max_range_m: 3.2,
+            location_radius_cells: 2,
+        }
+    }
+}
+
+impl MapConfig {
+    /// Checks every field; the error names the field.
+    pub fn validate(&self) -> Result<(), MapError> {
+        let bad = |field: &'static str, why: String| Err(MapError::Config { field, why });
+        if self.size == 0 || self.size > 16384 {
+            return bad("size", format!("{} cells, expected 1..=16384", self.size));
+        }
+        if !(self.cell_m.is_finite() && self.cell_m > 0.0) {
+            return bad("cell_m", format!("{} m, expected a positive number", self.cell_m));
+        }
+        if !(self.obstacle_min_height_m.is_finite() && self.obstacle_max_height_m.is_finite())
+            || self.obstacle_min_height_m >= self.obstacle_max_height_m
+        {
+            return bad(
+                "obstacle_min_height_m",
+                format!(
+                    "obstacle band [{}, {}] m is empty or not finite",
+                    self.obstacle_min_height_m, self.obstacle_max_height_m
+                ),
+            );
+        }
+        if !(self.max_range_m.is_finite() && self.max_range_m > 0.0) {
+            return bad("max_range_m", format!("{} m, expected a positive number", self.max_range_m));
+        }
+        Ok(())
+    }
+}
+
+/// The five layers of the map, in the channel order of the network input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Layer {
+    /// Obstacles seen by the camera (or met by a collision).
+    Occupancy,
+    /// Cells seen at least once.
+    Explored,
+    /// Cells the agent has stood on.
+    Trajectory,
+    /// The agent's current cell (a small disk).
+    Location,
+    /// Explored free cells next to unexplored ones, less the blacklist.
+    Frontier,
+}
+
+impl Layer {
+    /// All layers in channel order.
+    pub const ALL: [Layer; 5] = [Layer::Occupancy, Layer::Explored, Layer::Trajectory, Layer::Location, Layer::Frontier];
+    /// Layer name, as used in recordings and figures.
+    pub fn name(self) -> &'static str {
+        match self {
+            Layer::Occupancy => "occupancy",
+            Layer::Explored => "explored",
+            Layer::Trajectory => "trajectory",
+            Layer::Location => "location",
+            Layer::Frontier => "frontier",
+        }
+    }
+}
+
+/// Counts from one depth update.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UpdateStats {
+    /// Pixels with a usable depth (finite, > 0).
+    pub valid_pixels: usize,
+    /// Pixels that fell in the obstacle band inside the map and range.
+    pub obstacle_points: usize,
+    /// Cells newly marked explored.
+    pub newly_explored: usize,
+}
+
+/// The exploration map of one episode.
+///
+/// Invariants: every layer has the shape of `geometry`; `frontier` is only
+/// current after [`MapState::update_frontier`] (which [`MapState::integrate_depth`]
+/// calls).
+#[derive(Clone, Debug)]
+pub struct MapState {
+    config: MapConfig,
+    geometry: GridGeometry,
+    occupancy: BitGrid,
+    explored: BitGrid,
+    trajectory: BitGrid,
+    location: BitGrid,
+    frontier: BitGrid,
+    blacklist: BitGrid,
+    collision: BitGrid,
+    // Scratch for frontier extraction: horizontally dilated unexplored rows.
+    scratch_rows: Vec<u64>,
+    // Scratch for the fan fill: farthest floor-plane point per image column.
+    scratch_fan: Vec<Option<Vec2>>,
+}
+
+impl MapState {
+    /// An empty map centred on world `(x, z)` (the agent's start).
+    pub fn new(config: MapConfig, centre_x: f32, centre_z: f32) -> Result<Self, MapError> {
+        config.validate()?;
+        let n = config.size;
+        let geometry = GridGeometry::centred_on(n, n, config.cell_m, centre_x, centre_z);
+        let g = || BitGrid::new(n, n);
+        Ok(Self {
+            config,
+            geometry,
+            occupancy: g(),
+            explored: g(),
+            trajectory: g(),
+            location: g(),
+            frontier: g(),
+            blacklist: g(),
+            collision: g(),
+            scratch_rows: vec![0; 4 * n.div_ceil(64)],
+            scratch_fan: Vec::new(),
+        })
+    }
+
+    /// Clears every layer and recentres the map on world `(x, z)`; keeps buffers.
+    pub fn reset(&mut self, centre_x: f32, centre_z: f32) {
+        let n = self.config.size;
+        self.geometry = GridGeometry::centred_on(n, n, self.config.cell_m, centre_x, centre_z);
+        for l in [
+            &mut self.occupancy,
+            &mut self.explored,
+            &mut self.trajectory,
+            &mut self.location,
+            &mut self.frontier,
+            &mut self.blacklist,
+            &mut self.collision,
+        ] {
+            l.clear_all();
+        }
+    }
+
+    /// The map's parameters.
+    pub fn config(&self) -> &MapConfig {
+        &self.config
+    }
+    /// Where the map lies in the world.
+    pub fn geometry(&self) -> &GridGeometry {
+        &self.geometry
+    }
+    /// One of the five layers.
+    pub fn layer(&self, layer: Layer) -> &BitGrid {
+        match layer {
+            Layer::Occupancy => &self.occupancy,
+            Layer::Explored => &self.explored,
+            Layer::Trajectory => &self.trajectory,
+            Layer::Location => &self.location,
+            Layer::Frontier => &self.frontier,
+        }
+    }
+    /// Frontier cells that failed as goals; excluded from the frontier layer.
+    pub fn blacklist(&self) -> &BitGrid {
+        &self.blacklist
+    }
+    /// Cells marked blocked after collisions (kept apart from seen obstacles).
+    pub fn collision(&self) -> &BitGrid {
+        &self.collision
+    }
+
+    /// Whether a cell is an obstacle for planning: seen occupied or collided.
+    #[inline]
+    pub fn is_blocked(&self, r: usize, c: usize) -> bool {
+        self.occupancy.get(r, c) || self.collision.get(r, c)
+    }
+
+    /// Integrates one depth image (planar depth, metres, row-major, 0 or
+    /// non-finite = no return) taken from `pose`, with the floor at world height
+    /// `floor_y`. Marks obstacle points, explores the floor-plane fan swept by the
+    /// rays, then refreshes the frontier.
+    ///
+    /// # Errors
+    /// If `depth.len()` does not match the intrinsics.
+    pub fn integrate_depth(
+        &mut self,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &CameraPose,
+        floor_y: f32,
+    ) -> Result<UpdateStats, MapError> {
+        if depth.len() != k.width * k.height {
+            return Err(MapError::DepthSize { got: depth.len(), width: k.width, height: k.height });
+        }
+        let before = self.explored.count_ones();
+        let mut stats = UpdateStats::default();
+        let cam = Vec2::new(pose.position.x, pose.position.z);
+        let range = self.config.max_range_m;
+        let (hmin, hmax) = (self.config.obstacle_min_height_m, self.config.obstacle_max_height_m);
+        self.scratch_fan.clear();
+        self.scratch_fan.resize(k.width, None);
+        // Per-column rays: the pixel's camera-frame direction at unit depth.
+        for v in 0..k.height {
+            let row = &depth[v * k.width..(v + 1) * k.width];
+            for (u, &d) in row.iter().enumerate() {
+                if !(d.is_finite() && d > 0.0) {
+                    continue;
+                }
+                stats.valid_pixels += 1;
+                let p: Vec3 = pose.rotation * k.unproject(u, v, d) + pose.position;
+                let flat = Vec2::new(p.x, p.z) - cam;
+                let r = flat.length();
+                let end = if r > range {
+                    cam + flat * (range / r)
+                } else {
+                    let h = p.y - floor_y;
+                    if h >= hmin && h <= hmax {
+                        let (cr, cc) = self.geometry.cell_of(p.x, p.z);
+                        if self.occupancy.set_checked(cr, cc) {
+                            stats.obstacle_points += 1;
+                        }
+                    }
+                    Vec2::new(p.x, p.z)
+                };
+                let slot = &mut self.scratch_fan[u];
+                match slot {
+                    Some(e) if (*e - cam).length_squared() >= (end - cam).length_squared() => {}
+                    _ => *slot = Some(end),
+                }
+            }
+        }
+        self.fill_fan(cam);
+        stats.newly_explored = self.explored.count_ones() - before;
+        self.update_frontier();
+        Ok(stats)
+    }
+
+    /// Explores the cells covered by the fan of triangles (camera, end of column
+    /// `u`, end of column `u + 1`), plus the cells along every column's ray.
+    fn fill_fan(&mut self, cam: Vec2) {
+        let g = self.geometry;
+        let to_grid = |p: Vec2| g.to_grid(p.x, p.y);
+        let c = to_grid(cam);
+        let fan = std::mem::take(&mut self.scratch_fan);
+        for w in fan.windows(2) {
+            if let [Some(a), Some(b)] = w {
+                fill_triangle(&mut self.explored, c, to_grid(*a), to_grid(*b));
+            }
+        }
+        for e in fan.iter().flatten() {
+            draw_segment(&mut self.explored, c, to_grid(*e));
+        }
+        self.scratch_fan = fan;
+    }
+
+    /// Marks the agent at world `(x, z)`: its cell joins the trajectory and the
+    /// location layer becomes a disk around it.
+    pub fn set_agent(&mut self, x: f32, z: f32) {
+        let (r, c) = self.geometry.cell_of(x, z);
+        self.trajectory.set_checked(r, c);
+        self.location.clear_all();
+        let rad = self.config.location_radius_cells as i64;
+        for dr in -rad..=rad {
+            let half = (((rad * rad - dr * dr) as f64).sqrt()).floor() as i64;
+            self.location.set_span(r + dr, c - half, c + half);
+        }
+    }
+
+    /// Marks cells as blocked after a collision (they count as obstacles for
+    /// planning and are never frontiers).
+    pub fn mark_collision(&mut self, cells: impl IntoIterator<Item = (i64, i64)>) {
+        for (r, c) in cells {
+            self.collision.set_checked(r, c);
+        }
+        self.update_frontier();
+    }
+
+    /// Adds a cell to the frontier blacklist (and refreshes the frontier).
+    pub fn blacklist_cell(&mut self, r: usize, c: usize) {
+        if r < self.geometry.rows && c < self.geometry.cols {
+            self.blacklist.set(r, c);
+            self.frontier.clear(r, c);
+        }
+    }
+
+    /// Blacklists every cell within `radius` cells of `(r, c)`.
+    pub fn blacklist_disk(&mut self, r: usize, c: usize, radius: u32) {
+        let rad = radius as i64;
+        let (r, c) = (r as i64, c as i64);
+        for dr in -rad..=rad {
+            let half = (((rad * rad - dr * dr) as f64).sqrt()).floor() as i64;
+            self.blacklist.set_span(r + dr, c - half, c + half);
+        }
+        self.update_frontier();
+    }
+
+    /// Recomputes the frontier layer with word-wide operations: explored, not
+    /// blocked, not blacklisted, and 8-adjacent to an unexplored cell. Cells
+    /// outside the map count as explored (the map edge is no frontier).
+    pub fn update_frontier(&mut self) {
+        let n = self.geometry.rows;
+        let wpr = self.explored.words_per_row();
+        // scratch: three dilated-unexplored rows (a ring indexed by row % 3),
+        // then one row of plain unexplored bits.
+        let rows = &mut self.scratch_rows;
+        rows.resize(4 * wpr, 0);
+        let (ring, inv) = rows.split_at_mut(3 * wpr);
+        let explored = &self.explored;
+        let mut dilate_into = |r: usize, ring: &mut [u64]| {
+            let src = explored.row_words(r);
+            for w in 0..wpr {
+                inv[w] = !src[w] & explored.word_mask(w);
+            }
+            let s = r % 3;
+            dilate_row3(inv, &mut ring[s * wpr..(s + 1) * wpr]);
+        };
+        if n > 0 {
+            dilate_into(0, ring);
+        }
+        for r in 0..n {
+            if r + 1 < n {
+                dilate_into(r + 1, ring);
+            }
+            let (cur, prev, next) = (r % 3, (r + 2) % 3, (r + 1) % 3);
+            let out = self.frontier.row_words_mut(r);
+            for w in 0..wpr {
+                let mut near = ring[cur * wpr + w];
+                if r > 0 {
+                    near |= ring[prev * wpr + w];
+                }
+                if r + 1 < n {
+                    near |= ring[next * wpr + w];
+                }
+                let free = self.explored.row_words(r)[w]
+                    & !self.occupancy.row_words(r)[w]
+                    & !self.collision.row_words(r)[w]
+                    & !self.blacklist.row_words(r)[w];
+                out[w] = free & near;
+            }
+        }
+    }
+
+    /// Number of explored cells.
+    pub fn explored_cells(&self) -> usize {
+        self.explored.count_ones()
+    }
+
+    /// Coverage against an explorable mask of the map's shape.
+    ///
+    /// # Errors
+    /// If the mask's shape differs from the map's.
+    pub fn coverage(&self, explorable: &BitGrid) -> Result<Coverage, MapError> {
+        if explorable.rows() != self.geometry.rows || explorable.cols() != self.geometry.cols {
+            return Err(MapError::MaskShape {
+                got: (explorable.rows(), explorable.cols()),
+                want: (self.geometry.rows, self.geometry.cols),
+            });
+        }
+        let total = explorable.count_ones();
+        let covered = self.explored.count_and(explorable);
+        let cell = self.geometry.cell_area_m2() as f64;
+        Ok(Coverage {
+            covered_cells: covered,
+            explorable_cells: total,
+            ratio: if total == 0 { 0.0 } else { covered as f64 / total as f64 },
+            covered_m2: covered as f64 * cell,
+            explorable_m2: total as f64 * cell,
+        })
+    }
+
+    /// Test and tooling access to the raw layers, mutable.
+    #[doc(hidden)]
+    pub fn layer_mut(&mut self, layer: Layer) -> &mut BitGrid {
+        match layer {
+            Layer::Occupancy => &mut self.occupancy,
+            Layer::Explored => &mut self.explored,
+            Layer::Trajectory => &mut self.trajectory,
+            Layer::Location => &mut self.location,
+            Layer::Frontier => &mut self.frontier,
+        }
+    }
+}
+
+/// Explored area measured against the explorable area.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Coverage {
+    /// Explorable cells that are explored.
+    pub covered_cells: usize,
+    /// Explorable cells in all.
+    pub explorable_cells: usize,
+    /// `covered / explorable` in `[0, 1]` (0 for an empty mask).
+    pub ratio: f64,
+    /// Covered area, square metres.
+    pub covered_m2: f64,
+    /// Explorable area, square metres.
+    pub explorable_m2: f64,
+}
+
+impl Coverage {
+    /// The per-step reward: increase of explored area over explorable area since
+    /// `previous`.
+    pub fn reward_since(&self, previous: &Coverage) -> f64 {
+        if self.explorable_cells == 0 {
+            0.0
+        } else {
+            (self.covered_cells as f64 - previous.covered_cells as f64) / self.explorable_cells as f64
+        }
+    }
+}
+
+/// Marks the cells whose centres lie in the triangle `(a, b, c)` (continuous
+/// grid coordinates: `x` = row, `y` = column).
+fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
+    let rmin = a.x.min(b.x).min(c.x);
+    let rmax = a.x.max(b.x).max(c.x);
+    let r0 = (rmin - 0.5).ceil().max(0.0) as i64;
+    let r1 = ((rmax - 0.5).floor() as i64).min(grid.rows() as i64 - 1);
+    let edges = [(a, b), (b, c), (c, a)];
+    for r in r0..=r1 {
+        let y = r as f32 + 0.5;
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for (p, q) in edges {
+            if (p.x <= y && q.x >= y) || (q.x <= y && p.x >= y) {
+                if (q.x - p.x).abs() < 1e-12 {
+                    lo = lo.min(p.y.min(q.y));
+                    hi = hi.max(p.y.max(q.y));
+                } else {
+                    let t = (y - p.x) / (q.x - p.x);
+                    let col = p.y + t * (q.y - p.y);
+                    lo = lo.min(col);
+                    hi = hi.max(col);
+                }
+            }
+        }
+        if lo <= hi {
+            grid.set_span(r, (lo - 0.5).ceil() as i64, (hi - 0.5).floor() as i64);
+        }
+    }
+}
+
+/// Marks every cell the segment from `a` to `b` passes through (grid
+/// coordinates), by exact grid traversal (Amanatides-Woo).
+fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
+    let (mut r, mut c) = (a.x.floor() as i64, a.y.floor() as i64);
+    let (rb, cb) = (b.x.floor() as i64, b.y.floor() as i64);
+    let d = b - a;
+    let step_r = if d.x > 0.0 { 1 } else { -1 };
+    let step_c = if d.y > 0.0 { 1 } else { -1 };
+    let t_delta_r = if d.x != 0.0 { (1.0 / d.x).abs() } else { f32::INFINITY };
+    let t_delta_c = if d.y != 0.0 { (1.0 / d.y).abs() } else { f32::INFINITY };
+    let next_r = if d.x > 0.0 { r as f32 + 1.0 - a.x } else { a.x - r as f32 };
+    let next_c = if d.y > 0.0 { c as f32 + 1.0 - a.y } else { a.y - c as f32 };
+    let mut t_max_r = if d.x != 0.0 { next_r * t_delta_r } else { f32::INFINITY };
+    let mut t_max_c = if d.y != 0.0 { next_c * t_delta_c } else { f32::INFINITY };
+    let max_steps = (rb - r).abs() + (cb - c).abs() + 2;
+    for _ in 0..max_steps {
+        grid.set_checked(r, c);
+        if r == rb && c == cb {
+            break;
+        }
+        if t_max_r < t_max_c {
+            r += step_r;
+            t_max_r += t_delta_r;
+        } else {
+            c += step_c;
+            t_max_c += t_delta_c;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segment_is_connected_and_ends_right() {
+        let mut g = BitGrid::new(20, 20);
+        draw_segment(&mut g, Vec2::new(2.5, 3.5), Vec2::new(15.2, 11.7));
+        assert!(g.get(2, 3) && g.get(15, 11));
+        // 4-connected traversal: |dr| + |dc| + 1 cells.
+        assert_eq!(g.count_ones(), 13 + 8 + 1);
+    }
+
+    #[test]
+    fn triangle_fill_counts_centres() {
+        let mut g = BitGrid::new(10, 10);
+        // Right triangle with legs of 4 cells: centres strictly inside or on edges.
+        fill_triangle(&mut g, Vec2::new(0.0, 0.0), Vec2::new(4.0, 0.0), Vec2::new(0.0, 4.0));
+        let mut want = 0;
+        for r in 0..10 {
+            for c in 0..10 {
+                if (r as f32 + 0.5) + (c as f32 + 0.5) <= 4.0 {
+                    want += 1;
+                    assert!(g.get(r, c), "({r},{c}) missing");
+                }
+            }
+        }
+        assert_eq!(g.count_ones(), want);
+    }
+}

@@ -1,0 +1,127 @@
+//! One agent's planner: dilate, march from the goal, descend from the agent.
+
+use crate::{descend, dilate_disk, Descent, DilateScratch, DistanceField, Fmm, Mask, Order, PlanError, SolveOptions, Stop, Window};
+
+/// Planner parameters (all lengths in cells).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PlannerConfig {
+    /// Obstacles are grown by this radius (the agent's radius), cells.
+    pub agent_radius_cells: f32,
+    /// Cells within this radius of the agent are always free for planning (the
+    /// agent stands there, even if the dilation says otherwise), cells.
+    pub free_radius_cells: f32,
+    /// Fast-marching order.
+    pub order: Order,
+    /// Path length to the short-term waypoint, cells.
+    pub lookahead_cells: f64,
+    /// When set, the solve is limited to the agent-goal bounding box grown by
+    /// this margin, cells.
+    pub window_margin: Option<usize>,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        // 0.18 m agent radius and 0.25 m steps on a 5 cm grid.
+        Self { agent_radius_cells: 3.6, free_radius_cells: 2.0, order: Order::Second, lookahead_cells: 5.0, window_margin: None }
+    }
+}
+
+/// A plan from the agent to the goal.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    /// Geodesic distance from the agent to the goal, cells; `None` if unreachable.
+    pub distance: Option<f64>,
+    /// The short-term waypoint (end of the descent), if reachable.
+    pub waypoint: Option<(usize, usize)>,
+    /// Whether the descent reached the goal within the lookahead.
+    pub reaches_goal: bool,
+}
+
+/// Planner state with every buffer it needs; reused across steps.
+#[derive(Debug, Default)]
+pub struct Planner {
+    /// Parameters.
+    pub config: PlannerConfig,
+    fmm: Fmm,
+    scratch: DilateScratch,
+    traversable: Vec<bool>,
+    dilated: Vec<bool>,
+    field: DistanceField,
+    descent: Descent,
+}
+
+impl Planner {
+    /// A planner with `config`.
+    pub fn new(config: PlannerConfig) -> Self {
+        Self { config, ..Default::default() }
+    }
+
+    /// The last solved field.
+    pub fn field(&self) -> &DistanceField {
+        &self.field
+    }
+    /// The traversable mask of the last plan (after dilation).
+    pub fn traversable(&self) -> &[bool] {
+        &self.traversable
+    }
+    /// The path of the last plan.
+    pub fn path(&self) -> &[(usize, usize)] {
+        &self.descent.path
+    }
+
+    /// Plans from `agent` to `goal` on a `rows x cols` grid whose `blocked`
+    /// cells are obstacles (unknown cells should not be blocked).
+    ///
+    /// # Errors
+    /// Wrong buffer sizes, or a goal outside the grid. A goal that ends up
+    /// inside the dilated obstacles is not an error: the plan is unreachable.
+    pub fn plan(
+        &mut self,
+        blocked: &[bool],
+        rows: usize,
+        cols: usize,
+        agent: (usize, usize),
+        goal: (usize, usize),
+    ) -> Result<Plan, PlanError> {
+        if blocked.len() != rows * cols {
+            return Err(PlanError::Shape { what: "blocked mask", got: blocked.len(), want: rows * cols });
+        }
+        if goal.0 >= rows || goal.1 >= cols {
+            return Err(PlanError::GoalOutside { goal, rows, cols });
+        }
+        self.dilated.resize(rows * cols, false);
+        dilate_disk(blocked, rows, cols, self.config.agent_radius_cells, &mut self.scratch, &mut self.dilated);
+        self.traversable.clear();
+        self.traversable.extend(self.dilated.iter().map(|&b| !b));
+        let fr = self.config.free_radius_cells;
+        let fri = fr.ceil() as i64;
+        for dr in -fri..=fri {
+            for dc in -fri..=fri {
+                let (r, c) = (agent.0 as i64 + dr, agent.1 as i64 + dc);
+                if (dr * dr + dc * dc) as f32 <= fr * fr && r >= 0 && c >= 0 && (r as usize) < rows && (c as usize) < cols {
+                    let i = r as usize * cols + c as usize;
+                    if !blocked[i] {
+                        self.traversable[i] = true;
+                    }
+                }
+            }
+        }
+        let unreachable = Plan { distance: None, waypoint: None, reaches_goal: false };
+        if !self.traversable[goal.0 * cols + goal.1] {
+            self.field.reset(rows, cols);
+            return Ok(unreachable);
+        }
+        let window = self.config.window_margin.and_then(|m| Window::around(&[agent, goal], m, rows, cols));
+        let opts = SolveOptions {
+            order: self.config.order,
+            dx: 1.0,
+            window,
+            stop: Stop::Reached { cell: agent, margin: self.config.lookahead_cells + 2.0 },
+        };
+        let mask = Mask::new(rows, cols, &self.traversable)?;
+        self.fmm.distance(&mask, &[goal], &opts, &mut self.field)?;
+        let Some(distance) = self.field.get(agent.0, agent.1) else { return Ok(unreachable) };
+        descend(&self.field, agent, self.config.lookahead_cells, &mut self.descent);
+        Ok(Plan { distance: Some(distance), waypoint: self.descent.waypoint(), reaches_goal: self.descent.reached_goal })
+    }
+}

@@ -1,0 +1,284 @@
+//! `cargo xtask bench`: end-to-end figures of the project's hot paths, side by
+//! side with the peers' figures measured on this kind of machine, printed as a
+//! table and written to `target/bench/<group>.json`.
+//!
+//! Component micro-benchmarks with statistics live in each crate's criterion
+//! benches (`cargo bench -p planning`, `cargo bench -p mapping`); this command
+//! is the summary a user reads.
+
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Result};
+use glam::Vec3;
+use mapping::{synthetic::BoxRoom, CameraPose, Intrinsics, MapConfig, MapState, Pool};
+use planning::{DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions};
+use serde::Serialize;
+
+use crate::{grid, workspace_root};
+
+/// Arguments of `cargo xtask bench`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchArgs {
+    /// Groups to run (fmm, mapping); all when none is given.
+    pub groups: Vec<String>,
+    /// Fewer repetitions (for a smoke run).
+    #[arg(long)]
+    pub quick: bool,
+}
+
+/// Median, min and max of samples.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Summary {
+    /// Median.
+    pub median: f64,
+    /// Minimum.
+    pub min: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl Summary {
+    /// Summary of a non-empty sample.
+    pub fn of(samples: &[f64]) -> Self {
+        let mut s = samples.to_vec();
+        s.sort_by(f64::total_cmp);
+        let n = s.len();
+        let median = if n % 2 == 1 { s[n / 2] } else { 0.5 * (s[n / 2 - 1] + s[n / 2]) };
+        Self { median, min: s[0], max: s[n - 1] }
+    }
+}
+
+/// One line of the bench output.
+#[derive(Clone, Debug, Serialize)]
+pub struct Record {
+    /// Group.
+    pub bench: String,
+    /// Case.
+    pub case: String,
+    /// Threads used.
+    pub threads: usize,
+    /// Unit of the figures.
+    pub figure: String,
+    /// Our figures.
+    #[serde(flatten)]
+    pub summary: Summary,
+    /// The peer's median on the same case and machine kind, if known.
+    pub peer: Option<Peer>,
+}
+
+/// A peer figure.
+#[derive(Clone, Debug, Serialize)]
+pub struct Peer {
+    /// Tool.
+    pub tool: &'static str,
+    /// Its median, same unit.
+    pub median: f64,
+    /// How many times faster we are (peer time / our time, or our rate / peer rate).
+    pub speedup: f64,
+}
+
+/// Peer medians from `data/peers/RESULTS.md` (scikit-fmm 2025.6.23, 1 thread).
+fn skfmm_ms(case: &str, order: u32) -> Option<f64> {
+    Some(match (case, order) {
+        ("grid_empty_512", 2) => 53.2455,
+        ("grid_empty_512", 1) => 45.3211,
+        ("grid_house_512", 2) => 45.2551,
+        ("grid_house_512", 1) => 38.8006,
+        ("grid_house_1024", 2) => 204.6275,
+        ("grid_house_1024", 1) => 179.5528,
+        _ => return None,
+    })
+}
+
+struct Timer {
+    min_samples: usize,
+    min_time: Duration,
+}
+
+impl Timer {
+    fn time_ms(&self, mut f: impl FnMut()) -> Summary {
+        f(); // warm-up: buffers grow, caches fill
+        let mut samples = Vec::new();
+        let start = Instant::now();
+        while samples.len() < self.min_samples || start.elapsed() < self.min_time {
+            let t = Instant::now();
+            f();
+            samples.push(t.elapsed().as_secs_f64() * 1e3);
+            if samples.len() >= 10_000 {
+                break;
+            }
+        }
+        Summary::of(&samples)
+    }
+}
+
+/// Runs the command.
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let all = ["fmm", "mapping"];
+    let groups: Vec<&str> = if args.groups.is_empty() { all.to_vec() } else { args.groups.iter().map(String::as_str).collect() };
+    let timer = if args.quick {
+        Timer { min_samples: 3, min_time: Duration::from_millis(100) }
+    } else {
+        Timer { min_samples: 20, min_time: Duration::from_secs(2) }
+    };
+    let out_dir = workspace_root().join("target/bench");
+    std::fs::create_dir_all(&out_dir)?;
+    for g in groups {
+        let records = match g {
+            "fmm" => bench_fmm(&timer)?,
+            "mapping" => bench_mapping(&timer)?,
+            other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
+        };
+        print_table(g, &records);
+        let path = out_dir.join(format!("{g}.json"));
+        crate::write_atomic(&path, serde_json::to_string_pretty(&records)?.as_bytes())?;
+        println!("wrote {}\n", path.display());
+    }
+    Ok(())
+}
+
+fn print_table(group: &str, records: &[Record]) {
+    println!("## {group}\n");
+    println!("| case | thr | figure | median | min | max | peer | peer median | speed-up |");
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for r in records {
+        let (tool, pm, sp) = match &r.peer {
+            Some(p) => (p.tool.to_string(), format!("{:.3}", p.median), format!("{:.2}x", p.speedup)),
+            None => ("-".into(), "-".into(), "-".into()),
+        };
+        println!(
+            "| {} | {} | {} | {:.3} | {:.3} | {:.3} | {tool} | {pm} | {sp} |",
+            r.case, r.threads, r.figure, r.summary.median, r.summary.min, r.summary.max
+        );
+    }
+    println!();
+}
+
+/// A grid twice the size in each direction (each cell becomes 2 x 2).
+fn upsample2(g: &grid::Grid) -> grid::Grid {
+    let (rows, cols) = (2 * g.rows, 2 * g.cols);
+    let mut free = vec![false; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            free[r * cols + c] = g.free[(r / 2) * g.cols + c / 2];
+        }
+    }
+    grid::Grid { rows, cols, free }
+}
+
+fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
+    let dir = workspace_root().join("data/peers/fmm");
+    let house = grid::load(&dir.join("grid_house_512.pgm"))?;
+    let empty = grid::load(&dir.join("grid_empty_512.pgm"))?;
+    let house1024 = upsample2(&house);
+    let goal = (447, 437);
+    let mut records = Vec::new();
+    let mut fmm = Fmm::new();
+    let mut field = DistanceField::new();
+    for (case, g, goal) in [
+        ("grid_house_512", &house, goal),
+        ("grid_empty_512", &empty, goal),
+        ("grid_house_1024", &house1024, (2 * goal.0, 2 * goal.1)),
+    ] {
+        let mask = Mask::new(g.rows, g.cols, &g.free)?;
+        for order in [2u32, 1] {
+            let opts = SolveOptions { order: Order::from_number(order).expect("1 or 2"), ..Default::default() };
+            let s = timer.time_ms(|| {
+                fmm.distance(&mask, &[goal], &opts, &mut field).expect("solve");
+            });
+            let peer = skfmm_ms(case, order).map(|m| Peer { tool: "scikit-fmm", median: m, speedup: m / s.median });
+            records.push(Record {
+                bench: "fmm".into(),
+                case: format!("{case} order {order}"),
+                threads: 1,
+                figure: "ms".into(),
+                summary: s,
+                peer,
+            });
+        }
+    }
+    // One planning step as the agent runs it: dilation, windowed early-stopping
+    // solve, descent, on the house grid with the agent ~6 m from the goal.
+    let blocked: Vec<bool> = house.free.iter().map(|f| !f).collect();
+    let mut planner = Planner::new(PlannerConfig { window_margin: Some(40), ..Default::default() });
+    let agent = (330, 300);
+    let s = timer.time_ms(|| {
+        planner.plan(&blocked, house.rows, house.cols, agent, goal).expect("plan");
+    });
+    records.push(Record {
+        bench: "fmm".into(),
+        case: "planner step (dilate + windowed solve + descent), house 512".into(),
+        threads: 1,
+        figure: "ms".into(),
+        summary: s,
+        peer: None,
+    });
+    Ok(records)
+}
+
+/// The room used by the mapping benches: 12 x 9 m, with furniture.
+pub fn bench_room() -> BoxRoom {
+    BoxRoom {
+        min: (-6.0, -4.5),
+        max: (6.0, 4.5),
+        height: 2.6,
+        boxes: vec![
+            (Vec3::new(-2.0, 0.0, -3.0), Vec3::new(-1.0, 0.8, -2.0)),
+            (Vec3::new(1.5, 0.0, -1.5), Vec3::new(2.5, 1.0, 0.5)),
+            (Vec3::new(-4.0, 0.0, 1.0), Vec3::new(-3.0, 2.0, 3.0)),
+        ],
+    }
+}
+
+fn bench_mapping(timer: &Timer) -> Result<Vec<Record>> {
+    let room = bench_room();
+    let mut records = Vec::new();
+    let cfg = MapConfig::default();
+    let mut map = MapState::new(cfg, 0.0, 0.0)?;
+    for size in [256usize, 128, 64] {
+        let k = Intrinsics::from_hfov(size, size, 90f32.to_radians());
+        let poses: Vec<CameraPose> =
+            (0..36).map(|i| CameraPose::from_yaw(Vec3::new(0.3, 1.25, 0.2), i as f32 * 10f32.to_radians())).collect();
+        let frames: Vec<Vec<f32>> = poses
+            .iter()
+            .map(|p| {
+                let mut d = vec![0.0; size * size];
+                room.render_depth(&k, p, 10.0, &mut d);
+                d
+            })
+            .collect();
+        let mut i = 0;
+        let s = timer.time_ms(|| {
+            map.integrate_depth(&frames[i % 36], &k, &poses[i % 36], 0.0).expect("update");
+            i += 1;
+        });
+        records.push(Record {
+            bench: "mapping".into(),
+            case: format!("depth update {size}x{size} (+ frontier), 512 map"),
+            threads: 1,
+            figure: "ms".into(),
+            summary: s,
+            peer: None,
+        });
+    }
+    let s = timer.time_ms(|| map.update_frontier());
+    records.push(Record {
+        bench: "mapping".into(),
+        case: "frontier extraction, 512 map".into(),
+        threads: 1,
+        figure: "ms".into(),
+        summary: s,
+        peer: None,
+    });
+    let mut out = vec![0.0f32; 5 * 128 * 128];
+    let s = timer.time_ms(|| map.export_channels(4, Pool::Max, &mut out).expect("export"));
+    records.push(Record {
+        bench: "mapping".into(),
+        case: "export 5 layers 512 -> 128 (max pool)".into(),
+        threads: 1,
+        figure: "ms".into(),
+        summary: s,
+        peer: None,
+    });
+    Ok(records)
+}

@@ -1,0 +1,35 @@
+//! `cargo xtask <command>`: see `cargo xtask --help`.
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cargo xtask", about = "Runs, checks and measures the exploration stack.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Fast marching on an occupancy grid (scikit-fmm semantics); writes the
+    /// distance field as .npy and, with --repeat, prints the solve time.
+    Fmm(xtask::fmm_cmd::FmmArgs),
+    /// Measures the hot paths, prints a table beside the peers' figures and
+    /// writes target/bench/<group>.json.
+    Bench(xtask::bench::BenchArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match &cli.command {
+        Command::Fmm(a) => xtask::fmm_cmd::run(a),
+        Command::Bench(a) => xtask::bench::run(a),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

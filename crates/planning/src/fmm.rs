@@ -88,9 +88,17 @@ impl Default for SolveOptions {
 #[derive(Default, Debug)]
 pub struct Fmm {
     flags: Vec<u8>,
-    dist: Vec<f64>,
-    /// Right-hand side `1 / speed^2` per padded cell (travel time only).
-    rhs: Vec<f64>,
+    /// Final value of frozen cells, `f64::MAX` elsewhere: the updates read
+    /// only this, so they need no flag tests.
+    frozen: Vec<f64>,
+    /// `1 / speed` per padded cell (travel time only).
+    inv_speed: Vec<f64>,
+    /// One-term step per dimension: `[dx, 2 dx / 3]` (first, second order).
+    step: [[f64; 2]; 2],
+    /// `1 / (2 a)` of the two-term quadratic, by (dim 0, dim 1) term kind
+    /// (0 = first order, 1 = second order): a multiply instead of a divide on
+    /// the solver's critical path.
+    inv_2a: [[f64; 2]; 2],
     heap: CellHeap,
     batch: Vec<u32>,
     /// Padded width.
@@ -181,21 +189,29 @@ impl Fmm {
         self.stride = pc;
         self.order = opts.order;
         self.idx2 = [1.0 / (opts.dx * opts.dx); 2];
+        self.step = [[opts.dx, opts.dx * (2.0 / 3.0)]; 2];
+        let coef = [1.0, 9.0 / 4.0];
+        for (k0, c0) in coef.into_iter().enumerate() {
+            for (k1, c1) in coef.into_iter().enumerate() {
+                let a = 0.0 + self.idx2[0] * c0 + self.idx2[1] * c1;
+                self.inv_2a[k0][k1] = 1.0 / (2.0 * a);
+            }
+        }
         self.travel_time = speed.is_some();
         self.flags.clear();
         self.flags.resize(n, MASKED);
-        self.dist.clear();
-        self.dist.resize(n, 0.0);
+        self.frozen.clear();
+        self.frozen.resize(n, f64::MAX);
         self.heap.reset(n);
         if let Some(s) = speed {
-            self.rhs.clear();
-            self.rhs.resize(n, 0.0);
+            self.inv_speed.clear();
+            self.inv_speed.resize(n, 0.0);
             for r in 0..win.rows {
                 let src = (win.row0 + r) * mask.cols + win.col0;
                 let dst = (r + PAD) * pc + PAD;
                 for c in 0..win.cols {
                     let v = s[src + c];
-                    self.rhs[dst + c] = 1.0 / (v * v);
+                    self.inv_speed[dst + c] = 1.0 / v;
                 }
             }
         }
@@ -211,7 +227,7 @@ impl Fmm {
         for &(r, c) in goals {
             let i = to_padded(r, c);
             self.flags[i] = FROZEN;
-            self.dist[i] = 0.0;
+            self.frozen[i] = 0.0;
         }
         // Narrow band: far neighbours of the frozen goals.
         for &(r, c) in goals {
@@ -219,8 +235,12 @@ impl Fmm {
             for nb in [i - pc, i + pc, i - 1, i + 1] {
                 if self.flags[nb] == FAR {
                     self.flags[nb] = NARROW;
-                    let d = self.update(nb);
-                    self.dist[nb] = d;
+                    let d = match (self.order, self.travel_time) {
+                        (Order::First, false) => self.update::<false, false>(nb),
+                        (Order::Second, false) => self.update::<true, false>(nb),
+                        (Order::First, true) => self.update::<false, true>(nb),
+                        (Order::Second, true) => self.update::<true, true>(nb),
+                    };
                     self.heap.push(nb as u32, d.abs());
                 }
             }
@@ -229,28 +249,58 @@ impl Fmm {
             Stop::Reached { cell, .. } if win.contains(cell.0, cell.1) => Some(to_padded(cell.0, cell.1)),
             _ => None,
         };
-        let mut limit = match opts.stop {
+        let limit = match opts.stop {
             Stop::Narrow(v) => v,
             _ => f64::INFINITY,
         };
-        let mut frozen = goals.len();
+        let frozen = goals.len()
+            + match (self.order, self.travel_time) {
+                (Order::First, false) => self.march::<false, false>(target, limit, opts.stop),
+                (Order::Second, false) => self.march::<true, false>(target, limit, opts.stop),
+                (Order::First, true) => self.march::<false, true>(target, limit, opts.stop),
+                (Order::Second, true) => self.march::<true, true>(target, limit, opts.stop),
+            };
+        // Copy the solved window out (one pass when it is the whole grid).
+        let whole = win == Window::full(mask.rows, mask.cols);
+        if whole && out.rows == mask.rows && out.cols == mask.cols && out.data.len() == mask.rows * mask.cols {
+            // Every cell is written below.
+        } else {
+            out.reset(mask.rows, mask.cols);
+        }
+        for r in 0..win.rows {
+            let src = (r + PAD) * pc + PAD;
+            let dst = (win.row0 + r) * mask.cols + win.col0;
+            let vals = &self.frozen[src..src + win.cols];
+            for (o, &v) in out.data[dst..dst + win.cols].iter_mut().zip(vals) {
+                *o = if v == f64::MAX { f64::INFINITY } else { v };
+            }
+        }
+        Ok(SolveStats { frozen, window: win })
+    }
+
+    /// The main loop: pops the smallest open cell (and every cell tied with
+    /// it), freezes them, and updates their neighbours. Returns the number of
+    /// cells frozen. Tentative values live only in the heap.
+    fn march<const O2: bool, const TT: bool>(&mut self, target: Option<usize>, mut limit: f64, stop: Stop) -> usize {
+        let pc = self.stride;
+        let mut frozen = 0;
         self.batch.clear();
         while let Some((addr, value)) = self.heap.pop() {
             if value > limit {
                 break;
             }
-            self.flags[addr as usize] = FROZEN;
+            self.freeze(addr as usize, value);
             self.batch.clear();
             self.batch.push(addr);
             while self.heap.peek_key() == Some(value) {
                 let (a, _) = self.heap.pop().expect("peeked");
-                self.flags[a as usize] = FROZEN;
+                self.freeze(a as usize, value);
                 self.batch.push(a);
             }
             frozen += self.batch.len();
-            if let (Some(t), Stop::Reached { margin, .. }) = (target, opts.stop) {
+            if let (Some(t), Stop::Reached { margin, .. }) = (target, stop) {
                 if limit.is_infinite() && self.flags[t] == FROZEN {
-                    limit = self.dist[t].abs() + margin;
+                    limit = self.frozen[t] + margin;
                 }
             }
             for k in 0..self.batch.len() {
@@ -259,143 +309,129 @@ impl Fmm {
                     let nb = offset(a, off, sign);
                     match self.flags[nb] {
                         NARROW => {
-                            let d = self.update(nb);
+                            let d = self.update::<O2, TT>(nb);
                             if d != 0.0 && d.is_finite() {
-                                self.heap.set(nb as u32, d.abs());
-                                self.dist[nb] = d;
+                                self.heap.set(nb as u32, d);
                             }
                         }
                         FAR => {
-                            let d = self.update(nb);
+                            let d = self.update::<O2, TT>(nb);
                             if d != 0.0 && d.is_finite() {
-                                self.dist[nb] = d;
                                 self.flags[nb] = NARROW;
-                                self.heap.push(nb as u32, d.abs());
+                                self.heap.push(nb as u32, d);
                             }
                         }
                         _ => {}
                     }
-                    if self.order == Order::Second && self.flags[nb] == FROZEN {
+                    // Second order: the cell two steps away sees `a` through
+                    // its frozen neighbour ("jump" update, as scikit-fmm).
+                    if O2 && self.flags[nb] == FROZEN {
                         let nb2 = offset(a, 2 * off, sign);
                         if self.flags[nb2] == NARROW {
-                            let d = self.update(nb2);
+                            let d = self.update::<O2, TT>(nb2);
                             if d != 0.0 && d.is_finite() {
-                                self.heap.set(nb2 as u32, d.abs());
-                                self.dist[nb2] = d;
+                                self.heap.set(nb2 as u32, d);
                             }
                         }
                     }
                 }
             }
         }
-        // Copy the solved window out.
-        out.reset(mask.rows, mask.cols);
-        for r in 0..win.rows {
-            let src = (r + PAD) * pc + PAD;
-            let dst = (win.row0 + r) * mask.cols + win.col0;
-            let flags = &self.flags[src..src + win.cols];
-            let dist = &self.dist[src..src + win.cols];
-            for (c, (&f, &d)) in flags.iter().zip(dist).enumerate() {
-                if f == FROZEN {
-                    out.data[dst + c] = d;
-                }
-            }
-        }
-        Ok(SolveStats { frozen, window: win })
+        frozen
+    }
+
+    #[inline]
+    fn freeze(&mut self, i: usize, value: f64) {
+        self.flags[i] = FROZEN;
+        self.frozen[i] = value;
     }
 
     /// The upwind update of cell `i` from its frozen neighbours.
-    #[inline]
-    fn update(&self, i: usize) -> f64 {
-        match self.order {
-            Order::First => self.update_first(i),
-            Order::Second => self.update_second(i),
-        }
+    #[inline(always)]
+    fn update<const O2: bool, const TT: bool>(&self, i: usize) -> f64 {
+        let terms = if O2 { self.terms_second(i) } else { self.terms_first(i) };
+        self.solve_quadratic::<TT>(i, &terms)
     }
 
-    #[inline]
-    fn update_first(&self, i: usize) -> f64 {
-        let mut terms = [(0.0, 0.0, 0.0); 2];
+    /// Per dimension: `(coefficient, value)` of the upwind term, coefficient
+    /// 0 (no frozen neighbour) or 1 (first order, value = nearest frozen).
+    #[inline(always)]
+    fn terms_first(&self, i: usize) -> [(f64, f64); 2] {
+        let mut terms = [(0.0, 0.0); 2];
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            let mut value = f64::MAX;
-            for nb in [i - off, i + off] {
-                if self.flags[nb] == FROZEN && self.dist[nb].abs() < value.abs() {
-                    value = self.dist[nb];
-                }
-            }
-            if value < f64::MAX {
-                let w = self.idx2[dim];
-                terms[dim] = (w, w * 2.0 * value, w * (value * value));
-            }
+            // Values are non-negative: no absolute values needed.
+            let value = self.frozen[i - off].min(self.frozen[i + off]);
+            terms[dim] = if value < f64::MAX { (1.0, value) } else { (0.0, 0.0) };
         }
-        self.solve_quadratic(i, &terms)
+        terms
     }
 
-    #[inline]
-    fn update_second(&self, i: usize) -> f64 {
+    /// As [`Fmm::terms_first`], with coefficient 9/4 and value
+    /// `(4 v1 - v2) / 3` where two frozen cells line up (second order).
+    #[inline(always)]
+    fn terms_second(&self, i: usize) -> [(f64, f64); 2] {
         const AA: f64 = 9.0 / 4.0;
         const ONE_THIRD: f64 = 1.0 / 3.0;
-        let mut terms = [(0.0, 0.0, 0.0); 2];
+        let mut terms = [(0.0, 0.0); 2];
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            let mut value1 = f64::MAX;
-            let mut value2 = f64::MAX;
-            for (nb, nb2) in [(i - off, i.wrapping_sub(2 * off)), (i + off, i + 2 * off)] {
-                if self.flags[nb] == FROZEN && self.dist[nb].abs() < value1.abs() {
-                    value1 = self.dist[nb];
-                    // nb2 is inside the padded grid whenever nb is an unmasked cell.
-                    let d2 = self.dist[nb2];
-                    if self.flags[nb2] == FROZEN
-                        && ((d2 <= value1 && value1 >= 0.0) || (d2 >= value1 && value1 <= 0.0))
-                    {
-                        value2 = d2;
-                    }
-                }
-            }
-            let w = self.idx2[dim];
-            if value2 < f64::MAX {
-                let tp = ONE_THIRD * (4.0 * value1 - value2);
-                terms[dim] = (w * AA, w * 2.0 * AA * tp, w * AA * (tp * tp));
+            // As scikit-fmm: side -1 first, then side +1 if strictly nearer;
+            // the second neighbour is taken on the winning side, and kept from
+            // side -1 when side +1 wins without a usable one. Written with
+            // selects: the comparisons are data-dependent and mispredict.
+            // Cells two steps away are inside the padded grid (2 cells of
+            // padding around every real cell).
+            let (a1, a2) = (self.frozen[i - off], self.frozen[i - 2 * off]);
+            let (b1, b2) = (self.frozen[i + off], self.frozen[i + 2 * off]);
+            let mut value1 = a1;
+            let mut value2 = if a1 < f64::MAX && a2 <= a1 { a2 } else { f64::MAX };
+            let take_b = b1 < value1;
+            value1 = if take_b { b1 } else { value1 };
+            value2 = if take_b && b2 <= b1 { b2 } else { value2 };
+            terms[dim] = if value2 < f64::MAX {
+                (AA, ONE_THIRD * (4.0 * value1 - value2))
             } else if value1 < f64::MAX {
-                terms[dim] = (w, w * 2.0 * value1, w * (value1 * value1));
-            }
+                (1.0, value1)
+            } else {
+                (0.0, 0.0)
+            };
         }
-        self.solve_quadratic(i, &terms)
+        terms
     }
 
-    /// Larger root of `a t^2 + b t + c = rhs`, summed over the dimensions'
-    /// terms `(a_k, -b_k, c_k)`. Distance: a degenerate discriminant gives 0
-    /// ("no update"), as in scikit-fmm. Travel time: falls back to the
-    /// one-dimensional solutions and takes the smaller.
-    #[inline]
-    fn solve_quadratic(&self, i: usize, terms: &[(f64, f64, f64); 2]) -> f64 {
-        let rhs = if self.travel_time { self.rhs[i] } else { 1.0 };
-        let (mut a, mut b, mut c) = (0.0, 0.0, 0.0);
-        for t in terms {
-            a += t.0;
-            b -= t.1;
-            c += t.2;
+    /// Solves `sum_k w_k c_k (t - v_k)^2 = 1 / speed^2` for the larger root,
+    /// `w_k = 1 / dx^2`. One term: closed form `v + dx / (sqrt(c) speed)`. Two
+    /// terms: the quadratic with scikit-fmm's operation order; a degenerate
+    /// discriminant gives 0 ("no update") for distance, and the smaller
+    /// one-term solution for travel time (as scikit-fmm's fallback).
+    #[inline(always)]
+    fn solve_quadratic<const TT: bool>(&self, i: usize, terms: &[(f64, f64); 2]) -> f64 {
+        let [(c0, v0), (c1, v1)] = *terms;
+        let one_term = |c: f64, v: f64, dim: usize| {
+            let step = if c == 1.0 { self.step[dim][0] } else { self.step[dim][1] };
+            v + if TT { step * self.inv_speed[i] } else { step }
+        };
+        if c1 == 0.0 {
+            return if c0 == 0.0 { 0.0 } else { one_term(c0, v0, 0) };
         }
-        c -= rhs;
+        if c0 == 0.0 {
+            return one_term(c1, v1, 1);
+        }
+        let rhs = if TT { self.inv_speed[i] * self.inv_speed[i] } else { 1.0 };
+        let [w0, w1] = self.idx2;
+        let a = 0.0 + w0 * c0 + w1 * c1;
+        let inv_2a = self.inv_2a[(c0 != 1.0) as usize][(c1 != 1.0) as usize];
+        let b = 0.0 - w0 * 2.0 * c0 * v0 - w1 * 2.0 * c1 * v1;
+        let c = 0.0 + w0 * c0 * (v0 * v0) + w1 * c1 * (v1 * v1) - rhs;
         let det = b * b - 4.0 * a * c;
-        if !self.travel_time {
-            return if det > 0.0 { (-b + det.sqrt()) / 2.0 / a } else { 0.0 };
+        // scikit-fmm divides by 2 and by a; multiplying by the precomputed
+        // reciprocal differs from it by at most one rounding.
+        if det > 0.0 || (TT && det == 0.0) {
+            (-b + det.sqrt()) * inv_2a
+        } else if TT {
+            one_term(c0, v0, 0).min(one_term(c1, v1, 1))
+        } else {
+            0.0
         }
-        if det >= 0.0 {
-            return (-b + det.sqrt()) / 2.0 / a;
-        }
-        // Drop one dimension at a time.
-        let mut best = f64::INFINITY;
-        for t in terms {
-            if t.0 == 0.0 {
-                continue;
-            }
-            let (a, b, c) = (t.0, -t.1, t.2 - rhs);
-            let det = b * b - 4.0 * a * c;
-            if det >= 0.0 {
-                best = best.min((-b + det.sqrt()) / 2.0 / a);
-            }
-        }
-        best
     }
 }
 

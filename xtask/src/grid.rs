@@ -8,7 +8,7 @@ use crate::npy;
 #[derive(Debug, thiserror::Error)]
 pub enum GridError {
     /// The file does not exist or cannot be read.
-    #[error("{}: cannot read grid: {source}", path.display())]
+    #[error("{}: cannot read grid", path.display())]
     Io {
         /// The file.
         path: PathBuf,

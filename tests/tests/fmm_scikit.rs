@@ -39,6 +39,7 @@ fn check_against_scikit(case: &str, order: u32) {
         max_diff = max_diff.max((ours - theirs).abs());
     }
     assert!(reachable > 100_000, "{case}: only {reachable} reachable cells");
+    eprintln!("{case} order {order}: {reachable} reachable cells, max abs difference to scikit-fmm {max_diff:.3e}");
     assert!(max_diff < 1e-3, "{case} order {order}: max abs difference {max_diff} cells");
 }
 

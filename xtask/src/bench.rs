@@ -216,22 +216,8 @@ fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
     Ok(records)
 }
 
-/// The room used by the mapping benches: 12 x 9 m, with furniture.
-pub fn bench_room() -> BoxRoom {
-    BoxRoom {
-        min: (-6.0, -4.5),
-        max: (6.0, 4.5),
-        height: 2.6,
-        boxes: vec![
-            (Vec3::new(-2.0, 0.0, -3.0), Vec3::new(-1.0, 0.8, -2.0)),
-            (Vec3::new(1.5, 0.0, -1.5), Vec3::new(2.5, 1.0, 0.5)),
-            (Vec3::new(-4.0, 0.0, 1.0), Vec3::new(-3.0, 2.0, 3.0)),
-        ],
-    }
-}
-
 fn bench_mapping(timer: &Timer) -> Result<Vec<Record>> {
-    let room = bench_room();
+    let room = BoxRoom::furnished();
     let mut records = Vec::new();
     let cfg = MapConfig::default();
     let mut map = MapState::new(cfg, 0.0, 0.0)?;

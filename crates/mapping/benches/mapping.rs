@@ -7,20 +7,8 @@ use glam::Vec3;
 use mapping::synthetic::BoxRoom;
 use mapping::{CameraPose, Intrinsics, MapConfig, MapState, Pool};
 
-fn room() -> BoxRoom {
-    BoxRoom {
-        min: (-6.0, -4.5),
-        max: (6.0, 4.5),
-        height: 2.6,
-        boxes: vec![
-            (Vec3::new(-2.0, 0.0, -3.0), Vec3::new(-1.0, 0.8, -2.0)),
-            (Vec3::new(1.5, 0.0, -1.5), Vec3::new(2.5, 1.0, 0.5)),
-        ],
-    }
-}
-
 fn bench_update(c: &mut Criterion) {
-    let room = room();
+    let room = BoxRoom::furnished();
     let mut g = c.benchmark_group("integrate_depth");
     for size in [64usize, 128, 256] {
         let k = Intrinsics::from_hfov(size, size, 90f32.to_radians());
@@ -37,7 +25,7 @@ fn bench_update(c: &mut Criterion) {
 }
 
 fn bench_frontier_and_export(c: &mut Criterion) {
-    let room = room();
+    let room = BoxRoom::furnished();
     let k = Intrinsics::from_hfov(128, 128, 90f32.to_radians());
     let mut map = MapState::new(MapConfig::default(), 0.0, 0.0).expect("config");
     let mut depth = vec![0.0; 128 * 128];

@@ -20,6 +20,21 @@ pub struct BoxRoom {
 }
 
 impl BoxRoom {
+    /// The furnished 12 x 9 m room the mapping benches use: a low table, a
+    /// desk and a tall cupboard.
+    pub fn furnished() -> Self {
+        Self {
+            min: (-6.0, -4.5),
+            max: (6.0, 4.5),
+            height: 2.6,
+            boxes: vec![
+                (Vec3::new(-2.0, 0.0, -3.0), Vec3::new(-1.0, 0.8, -2.0)),
+                (Vec3::new(1.5, 0.0, -1.5), Vec3::new(2.5, 1.0, 0.5)),
+                (Vec3::new(-4.0, 0.0, 1.0), Vec3::new(-3.0, 2.0, 3.0)),
+            ],
+        }
+    }
+
     /// Planar depth (metres) of every pixel, row-major, into `out`; 0 where the
     /// hit is farther than `max_range` along the ray.
     ///

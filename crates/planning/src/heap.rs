@@ -6,8 +6,9 @@
 //! per level. `pos[cell]` holds the cell's slot while it is queued. Buffers are
 //! kept between solves: once grown, pushing and popping allocate nothing.
 //!
-//! (A lazy-deletion heap without the position table was measured slower on the
-//! 512 x 512 house grid: 25 ms against 15 ms per order-2 solve.)
+//! (Measured on the 512 x 512 house grid, order 2: a lazy-deletion heap
+//! without the position table took 25 ms against 15 ms per solve; Floyd's
+//! bottom-up pop made no measurable difference and was dropped.)
 
 const NONE: u32 = u32::MAX;
 const ARITY: usize = 4;
@@ -72,23 +73,7 @@ impl CellHeap {
         let last = self.entries.pop().expect("non-empty");
         let n = self.entries.len();
         if n > 0 {
-            // Floyd's bottom-up deletion: walk the hole down to a leaf along
-            // the smallest children without comparing against `last` (which
-            // came from the bottom and usually belongs there), then sift
-            // `last` up from the leaf.
-            let mut hole = 0;
-            loop {
-                let first = ARITY * hole + 1;
-                if first >= n {
-                    break;
-                }
-                let (child, _) = self.min_child(first, n);
-                let c = self.entries[child];
-                self.entries[hole] = c;
-                self.pos[c.cell as usize] = hole as u32;
-                hole = child;
-            }
-            self.sift_up(hole, last);
+            self.sift_down(0, last);
         }
         Some((top.cell, f64::from_bits(top.key)))
     }

@@ -266,7 +266,7 @@ proptest! {
     /// Random poses in a furnished room: obstacles only ever mark cells in the
     /// explored layer, and a second identical update explores nothing new.
     #[test]
-    fn updates_are_consistent(x in -3.0f32..3.0, z in -2.0f32..2.0, yaw in -3.14f32..3.14) {
+    fn updates_are_consistent(x in -3.0f32..3.0, z in -2.0f32..2.0, yaw in -std::f32::consts::PI..std::f32::consts::PI) {
         let room = BoxRoom {
             min: (-6.0, -4.5), max: (6.0, 4.5), height: 2.6,
             boxes: vec![(Vec3::new(-4.5, 0.0, 3.0), Vec3::new(-3.5, 1.0, 4.0))],

@@ -17,15 +17,21 @@ const GOAL: (usize, usize) = (447, 437);
 fn solve(case: &str, order: u32) -> (grid::Grid, DistanceField) {
     let g = grid::load(&fixture(&format!("{case}.pgm"))).expect("grid fixture");
     let mask = Mask::new(g.rows, g.cols, &g.free).expect("mask");
-    let opts = SolveOptions { order: Order::from_number(order).expect("order"), ..Default::default() };
+    let opts = SolveOptions {
+        order: Order::from_number(order).expect("order"),
+        ..Default::default()
+    };
     let mut field = DistanceField::new();
-    Fmm::new().distance(&mask, &[GOAL], &opts, &mut field).expect("solve");
+    Fmm::new()
+        .distance(&mask, &[GOAL], &opts, &mut field)
+        .expect("solve");
     (g, field)
 }
 
 fn check_against_scikit(case: &str, order: u32) {
     let (g, field) = solve(case, order);
-    let reference = npy::read(&fixture(&format!("fmm_{case}_order{order}.npy"))).expect("reference field");
+    let reference =
+        npy::read(&fixture(&format!("fmm_{case}_order{order}.npy"))).expect("reference field");
     assert_eq!(reference.shape, vec![g.rows, g.cols]);
     let mut max_diff: f64 = 0.0;
     let mut reachable = 0;
@@ -38,9 +44,15 @@ fn check_against_scikit(case: &str, order: u32) {
         reachable += 1;
         max_diff = max_diff.max((ours - theirs).abs());
     }
-    assert!(reachable > 100_000, "{case}: only {reachable} reachable cells");
+    assert!(
+        reachable > 100_000,
+        "{case}: only {reachable} reachable cells"
+    );
     eprintln!("{case} order {order}: {reachable} reachable cells, max abs difference to scikit-fmm {max_diff:.3e}");
-    assert!(max_diff < 1e-3, "{case} order {order}: max abs difference {max_diff} cells");
+    assert!(
+        max_diff < 1e-3,
+        "{case} order {order}: max abs difference {max_diff} cells"
+    );
 }
 
 #[test]
@@ -82,12 +94,22 @@ fn obstacle_free_error_no_worse_than_scikit_fmm() {
     for order in [1, 2] {
         let (g, field) = solve("grid_empty_512", order);
         assert!(field.data.iter().all(|v| v.is_finite()));
-        let reference = npy::read(&fixture(&format!("fmm_grid_empty_512_order{order}.npy"))).expect("reference");
+        let reference = npy::read(&fixture(&format!("fmm_grid_empty_512_order{order}.npy")))
+            .expect("reference");
         let (our_mean, our_max) = euclidean_error(&field.data, g.cols);
         let (ref_mean, ref_max) = euclidean_error(&reference.data, g.cols);
-        assert!(our_mean <= ref_mean * (1.0 + 1e-9) + 1e-12, "order {order}: mean error {our_mean} vs scikit-fmm {ref_mean}");
-        assert!(our_max <= ref_max * (1.0 + 1e-9) + 1e-12, "order {order}: max error {our_max} vs scikit-fmm {ref_max}");
+        assert!(
+            our_mean <= ref_mean * (1.0 + 1e-9) + 1e-12,
+            "order {order}: mean error {our_mean} vs scikit-fmm {ref_mean}"
+        );
+        assert!(
+            our_max <= ref_max * (1.0 + 1e-9) + 1e-12,
+            "order {order}: max error {our_max} vs scikit-fmm {ref_max}"
+        );
         // And the error is what first/second order schemes give: a few cells at most.
-        assert!(our_max < if order == 1 { 6.0 } else { 2.0 }, "order {order}: max error {our_max}");
+        assert!(
+            our_max < if order == 1 { 6.0 } else { 2.0 },
+            "order {order}: max error {our_max}"
+        );
     }
 }

@@ -43,8 +43,16 @@ impl Summary {
         let mut s = samples.to_vec();
         s.sort_by(f64::total_cmp);
         let n = s.len();
-        let median = if n % 2 == 1 { s[n / 2] } else { 0.5 * (s[n / 2 - 1] + s[n / 2]) };
-        Self { median, min: s[0], max: s[n - 1] }
+        let median = if n % 2 == 1 {
+            s[n / 2]
+        } else {
+            0.5 * (s[n / 2 - 1] + s[n / 2])
+        };
+        Self {
+            median,
+            min: s[0],
+            max: s[n - 1],
+        }
     }
 }
 
@@ -115,11 +123,21 @@ impl Timer {
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
     let all = ["fmm", "mapping"];
-    let groups: Vec<&str> = if args.groups.is_empty() { all.to_vec() } else { args.groups.iter().map(String::as_str).collect() };
-    let timer = if args.quick {
-        Timer { min_samples: 3, min_time: Duration::from_millis(100) }
+    let groups: Vec<&str> = if args.groups.is_empty() {
+        all.to_vec()
     } else {
-        Timer { min_samples: 20, min_time: Duration::from_secs(2) }
+        args.groups.iter().map(String::as_str).collect()
+    };
+    let timer = if args.quick {
+        Timer {
+            min_samples: 3,
+            min_time: Duration::from_millis(100),
+        }
+    } else {
+        Timer {
+            min_samples: 20,
+            min_time: Duration::from_secs(2),
+        }
     };
     let out_dir = workspace_root().join("target/bench");
     std::fs::create_dir_all(&out_dir)?;
@@ -143,7 +161,11 @@ fn print_table(group: &str, records: &[Record]) {
     println!("|---|---|---|---|---|---|---|---|---|");
     for r in records {
         let (tool, pm, sp) = match &r.peer {
-            Some(p) => (p.tool.to_string(), format!("{:.3}", p.median), format!("{:.2}x", p.speedup)),
+            Some(p) => (
+                p.tool.to_string(),
+                format!("{:.3}", p.median),
+                format!("{:.2}x", p.speedup),
+            ),
             None => ("-".into(), "-".into(), "-".into()),
         };
         println!(
@@ -182,11 +204,19 @@ fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
     ] {
         let mask = Mask::new(g.rows, g.cols, &g.free)?;
         for order in [2u32, 1] {
-            let opts = SolveOptions { order: Order::from_number(order).expect("1 or 2"), ..Default::default() };
+            let opts = SolveOptions {
+                order: Order::from_number(order).expect("1 or 2"),
+                ..Default::default()
+            };
             let s = timer.time_ms(|| {
-                fmm.distance(&mask, &[goal], &opts, &mut field).expect("solve");
+                fmm.distance(&mask, &[goal], &opts, &mut field)
+                    .expect("solve");
             });
-            let peer = skfmm_ms(case, order).map(|m| Peer { tool: "scikit-fmm", median: m, speedup: m / s.median });
+            let peer = skfmm_ms(case, order).map(|m| Peer {
+                tool: "scikit-fmm",
+                median: m,
+                speedup: m / s.median,
+            });
             records.push(Record {
                 bench: "fmm".into(),
                 case: format!("{case} order {order}"),
@@ -200,10 +230,15 @@ fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
     // One planning step as the agent runs it: dilation, windowed early-stopping
     // solve, descent, on the house grid with the agent ~6 m from the goal.
     let blocked: Vec<bool> = house.free.iter().map(|f| !f).collect();
-    let mut planner = Planner::new(PlannerConfig { window_margin: Some(40), ..Default::default() });
+    let mut planner = Planner::new(PlannerConfig {
+        window_margin: Some(40),
+        ..Default::default()
+    });
     let agent = (330, 300);
     let s = timer.time_ms(|| {
-        planner.plan(&blocked, house.rows, house.cols, agent, goal).expect("plan");
+        planner
+            .plan(&blocked, house.rows, house.cols, agent, goal)
+            .expect("plan");
     });
     records.push(Record {
         bench: "fmm".into(),
@@ -223,8 +258,9 @@ fn bench_mapping(timer: &Timer) -> Result<Vec<Record>> {
     let mut map = MapState::new(cfg, 0.0, 0.0)?;
     for size in [256usize, 128, 64] {
         let k = Intrinsics::from_hfov(size, size, 90f32.to_radians());
-        let poses: Vec<CameraPose> =
-            (0..36).map(|i| CameraPose::from_yaw(Vec3::new(0.3, 1.25, 0.2), i as f32 * 10f32.to_radians())).collect();
+        let poses: Vec<CameraPose> = (0..36)
+            .map(|i| CameraPose::from_yaw(Vec3::new(0.3, 1.25, 0.2), i as f32 * 10f32.to_radians()))
+            .collect();
         let frames: Vec<Vec<f32>> = poses
             .iter()
             .map(|p| {
@@ -235,7 +271,8 @@ fn bench_mapping(timer: &Timer) -> Result<Vec<Record>> {
             .collect();
         let mut i = 0;
         let s = timer.time_ms(|| {
-            map.integrate_depth(&frames[i % 36], &k, &poses[i % 36], 0.0).expect("update");
+            map.integrate_depth(&frames[i % 36], &k, &poses[i % 36], 0.0)
+                .expect("update");
             i += 1;
         });
         records.push(Record {

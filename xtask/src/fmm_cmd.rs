@@ -37,34 +37,60 @@ pub struct FmmArgs {
 
 /// Parses `ROW,COL`.
 pub fn parse_cell(s: &str) -> Result<(usize, usize), String> {
-    let (a, b) = s.split_once(',').ok_or_else(|| format!("expected ROW,COL, got {s:?}"))?;
-    let p = |x: &str| x.trim().parse::<usize>().map_err(|_| format!("expected ROW,COL of non-negative integers, got {s:?}"));
+    let (a, b) = s
+        .split_once(',')
+        .ok_or_else(|| format!("expected ROW,COL, got {s:?}"))?;
+    let p = |x: &str| {
+        x.trim()
+            .parse::<usize>()
+            .map_err(|_| format!("expected ROW,COL of non-negative integers, got {s:?}"))
+    };
     Ok((p(a)?, p(b)?))
 }
 
 /// Runs the command.
 pub fn run(args: &FmmArgs) -> Result<()> {
-    let Some(order) = Order::from_number(args.order) else { bail!("--order must be 1 or 2, got {}", args.order) };
+    let Some(order) = Order::from_number(args.order) else {
+        bail!("--order must be 1 or 2, got {}", args.order)
+    };
     let g = grid::load(&args.grid)?;
     let (r, c) = args.goal;
     if r >= g.rows || c >= g.cols {
-        bail!("--goal {r},{c} is outside the {}x{} grid {}", g.rows, g.cols, args.grid.display());
+        bail!(
+            "--goal {r},{c} is outside the {}x{} grid {}",
+            g.rows,
+            g.cols,
+            args.grid.display()
+        );
     }
     if !g.free[r * g.cols + c] {
-        bail!("--goal {r},{c} is on an obstacle in {}", args.grid.display());
+        bail!(
+            "--goal {r},{c} is on an obstacle in {}",
+            args.grid.display()
+        );
     }
     let speed = match &args.speed {
         Some(p) => {
             let a = npy::read(p)?;
             if a.shape != [g.rows, g.cols] {
-                bail!("{}: speed map shape {:?} differs from the grid's [{}, {}]", p.display(), a.shape, g.rows, g.cols);
+                bail!(
+                    "{}: speed map shape {:?} differs from the grid's [{}, {}]",
+                    p.display(),
+                    a.shape,
+                    g.rows,
+                    g.cols
+                );
             }
             Some(a.data)
         }
         None => None,
     };
     let mask = Mask::new(g.rows, g.cols, &g.free)?;
-    let opts = SolveOptions { order, dx: args.dx, ..Default::default() };
+    let opts = SolveOptions {
+        order,
+        dx: args.dx,
+        ..Default::default()
+    };
     let mut fmm = Fmm::new();
     let mut field = DistanceField::new();
     let mut solve = |field: &mut DistanceField| match &speed {
@@ -92,7 +118,11 @@ pub fn run(args: &FmmArgs) -> Result<()> {
         );
     }
     if let Some(out) = &args.out {
-        let data: Vec<f64> = field.data.iter().map(|&v| if v.is_finite() { v } else { f64::NAN }).collect();
+        let data: Vec<f64> = field
+            .data
+            .iter()
+            .map(|&v| if v.is_finite() { v } else { f64::NAN })
+            .collect();
         crate::write_atomic(out, &npy::encode(&[g.rows, g.cols], npy::Dtype::F64, &data))?;
     }
     Ok(())

@@ -57,23 +57,47 @@ pub struct Grid {
 /// obstacle, anything else free. `.npy` (integer or float): non-zero is an
 /// obstacle (the peers' convention), zero free.
 pub fn load(path: &Path) -> Result<Grid, GridError> {
-    let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase);
     match ext.as_deref() {
         Some("npy") => {
             let a = npy::read(path)?;
             let [rows, cols] = a.shape[..] else {
-                return Err(GridError::Shape { path: path.into(), shape: a.shape });
+                return Err(GridError::Shape {
+                    path: path.into(),
+                    shape: a.shape,
+                });
             };
-            Ok(Grid { rows, cols, free: a.data.iter().map(|&v| v == 0.0).collect() })
+            Ok(Grid {
+                rows,
+                cols,
+                free: a.data.iter().map(|&v| v == 0.0).collect(),
+            })
         }
         Some("pgm" | "pnm" | "png") => {
-            let bytes = std::fs::read(path).map_err(|source| GridError::Io { path: path.into(), source })?;
-            let fmt = if ext.as_deref() == Some("png") { image::ImageFormat::Png } else { image::ImageFormat::Pnm };
-            let img = image::load_from_memory_with_format(&bytes, fmt)
-                .map_err(|e| GridError::Image { path: path.into(), why: e.to_string() })?;
+            let bytes = std::fs::read(path).map_err(|source| GridError::Io {
+                path: path.into(),
+                source,
+            })?;
+            let fmt = if ext.as_deref() == Some("png") {
+                image::ImageFormat::Png
+            } else {
+                image::ImageFormat::Pnm
+            };
+            let img =
+                image::load_from_memory_with_format(&bytes, fmt).map_err(|e| GridError::Image {
+                    path: path.into(),
+                    why: e.to_string(),
+                })?;
             let grey = img.to_luma16();
             let (cols, rows) = (grey.width() as usize, grey.height() as usize);
-            Ok(Grid { rows, cols, free: grey.as_raw().iter().map(|&v| v != 0).collect() })
+            Ok(Grid {
+                rows,
+                cols,
+                free: grey.as_raw().iter().map(|&v| v != 0).collect(),
+            })
         }
         _ => Err(GridError::Format { path: path.into() }),
     }

@@ -3,7 +3,10 @@
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "cargo xtask", about = "Runs, checks and measures the exploration stack.")]
+#[command(
+    name = "cargo xtask",
+    about = "Runs, checks and measures the exploration stack."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

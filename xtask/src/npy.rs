@@ -83,7 +83,10 @@ pub struct Array {
 /// Reads a `.npy` file.
 pub fn read(path: &Path) -> Result<Array, NpyError> {
     let p = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| NpyError::Io { path: p.clone(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| NpyError::Io {
+        path: p.clone(),
+        source,
+    })?;
     parse(&bytes).map_err(|what| NpyError::Format { path: p, what })
 }
 
@@ -99,7 +102,10 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
             if bytes.len() < 12 {
                 return Err("truncated header".into());
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         v => return Err(format!("unsupported format version {v}")),
     };
@@ -107,33 +113,62 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
     let header = std::str::from_utf8(header).map_err(|_| "header is not text")?;
     let field = |name: &str| -> Result<&str, String> {
         let key = format!("'{name}':");
-        let at = header.find(&key).ok_or(format!("header field `{name}` missing"))?;
+        let at = header
+            .find(&key)
+            .ok_or(format!("header field `{name}` missing"))?;
         Ok(header[at + key.len()..].trim_start())
     };
     let descr = field("descr")?;
-    let descr = descr.strip_prefix('\'').and_then(|d| d.split('\'').next()).ok_or("header field `descr` malformed")?;
-    let dtype = Dtype::parse(descr).ok_or(format!("header field `descr`: unsupported dtype {descr}"))?;
+    let descr = descr
+        .strip_prefix('\'')
+        .and_then(|d| d.split('\'').next())
+        .ok_or("header field `descr` malformed")?;
+    let dtype =
+        Dtype::parse(descr).ok_or(format!("header field `descr`: unsupported dtype {descr}"))?;
     if field("fortran_order")?.starts_with("True") {
         return Err("header field `fortran_order`: Fortran order is not supported".into());
     }
     let shape = field("shape")?;
-    let shape = shape.strip_prefix('(').and_then(|s| s.split(')').next()).ok_or("header field `shape` malformed")?;
+    let shape = shape
+        .strip_prefix('(')
+        .and_then(|s| s.split(')').next())
+        .ok_or("header field `shape` malformed")?;
     let shape: Vec<usize> = shape
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|_| format!("header field `shape`: bad dimension {s:?}")))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| format!("header field `shape`: bad dimension {s:?}"))
+        })
         .collect::<Result<_, _>>()?;
     let count: usize = shape.iter().product();
     let body = &bytes[start + hlen..];
     if body.len() != count * dtype.size() {
-        return Err(format!("data holds {} bytes, shape {:?} of {descr} needs {}", body.len(), shape, count * dtype.size()));
+        return Err(format!(
+            "data holds {} bytes, shape {:?} of {descr} needs {}",
+            body.len(),
+            shape,
+            count * dtype.size()
+        ));
     }
     let data = match dtype {
-        Dtype::F64 => body.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes"))).collect(),
-        Dtype::F32 => body.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64).collect(),
-        Dtype::I32 => body.chunks_exact(4).map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes")) as f64).collect(),
-        Dtype::I64 => body.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as f64).collect(),
+        Dtype::F64 => body
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .collect(),
+        Dtype::F32 => body
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")) as f64)
+            .collect(),
+        Dtype::I32 => body
+            .chunks_exact(4)
+            .map(|b| i32::from_le_bytes(b.try_into().expect("4 bytes")) as f64)
+            .collect(),
+        Dtype::I64 => body
+            .chunks_exact(8)
+            .map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes")) as f64)
+            .collect(),
         Dtype::U8 => body.iter().map(|&b| b as f64).collect(),
     };
     Ok(Array { shape, dtype, data })
@@ -142,8 +177,16 @@ pub fn parse(bytes: &[u8]) -> Result<Array, String> {
 /// Encodes values as a `.npy` (version 1.0) of the given element type.
 pub fn encode(shape: &[usize], dtype: Dtype, data: &[f64]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", dtype.descr(), shape_s);
+    let shape_s = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
+    let mut header = format!(
+        "{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}",
+        dtype.descr(),
+        shape_s
+    );
     // Pad so that the data starts on a 64-byte boundary; header ends with '\n'.
     let total = 10 + header.len() + 1;
     header.push_str(&" ".repeat((64 - total % 64) % 64));

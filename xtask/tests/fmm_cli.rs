@@ -21,14 +21,21 @@ fn tmpdir(tag: &str) -> PathBuf {
 /// Runs the command and returns (exit success, stdout, stderr).
 fn run(args: &[&str]) -> (bool, String, String) {
     let out = xtask().args(args).output().expect("run xtask");
-    (out.status.success(), String::from_utf8_lossy(&out.stdout).into(), String::from_utf8_lossy(&out.stderr).into())
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
 }
 
 fn assert_clean_failure(args: &[&str], needle: &str) {
     let (ok, _, err) = run(args);
     assert!(!ok, "{args:?} should fail");
     assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
-    assert!(err.contains(needle), "{args:?}: expected {needle:?} in: {err}");
+    assert!(
+        err.contains(needle),
+        "{args:?}: expected {needle:?} in: {err}"
+    );
 }
 
 #[test]
@@ -71,25 +78,76 @@ fn bad_input_fails_cleanly() {
     let grid = fixture("grid_house_512.pgm");
     let g = grid.to_str().expect("utf8");
     let missing = dir.join("missing.pgm");
-    assert_clean_failure(&["fmm", "--grid", missing.to_str().expect("utf8"), "--goal", "1,1"], "missing.pgm");
+    assert_clean_failure(
+        &[
+            "fmm",
+            "--grid",
+            missing.to_str().expect("utf8"),
+            "--goal",
+            "1,1",
+        ],
+        "missing.pgm",
+    );
     let malformed = dir.join("broken.pgm");
     std::fs::write(&malformed, b"P5\n512 512\n255\n\x00\x01").expect("write");
-    assert_clean_failure(&["fmm", "--grid", malformed.to_str().expect("utf8"), "--goal", "1,1"], "broken.pgm");
+    assert_clean_failure(
+        &[
+            "fmm",
+            "--grid",
+            malformed.to_str().expect("utf8"),
+            "--goal",
+            "1,1",
+        ],
+        "broken.pgm",
+    );
     let garbage = dir.join("garbage.pgm");
     std::fs::write(&garbage, b"not an image at all").expect("write");
-    assert_clean_failure(&["fmm", "--grid", garbage.to_str().expect("utf8"), "--goal", "1,1"], "garbage.pgm");
+    assert_clean_failure(
+        &[
+            "fmm",
+            "--grid",
+            garbage.to_str().expect("utf8"),
+            "--goal",
+            "1,1",
+        ],
+        "garbage.pgm",
+    );
     let truncated_npy = dir.join("short.npy");
     let mut bytes = xtask::npy::encode(&[4, 4], xtask::npy::Dtype::U8, &[0.0; 16]);
     bytes.truncate(bytes.len() - 3);
     std::fs::write(&truncated_npy, bytes).expect("write");
-    assert_clean_failure(&["fmm", "--grid", truncated_npy.to_str().expect("utf8"), "--goal", "1,1"], "short.npy");
+    assert_clean_failure(
+        &[
+            "fmm",
+            "--grid",
+            truncated_npy.to_str().expect("utf8"),
+            "--goal",
+            "1,1",
+        ],
+        "short.npy",
+    );
     let unknown = dir.join("grid.txt");
     std::fs::write(&unknown, b"0 1").expect("write");
-    assert_clean_failure(&["fmm", "--grid", unknown.to_str().expect("utf8"), "--goal", "1,1"], "unknown grid format");
-    assert_clean_failure(&["fmm", "--grid", g, "--goal", "512,3"], "outside the 512x512 grid");
+    assert_clean_failure(
+        &[
+            "fmm",
+            "--grid",
+            unknown.to_str().expect("utf8"),
+            "--goal",
+            "1,1",
+        ],
+        "unknown grid format",
+    );
+    assert_clean_failure(
+        &["fmm", "--grid", g, "--goal", "512,3"],
+        "outside the 512x512 grid",
+    );
     assert_clean_failure(&["fmm", "--grid", g, "--goal", "3,-4"], "ROW,COL");
     assert_clean_failure(&["fmm", "--grid", g, "--goal", "3"], "ROW,COL");
-    assert_clean_failure(&["fmm", "--grid", g, "--goal", "1,1", "--order", "3"], "--order must be 1 or 2");
+    assert_clean_failure(
+        &["fmm", "--grid", g, "--goal", "1,1", "--order", "3"],
+        "--order must be 1 or 2",
+    );
     // Find an obstacle cell of the house grid for the goal-on-obstacle case.
     let house = xtask::grid::load(Path::new(g)).expect("grid");
     let i = house.free.iter().position(|f| !f).expect("an obstacle");

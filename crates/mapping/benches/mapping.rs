@@ -36,10 +36,15 @@ fn bench_frontier_and_export(c: &mut Criterion) {
     }
     c.bench_function("update_frontier 512", |b| b.iter(|| map.update_frontier()));
     let mut out = vec![0.0f32; 5 * 128 * 128];
-    c.bench_function("export 512 -> 128 max", |b| b.iter(|| map.export_channels(4, Pool::Max, &mut out).expect("export")));
+    c.bench_function("export 512 -> 128 max", |b| {
+        b.iter(|| map.export_channels(4, Pool::Max, &mut out).expect("export"))
+    });
     let mut crop = vec![0.0f32; 5 * 128 * 128];
     c.bench_function("egocentric crop 128 rotated", |b| {
-        b.iter(|| map.egocentric_crop(0.0, 0.0, Some(0.3), 128, 2, &mut crop).expect("crop"))
+        b.iter(|| {
+            map.egocentric_crop(0.0, 0.0, Some(0.3), 128, 2, &mut crop)
+                .expect("crop")
+        })
     });
 }
 

@@ -17,7 +17,13 @@ pub struct BitGrid {
 
 impl std::fmt::Debug for BitGrid {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "BitGrid({}x{}, {} set)", self.rows, self.cols, self.count_ones())
+        write!(
+            f,
+            "BitGrid({}x{}, {} set)",
+            self.rows,
+            self.cols,
+            self.count_ones()
+        )
     }
 }
 
@@ -25,7 +31,12 @@ impl BitGrid {
     /// An all-zero grid.
     pub fn new(rows: usize, cols: usize) -> Self {
         let words_per_row = cols.div_ceil(64);
-        Self { rows, cols, words_per_row, words: vec![0; rows * words_per_row] }
+        Self {
+            rows,
+            cols,
+            words_per_row,
+            words: vec![0; rows * words_per_row],
+        }
     }
 
     /// A grid from a row-major slice of booleans (`cells.len() == rows * cols`).
@@ -34,7 +45,12 @@ impl BitGrid {
     /// If the slice length does not match.
     #[track_caller]
     pub fn from_bools(rows: usize, cols: usize, cells: &[bool]) -> Self {
-        assert_eq!(cells.len(), rows * cols, "BitGrid::from_bools: {} cells for {rows}x{cols}", cells.len());
+        assert_eq!(
+            cells.len(),
+            rows * cols,
+            "BitGrid::from_bools: {} cells for {rows}x{cols}",
+            cells.len()
+        );
         let mut g = Self::new(rows, cols);
         for r in 0..rows {
             for c in 0..cols {
@@ -98,7 +114,8 @@ impl BitGrid {
     /// The bit at signed `(r, c)`; `None` outside the grid.
     #[inline]
     pub fn get_checked(&self, r: i64, c: i64) -> Option<bool> {
-        self.contains(r, c).then(|| self.get(r as usize, c as usize))
+        self.contains(r, c)
+            .then(|| self.get(r as usize, c as usize))
     }
 
     /// Sets the bit at `(r, c)`.
@@ -178,7 +195,11 @@ impl BitGrid {
     #[track_caller]
     pub fn count_and(&self, other: &BitGrid) -> usize {
         self.assert_same_shape(other, "count_and");
-        self.words.iter().zip(&other.words).map(|(a, b)| (a & b).count_ones() as usize).sum()
+        self.words
+            .iter()
+            .zip(&other.words)
+            .map(|(a, b)| (a & b).count_ones() as usize)
+            .sum()
     }
 
     /// `self |= other`.
@@ -262,7 +283,10 @@ mod tests {
         g.set(2, 129);
         assert!(g.get(1, 63) && g.get(1, 64) && g.get(2, 129) && !g.get(2, 128));
         assert_eq!(g.count_ones(), 4);
-        assert_eq!(g.iter_ones().collect::<Vec<_>>(), vec![(0, 0), (1, 63), (1, 64), (2, 129)]);
+        assert_eq!(
+            g.iter_ones().collect::<Vec<_>>(),
+            vec![(0, 0), (1, 63), (1, 64), (2, 129)]
+        );
         g.clear(1, 64);
         assert_eq!(g.count_ones(), 3);
     }
@@ -276,7 +300,16 @@ mod tests {
 
     #[test]
     fn spans_match_per_cell_sets() {
-        for (c0, c1) in [(-5, 3), (0, 0), (10, 200), (63, 64), (64, 127), (60, 60), (5, 2), (128, 300)] {
+        for (c0, c1) in [
+            (-5, 3),
+            (0, 0),
+            (10, 200),
+            (63, 64),
+            (64, 127),
+            (60, 60),
+            (5, 2),
+            (128, 300),
+        ] {
             let mut a = BitGrid::new(1, 150);
             a.set_span(0, c0, c1);
             let mut b = BitGrid::new(1, 150);

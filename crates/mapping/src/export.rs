@@ -20,10 +20,17 @@ impl MapState {
     ///
     /// # Errors
     /// If `factor` does not divide the map size or `out` has the wrong length.
-    pub fn export_channels(&self, factor: usize, pool: Pool, out: &mut [f32]) -> Result<(), MapError> {
+    pub fn export_channels(
+        &self,
+        factor: usize,
+        pool: Pool,
+        out: &mut [f32],
+    ) -> Result<(), MapError> {
         let n = self.geometry().rows;
         if factor == 0 || n % factor != 0 {
-            return Err(MapError::Export(format!("pool factor {factor} does not divide map size {n}")));
+            return Err(MapError::Export(format!(
+                "pool factor {factor} does not divide map size {n}"
+            )));
         }
         let m = n / factor;
         if out.len() != Layer::ALL.len() * m * m {
@@ -34,7 +41,12 @@ impl MapState {
             )));
         }
         for (i, layer) in Layer::ALL.into_iter().enumerate() {
-            pool_layer(self.layer(layer), factor, pool, &mut out[i * m * m..(i + 1) * m * m]);
+            pool_layer(
+                self.layer(layer),
+                factor,
+                pool,
+                &mut out[i * m * m..(i + 1) * m * m],
+            );
         }
         Ok(())
     }
@@ -57,7 +69,9 @@ impl MapState {
         out: &mut [f32],
     ) -> Result<(), MapError> {
         if size == 0 || factor == 0 {
-            return Err(MapError::Export(format!("crop size {size} and factor {factor} must be positive")));
+            return Err(MapError::Export(format!(
+                "crop size {size} and factor {factor} must be positive"
+            )));
         }
         if out.len() != 5 * size * size {
             return Err(MapError::Export(format!(
@@ -83,7 +97,10 @@ impl MapState {
                 // right is (drow, dcol) = (-sin a, cos a).
                 let dr = -c * fwd - s * right;
                 let dc = -s * fwd + c * right;
-                let (r, cc) = ((centre.x + dr).floor() as i64, (centre.y + dc).floor() as i64);
+                let (r, cc) = (
+                    (centre.x + dr).floor() as i64,
+                    (centre.y + dc).floor() as i64,
+                );
                 for (k, layer) in Layer::ALL.into_iter().enumerate() {
                     let v = self.layer(layer).get_checked(r, cc).unwrap_or(false);
                     out[k * size * size + i * size + j] = if v { 1.0 } else { 0.0 };

@@ -27,7 +27,13 @@ impl GridGeometry {
     pub fn centred_on(rows: usize, cols: usize, cell_m: f32, x: f32, z: f32) -> Self {
         let origin_x = x - (cols / 2) as f32 * cell_m - 0.5 * cell_m;
         let origin_z = z - (rows / 2) as f32 * cell_m - 0.5 * cell_m;
-        Self { rows, cols, cell_m, origin_x, origin_z }
+        Self {
+            rows,
+            cols,
+            cell_m,
+            origin_x,
+            origin_z,
+        }
     }
 
     /// The (possibly outside) cell `(row, col)` containing world `(x, z)`.
@@ -43,7 +49,10 @@ impl GridGeometry {
     /// cell `(r, c)` spans `[r, r + 1) x [c, c + 1)`.
     #[inline]
     pub fn to_grid(&self, x: f32, z: f32) -> Vec2 {
-        Vec2::new((z - self.origin_z) / self.cell_m, (x - self.origin_x) / self.cell_m)
+        Vec2::new(
+            (z - self.origin_z) / self.cell_m,
+            (x - self.origin_x) / self.cell_m,
+        )
     }
 
     /// World `(x, z)` of the centre of cell `(row, col)`.
@@ -89,7 +98,14 @@ impl Intrinsics {
     /// Square pixels, centred principal point, horizontal field of view `hfov_rad`.
     pub fn from_hfov(width: usize, height: usize, hfov_rad: f32) -> Self {
         let fx = 0.5 * width as f32 / (0.5 * hfov_rad).tan();
-        Self { width, height, fx, fy: fx, cx: 0.5 * width as f32, cy: 0.5 * height as f32 }
+        Self {
+            width,
+            height,
+            fx,
+            fy: fx,
+            cx: 0.5 * width as f32,
+            cy: 0.5 * height as f32,
+        }
     }
 
     /// The camera-frame point of pixel `(u, v)` at planar depth `d` metres.
@@ -117,7 +133,10 @@ impl CameraPose {
     /// A level camera at `position` turned by `yaw` radians about +Y
     /// (yaw 0 looks along -Z, positive yaw turns left).
     pub fn from_yaw(position: Vec3, yaw: f32) -> Self {
-        Self { rotation: Mat3::from_rotation_y(yaw), position }
+        Self {
+            rotation: Mat3::from_rotation_y(yaw),
+            position,
+        }
     }
 }
 

@@ -47,7 +47,10 @@ impl MapConfig {
             return bad("size", format!("{} cells, expected 1..=16384", self.size));
         }
         if !(self.cell_m.is_finite() && self.cell_m > 0.0) {
-            return bad("cell_m", format!("{} m, expected a positive number", self.cell_m));
+            return bad(
+                "cell_m",
+                format!("{} m, expected a positive number", self.cell_m),
+            );
         }
         if !(self.obstacle_min_height_m.is_finite() && self.obstacle_max_height_m.is_finite())
             || self.obstacle_min_height_m >= self.obstacle_max_height_m
@@ -61,7 +64,10 @@ impl MapConfig {
             );
         }
         if !(self.max_range_m.is_finite() && self.max_range_m > 0.0) {
-            return bad("max_range_m", format!("{} m, expected a positive number", self.max_range_m));
+            return bad(
+                "max_range_m",
+                format!("{} m, expected a positive number", self.max_range_m),
+            );
         }
         Ok(())
     }
@@ -84,7 +90,13 @@ pub enum Layer {
 
 impl Layer {
     /// All layers in channel order.
-    pub const ALL: [Layer; 5] = [Layer::Occupancy, Layer::Explored, Layer::Trajectory, Layer::Location, Layer::Frontier];
+    pub const ALL: [Layer; 5] = [
+        Layer::Occupancy,
+        Layer::Explored,
+        Layer::Trajectory,
+        Layer::Location,
+        Layer::Frontier,
+    ];
     /// Layer name, as used in recordings and figures.
     pub fn name(self) -> &'static str {
         match self {
@@ -217,13 +229,20 @@ impl MapState {
         floor_y: f32,
     ) -> Result<UpdateStats, MapError> {
         if depth.len() != k.width * k.height {
-            return Err(MapError::DepthSize { got: depth.len(), width: k.width, height: k.height });
+            return Err(MapError::DepthSize {
+                got: depth.len(),
+                width: k.width,
+                height: k.height,
+            });
         }
         let before = self.explored.count_ones();
         let mut stats = UpdateStats::default();
         let cam = Vec2::new(pose.position.x, pose.position.z);
         let range = self.config.max_range_m;
-        let (hmin, hmax) = (self.config.obstacle_min_height_m, self.config.obstacle_max_height_m);
+        let (hmin, hmax) = (
+            self.config.obstacle_min_height_m,
+            self.config.obstacle_max_height_m,
+        );
         self.scratch_fan.clear();
         self.scratch_fan.resize(k.width, None);
         // Per-column rays: the pixel's camera-frame direction at unit depth.
@@ -389,7 +408,11 @@ impl MapState {
         Ok(Coverage {
             covered_cells: covered,
             explorable_cells: total,
-            ratio: if total == 0 { 0.0 } else { covered as f64 / total as f64 },
+            ratio: if total == 0 {
+                0.0
+            } else {
+                covered as f64 / total as f64
+            },
             covered_m2: covered as f64 * cell,
             explorable_m2: total as f64 * cell,
         })
@@ -430,7 +453,8 @@ impl Coverage {
         if self.explorable_cells == 0 {
             0.0
         } else {
-            (self.covered_cells as f64 - previous.covered_cells as f64) / self.explorable_cells as f64
+            (self.covered_cells as f64 - previous.covered_cells as f64)
+                / self.explorable_cells as f64
         }
     }
 }
@@ -473,12 +497,36 @@ fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
     let d = b - a;
     let step_r = if d.x > 0.0 { 1 } else { -1 };
     let step_c = if d.y > 0.0 { 1 } else { -1 };
-    let t_delta_r = if d.x != 0.0 { (1.0 / d.x).abs() } else { f32::INFINITY };
-    let t_delta_c = if d.y != 0.0 { (1.0 / d.y).abs() } else { f32::INFINITY };
-    let next_r = if d.x > 0.0 { r as f32 + 1.0 - a.x } else { a.x - r as f32 };
-    let next_c = if d.y > 0.0 { c as f32 + 1.0 - a.y } else { a.y - c as f32 };
-    let mut t_max_r = if d.x != 0.0 { next_r * t_delta_r } else { f32::INFINITY };
-    let mut t_max_c = if d.y != 0.0 { next_c * t_delta_c } else { f32::INFINITY };
+    let t_delta_r = if d.x != 0.0 {
+        (1.0 / d.x).abs()
+    } else {
+        f32::INFINITY
+    };
+    let t_delta_c = if d.y != 0.0 {
+        (1.0 / d.y).abs()
+    } else {
+        f32::INFINITY
+    };
+    let next_r = if d.x > 0.0 {
+        r as f32 + 1.0 - a.x
+    } else {
+        a.x - r as f32
+    };
+    let next_c = if d.y > 0.0 {
+        c as f32 + 1.0 - a.y
+    } else {
+        a.y - c as f32
+    };
+    let mut t_max_r = if d.x != 0.0 {
+        next_r * t_delta_r
+    } else {
+        f32::INFINITY
+    };
+    let mut t_max_c = if d.y != 0.0 {
+        next_c * t_delta_c
+    } else {
+        f32::INFINITY
+    };
     let max_steps = (rb - r).abs() + (cb - c).abs() + 2;
     for _ in 0..max_steps {
         grid.set_checked(r, c);
@@ -512,7 +560,12 @@ mod tests {
     fn triangle_fill_counts_centres() {
         let mut g = BitGrid::new(10, 10);
         // Right triangle with legs of 4 cells: centres strictly inside or on edges.
-        fill_triangle(&mut g, Vec2::new(0.0, 0.0), Vec2::new(4.0, 0.0), Vec2::new(0.0, 4.0));
+        fill_triangle(
+            &mut g,
+            Vec2::new(0.0, 0.0),
+            Vec2::new(4.0, 0.0),
+            Vec2::new(0.0, 4.0),
+        );
         let mut want = 0;
         for r in 0..10 {
             for c in 0..10 {

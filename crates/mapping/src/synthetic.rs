@@ -42,14 +42,22 @@ impl BoxRoom {
     /// If `out` does not hold `width * height` values.
     #[track_caller]
     pub fn render_depth(&self, k: &Intrinsics, pose: &CameraPose, max_range: f32, out: &mut [f32]) {
-        assert_eq!(out.len(), k.width * k.height, "BoxRoom::render_depth: output size");
+        assert_eq!(
+            out.len(),
+            k.width * k.height,
+            "BoxRoom::render_depth: output size"
+        );
         let o = pose.position;
         for v in 0..k.height {
             for u in 0..k.width {
                 // Direction whose camera-frame z is -1: the hit parameter is the planar depth.
                 let d = pose.rotation * k.unproject(u, v, 1.0);
                 let t = self.hit(o, d);
-                out[v * k.width + u] = if t.is_finite() && t * d.length() <= max_range { t } else { 0.0 };
+                out[v * k.width + u] = if t.is_finite() && t * d.length() <= max_range {
+                    t
+                } else {
+                    0.0
+                };
             }
         }
     }

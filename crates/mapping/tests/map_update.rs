@@ -11,7 +11,12 @@ const HFOV: f32 = std::f32::consts::FRAC_PI_2;
 /// A room whose only nearby wall is the one at `z = -2`, 2 m in front of a
 /// camera at the origin looking along -Z.
 fn wall_ahead() -> BoxRoom {
-    BoxRoom { min: (-20.0, -2.0), max: (20.0, 20.0), height: 2.5, boxes: vec![] }
+    BoxRoom {
+        min: (-20.0, -2.0),
+        max: (20.0, 20.0),
+        height: 2.5,
+        boxes: vec![],
+    }
 }
 
 fn observe(room: &BoxRoom, pose: &CameraPose, size: usize) -> MapState {
@@ -36,17 +41,26 @@ fn wall_at_two_metres_lands_in_its_row() {
     let occ = map.layer(Layer::Occupancy);
     let cells: Vec<_> = occ.iter_ones().collect();
     assert!(!cells.is_empty());
-    assert!(cells.iter().all(|&(r, _)| r == 216), "obstacles off the wall row: {cells:?}");
+    assert!(
+        cells.iter().all(|&(r, _)| r == 216),
+        "obstacles off the wall row: {cells:?}"
+    );
     // 90 degree HFOV at 2 m sees x in [-2, 2]: columns 216..=296.
     let cmin = cells.iter().map(|c| c.1).min().expect("cells");
     let cmax = cells.iter().map(|c| c.1).max().expect("cells");
-    assert!((216..=218).contains(&cmin) && (294..=296).contains(&cmax), "wall spans {cmin}..={cmax}");
+    assert!(
+        (216..=218).contains(&cmin) && (294..=296).contains(&cmax),
+        "wall spans {cmin}..={cmax}"
+    );
     assert!(cells.len() >= 75, "{} wall cells", cells.len());
     // Between the camera and the wall is explored; behind the wall and outside
     // the field of view is not.
     let ex = map.layer(Layer::Explored);
     for r in 217..=255 {
-        assert!(ex.get(r, 256), "row {r} in front of the camera not explored");
+        assert!(
+            ex.get(r, 256),
+            "row {r} in front of the camera not explored"
+        );
     }
     assert!(ex.get(216, 256), "the wall itself is explored");
     assert!(!ex.get(210, 256), "behind the wall explored");
@@ -57,7 +71,12 @@ fn wall_at_two_metres_lands_in_its_row() {
 #[test]
 fn yaw_turns_the_view_left() {
     // A quarter turn left looks along -X: the wall at x = -2 is seen, in a column.
-    let room = BoxRoom { min: (-2.0, -20.0), max: (20.0, 20.0), height: 2.5, boxes: vec![] };
+    let room = BoxRoom {
+        min: (-2.0, -20.0),
+        max: (20.0, 20.0),
+        height: 2.5,
+        boxes: vec![],
+    };
     let pose = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), std::f32::consts::FRAC_PI_2);
     let map = observe(&room, &pose, 64);
     let cells: Vec<_> = map.layer(Layer::Occupancy).iter_ones().collect();
@@ -69,8 +88,14 @@ fn yaw_turns_the_view_left() {
 fn low_and_high_points_are_not_obstacles() {
     // A box 0.1 m high (below the obstacle band) and the ceiling never mark
     // occupancy; a 1 m box does.
-    let mut room = BoxRoom { min: (-20.0, -20.0), max: (20.0, 20.0), height: 2.5, boxes: vec![] };
-    room.boxes.push((Vec3::new(-0.5, 0.0, -1.5), Vec3::new(0.5, 0.1, -1.0)));
+    let mut room = BoxRoom {
+        min: (-20.0, -20.0),
+        max: (20.0, 20.0),
+        height: 2.5,
+        boxes: vec![],
+    };
+    room.boxes
+        .push((Vec3::new(-0.5, 0.0, -1.5), Vec3::new(0.5, 0.1, -1.0)));
     let pose = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), 0.0);
     let map = observe(&room, &pose, 128);
     assert_eq!(map.layer(Layer::Occupancy).count_ones(), 0);
@@ -79,14 +104,23 @@ fn low_and_high_points_are_not_obstacles() {
     let occ: Vec<_> = map.layer(Layer::Occupancy).iter_ones().collect();
     assert!(!occ.is_empty());
     // Its visible faces: z in [-1.5, -1.0] -> rows 226..=236, x in [-0.5, 0.5].
-    assert!(occ.iter().all(|&(r, c)| (226..=236).contains(&r) && (246..=266).contains(&c)), "{occ:?}");
+    assert!(
+        occ.iter()
+            .all(|&(r, c)| (226..=236).contains(&r) && (246..=266).contains(&c)),
+        "{occ:?}"
+    );
 }
 
 #[test]
 fn range_limit_clips_rays_without_obstacles() {
     // The wall is 5 m away, beyond the 3.2 m range: nothing occupied, and the
     // explored fan stops at 3.2 m (64 cells).
-    let room = BoxRoom { min: (-20.0, -5.0), max: (20.0, 20.0), height: 2.5, boxes: vec![] };
+    let room = BoxRoom {
+        min: (-20.0, -5.0),
+        max: (20.0, 20.0),
+        height: 2.5,
+        boxes: vec![],
+    };
     let pose = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), 0.0);
     let map = observe(&room, &pose, 128);
     assert_eq!(map.layer(Layer::Occupancy).count_ones(), 0);
@@ -131,7 +165,10 @@ fn frontier_lies_on_the_boundary_not_along_walls() {
     // Not along the wall: cells just in front of it (rows 216-217) in the middle
     // of the view have explored neighbours only.
     for c in 230..280 {
-        assert!(!f.get(216, c) && !f.get(217, c), "frontier along the wall at col {c}");
+        assert!(
+            !f.get(216, c) && !f.get(217, c),
+            "frontier along the wall at col {c}"
+        );
     }
     // On the boundary: the fan's side edges, e.g. the cells at 45 degrees.
     let ex = map.layer(Layer::Explored);
@@ -144,10 +181,18 @@ fn frontier_lies_on_the_boundary_not_along_walls() {
 fn blacklist_and_collisions_remove_frontiers() {
     let pose = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), 0.0);
     let mut map = observe(&wall_ahead(), &pose, 128);
-    let (r, c) = map.layer(Layer::Frontier).iter_ones().next().expect("a frontier");
+    let (r, c) = map
+        .layer(Layer::Frontier)
+        .iter_ones()
+        .next()
+        .expect("a frontier");
     map.blacklist_disk(r, c, 3);
     assert!(!map.layer(Layer::Frontier).get(r, c));
-    let (r2, c2) = map.layer(Layer::Frontier).iter_ones().next().expect("another frontier");
+    let (r2, c2) = map
+        .layer(Layer::Frontier)
+        .iter_ones()
+        .next()
+        .expect("another frontier");
     map.mark_collision([(r2 as i64, c2 as i64)]);
     assert!(!map.layer(Layer::Frontier).get(r2, c2));
     assert_eq!(map.layer(Layer::Frontier), &naive_frontier(&map));
@@ -155,7 +200,15 @@ fn blacklist_and_collisions_remove_frontiers() {
 
 #[test]
 fn coverage_of_a_known_mask() {
-    let mut map = MapState::new(MapConfig { size: 64, ..Default::default() }, 0.0, 0.0).expect("config");
+    let mut map = MapState::new(
+        MapConfig {
+            size: 64,
+            ..Default::default()
+        },
+        0.0,
+        0.0,
+    )
+    .expect("config");
     let mut mask = BitGrid::new(64, 64);
     for r in 10..20 {
         for c in 10..20 {
@@ -163,7 +216,10 @@ fn coverage_of_a_known_mask() {
         }
     }
     let before = map.coverage(&mask).expect("shape");
-    assert_eq!((before.covered_cells, before.explorable_cells, before.ratio), (0, 100, 0.0));
+    assert_eq!(
+        (before.covered_cells, before.explorable_cells, before.ratio),
+        (0, 100, 0.0)
+    );
     // Explore 4 rows of the square and some cells outside it.
     for r in 8..14 {
         map.layer_mut(Layer::Explored).set_span(r, 0, 63);
@@ -173,7 +229,10 @@ fn coverage_of_a_known_mask() {
     assert!((after.ratio - 0.4).abs() < 1e-12);
     assert!((after.covered_m2 - 0.1).abs() < 1e-6 && (after.explorable_m2 - 0.25).abs() < 1e-6);
     assert!((after.reward_since(&before) - 0.4).abs() < 1e-12);
-    assert!(matches!(map.coverage(&BitGrid::new(32, 64)), Err(MapError::MaskShape { .. })));
+    assert!(matches!(
+        map.coverage(&BitGrid::new(32, 64)),
+        Err(MapError::MaskShape { .. })
+    ));
 }
 
 #[test]
@@ -182,47 +241,102 @@ fn export_pools_and_crops() {
     let mut map = observe(&wall_ahead(), &pose, 128);
     map.set_agent(0.0, 0.0);
     let mut full = vec![0.0; 5 * 512 * 512];
-    map.export_channels(1, Pool::Max, &mut full).expect("export");
+    map.export_channels(1, Pool::Max, &mut full)
+        .expect("export");
     for (i, layer) in Layer::ALL.into_iter().enumerate() {
-        let ones = full[i * 512 * 512..(i + 1) * 512 * 512].iter().filter(|&&v| v == 1.0).count();
+        let ones = full[i * 512 * 512..(i + 1) * 512 * 512]
+            .iter()
+            .filter(|&&v| v == 1.0)
+            .count();
         assert_eq!(ones, map.layer(layer).count_ones(), "{layer:?}");
     }
     let mut pooled = vec![0.0; 5 * 128 * 128];
-    map.export_channels(4, Pool::Max, &mut pooled).expect("export");
+    map.export_channels(4, Pool::Max, &mut pooled)
+        .expect("export");
     // Wall row 216 -> pooled row 54.
     assert_eq!(pooled[54 * 128 + 64], 1.0);
     assert_eq!(pooled[50 * 128 + 64], 0.0);
     let mut mean = vec![0.0; 5 * 128 * 128];
-    map.export_channels(4, Pool::Mean, &mut mean).expect("export");
+    map.export_channels(4, Pool::Mean, &mut mean)
+        .expect("export");
     let explored_sum: f32 = mean[128 * 128..2 * 128 * 128].iter().sum();
     assert!((explored_sum * 16.0 - map.explored_cells() as f32).abs() < 0.5);
     assert!(map.export_channels(3, Pool::Max, &mut pooled).is_err());
     // Egocentric crop: the wall 40 cells ahead is 40 pixels above the centre,
     // whichever way the agent faces once the crop is rotated.
     let mut crop = vec![0.0; 5 * 101 * 101];
-    map.egocentric_crop(0.0, 0.0, Some(0.0), 101, 1, &mut crop).expect("crop");
+    map.egocentric_crop(0.0, 0.0, Some(0.0), 101, 1, &mut crop)
+        .expect("crop");
     assert_eq!(crop[10 * 101 + 50], 1.0);
-    let room = BoxRoom { min: (-2.0, -20.0), max: (20.0, 20.0), height: 2.5, boxes: vec![] };
+    let room = BoxRoom {
+        min: (-2.0, -20.0),
+        max: (20.0, 20.0),
+        height: 2.5,
+        boxes: vec![],
+    };
     let left = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), std::f32::consts::FRAC_PI_2);
     let map2 = observe(&room, &left, 256);
-    map2.egocentric_crop(0.0, 0.0, Some(std::f32::consts::FRAC_PI_2), 101, 1, &mut crop).expect("crop");
-    assert_eq!(crop[10 * 101 + 50], 1.0, "wall to the -X should be straight ahead in the crop");
-    map2.egocentric_crop(0.0, 0.0, None, 101, 1, &mut crop).expect("crop");
-    assert_eq!(crop[50 * 101 + 10], 1.0, "unrotated crop keeps the wall on the left");
+    map2.egocentric_crop(
+        0.0,
+        0.0,
+        Some(std::f32::consts::FRAC_PI_2),
+        101,
+        1,
+        &mut crop,
+    )
+    .expect("crop");
+    assert_eq!(
+        crop[10 * 101 + 50],
+        1.0,
+        "wall to the -X should be straight ahead in the crop"
+    );
+    map2.egocentric_crop(0.0, 0.0, None, 101, 1, &mut crop)
+        .expect("crop");
+    assert_eq!(
+        crop[50 * 101 + 10],
+        1.0,
+        "unrotated crop keeps the wall on the left"
+    );
 }
 
 #[test]
 fn bad_inputs_are_errors() {
-    let e = MapState::new(MapConfig { cell_m: 0.0, ..Default::default() }, 0.0, 0.0).expect_err("bad cell");
+    let e = MapState::new(
+        MapConfig {
+            cell_m: 0.0,
+            ..Default::default()
+        },
+        0.0,
+        0.0,
+    )
+    .expect_err("bad cell");
     assert!(e.to_string().contains("cell_m"), "{e}");
-    let e = MapState::new(MapConfig { obstacle_min_height_m: 2.0, ..Default::default() }, 0.0, 0.0).expect_err("band");
+    let e = MapState::new(
+        MapConfig {
+            obstacle_min_height_m: 2.0,
+            ..Default::default()
+        },
+        0.0,
+        0.0,
+    )
+    .expect_err("band");
     assert!(e.to_string().contains("obstacle"), "{e}");
     let mut map = MapState::new(MapConfig::default(), 0.0, 0.0).expect("config");
     let k = Intrinsics::from_hfov(8, 8, HFOV);
     let pose = CameraPose::from_yaw(Vec3::ZERO, 0.0);
-    assert!(matches!(map.integrate_depth(&[1.0; 10], &k, &pose, 0.0), Err(MapError::DepthSize { got: 10, .. })));
+    assert!(matches!(
+        map.integrate_depth(&[1.0; 10], &k, &pose, 0.0),
+        Err(MapError::DepthSize { got: 10, .. })
+    ));
     // NaN and negative depths are skipped, not integrated.
-    let stats = map.integrate_depth(&[f32::NAN, -1.0, 0.0, f32::INFINITY].repeat(16), &k, &pose, 0.0).expect("update");
+    let stats = map
+        .integrate_depth(
+            &[f32::NAN, -1.0, 0.0, f32::INFINITY].repeat(16),
+            &k,
+            &pose,
+            0.0,
+        )
+        .expect("update");
     assert_eq!(stats.valid_pixels, 0);
     assert_eq!(map.explored_cells(), 0);
 }

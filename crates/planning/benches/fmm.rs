@@ -32,9 +32,15 @@ fn bench_fmm(c: &mut Criterion) {
         for order in [Order::First, Order::Second] {
             let mut fmm = Fmm::new();
             let mut field = DistanceField::new();
-            let opts = SolveOptions { order, ..Default::default() };
+            let opts = SolveOptions {
+                order,
+                ..Default::default()
+            };
             g.bench_with_input(BenchmarkId::new(format!("{order:?}"), n), &n, |b, _| {
-                b.iter(|| fmm.distance(&mask, &[goal], &opts, &mut field).expect("solve"))
+                b.iter(|| {
+                    fmm.distance(&mask, &[goal], &opts, &mut field)
+                        .expect("solve")
+                })
             });
         }
     }
@@ -49,7 +55,9 @@ fn bench_dilate(c: &mut Criterion) {
     let mut scratch = DilateScratch::default();
     let mut g = c.benchmark_group("dilate_disk");
     g.throughput(Throughput::Elements((n * n) as u64));
-    g.bench_function("512 r=3.6", |b| b.iter(|| dilate_disk(&blocked, n, n, 3.6, &mut scratch, &mut out)));
+    g.bench_function("512 r=3.6", |b| {
+        b.iter(|| dilate_disk(&blocked, n, n, 3.6, &mut scratch, &mut out))
+    });
     g.finish();
 }
 

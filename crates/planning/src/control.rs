@@ -67,7 +67,12 @@ pub struct ProgressMonitor {
 impl ProgressMonitor {
     /// A monitor that allows `window` steps without `min_progress` gain.
     pub fn new(window: u32, min_progress: f64) -> Self {
-        Self { window, min_progress, best: f64::INFINITY, since_best: 0 }
+        Self {
+            window,
+            min_progress,
+            best: f64::INFINITY,
+            since_best: 0,
+        }
     }
 
     /// Forgets the history (a new goal).
@@ -78,7 +83,9 @@ impl ProgressMonitor {
 
     /// Records the agent's current distance to the goal (`None` = unreachable).
     pub fn observe(&mut self, distance: Option<f64>) -> Progress {
-        let Some(d) = distance.filter(|d| d.is_finite()) else { return Progress::Unreachable };
+        let Some(d) = distance.filter(|d| d.is_finite()) else {
+            return Progress::Unreachable;
+        };
         if d <= self.best - self.min_progress || !self.best.is_finite() {
             self.best = d;
             self.since_best = 0;
@@ -108,11 +115,20 @@ mod tests {
         assert_eq!(steer(0.0, 0.0, 0.0, (1.0, 0.0), TURN), Command::TurnRight);
         // Just inside half a turn step: forward; just outside: turn.
         let a = 0.4 * TURN;
-        assert_eq!(steer(0.0, 0.0, 0.0, (-a.sin(), -a.cos()), TURN), Command::Forward);
+        assert_eq!(
+            steer(0.0, 0.0, 0.0, (-a.sin(), -a.cos()), TURN),
+            Command::Forward
+        );
         let a = 0.6 * TURN;
-        assert_eq!(steer(0.0, 0.0, 0.0, (-a.sin(), -a.cos()), TURN), Command::TurnLeft);
+        assert_eq!(
+            steer(0.0, 0.0, 0.0, (-a.sin(), -a.cos()), TURN),
+            Command::TurnLeft
+        );
         // Facing -X after a quarter turn left, a waypoint at -X is ahead.
-        assert_eq!(steer(2.0, 1.0, FRAC_PI_2, (0.0, 1.0), TURN), Command::Forward);
+        assert_eq!(
+            steer(2.0, 1.0, FRAC_PI_2, (0.0, 1.0), TURN),
+            Command::Forward
+        );
         // Behind: turn the shorter way (wrap-around).
         assert_eq!(steer(0.0, 0.0, 3.0, (0.1, 1.0), TURN), Command::TurnLeft);
     }

@@ -38,8 +38,16 @@ pub fn descend(field: &DistanceField, start: (usize, usize), max_length: f64, ou
     }
     out.path.push(start);
     const DIAG: f64 = std::f64::consts::SQRT_2;
-    let steps: [(i64, i64, f64); 8] =
-        [(-1, 0, 1.0), (1, 0, 1.0), (0, -1, 1.0), (0, 1, 1.0), (-1, -1, DIAG), (-1, 1, DIAG), (1, -1, DIAG), (1, 1, DIAG)];
+    let steps: [(i64, i64, f64); 8] = [
+        (-1, 0, 1.0),
+        (1, 0, 1.0),
+        (0, -1, 1.0),
+        (0, 1, 1.0),
+        (-1, -1, DIAG),
+        (-1, 1, DIAG),
+        (1, -1, DIAG),
+        (1, 1, DIAG),
+    ];
     while cur > 0.0 && out.length < max_length {
         let mut best: Option<(i64, i64, f64, f64)> = None;
         for &(dr, dc, len) in &steps {
@@ -47,7 +55,10 @@ pub fn descend(field: &DistanceField, start: (usize, usize), max_length: f64, ou
             if !v.is_finite() {
                 continue;
             }
-            if dr != 0 && dc != 0 && !(field.at(r + dr, c).is_finite() && field.at(r, c + dc).is_finite()) {
+            if dr != 0
+                && dc != 0
+                && !(field.at(r + dr, c).is_finite() && field.at(r, c + dc).is_finite())
+            {
                 continue;
             }
             let slope = (cur - v) / len;
@@ -80,7 +91,9 @@ mod tests {
         }
         let mask = Mask::new(rows, cols, &free).expect("shape");
         let mut field = DistanceField::new();
-        Fmm::new().distance(&mask, &[(25, 5)], &SolveOptions::default(), &mut field).expect("solve");
+        Fmm::new()
+            .distance(&mask, &[(25, 5)], &SolveOptions::default(), &mut field)
+            .expect("solve");
         let mut d = Descent::default();
         descend(&field, (5, 5), 1e9, &mut d);
         assert!(d.reached_goal);
@@ -90,7 +103,11 @@ mod tests {
         assert!(d.path.iter().any(|&(r, c)| r == 15 && c >= 25));
         // Its length is close to the geodesic distance.
         let geo = field.get(5, 5).expect("reachable");
-        assert!(d.length >= geo * 0.95 && d.length <= geo * 1.15, "path {} vs field {geo}", d.length);
+        assert!(
+            d.length >= geo * 0.95 && d.length <= geo * 1.15,
+            "path {} vs field {geo}",
+            d.length
+        );
     }
 
     #[test]
@@ -99,7 +116,9 @@ mod tests {
         let free = vec![true; rows * cols];
         let mask = Mask::new(rows, cols, &free).expect("shape");
         let mut field = DistanceField::new();
-        Fmm::new().distance(&mask, &[(5, 39)], &SolveOptions::default(), &mut field).expect("solve");
+        Fmm::new()
+            .distance(&mask, &[(5, 39)], &SolveOptions::default(), &mut field)
+            .expect("solve");
         let mut d = Descent::default();
         descend(&field, (5, 0), 10.0, &mut d);
         assert!(!d.reached_goal);

@@ -19,9 +19,26 @@ pub struct DilateScratch {
 /// # Panics
 /// If the slices do not have `rows * cols` entries.
 #[track_caller]
-pub fn dilate_disk(blocked: &[bool], rows: usize, cols: usize, radius: f32, scratch: &mut DilateScratch, out: &mut [bool]) {
-    assert_eq!(blocked.len(), rows * cols, "dilate_disk: blocked has {} cells for {rows}x{cols}", blocked.len());
-    assert_eq!(out.len(), rows * cols, "dilate_disk: out has {} cells for {rows}x{cols}", out.len());
+pub fn dilate_disk(
+    blocked: &[bool],
+    rows: usize,
+    cols: usize,
+    radius: f32,
+    scratch: &mut DilateScratch,
+    out: &mut [bool],
+) {
+    assert_eq!(
+        blocked.len(),
+        rows * cols,
+        "dilate_disk: blocked has {} cells for {rows}x{cols}",
+        blocked.len()
+    );
+    assert_eq!(
+        out.len(),
+        rows * cols,
+        "dilate_disk: out has {} cells for {rows}x{cols}",
+        out.len()
+    );
     let rad = radius.max(0.0);
     let ri = rad.floor() as usize;
     let run = &mut scratch.run;

@@ -78,7 +78,12 @@ pub struct SolveOptions {
 
 impl Default for SolveOptions {
     fn default() -> Self {
-        Self { order: Order::Second, dx: 1.0, window: None, stop: Stop::Complete }
+        Self {
+            order: Order::Second,
+            dx: 1.0,
+            window: None,
+            stop: Stop::Complete,
+        }
     }
 }
 
@@ -146,7 +151,11 @@ impl Fmm {
         out: &mut DistanceField,
     ) -> Result<SolveStats, PlanError> {
         if speed.len() != mask.rows * mask.cols {
-            return Err(PlanError::Shape { what: "speed map", got: speed.len(), want: mask.rows * mask.cols });
+            return Err(PlanError::Shape {
+                what: "speed map",
+                got: speed.len(),
+                want: mask.rows * mask.cols,
+            });
         }
         self.solve(mask, Some(speed), goals, opts, out)
     }
@@ -160,10 +169,15 @@ impl Fmm {
         out: &mut DistanceField,
     ) -> Result<SolveStats, PlanError> {
         if !(opts.dx.is_finite() && opts.dx > 0.0) {
-            return Err(PlanError::BadParameter { name: "dx", value: opts.dx });
+            return Err(PlanError::BadParameter {
+                name: "dx",
+                value: opts.dx,
+            });
         }
         let win = match opts.window {
-            Some(w) => w.clipped(mask.rows, mask.cols).ok_or(PlanError::EmptyWindow(w))?,
+            Some(w) => w
+                .clipped(mask.rows, mask.cols)
+                .ok_or(PlanError::EmptyWindow(w))?,
             None => Window::full(mask.rows, mask.cols),
         };
         if goals.is_empty() {
@@ -175,10 +189,17 @@ impl Fmm {
         };
         for &(r, c) in goals {
             if r >= mask.rows || c >= mask.cols {
-                return Err(PlanError::GoalOutside { goal: (r, c), rows: mask.rows, cols: mask.cols });
+                return Err(PlanError::GoalOutside {
+                    goal: (r, c),
+                    rows: mask.rows,
+                    cols: mask.cols,
+                });
             }
             if !win.contains(r, c) {
-                return Err(PlanError::GoalOutsideWindow { goal: (r, c), window: win });
+                return Err(PlanError::GoalOutsideWindow {
+                    goal: (r, c),
+                    window: win,
+                });
             }
             if !free_at(r, c) {
                 return Err(PlanError::GoalBlocked { goal: (r, c) });
@@ -246,7 +267,9 @@ impl Fmm {
             }
         }
         let target = match opts.stop {
-            Stop::Reached { cell, .. } if win.contains(cell.0, cell.1) => Some(to_padded(cell.0, cell.1)),
+            Stop::Reached { cell, .. } if win.contains(cell.0, cell.1) => {
+                Some(to_padded(cell.0, cell.1))
+            }
             _ => None,
         };
         let limit = match opts.stop {
@@ -262,7 +285,11 @@ impl Fmm {
             };
         // Copy the solved window out (one pass when it is the whole grid).
         let whole = win == Window::full(mask.rows, mask.cols);
-        if whole && out.rows == mask.rows && out.cols == mask.cols && out.data.len() == mask.rows * mask.cols {
+        if whole
+            && out.rows == mask.rows
+            && out.cols == mask.cols
+            && out.data.len() == mask.rows * mask.cols
+        {
             // Every cell is written below.
         } else {
             out.reset(mask.rows, mask.cols);
@@ -275,13 +302,21 @@ impl Fmm {
                 *o = if v == f64::MAX { f64::INFINITY } else { v };
             }
         }
-        Ok(SolveStats { frozen, window: win })
+        Ok(SolveStats {
+            frozen,
+            window: win,
+        })
     }
 
     /// The main loop: pops the smallest open cell (and every cell tied with
     /// it), freezes them, and updates their neighbours. Returns the number of
     /// cells frozen. Tentative values live only in the heap.
-    fn march<const O2: bool, const TT: bool>(&mut self, target: Option<usize>, mut limit: f64, stop: Stop) -> usize {
+    fn march<const O2: bool, const TT: bool>(
+        &mut self,
+        target: Option<usize>,
+        mut limit: f64,
+        stop: Stop,
+    ) -> usize {
         let pc = self.stride;
         let mut frozen = 0;
         self.batch.clear();
@@ -349,7 +384,11 @@ impl Fmm {
     /// The upwind update of cell `i` from its frozen neighbours.
     #[inline(always)]
     fn update<const O2: bool, const TT: bool>(&self, i: usize) -> f64 {
-        let terms = if O2 { self.terms_second(i) } else { self.terms_first(i) };
+        let terms = if O2 {
+            self.terms_second(i)
+        } else {
+            self.terms_first(i)
+        };
         self.solve_quadratic::<TT>(i, &terms)
     }
 
@@ -361,7 +400,11 @@ impl Fmm {
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
             // Values are non-negative: no absolute values needed.
             let value = self.frozen[i - off].min(self.frozen[i + off]);
-            terms[dim] = if value < f64::MAX { (1.0, value) } else { (0.0, 0.0) };
+            terms[dim] = if value < f64::MAX {
+                (1.0, value)
+            } else {
+                (0.0, 0.0)
+            };
         }
         terms
     }
@@ -383,7 +426,11 @@ impl Fmm {
             let (a1, a2) = (self.frozen[i - off], self.frozen[i - 2 * off]);
             let (b1, b2) = (self.frozen[i + off], self.frozen[i + 2 * off]);
             let mut value1 = a1;
-            let mut value2 = if a1 < f64::MAX && a2 <= a1 { a2 } else { f64::MAX };
+            let mut value2 = if a1 < f64::MAX && a2 <= a1 {
+                a2
+            } else {
+                f64::MAX
+            };
             let take_b = b1 < value1;
             value1 = if take_b { b1 } else { value1 };
             value2 = if take_b && b2 <= b1 { b2 } else { value2 };
@@ -407,7 +454,11 @@ impl Fmm {
     fn solve_quadratic<const TT: bool>(&self, i: usize, terms: &[(f64, f64); 2]) -> f64 {
         let [(c0, v0), (c1, v1)] = *terms;
         let one_term = |c: f64, v: f64, dim: usize| {
-            let step = if c == 1.0 { self.step[dim][0] } else { self.step[dim][1] };
+            let step = if c == 1.0 {
+                self.step[dim][0]
+            } else {
+                self.step[dim][1]
+            };
             v + if TT { step * self.inv_speed[i] } else { step }
         };
         if c1 == 0.0 {
@@ -416,7 +467,11 @@ impl Fmm {
         if c0 == 0.0 {
             return one_term(c1, v1, 1);
         }
-        let rhs = if TT { self.inv_speed[i] * self.inv_speed[i] } else { 1.0 };
+        let rhs = if TT {
+            self.inv_speed[i] * self.inv_speed[i]
+        } else {
+            1.0
+        };
         let [w0, w1] = self.idx2;
         let a = 0.0 + w0 * c0 + w1 * c1;
         let inv_2a = self.inv_2a[(c0 != 1.0) as usize][(c1 != 1.0) as usize];

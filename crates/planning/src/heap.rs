@@ -47,7 +47,10 @@ impl CellHeap {
     #[inline]
     pub(crate) fn push(&mut self, cell: u32, key: f64) {
         let slot = self.entries.len();
-        let e = Entry { key: bits(key), cell };
+        let e = Entry {
+            key: bits(key),
+            cell,
+        };
         self.entries.push(e);
         self.sift_up(slot, e);
     }
@@ -57,7 +60,10 @@ impl CellHeap {
     pub(crate) fn set(&mut self, cell: u32, key: f64) {
         let slot = self.pos[cell as usize] as usize;
         debug_assert!(slot != NONE as usize);
-        let new = Entry { key: bits(key), cell };
+        let new = Entry {
+            key: bits(key),
+            cell,
+        };
         let old = self.entries[slot].key;
         if new.key < old {
             self.sift_up(slot, new);

@@ -39,7 +39,11 @@ impl<'a> Mask<'a> {
     /// If `free.len() != rows * cols`.
     pub fn new(rows: usize, cols: usize, free: &'a [bool]) -> Result<Self, PlanError> {
         if free.len() != rows * cols {
-            return Err(PlanError::Shape { what: "mask", got: free.len(), want: rows * cols });
+            return Err(PlanError::Shape {
+                what: "mask",
+                got: free.len(),
+                want: rows * cols,
+            });
         }
         Ok(Self { rows, cols, free })
     }
@@ -66,12 +70,22 @@ pub struct Window {
 impl Window {
     /// The whole `rows x cols` grid.
     pub fn full(rows: usize, cols: usize) -> Self {
-        Self { row0: 0, col0: 0, rows, cols }
+        Self {
+            row0: 0,
+            col0: 0,
+            rows,
+            cols,
+        }
     }
 
     /// The bounding box of `cells` grown by `margin` on every side, clipped to a
     /// `rows x cols` grid. `None` for no cells.
-    pub fn around(cells: &[(usize, usize)], margin: usize, rows: usize, cols: usize) -> Option<Self> {
+    pub fn around(
+        cells: &[(usize, usize)],
+        margin: usize,
+        rows: usize,
+        cols: usize,
+    ) -> Option<Self> {
         let (mut r0, mut c0, mut r1, mut c1) = (usize::MAX, usize::MAX, 0, 0);
         for &(r, c) in cells {
             r0 = r0.min(r);
@@ -86,14 +100,25 @@ impl Window {
         let c0 = c0.saturating_sub(margin);
         let r1 = (r1 + margin).min(rows.saturating_sub(1));
         let c1 = (c1 + margin).min(cols.saturating_sub(1));
-        Window { row0: r0, col0: c0, rows: r1 + 1 - r0, cols: c1 + 1 - c0 }.clipped(rows, cols)
+        Window {
+            row0: r0,
+            col0: c0,
+            rows: r1 + 1 - r0,
+            cols: c1 + 1 - c0,
+        }
+        .clipped(rows, cols)
     }
 
     /// This window clipped to a `rows x cols` grid; `None` if nothing is left.
     pub fn clipped(self, rows: usize, cols: usize) -> Option<Self> {
         let r1 = (self.row0 + self.rows).min(rows);
         let c1 = (self.col0 + self.cols).min(cols);
-        (self.row0 < r1 && self.col0 < c1).then(|| Window { row0: self.row0, col0: self.col0, rows: r1 - self.row0, cols: c1 - self.col0 })
+        (self.row0 < r1 && self.col0 < c1).then(|| Window {
+            row0: self.row0,
+            col0: self.col0,
+            rows: r1 - self.row0,
+            cols: c1 - self.col0,
+        })
     }
 
     /// Whether the window holds `(r, c)`.

@@ -1,6 +1,9 @@
 //! One agent's planner: dilate, march from the goal, descend from the agent.
 
-use crate::{descend, dilate_disk, Descent, DilateScratch, DistanceField, Fmm, Mask, Order, PlanError, SolveOptions, Stop, Window};
+use crate::{
+    descend, dilate_disk, Descent, DilateScratch, DistanceField, Fmm, Mask, Order, PlanError,
+    SolveOptions, Stop, Window,
+};
 
 /// Planner parameters (all lengths in cells).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -22,7 +25,13 @@ pub struct PlannerConfig {
 impl Default for PlannerConfig {
     fn default() -> Self {
         // 0.18 m agent radius and 0.25 m steps on a 5 cm grid.
-        Self { agent_radius_cells: 3.6, free_radius_cells: 2.0, order: Order::Second, lookahead_cells: 5.0, window_margin: None }
+        Self {
+            agent_radius_cells: 3.6,
+            free_radius_cells: 2.0,
+            order: Order::Second,
+            lookahead_cells: 5.0,
+            window_margin: None,
+        }
     }
 }
 
@@ -53,7 +62,10 @@ pub struct Planner {
 impl Planner {
     /// A planner with `config`.
     pub fn new(config: PlannerConfig) -> Self {
-        Self { config, ..Default::default() }
+        Self {
+            config,
+            ..Default::default()
+        }
     }
 
     /// The last solved field.
@@ -84,13 +96,24 @@ impl Planner {
         goal: (usize, usize),
     ) -> Result<Plan, PlanError> {
         if blocked.len() != rows * cols {
-            return Err(PlanError::Shape { what: "blocked mask", got: blocked.len(), want: rows * cols });
+            return Err(PlanError::Shape {
+                what: "blocked mask",
+                got: blocked.len(),
+                want: rows * cols,
+            });
         }
         if goal.0 >= rows || goal.1 >= cols {
             return Err(PlanError::GoalOutside { goal, rows, cols });
         }
         self.dilated.resize(rows * cols, false);
-        dilate_disk(blocked, rows, cols, self.config.agent_radius_cells, &mut self.scratch, &mut self.dilated);
+        dilate_disk(
+            blocked,
+            rows,
+            cols,
+            self.config.agent_radius_cells,
+            &mut self.scratch,
+            &mut self.dilated,
+        );
         self.traversable.clear();
         self.traversable.extend(self.dilated.iter().map(|&b| !b));
         let fr = self.config.free_radius_cells;
@@ -98,7 +121,12 @@ impl Planner {
         for dr in -fri..=fri {
             for dc in -fri..=fri {
                 let (r, c) = (agent.0 as i64 + dr, agent.1 as i64 + dc);
-                if (dr * dr + dc * dc) as f32 <= fr * fr && r >= 0 && c >= 0 && (r as usize) < rows && (c as usize) < cols {
+                if (dr * dr + dc * dc) as f32 <= fr * fr
+                    && r >= 0
+                    && c >= 0
+                    && (r as usize) < rows
+                    && (c as usize) < cols
+                {
                     let i = r as usize * cols + c as usize;
                     if !blocked[i] {
                         self.traversable[i] = true;
@@ -106,22 +134,43 @@ impl Planner {
                 }
             }
         }
-        let unreachable = Plan { distance: None, waypoint: None, reaches_goal: false };
+        let unreachable = Plan {
+            distance: None,
+            waypoint: None,
+            reaches_goal: false,
+        };
         if !self.traversable[goal.0 * cols + goal.1] {
             self.field.reset(rows, cols);
             return Ok(unreachable);
         }
-        let window = self.config.window_margin.and_then(|m| Window::around(&[agent, goal], m, rows, cols));
+        let window = self
+            .config
+            .window_margin
+            .and_then(|m| Window::around(&[agent, goal], m, rows, cols));
         let opts = SolveOptions {
             order: self.config.order,
             dx: 1.0,
             window,
-            stop: Stop::Reached { cell: agent, margin: self.config.lookahead_cells + 2.0 },
+            stop: Stop::Reached {
+                cell: agent,
+                margin: self.config.lookahead_cells + 2.0,
+            },
         };
         let mask = Mask::new(rows, cols, &self.traversable)?;
         self.fmm.distance(&mask, &[goal], &opts, &mut self.field)?;
-        let Some(distance) = self.field.get(agent.0, agent.1) else { return Ok(unreachable) };
-        descend(&self.field, agent, self.config.lookahead_cells, &mut self.descent);
-        Ok(Plan { distance: Some(distance), waypoint: self.descent.waypoint(), reaches_goal: self.descent.reached_goal })
+        let Some(distance) = self.field.get(agent.0, agent.1) else {
+            return Ok(unreachable);
+        };
+        descend(
+            &self.field,
+            agent,
+            self.config.lookahead_cells,
+            &mut self.descent,
+        );
+        Ok(Plan {
+            distance: Some(distance),
+            waypoint: self.descent.waypoint(),
+            reaches_goal: self.descent.reached_goal,
+        })
     }
 }

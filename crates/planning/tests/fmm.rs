@@ -1,15 +1,31 @@
 //! Fast marching: closed-form cases, windows, early stops, travel time and
 //! errors. (Agreement with scikit-fmm on real grids is in `tests/`.)
 
-use planning::{dilate_disk, DilateScratch, DistanceField, Fmm, Mask, Order, PlanError, Planner, PlannerConfig, SolveOptions, Stop, Window};
+use planning::{
+    dilate_disk, DilateScratch, DistanceField, Fmm, Mask, Order, PlanError, Planner, PlannerConfig,
+    SolveOptions, Stop, Window,
+};
 
 fn open_grid(rows: usize, cols: usize) -> Vec<bool> {
     vec![true; rows * cols]
 }
 
-fn solve(free: &[bool], rows: usize, cols: usize, goals: &[(usize, usize)], opts: SolveOptions) -> DistanceField {
+fn solve(
+    free: &[bool],
+    rows: usize,
+    cols: usize,
+    goals: &[(usize, usize)],
+    opts: SolveOptions,
+) -> DistanceField {
     let mut f = DistanceField::new();
-    Fmm::new().distance(&Mask::new(rows, cols, free).expect("shape"), goals, &opts, &mut f).expect("solve");
+    Fmm::new()
+        .distance(
+            &Mask::new(rows, cols, free).expect("shape"),
+            goals,
+            &opts,
+            &mut f,
+        )
+        .expect("solve");
     f
 }
 
@@ -19,10 +35,25 @@ fn straight_lines_are_exact() {
     let (rows, cols) = (41, 41);
     let free = open_grid(rows, cols);
     for order in [Order::First, Order::Second] {
-        let f = solve(&free, rows, cols, &[(20, 20)], SolveOptions { order, ..Default::default() });
+        let f = solve(
+            &free,
+            rows,
+            cols,
+            &[(20, 20)],
+            SolveOptions {
+                order,
+                ..Default::default()
+            },
+        );
         for k in 0..=20usize {
-            assert!((f.get(20, 20 + k).expect("reachable") - k as f64).abs() < 1e-12, "{order:?} k={k}");
-            assert!((f.get(20 - k, 20).expect("reachable") - k as f64).abs() < 1e-12, "{order:?} k={k}");
+            assert!(
+                (f.get(20, 20 + k).expect("reachable") - k as f64).abs() < 1e-12,
+                "{order:?} k={k}"
+            );
+            assert!(
+                (f.get(20 - k, 20).expect("reachable") - k as f64).abs() < 1e-12,
+                "{order:?} k={k}"
+            );
         }
     }
 }
@@ -32,7 +63,16 @@ fn second_order_is_closer_to_euclidean() {
     let (rows, cols) = (101, 101);
     let free = open_grid(rows, cols);
     let err = |order| {
-        let f = solve(&free, rows, cols, &[(50, 50)], SolveOptions { order, ..Default::default() });
+        let f = solve(
+            &free,
+            rows,
+            cols,
+            &[(50, 50)],
+            SolveOptions {
+                order,
+                ..Default::default()
+            },
+        );
         let mut worst: f64 = 0.0;
         for r in 0..rows {
             for c in 0..cols {
@@ -52,7 +92,16 @@ fn dx_scales_distances() {
     let (rows, cols) = (30, 30);
     let free = open_grid(rows, cols);
     let a = solve(&free, rows, cols, &[(3, 4)], SolveOptions::default());
-    let b = solve(&free, rows, cols, &[(3, 4)], SolveOptions { dx: 0.05, ..Default::default() });
+    let b = solve(
+        &free,
+        rows,
+        cols,
+        &[(3, 4)],
+        SolveOptions {
+            dx: 0.05,
+            ..Default::default()
+        },
+    );
     for (x, y) in a.data.iter().zip(&b.data) {
         assert!((x * 0.05 - y).abs() < 1e-9);
     }
@@ -86,7 +135,13 @@ fn walls_block_and_enclosures_are_unreachable() {
 fn several_goals_take_the_nearest() {
     let (rows, cols) = (10, 50);
     let free = open_grid(rows, cols);
-    let f = solve(&free, rows, cols, &[(5, 0), (5, 49)], SolveOptions::default());
+    let f = solve(
+        &free,
+        rows,
+        cols,
+        &[(5, 0), (5, 49)],
+        SolveOptions::default(),
+    );
     assert!((f.get(5, 10).expect("r") - 10.0).abs() < 1e-12);
     assert!((f.get(5, 40).expect("r") - 9.0).abs() < 1e-12);
 }
@@ -104,8 +159,22 @@ fn window_matches_full_solve_inside_when_walls_enclose_it() {
         free[i * cols + 40] = false;
     }
     let full = solve(&free, rows, cols, &[(20, 20)], SolveOptions::default());
-    let win = Window { row0: 10, col0: 10, rows: 31, cols: 31 };
-    let w = solve(&free, rows, cols, &[(20, 20)], SolveOptions { window: Some(win), ..Default::default() });
+    let win = Window {
+        row0: 10,
+        col0: 10,
+        rows: 31,
+        cols: 31,
+    };
+    let w = solve(
+        &free,
+        rows,
+        cols,
+        &[(20, 20)],
+        SolveOptions {
+            window: Some(win),
+            ..Default::default()
+        },
+    );
     for r in 0..rows {
         for c in 0..cols {
             if win.contains(r, c) {
@@ -117,7 +186,15 @@ fn window_matches_full_solve_inside_when_walls_enclose_it() {
     }
     // Window around two cells, clipped to the grid.
     let around = Window::around(&[(2, 3), (7, 50)], 5, rows, cols).expect("window");
-    assert_eq!(around, Window { row0: 0, col0: 0, rows: 13, cols: 56 });
+    assert_eq!(
+        around,
+        Window {
+            row0: 0,
+            col0: 0,
+            rows: 13,
+            cols: 56
+        }
+    );
 }
 
 #[test]
@@ -125,13 +202,28 @@ fn early_stops_keep_solved_values_exact() {
     let (rows, cols) = (80, 80);
     let free = open_grid(rows, cols);
     let full = solve(&free, rows, cols, &[(40, 40)], SolveOptions::default());
-    let narrow = solve(&free, rows, cols, &[(40, 40)], SolveOptions { stop: Stop::Narrow(10.0), ..Default::default() });
+    let narrow = solve(
+        &free,
+        rows,
+        cols,
+        &[(40, 40)],
+        SolveOptions {
+            stop: Stop::Narrow(10.0),
+            ..Default::default()
+        },
+    );
     let reached = solve(
         &free,
         rows,
         cols,
         &[(40, 40)],
-        SolveOptions { stop: Stop::Reached { cell: (40, 60), margin: 3.0 }, ..Default::default() },
+        SolveOptions {
+            stop: Stop::Reached {
+                cell: (40, 60),
+                margin: 3.0,
+            },
+            ..Default::default()
+        },
     );
     for r in 0..rows {
         for c in 0..cols {
@@ -162,7 +254,13 @@ fn uniform_speed_travel_time_is_distance_over_speed() {
     let speed = vec![2.0; rows * cols];
     let mut t = DistanceField::new();
     Fmm::new()
-        .travel_time(&Mask::new(rows, cols, &free).expect("shape"), &speed, &[(10, 10)], &SolveOptions::default(), &mut t)
+        .travel_time(
+            &Mask::new(rows, cols, &free).expect("shape"),
+            &speed,
+            &[(10, 10)],
+            &SolveOptions::default(),
+            &mut t,
+        )
         .expect("solve");
     for (a, b) in d.data.iter().zip(&t.data) {
         assert!((a / 2.0 - b).abs() < 1e-9, "{a} {b}");
@@ -174,19 +272,36 @@ fn slow_band_is_avoided() {
     // Half speed in the lower half: travel along the fast row is quicker.
     let (rows, cols) = (20, 60);
     let free = open_grid(rows, cols);
-    let speed: Vec<f64> = (0..rows * cols).map(|i| if i / cols >= 10 { 0.5 } else { 1.0 }).collect();
+    let speed: Vec<f64> = (0..rows * cols)
+        .map(|i| if i / cols >= 10 { 0.5 } else { 1.0 })
+        .collect();
     let mut t = DistanceField::new();
     Fmm::new()
-        .travel_time(&Mask::new(rows, cols, &free).expect("shape"), &speed, &[(5, 0)], &SolveOptions::default(), &mut t)
+        .travel_time(
+            &Mask::new(rows, cols, &free).expect("shape"),
+            &speed,
+            &[(5, 0)],
+            &SolveOptions::default(),
+            &mut t,
+        )
         .expect("solve");
     assert!((t.get(5, 59).expect("r") - 59.0).abs() < 1e-9);
-    assert!(t.get(15, 59).expect("r") < 59.0 * 2.0, "goes around the slow band");
+    assert!(
+        t.get(15, 59).expect("r") < 59.0 * 2.0,
+        "goes around the slow band"
+    );
     assert!(t.get(15, 59).expect("r") > 59.0);
     // A zero speed is an obstacle.
     let mut zero = speed.clone();
     zero[5 * cols + 30] = 0.0;
     Fmm::new()
-        .travel_time(&Mask::new(rows, cols, &free).expect("shape"), &zero, &[(5, 0)], &SolveOptions::default(), &mut t)
+        .travel_time(
+            &Mask::new(rows, cols, &free).expect("shape"),
+            &zero,
+            &[(5, 0)],
+            &SolveOptions::default(),
+            &mut t,
+        )
         .expect("solve");
     assert_eq!(t.get(5, 30), None);
 }
@@ -200,19 +315,63 @@ fn bad_requests_are_typed_errors() {
     let mut f = DistanceField::new();
     let mut fmm = Fmm::new();
     let opts = SolveOptions::default();
-    assert_eq!(fmm.distance(&mask, &[], &opts, &mut f), Err(PlanError::NoGoal));
-    assert!(matches!(fmm.distance(&mask, &[(10, 0)], &opts, &mut f), Err(PlanError::GoalOutside { .. })));
-    assert_eq!(fmm.distance(&mask, &[(3, 3)], &opts, &mut f), Err(PlanError::GoalBlocked { goal: (3, 3) }));
-    let w = SolveOptions { window: Some(Window { row0: 5, col0: 5, rows: 5, cols: 5 }), ..Default::default() };
-    assert!(matches!(fmm.distance(&mask, &[(0, 0)], &w, &mut f), Err(PlanError::GoalOutsideWindow { .. })));
-    let w = SolveOptions { window: Some(Window { row0: 50, col0: 5, rows: 5, cols: 5 }), ..Default::default() };
-    assert!(matches!(fmm.distance(&mask, &[(0, 0)], &w, &mut f), Err(PlanError::EmptyWindow(_))));
-    let bad_dx = SolveOptions { dx: f64::NAN, ..Default::default() };
-    assert!(matches!(fmm.distance(&mask, &[(0, 0)], &bad_dx, &mut f), Err(PlanError::BadParameter { name: "dx", .. })));
-    assert!(matches!(Mask::new(3, 3, &free), Err(PlanError::Shape { .. })));
-    assert!(matches!(fmm.travel_time(&mask, &[1.0; 5], &[(0, 0)], &opts, &mut f), Err(PlanError::Shape { .. })));
+    assert_eq!(
+        fmm.distance(&mask, &[], &opts, &mut f),
+        Err(PlanError::NoGoal)
+    );
+    assert!(matches!(
+        fmm.distance(&mask, &[(10, 0)], &opts, &mut f),
+        Err(PlanError::GoalOutside { .. })
+    ));
+    assert_eq!(
+        fmm.distance(&mask, &[(3, 3)], &opts, &mut f),
+        Err(PlanError::GoalBlocked { goal: (3, 3) })
+    );
+    let w = SolveOptions {
+        window: Some(Window {
+            row0: 5,
+            col0: 5,
+            rows: 5,
+            cols: 5,
+        }),
+        ..Default::default()
+    };
+    assert!(matches!(
+        fmm.distance(&mask, &[(0, 0)], &w, &mut f),
+        Err(PlanError::GoalOutsideWindow { .. })
+    ));
+    let w = SolveOptions {
+        window: Some(Window {
+            row0: 50,
+            col0: 5,
+            rows: 5,
+            cols: 5,
+        }),
+        ..Default::default()
+    };
+    assert!(matches!(
+        fmm.distance(&mask, &[(0, 0)], &w, &mut f),
+        Err(PlanError::EmptyWindow(_))
+    ));
+    let bad_dx = SolveOptions {
+        dx: f64::NAN,
+        ..Default::default()
+    };
+    assert!(matches!(
+        fmm.distance(&mask, &[(0, 0)], &bad_dx, &mut f),
+        Err(PlanError::BadParameter { name: "dx", .. })
+    ));
+    assert!(matches!(
+        Mask::new(3, 3, &free),
+        Err(PlanError::Shape { .. })
+    ));
+    assert!(matches!(
+        fmm.travel_time(&mask, &[1.0; 5], &[(0, 0)], &opts, &mut f),
+        Err(PlanError::Shape { .. })
+    ));
     // The workspace is still usable after errors.
-    fmm.distance(&mask, &[(0, 0)], &opts, &mut f).expect("solve");
+    fmm.distance(&mask, &[(0, 0)], &opts, &mut f)
+        .expect("solve");
     assert!((f.get(0, 9).expect("r") - 9.0).abs() < 1e-12);
 }
 
@@ -226,8 +385,14 @@ fn planner_goes_around_dilated_obstacles() {
             blocked[30 * cols + c] = true;
         }
     }
-    let mut planner = Planner::new(PlannerConfig { agent_radius_cells: 3.0, lookahead_cells: 1e9, ..Default::default() });
-    let plan = planner.plan(&blocked, rows, cols, (10, 10), (50, 10)).expect("plan");
+    let mut planner = Planner::new(PlannerConfig {
+        agent_radius_cells: 3.0,
+        lookahead_cells: 1e9,
+        ..Default::default()
+    });
+    let plan = planner
+        .plan(&blocked, rows, cols, (10, 10), (50, 10))
+        .expect("plan");
     assert!(plan.reaches_goal);
     // The path stays at least the agent radius from the wall: it uses the
     // door's middle part, columns 43..=46.
@@ -242,10 +407,19 @@ fn planner_goes_around_dilated_obstacles() {
             blocked[30 * cols + c] = true;
         }
     }
-    let plan = planner.plan(&blocked, rows, cols, (10, 10), (50, 10)).expect("plan");
+    let plan = planner
+        .plan(&blocked, rows, cols, (10, 10), (50, 10))
+        .expect("plan");
     assert_eq!(plan.distance, None);
     // Dilation itself: unknown (unblocked) cells stay free.
     let mut out = vec![false; rows * cols];
-    dilate_disk(&blocked, rows, cols, 3.0, &mut DilateScratch::default(), &mut out);
+    dilate_disk(
+        &blocked,
+        rows,
+        cols,
+        3.0,
+        &mut DilateScratch::default(),
+        &mut out,
+    );
     assert!(out[33 * cols + 20] && !out[34 * cols + 20]);
 }

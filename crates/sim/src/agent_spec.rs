@@ -79,13 +79,19 @@ pub enum AgentError {
 impl AgentSpec {
     /// Reads a URDF file.
     pub fn from_file(path: &Path) -> Result<Self, AgentError> {
-        let text = std::fs::read_to_string(path).map_err(|source| AgentError::Io { path: path.into(), source })?;
+        let text = std::fs::read_to_string(path).map_err(|source| AgentError::Io {
+            path: path.into(),
+            source,
+        })?;
         Self::from_urdf_str(&text, &path.display().to_string())
     }
 
     /// Parses URDF text; `origin` names it in errors.
     pub fn from_urdf_str(text: &str, origin: &str) -> Result<Self, AgentError> {
-        let robot = urdf_rs::read_from_string(text).map_err(|e| AgentError::Parse { origin: origin.into(), why: e.to_string() })?;
+        let robot = urdf_rs::read_from_string(text).map_err(|e| AgentError::Parse {
+            origin: origin.into(),
+            why: e.to_string(),
+        })?;
         Self::from_robot(&robot, origin)
     }
 
@@ -96,26 +102,39 @@ impl AgentSpec {
     pub fn from_robot(robot: &urdf_rs::Robot, origin: &str) -> Result<Self, AgentError> {
         let err_origin = || origin.to_string();
         // child link -> (parent link, joint origin)
-        let parents: HashMap<&str, (&str, &urdf_rs::Pose)> =
-            robot.joints.iter().map(|j| (j.child.link.as_str(), (j.parent.link.as_str(), &j.origin))).collect();
+        let parents: HashMap<&str, (&str, &urdf_rs::Pose)> = robot
+            .joints
+            .iter()
+            .map(|j| (j.child.link.as_str(), (j.parent.link.as_str(), &j.origin)))
+            .collect();
         let to_root = |link: &str| -> Result<(DMat3, DVec3), AgentError> {
             let (mut rot, mut pos) = (DMat3::IDENTITY, DVec3::ZERO);
             let mut cur = link;
             for _ in 0..=robot.joints.len() {
-                let Some((parent, pose)) = parents.get(cur) else { return Ok((rot, pos)) };
+                let Some((parent, pose)) = parents.get(cur) else {
+                    return Ok((rot, pos));
+                };
                 let (r, t) = pose_transform(pose);
                 // parent_T_child * (accumulated child_T_link)
                 pos = r * pos + t;
                 rot = r * rot;
                 cur = parent;
             }
-            Err(AgentError::Cycle { origin: err_origin(), link: link.into() })
+            Err(AgentError::Cycle {
+                origin: err_origin(),
+                link: link.into(),
+            })
         };
         let check = |field: String, v: f64, why: &'static str, ok: bool| {
             if ok && v.is_finite() {
                 Ok(v)
             } else {
-                Err(AgentError::BadValue { origin: err_origin(), field, value: v, why })
+                Err(AgentError::BadValue {
+                    origin: err_origin(),
+                    field,
+                    value: v,
+                    why,
+                })
             }
         };
         let mut body = None;
@@ -127,24 +146,55 @@ impl AgentSpec {
                 }
             }
         }
-        let (link, col, radius, length) = body.ok_or_else(|| AgentError::NoBody { origin: err_origin() })?;
-        let radius = check(format!("link `{}` cylinder radius", link.name), radius, "a positive length in metres", radius > 0.0)?;
-        let length = check(format!("link `{}` cylinder length", link.name), length, "a positive length in metres", length > 0.0)?;
+        let (link, col, radius, length) = body.ok_or_else(|| AgentError::NoBody {
+            origin: err_origin(),
+        })?;
+        let radius = check(
+            format!("link `{}` cylinder radius", link.name),
+            radius,
+            "a positive length in metres",
+            radius > 0.0,
+        )?;
+        let length = check(
+            format!("link `{}` cylinder length", link.name),
+            length,
+            "a positive length in metres",
+            length > 0.0,
+        )?;
         let (lrot, lpos) = to_root(&link.name)?;
         let (crot, cpos) = pose_transform(&col.origin);
         let centre = lpos + lrot * cpos;
         let axis = (lrot * crot) * DVec3::Z;
-        let top = centre.z + 0.5 * length * axis.z.abs() + radius * (1.0 - axis.z * axis.z).max(0.0).sqrt();
+        let top = centre.z
+            + 0.5 * length * axis.z.abs()
+            + radius * (1.0 - axis.z * axis.z).max(0.0).sqrt();
         let camera = robot
             .links
             .iter()
             .find(|l| l.name == "camera_link")
             .or_else(|| robot.links.iter().find(|l| l.name.contains("camera")))
-            .ok_or_else(|| AgentError::NoCamera { origin: err_origin() })?;
+            .ok_or_else(|| AgentError::NoCamera {
+                origin: err_origin(),
+            })?;
         let (_, cam) = to_root(&camera.name)?;
-        let cam_h = check(format!("link `{}` height", camera.name), cam.z, "above the floor", cam.z > 0.0)?;
-        let top = check(format!("link `{}` body top", link.name), top, "above the floor", top > 0.0)?;
-        Ok(Self { name: robot.name.clone(), radius_m: radius as f32, height_m: top as f32, camera_height_m: cam_h as f32 })
+        let cam_h = check(
+            format!("link `{}` height", camera.name),
+            cam.z,
+            "above the floor",
+            cam.z > 0.0,
+        )?;
+        let top = check(
+            format!("link `{}` body top", link.name),
+            top,
+            "above the floor",
+            top > 0.0,
+        )?;
+        Ok(Self {
+            name: robot.name.clone(),
+            radius_m: radius as f32,
+            height_m: top as f32,
+            camera_height_m: cam_h as f32,
+        })
     }
 }
 
@@ -183,18 +233,32 @@ mod tests {
         </robot>"#;
         let a = AgentSpec::from_urdf_str(urdf, "mast.urdf").expect("parse");
         // Pitch +90 degrees maps the mast's -X onto +Z: 0.5 + 0.3.
-        assert!((a.camera_height_m - 0.8).abs() < 1e-6, "{}", a.camera_height_m);
+        assert!(
+            (a.camera_height_m - 0.8).abs() < 1e-6,
+            "{}",
+            a.camera_height_m
+        );
         assert!((a.height_m - 0.8).abs() < 1e-6);
     }
 
     #[test]
     fn broken_descriptions_are_typed_errors() {
-        let e = AgentSpec::from_urdf_str("<robot name='x'><link name='a'>", "cut.urdf").expect_err("truncated");
-        assert!(matches!(e, AgentError::Parse { .. }) && e.to_string().contains("cut.urdf"), "{e}");
+        let e = AgentSpec::from_urdf_str("<robot name='x'><link name='a'>", "cut.urdf")
+            .expect_err("truncated");
+        assert!(
+            matches!(e, AgentError::Parse { .. }) && e.to_string().contains("cut.urdf"),
+            "{e}"
+        );
         let no_body = "<robot name='x'><link name='camera_link'/></robot>";
-        assert!(matches!(AgentSpec::from_urdf_str(no_body, "b.urdf"), Err(AgentError::NoBody { .. })));
+        assert!(matches!(
+            AgentSpec::from_urdf_str(no_body, "b.urdf"),
+            Err(AgentError::NoBody { .. })
+        ));
         let no_cam = "<robot name='x'><link name='b'><collision><geometry><cylinder radius='0.2' length='1'/></geometry></collision></link></robot>";
-        assert!(matches!(AgentSpec::from_urdf_str(no_cam, "c.urdf"), Err(AgentError::NoCamera { .. })));
+        assert!(matches!(
+            AgentSpec::from_urdf_str(no_cam, "c.urdf"),
+            Err(AgentError::NoCamera { .. })
+        ));
         let bad = "<robot name='x'><link name='b'><collision><geometry><cylinder radius='-0.2' length='1'/></geometry></collision></link><link name='camera_link'/>
                    <joint name='j' type='fixed'><parent link='b'/><child link='camera_link'/><origin xyz='0 0 1'/></joint></robot>";
         let e = AgentSpec::from_urdf_str(bad, "d.urdf").expect_err("negative radius");

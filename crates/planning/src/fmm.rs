@@ -109,8 +109,6 @@ pub struct Fmm {
     /// Padded width.
     stride: usize,
     idx2: [f64; 2],
-    order: Order,
-    travel_time: bool,
 }
 
 impl Fmm {
@@ -208,7 +206,6 @@ impl Fmm {
         let (pr, pc) = (win.rows + 2 * PAD, win.cols + 2 * PAD);
         let n = pr * pc;
         self.stride = pc;
-        self.order = opts.order;
         self.idx2 = [1.0 / (opts.dx * opts.dx); 2];
         self.step = [[opts.dx, opts.dx * (2.0 / 3.0)]; 2];
         let coef = [1.0, 9.0 / 4.0];
@@ -218,7 +215,6 @@ impl Fmm {
                 self.inv_2a[k0][k1] = 1.0 / (2.0 * a);
             }
         }
-        self.travel_time = speed.is_some();
         self.flags.clear();
         self.flags.resize(n, MASKED);
         self.frozen.clear();
@@ -245,26 +241,12 @@ impl Fmm {
             }
         }
         let to_padded = |r: usize, c: usize| (r - win.row0 + PAD) * pc + (c - win.col0 + PAD);
+        // The frozen goals seed the march: their neighbours form the narrow band.
+        self.batch.clear();
         for &(r, c) in goals {
             let i = to_padded(r, c);
-            self.flags[i] = FROZEN;
-            self.frozen[i] = 0.0;
-        }
-        // Narrow band: far neighbours of the frozen goals.
-        for &(r, c) in goals {
-            let i = to_padded(r, c);
-            for nb in [i - pc, i + pc, i - 1, i + 1] {
-                if self.flags[nb] == FAR {
-                    self.flags[nb] = NARROW;
-                    let d = match (self.order, self.travel_time) {
-                        (Order::First, false) => self.update::<false, false>(nb),
-                        (Order::Second, false) => self.update::<true, false>(nb),
-                        (Order::First, true) => self.update::<false, true>(nb),
-                        (Order::Second, true) => self.update::<true, true>(nb),
-                    };
-                    self.heap.push(nb as u32, d.abs());
-                }
-            }
+            self.freeze(i, 0.0);
+            self.batch.push(i as u32);
         }
         let target = match opts.stop {
             Stop::Reached { cell, .. } if win.contains(cell.0, cell.1) => {
@@ -277,7 +259,7 @@ impl Fmm {
             _ => f64::INFINITY,
         };
         let frozen = goals.len()
-            + match (self.order, self.travel_time) {
+            + match (opts.order, speed.is_some()) {
                 (Order::First, false) => self.march::<false, false>(target, limit, opts.stop),
                 (Order::Second, false) => self.march::<true, false>(target, limit, opts.stop),
                 (Order::First, true) => self.march::<false, true>(target, limit, opts.stop),
@@ -285,13 +267,7 @@ impl Fmm {
             };
         // Copy the solved window out (one pass when it is the whole grid).
         let whole = win == Window::full(mask.rows, mask.cols);
-        if whole
-            && out.rows == mask.rows
-            && out.cols == mask.cols
-            && out.data.len() == mask.rows * mask.cols
-        {
-            // Every cell is written below.
-        } else {
+        if !(whole && out.rows == mask.rows && out.cols == mask.cols) {
             out.reset(mask.rows, mask.cols);
         }
         for r in 0..win.rows {
@@ -308,19 +284,20 @@ impl Fmm {
         })
     }
 
-    /// The main loop: pops the smallest open cell (and every cell tied with
-    /// it), freezes them, and updates their neighbours. Returns the number of
-    /// cells frozen. Tentative values live only in the heap.
+    /// The main loop: relaxes the neighbours of the frozen batch (the goals on
+    /// entry), pops the smallest open cell and every cell tied with it, freezes
+    /// them, and repeats. Returns the number of cells frozen after the goals.
+    /// Tentative values live only in the heap.
     fn march<const O2: bool, const TT: bool>(
         &mut self,
         target: Option<usize>,
         mut limit: f64,
         stop: Stop,
     ) -> usize {
-        let pc = self.stride;
         let mut frozen = 0;
-        self.batch.clear();
-        while let Some((addr, value)) = self.heap.pop() {
+        loop {
+            self.relax_batch::<O2, TT>();
+            let Some((addr, value)) = self.heap.pop() else { break };
             if value > limit {
                 break;
             }
@@ -338,41 +315,49 @@ impl Fmm {
                     limit = self.frozen[t] + margin;
                 }
             }
-            for k in 0..self.batch.len() {
-                let a = self.batch[k] as usize;
-                for (off, sign) in [(pc, -1isize), (pc, 1), (1, -1), (1, 1)] {
-                    let nb = offset(a, off, sign);
-                    match self.flags[nb] {
-                        NARROW => {
-                            let d = self.update::<O2, TT>(nb);
-                            if d != 0.0 && d.is_finite() {
-                                self.heap.set(nb as u32, d);
-                            }
+        }
+        frozen
+    }
+
+    /// Updates the neighbours of the just-frozen cells in `self.batch`: far
+    /// cells join the narrow band, narrow cells get their value recomputed
+    /// (replaced up or down, as scikit-fmm; 0 or non-finite means "no update").
+    #[inline(always)]
+    fn relax_batch<const O2: bool, const TT: bool>(&mut self) {
+        let pc = self.stride;
+        for k in 0..self.batch.len() {
+            let a = self.batch[k] as usize;
+            for (off, sign) in [(pc, -1isize), (pc, 1), (1, -1), (1, 1)] {
+                let nb = offset(a, off, sign);
+                match self.flags[nb] {
+                    NARROW => {
+                        let d = self.update::<O2, TT>(nb);
+                        if d != 0.0 && d.is_finite() {
+                            self.heap.set(nb as u32, d);
                         }
-                        FAR => {
-                            let d = self.update::<O2, TT>(nb);
-                            if d != 0.0 && d.is_finite() {
-                                self.flags[nb] = NARROW;
-                                self.heap.push(nb as u32, d);
-                            }
-                        }
-                        _ => {}
                     }
-                    // Second order: the cell two steps away sees `a` through
-                    // its frozen neighbour ("jump" update, as scikit-fmm).
-                    if O2 && self.flags[nb] == FROZEN {
-                        let nb2 = offset(a, 2 * off, sign);
-                        if self.flags[nb2] == NARROW {
-                            let d = self.update::<O2, TT>(nb2);
-                            if d != 0.0 && d.is_finite() {
-                                self.heap.set(nb2 as u32, d);
-                            }
+                    FAR => {
+                        let d = self.update::<O2, TT>(nb);
+                        if d != 0.0 && d.is_finite() {
+                            self.flags[nb] = NARROW;
+                            self.heap.push(nb as u32, d);
+                        }
+                    }
+                    _ => {}
+                }
+                // Second order: the cell two steps away sees `a` through
+                // its frozen neighbour ("jump" update, as scikit-fmm).
+                if O2 && self.flags[nb] == FROZEN {
+                    let nb2 = offset(a, 2 * off, sign);
+                    if self.flags[nb2] == NARROW {
+                        let d = self.update::<O2, TT>(nb2);
+                        if d != 0.0 && d.is_finite() {
+                            self.heap.set(nb2 as u32, d);
                         }
                     }
                 }
             }
         }
-        frozen
     }
 
     #[inline]

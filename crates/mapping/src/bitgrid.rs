@@ -91,7 +91,7 @@ impl BitGrid {
     #[inline]
     pub fn word_mask(&self, w: usize) -> u64 {
         let last = self.words_per_row - 1;
-        if w < last || self.cols % 64 == 0 {
+        if w < last || self.cols.is_multiple_of(64) {
             u64::MAX
         } else {
             (1u64 << (self.cols % 64)) - 1
@@ -165,6 +165,16 @@ impl BitGrid {
                 *w = u64::MAX;
             }
             self.words[row + w1] |= hi;
+        }
+    }
+
+    /// Sets every cell whose centre lies within `radius` cells of the centre
+    /// of `(r, c)`, clipped to the grid.
+    pub fn set_disk(&mut self, r: i64, c: i64, radius: u32) {
+        let rad = radius as i64;
+        for dr in -rad..=rad {
+            let half = (((rad * rad - dr * dr) as f64).sqrt()).floor() as i64;
+            self.set_span(r + dr, c - half, c + half);
         }
     }
 

@@ -27,7 +27,7 @@ impl MapState {
         out: &mut [f32],
     ) -> Result<(), MapError> {
         let n = self.geometry().rows;
-        if factor == 0 || n % factor != 0 {
+        if factor == 0 || !n.is_multiple_of(factor) {
             return Err(MapError::Export(format!(
                 "pool factor {factor} does not divide map size {n}"
             )));

@@ -305,11 +305,8 @@ impl MapState {
         let (r, c) = self.geometry.cell_of(x, z);
         self.trajectory.set_checked(r, c);
         self.location.clear_all();
-        let rad = self.config.location_radius_cells as i64;
-        for dr in -rad..=rad {
-            let half = (((rad * rad - dr * dr) as f64).sqrt()).floor() as i64;
-            self.location.set_span(r + dr, c - half, c + half);
-        }
+        self.location
+            .set_disk(r, c, self.config.location_radius_cells);
     }
 
     /// Marks cells as blocked after a collision (they count as obstacles for
@@ -331,12 +328,7 @@ impl MapState {
 
     /// Blacklists every cell within `radius` cells of `(r, c)`.
     pub fn blacklist_disk(&mut self, r: usize, c: usize, radius: u32) {
-        let rad = radius as i64;
-        let (r, c) = (r as i64, c as i64);
-        for dr in -rad..=rad {
-            let half = (((rad * rad - dr * dr) as f64).sqrt()).floor() as i64;
-            self.blacklist.set_span(r + dr, c - half, c + half);
-        }
+        self.blacklist.set_disk(r as i64, c as i64, radius);
         self.update_frontier();
     }
 

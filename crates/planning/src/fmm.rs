@@ -297,7 +297,9 @@ impl Fmm {
         let mut frozen = 0;
         loop {
             self.relax_batch::<O2, TT>();
-            let Some((addr, value)) = self.heap.pop() else { break };
+            let Some((addr, value)) = self.heap.pop() else {
+                break;
+            };
             if value > limit {
                 break;
             }

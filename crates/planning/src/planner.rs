@@ -54,7 +54,6 @@ pub struct Planner {
     fmm: Fmm,
     scratch: DilateScratch,
     traversable: Vec<bool>,
-    dilated: Vec<bool>,
     field: DistanceField,
     descent: Descent,
 }
@@ -105,17 +104,19 @@ impl Planner {
         if goal.0 >= rows || goal.1 >= cols {
             return Err(PlanError::GoalOutside { goal, rows, cols });
         }
-        self.dilated.resize(rows * cols, false);
+        // Dilate into the traversable buffer, then invert it in place.
+        self.traversable.resize(rows * cols, false);
         dilate_disk(
             blocked,
             rows,
             cols,
             self.config.agent_radius_cells,
             &mut self.scratch,
-            &mut self.dilated,
+            &mut self.traversable,
         );
-        self.traversable.clear();
-        self.traversable.extend(self.dilated.iter().map(|&b| !b));
+        for t in &mut self.traversable {
+            *t = !*t;
+        }
         let fr = self.config.free_radius_cells;
         let fri = fr.ceil() as i64;
         for dr in -fri..=fri {

@@ -10,6 +10,16 @@ fn open_grid(rows: usize, cols: usize) -> Vec<bool> {
     vec![true; rows * cols]
 }
 
+/// Blocks the outline of the square with corners `(lo, lo)` and `(hi, hi)`.
+fn square_wall(free: &mut [bool], cols: usize, lo: usize, hi: usize) {
+    for i in lo..=hi {
+        free[lo * cols + i] = false;
+        free[hi * cols + i] = false;
+        free[i * cols + lo] = false;
+        free[i * cols + hi] = false;
+    }
+}
+
 fn solve(
     free: &[bool],
     rows: usize,
@@ -112,12 +122,7 @@ fn walls_block_and_enclosures_are_unreachable() {
     let (rows, cols) = (20, 20);
     let mut free = open_grid(rows, cols);
     // A closed box around (5, 5)..(8, 8).
-    for i in 4..=9 {
-        free[4 * cols + i] = false;
-        free[9 * cols + i] = false;
-        free[i * cols + 4] = false;
-        free[i * cols + 9] = false;
-    }
+    square_wall(&mut free, cols, 4, 9);
     let f = solve(&free, rows, cols, &[(15, 15)], SolveOptions::default());
     assert_eq!(f.get(6, 6), None, "inside the closed box");
     assert_eq!(f.get(4, 4), None, "obstacle");
@@ -152,12 +157,7 @@ fn window_matches_full_solve_inside_when_walls_enclose_it() {
     // equals the full solve inside the window and is unreachable outside.
     let (rows, cols) = (60, 60);
     let mut free = open_grid(rows, cols);
-    for i in 10..=40 {
-        free[10 * cols + i] = false;
-        free[40 * cols + i] = false;
-        free[i * cols + 10] = false;
-        free[i * cols + 40] = false;
-    }
+    square_wall(&mut free, cols, 10, 40);
     let full = solve(&free, rows, cols, &[(20, 20)], SolveOptions::default());
     let win = Window {
         row0: 10,

@@ -1,0 +1,553 @@
+//! The RGB-D renderer: a pinhole camera raycast through a BVH in 4 x 4 ray
+//! packets.
+//!
+//! Camera rays of one frame share their origin and are coherent, so a packet
+//! of 16 neighbouring rays walks the hierarchy together: each node's box is
+//! tested against all 16 rays at once (plain arrays that the compiler turns
+//! into SIMD), a subtree is skipped when no ray of the packet can hit it
+//! closer than its current hit, and the triangle test hoists everything that
+//! depends only on the shared origin out of the per-ray loop. Rays are not
+//! normalised: the direction of pixel `(u, v)` has unit component along the
+//! optical axis, so the ray parameter of a hit *is* the planar depth.
+//!
+//! [`ParryCaster`] renders the same frame through parry's `TriMesh` one ray at
+//! a time: the reference the packet tracer is tested against, and the
+//! baseline in `cargo xtask bench render`.
+
+use glam::{Mat3, Vec3};
+use parry3d::query::RayCast;
+use mapping::{CameraPose, Intrinsics};
+use rayon::prelude::*;
+
+use crate::bvh::{Bvh, MAX_DEPTH};
+use crate::scene::Scene;
+
+/// Packet width and height in pixels.
+const TW: usize = 4;
+const TH: usize = 4;
+const LANES: usize = TW * TH;
+/// Hits closer than this (metres of planar depth) are ignored.
+const NEAR: f32 = 1e-4;
+/// Barycentric slack, so that rays through a shared edge hit one side.
+const EDGE_EPS: f32 = 1e-6;
+/// Triangle id of a pixel that hit nothing.
+pub const NO_HIT: u32 = u32::MAX;
+
+/// Camera model: image size, field of view and depth range.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Camera {
+    /// Image width, pixels.
+    pub width: usize,
+    /// Image height, pixels.
+    pub height: usize,
+    /// Horizontal field of view, radians (square pixels).
+    pub hfov_rad: f32,
+    /// Largest planar depth reported, metres; pixels with nothing closer
+    /// read 0.
+    pub max_depth_m: f32,
+}
+
+impl Default for Camera {
+    /// 256 x 256, 90 degree HFOV, 10 m range (the project's sensor).
+    fn default() -> Self {
+        Camera {
+            width: 256,
+            height: 256,
+            hfov_rad: std::f32::consts::FRAC_PI_2,
+            max_depth_m: 10.0,
+        }
+    }
+}
+
+impl Camera {
+    /// The pinhole intrinsics (pixel centres at +0.5).
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics::from_hfov(self.width, self.height, self.hfov_rad)
+    }
+}
+
+/// Caller-owned output buffers, row-major, row 0 at the top.
+#[derive(Clone, Debug, Default)]
+pub struct Frame {
+    /// Width, pixels.
+    pub width: usize,
+    /// Height, pixels.
+    pub height: usize,
+    /// Planar depth, metres; 0 where nothing was hit within range.
+    pub depth: Vec<f32>,
+    /// RGB, 3 bytes per pixel (filled only when asked for).
+    pub rgb: Vec<u8>,
+    /// Scene triangle hit per pixel, [`NO_HIT`] for none.
+    pub triangle: Vec<u32>,
+    bary: Vec<[f32; 2]>,
+}
+
+impl Frame {
+    /// Buffers for a `width x height` image.
+    pub fn new(width: usize, height: usize) -> Frame {
+        let mut f = Frame::default();
+        f.resize(width, height);
+        f
+    }
+
+    /// Resizes the buffers (no allocation when the size is unchanged).
+    pub fn resize(&mut self, width: usize, height: usize) {
+        let n = width * height;
+        self.width = width;
+        self.height = height;
+        self.depth.resize(n, 0.0);
+        self.rgb.resize(3 * n, 0);
+        self.triangle.resize(n, NO_HIT);
+        self.bary.resize(n, [0.0; 2]);
+    }
+}
+
+/// What to compute per frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RenderOptions {
+    /// Shade RGB (depth and triangle ids are always written).
+    pub rgb: bool,
+    /// Trace bands of rows on rayon's thread pool.
+    pub parallel: bool,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        RenderOptions {
+            rgb: true,
+            parallel: true,
+        }
+    }
+}
+
+/// A closest hit of one ray.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    /// Ray parameter of the hit (distance for a unit direction).
+    pub t: f32,
+    /// Scene triangle.
+    pub triangle: u32,
+    /// Barycentric weights of the second and third corner.
+    pub uv: [f32; 2],
+}
+
+/// The packet raycaster over one scene.
+#[derive(Clone, Debug)]
+pub struct Raycaster {
+    bvh: Bvh,
+    /// Unit normal per scene triangle.
+    normals: Vec<Vec3>,
+}
+
+/// The per-frame ray basis: direction of pixel `(u, v)` is
+/// `base + a * right + b * down` with `a = (u + 0.5 - cx) / fx`,
+/// `b = (v + 0.5 - cy) / fy`.
+#[derive(Clone, Copy)]
+struct RayBasis {
+    origin: Vec3,
+    base: Vec3,
+    right: Vec3,
+    down: Vec3,
+    k: Intrinsics,
+}
+
+impl RayBasis {
+    fn new(camera: &Camera, pose: &CameraPose) -> RayBasis {
+        let r: Mat3 = pose.rotation;
+        RayBasis {
+            origin: pose.position,
+            base: -r.z_axis,
+            right: r.x_axis,
+            down: -r.y_axis,
+            k: camera.intrinsics(),
+        }
+    }
+
+    #[inline]
+    fn dir(&self, u: usize, v: usize) -> Vec3 {
+        let a = (u as f32 + 0.5 - self.k.cx) / self.k.fx;
+        let b = (v as f32 + 0.5 - self.k.cy) / self.k.fy;
+        self.base + a * self.right + b * self.down
+    }
+}
+
+/// Per-packet ray state, structure of arrays.
+struct Packet {
+    dx: [f32; LANES],
+    dy: [f32; LANES],
+    dz: [f32; LANES],
+    ix: [f32; LANES],
+    iy: [f32; LANES],
+    iz: [f32; LANES],
+    t: [f32; LANES],
+    tri: [u32; LANES],
+    u: [f32; LANES],
+    v: [f32; LANES],
+}
+
+#[inline(always)]
+fn min(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Reciprocal that maps 0 to a huge finite value of the same sign, so slab
+/// tests never see `0 * inf`.
+#[inline(always)]
+fn safe_inv(x: f32) -> f32 {
+    if x.abs() < 1e-20 {
+        1e20f32.copysign(x)
+    } else {
+        1.0 / x
+    }
+}
+
+impl Raycaster {
+    /// Builds the hierarchy for a scene.
+    pub fn new(scene: &Scene) -> Raycaster {
+        let corners: Vec<[Vec3; 3]> = (0..scene.triangles().len()).map(|t| scene.corners(t)).collect();
+        let normals = corners
+            .iter()
+            .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
+            .collect();
+        Raycaster {
+            bvh: Bvh::build(&corners),
+            normals,
+        }
+    }
+
+    /// Number of BVH nodes (for reports).
+    pub fn node_count(&self) -> usize {
+        self.bvh.nodes.len()
+    }
+
+    /// Renders depth (and RGB if asked) for a camera at `pose` into `frame`,
+    /// resizing it to the camera's image size if needed.
+    pub fn render(&self, scene: &Scene, camera: &Camera, pose: &CameraPose, opts: RenderOptions, frame: &mut Frame) {
+        frame.resize(camera.width, camera.height);
+        let basis = RayBasis::new(camera, pose);
+        let w = camera.width;
+        let band = TH * w;
+        let max_depth = camera.max_depth_m;
+        let work = |(bi, (((depth, tri), bary), rgb)): (usize, (((&mut [f32], &mut [u32]), &mut [[f32; 2]]), &mut [u8]))| {
+            self.trace_band(&basis, max_depth, bi * TH, w, depth, tri, bary);
+            if opts.rgb {
+                self.shade_band(scene, &basis, bi * TH, w, tri, bary, rgb);
+            }
+        };
+        let Frame {
+            depth,
+            rgb,
+            triangle,
+            bary,
+            ..
+        } = frame;
+        if opts.parallel {
+            depth
+                .par_chunks_mut(band)
+                .zip(triangle.par_chunks_mut(band))
+                .zip(bary.par_chunks_mut(band))
+                .zip(rgb.par_chunks_mut(3 * band))
+                .enumerate()
+                .for_each(work);
+        } else {
+            depth
+                .chunks_mut(band)
+                .zip(triangle.chunks_mut(band))
+                .zip(bary.chunks_mut(band))
+                .zip(rgb.chunks_mut(3 * band))
+                .enumerate()
+                .for_each(work);
+        }
+    }
+
+    /// Traces one band of up to `TH` rows starting at image row `v0`.
+    #[allow(clippy::too_many_arguments)]
+    fn trace_band(
+        &self,
+        basis: &RayBasis,
+        max_depth: f32,
+        v0: usize,
+        w: usize,
+        depth: &mut [f32],
+        tri: &mut [u32],
+        bary: &mut [[f32; 2]],
+    ) {
+        let rows = depth.len() / w;
+        let mut p = Packet {
+            dx: [0.0; LANES],
+            dy: [0.0; LANES],
+            dz: [0.0; LANES],
+            ix: [0.0; LANES],
+            iy: [0.0; LANES],
+            iz: [0.0; LANES],
+            t: [0.0; LANES],
+            tri: [NO_HIT; LANES],
+            u: [0.0; LANES],
+            v: [0.0; LANES],
+        };
+        for u0 in (0..w).step_by(TW) {
+            for lane in 0..LANES {
+                let (du, dv) = (lane % TW, lane / TW);
+                let (u, v) = (u0 + du, v0 + dv);
+                let inside = u < w && dv < rows;
+                let d = basis.dir(u.min(w - 1), v);
+                p.dx[lane] = d.x;
+                p.dy[lane] = d.y;
+                p.dz[lane] = d.z;
+                p.ix[lane] = safe_inv(d.x);
+                p.iy[lane] = safe_inv(d.y);
+                p.iz[lane] = safe_inv(d.z);
+                // Lanes outside the image never hit anything.
+                p.t[lane] = if inside { max_depth } else { -1.0 };
+                p.tri[lane] = NO_HIT;
+            }
+            self.trace_packet(basis.origin, &mut p);
+            for lane in 0..LANES {
+                let (du, dv) = (lane % TW, lane / TW);
+                let u = u0 + du;
+                if u >= w || dv >= rows {
+                    continue;
+                }
+                let i = dv * w + u;
+                let hit = p.tri[lane] != NO_HIT;
+                depth[i] = if hit { p.t[lane] } else { 0.0 };
+                tri[i] = p.tri[lane];
+                bary[i] = [p.u[lane], p.v[lane]];
+            }
+        }
+    }
+
+    /// Walks the hierarchy with one packet, keeping each lane's closest hit.
+    #[inline(never)]
+    fn trace_packet(&self, o: Vec3, p: &mut Packet) {
+        let nodes = &self.bvh.nodes;
+        let mut stack = [0u32; 2 * MAX_DEPTH + 2];
+        let mut sp = 0usize;
+        let mut ni = 0usize;
+        if !self.packet_hits_box(o, p, ni) {
+            return;
+        }
+        loop {
+            let node = &nodes[ni];
+            if node.count == 0 {
+                let l = node.first as usize;
+                let hl = self.packet_hits_box(o, p, l);
+                let hr = self.packet_hits_box(o, p, l + 1);
+                // Near child first, by the packet's direction along the split
+                // axis (first lane; rays of a packet almost always agree).
+                let axis = node.axis as usize;
+                let neg = [p.dx[0], p.dy[0], p.dz[0]][axis] < 0.0;
+                let (near, far, hn, hf) = if neg { (l + 1, l, hr, hl) } else { (l, l + 1, hl, hr) };
+                match (hn, hf) {
+                    (true, true) => {
+                        stack[sp] = far as u32;
+                        sp += 1;
+                        ni = near;
+                        continue;
+                    }
+                    (true, false) => {
+                        ni = near;
+                        continue;
+                    }
+                    (false, true) => {
+                        ni = far;
+                        continue;
+                    }
+                    (false, false) => {}
+                }
+            } else {
+                let first = node.first as usize;
+                for k in first..first + node.count as usize {
+                    self.packet_hits_tri(o, p, k);
+                }
+            }
+            // Pop the next node that some lane can still reach.
+            loop {
+                if sp == 0 {
+                    return;
+                }
+                sp -= 1;
+                ni = stack[sp] as usize;
+                if self.packet_hits_box(o, p, ni) {
+                    break;
+                }
+            }
+        }
+    }
+
+    /// True when some lane's ray enters node `ni`'s box before its current
+    /// closest hit.
+    #[inline(always)]
+    fn packet_hits_box(&self, o: Vec3, p: &Packet, ni: usize) -> bool {
+        let n = &self.bvh.nodes[ni];
+        let (lx, ly, lz) = (n.min[0] - o.x, n.min[1] - o.y, n.min[2] - o.z);
+        let (hx, hy, hz) = (n.max[0] - o.x, n.max[1] - o.y, n.max[2] - o.z);
+        let mut any = 0u32;
+        for i in 0..LANES {
+            let (ax, bx) = (lx * p.ix[i], hx * p.ix[i]);
+            let (ay, by) = (ly * p.iy[i], hy * p.iy[i]);
+            let (az, bz) = (lz * p.iz[i], hz * p.iz[i]);
+            let tn = max(max(min(ax, bx), min(ay, by)), max(min(az, bz), 0.0));
+            let tf = min(min(max(ax, bx), max(ay, by)), min(max(az, bz), p.t[i]));
+            any |= (tn <= tf) as u32;
+        }
+        any != 0
+    }
+
+    /// Möller-Trumbore against all lanes, with the origin-only terms hoisted.
+    #[inline(always)]
+    fn packet_hits_tri(&self, o: Vec3, p: &mut Packet, k: usize) {
+        let tr = &self.bvh.tris[k];
+        let e1 = Vec3::from(tr.e1);
+        let e2 = Vec3::from(tr.e2);
+        let s = o - Vec3::from(tr.v0);
+        let q = s.cross(e1);
+        let t_num = e2.dot(q);
+        for i in 0..LANES {
+            let (dx, dy, dz) = (p.dx[i], p.dy[i], p.dz[i]);
+            // pv = d x e2
+            let px = dy * e2.z - dz * e2.y;
+            let py = dz * e2.x - dx * e2.z;
+            let pz = dx * e2.y - dy * e2.x;
+            let det = e1.x * px + e1.y * py + e1.z * pz;
+            let inv = 1.0 / det;
+            let u = (s.x * px + s.y * py + s.z * pz) * inv;
+            let v = (dx * q.x + dy * q.y + dz * q.z) * inv;
+            let t = t_num * inv;
+            let ok = det != 0.0
+                && u >= -EDGE_EPS
+                && v >= -EDGE_EPS
+                && u + v <= 1.0 + EDGE_EPS
+                && t > NEAR
+                && t < p.t[i];
+            p.t[i] = if ok { t } else { p.t[i] };
+            p.u[i] = if ok { u } else { p.u[i] };
+            p.v[i] = if ok { v } else { p.v[i] };
+            p.tri[i] = if ok { tr.id } else { p.tri[i] };
+        }
+    }
+
+    /// RGB for one band: surface colour times a headlight shading
+    /// `0.3 + 0.7 |n . d|`; black where nothing was hit.
+    #[allow(clippy::too_many_arguments)]
+    fn shade_band(
+        &self,
+        scene: &Scene,
+        basis: &RayBasis,
+        v0: usize,
+        w: usize,
+        tri: &[u32],
+        bary: &[[f32; 2]],
+        rgb: &mut [u8],
+    ) {
+        for (i, (&t, &[u, v])) in tri.iter().zip(bary).enumerate() {
+            let px = &mut rgb[3 * i..3 * i + 3];
+            if t == NO_HIT {
+                px.copy_from_slice(&[0, 0, 0]);
+                continue;
+            }
+            let d = basis.dir(i % w, v0 + i / w).normalize();
+            let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs();
+            let c = scene.color_at(t as usize, u, v);
+            for k in 0..3 {
+                px[k] = (c[k] * shade).round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+
+    /// Closest hit of one ray `origin + t dir` with `t` in `(0, t_max)`; for
+    /// scene queries (floor probes, tests), not for images.
+    pub fn cast(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
+        let inv = Vec3::new(safe_inv(dir.x), safe_inv(dir.y), safe_inv(dir.z));
+        let mut best = Hit {
+            t: t_max,
+            triangle: NO_HIT,
+            uv: [0.0; 2],
+        };
+        let mut stack = [0u32; 2 * MAX_DEPTH + 2];
+        let mut sp = 1usize;
+        while sp > 0 {
+            sp -= 1;
+            let n = &self.bvh.nodes[stack[sp] as usize];
+            let lo = (Vec3::from(n.min) - origin) * inv;
+            let hi = (Vec3::from(n.max) - origin) * inv;
+            let tn = lo.min(hi).max_element().max(0.0);
+            let tf = lo.max(hi).min_element().min(best.t);
+            if tn > tf {
+                continue;
+            }
+            if n.count == 0 {
+                stack[sp] = n.first;
+                stack[sp + 1] = n.first + 1;
+                sp += 2;
+                continue;
+            }
+            for tr in &self.bvh.tris[n.first as usize..(n.first + n.count) as usize] {
+                let (e1, e2) = (Vec3::from(tr.e1), Vec3::from(tr.e2));
+                let pv = dir.cross(e2);
+                let det = e1.dot(pv);
+                if det == 0.0 {
+                    continue;
+                }
+                let inv_det = 1.0 / det;
+                let s = origin - Vec3::from(tr.v0);
+                let u = s.dot(pv) * inv_det;
+                let q = s.cross(e1);
+                let v = dir.dot(q) * inv_det;
+                let t = e2.dot(q) * inv_det;
+                if u >= -EDGE_EPS && v >= -EDGE_EPS && u + v <= 1.0 + EDGE_EPS && t > NEAR && t < best.t {
+                    best = Hit {
+                        t,
+                        triangle: tr.id,
+                        uv: [u, v],
+                    };
+                }
+            }
+        }
+        (best.triangle != NO_HIT).then_some(best)
+    }
+}
+
+/// Renders depth through parry's `TriMesh`, one ray per pixel: the
+/// reference for [`Raycaster`] and the baseline it is benchmarked against.
+pub struct ParryCaster {
+    mesh: parry3d::shape::TriMesh,
+}
+
+impl ParryCaster {
+    /// Builds parry's mesh (and its BVH) for a scene.
+    pub fn new(scene: &Scene) -> Result<ParryCaster, parry3d::shape::TriMeshBuilderError> {
+        let mesh = parry3d::shape::TriMesh::new(scene.vertices().to_vec(), scene.triangles().to_vec())?;
+        Ok(ParryCaster { mesh })
+    }
+
+    /// Planar depth for every pixel (0 for no hit within range), row-major.
+    pub fn render_depth(&self, camera: &Camera, pose: &CameraPose, depth: &mut Vec<f32>) {
+        let basis = RayBasis::new(camera, pose);
+        depth.clear();
+        for v in 0..camera.height {
+            for u in 0..camera.width {
+                let ray = parry3d::query::Ray::new(basis.origin, basis.dir(u, v));
+                let d = self
+                    .mesh
+                    .cast_local_ray(&ray, camera.max_depth_m, false)
+                    .filter(|&t| t < camera.max_depth_m)
+                    .unwrap_or(0.0);
+                depth.push(d);
+            }
+        }
+    }
+}

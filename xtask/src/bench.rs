@@ -19,7 +19,7 @@ use crate::{grid, workspace_root};
 /// Arguments of `cargo xtask bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Groups to run (fmm, mapping); all when none is given.
+    /// Groups to run (fmm, mapping, render); all when none is given.
     pub groups: Vec<String>,
     /// Fewer repetitions (for a smoke run).
     #[arg(long)]
@@ -122,7 +122,7 @@ impl Timer {
 
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let all = ["fmm", "mapping"];
+    let all = ["fmm", "mapping", "render"];
     let groups: Vec<&str> = if args.groups.is_empty() {
         all.to_vec()
     } else {
@@ -145,6 +145,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let records = match g {
             "fmm" => bench_fmm(&timer)?,
             "mapping" => bench_mapping(&timer)?,
+            "render" => bench_render(&timer)?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
         print_table(g, &records);
@@ -303,5 +304,110 @@ fn bench_mapping(timer: &Timer) -> Result<Vec<Record>> {
         summary: s,
         peer: None,
     });
+    Ok(records)
+}
+
+/// The 100 camera poses of `data/peers/ray/poses.json` in our frame. The file
+/// is Z up and looks along `(cos a, sin a, 0)`; after `(x, y, z) -> (x, z, -y)`
+/// that is `(cos a, 0, -sin a)`, our yaw `a - pi/2` (yaw 0 looks along -Z).
+pub fn ray_poses() -> Result<Vec<CameraPose>> {
+    let path = workspace_root().join("data/peers/ray/poses.json");
+    let text = std::fs::read_to_string(&path)?;
+    let json: serde_json::Value = serde_json::from_str(&text)?;
+    let Some(poses) = json["poses"].as_array() else {
+        bail!("{}: no `poses` array", path.display());
+    };
+    poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let f = |k: &str| {
+                p[k].as_f64()
+                    .map(|x| x as f32)
+                    .ok_or_else(|| anyhow::anyhow!("{}: poses[{i}].{k} is not a number", path.display()))
+            };
+            let position = sim::UpAxis::Z.to_world(Vec3::new(f("x")?, f("y")?, f("z")?));
+            Ok(CameraPose::from_yaw(position, f("yaw")? - std::f32::consts::FRAC_PI_2))
+        })
+        .collect()
+}
+
+/// Embree 4 (embreex) medians from `data/peers/RESULTS.md`, Mrays/s.
+fn embree_mrays(size: usize, threads: usize) -> Option<f64> {
+    Some(match (size, threads) {
+        (256, 1) => 8.331,
+        (256, 2) => 15.194,
+        (128, 1) => 8.361,
+        (128, 2) => 15.142,
+        _ => return None,
+    })
+}
+
+fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
+    let path = workspace_root().join("data/peers/ray/house.ply");
+    let scene = sim::mesh::load_ply(&path, sim::UpAxis::Z)?;
+    let poses = ray_poses()?;
+    let caster = sim::Raycaster::new(&scene);
+    let parry = sim::ParryCaster::new(&scene)?;
+    let mut records = Vec::new();
+    // Mrays/s over all poses from a per-frame time summary.
+    let rate = |s: Summary, rays: usize| {
+        let m = |ms: f64| rays as f64 / (ms * 1e3);
+        Summary {
+            median: m(s.median),
+            min: m(s.max),
+            max: m(s.min),
+        }
+    };
+    for size in [256usize, 128] {
+        let camera = sim::Camera {
+            width: size,
+            height: size,
+            max_depth_m: 1000.0,
+            ..Default::default()
+        };
+        let mut frame = sim::Frame::new(size, size);
+        for threads in [1usize, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+            for rgb in [false, true] {
+                let opts = sim::RenderOptions { rgb, parallel: threads > 1 };
+                let mut i = 0;
+                let s = pool.install(|| {
+                    timer.time_ms(|| {
+                        caster.render(&scene, &camera, &poses[i % poses.len()], opts, &mut frame);
+                        i += 1;
+                    })
+                });
+                let r = rate(s, size * size);
+                let peer = (!rgb).then(|| embree_mrays(size, threads)).flatten().map(|m| Peer {
+                    tool: "Embree 4 (embreex)",
+                    median: m,
+                    speedup: r.median / m,
+                });
+                records.push(Record {
+                    bench: "render".into(),
+                    case: format!("house {size}x{size} {}", if rgb { "depth + RGB" } else { "depth" }),
+                    threads,
+                    figure: "Mrays/s".into(),
+                    summary: r,
+                    peer,
+                });
+            }
+        }
+        let mut depth = Vec::new();
+        let mut i = 0;
+        let s = timer.time_ms(|| {
+            parry.render_depth(&camera, &poses[i % poses.len()], &mut depth);
+            i += 1;
+        });
+        records.push(Record {
+            bench: "render".into(),
+            case: format!("house {size}x{size} depth, parry TriMesh per ray"),
+            threads: 1,
+            figure: "Mrays/s".into(),
+            summary: rate(s, size * size),
+            peer: None,
+        });
+    }
     Ok(records)
 }

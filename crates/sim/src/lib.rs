@@ -3,11 +3,16 @@
 //! raycaster.
 
 mod agent_spec;
+mod body;
 mod bvh;
+pub mod explorable;
+pub mod floorplan;
 pub mod mesh;
+pub mod procgen;
 pub mod render;
 mod scene;
 
 pub use agent_spec::{AgentError, AgentSpec};
+pub use body::{Action, ActionConfig, AgentPose, MoveOutcome, World};
 pub use render::{Camera, Frame, Hit, ParryCaster, Raycaster, RenderOptions};
 pub use scene::{Bounds, Colors, MeshBuilder, Scene, SceneError, UpAxis};

@@ -6,6 +6,8 @@ pub mod bench;
 pub mod fmm_cmd;
 pub mod grid;
 pub mod npy;
+pub mod render_cmd;
+pub mod scenes_cmd;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

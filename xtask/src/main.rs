@@ -20,6 +20,12 @@ enum Command {
     /// Measures the hot paths, prints a table beside the peers' figures and
     /// writes target/bench/<group>.json.
     Bench(xtask::bench::BenchArgs),
+    /// Renders one RGB-D frame of a scene: depth.npy (float32, planar
+    /// metres) and rgb.png; with --repeat, prints the throughput.
+    Render(xtask::render_cmd::RenderArgs),
+    /// Lists a dataset's scenes (triangles, size, explorable area); can draw
+    /// each from above.
+    Scenes(xtask::scenes_cmd::ScenesArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -27,6 +33,8 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Fmm(a) => xtask::fmm_cmd::run(a),
         Command::Bench(a) => xtask::bench::run(a),
+        Command::Render(a) => xtask::render_cmd::run(a),
+        Command::Scenes(a) => xtask::scenes_cmd::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

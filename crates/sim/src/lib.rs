@@ -1,12 +1,24 @@
-//! The world the agent explores: scenes loaded from meshes and floor plans or
-//! generated procedurally, the agent's body and camera mount, and the RGB-D
-//! raycaster.
+//! The world the agent explores.
+//!
+//! - [`Scene`]: one triangle-mesh type in our Y-up frame, produced by the
+//!   loaders ([`load_scene`]: glTF/GLB, OBJ, PLY, ROS maps, HouseExpo JSON,
+//!   occupancy images) and by the procedural house generator ([`procgen`]).
+//! - [`explorable`]: the top-down ground truth (navigable floor reachable
+//!   from a start) that coverage is measured against.
+//! - [`World`]: the agent body (from its URDF, [`AgentSpec`]) as a rapier
+//!   kinematic cylinder moved by the atomic actions with wall sliding.
+//! - [`Raycaster`]: the RGB-D renderer, 4 x 4 ray packets through our own
+//!   BVH; [`ParryCaster`] is the parry-based reference it is tested against.
+//! - [`dataset`]: datasets with splits, deterministic start poses, Habitat
+//!   PointNav episode files.
 
 mod agent_spec;
 mod body;
 mod bvh;
+pub mod dataset;
 pub mod explorable;
 pub mod floorplan;
+mod load;
 pub mod mesh;
 pub mod procgen;
 pub mod render;
@@ -14,5 +26,8 @@ mod scene;
 
 pub use agent_spec::{AgentError, AgentSpec};
 pub use body::{Action, ActionConfig, AgentPose, MoveOutcome, World};
+pub use dataset::{Dataset, SceneAsset, Split};
+pub use explorable::{Footprint, TopDown};
+pub use load::{is_scene_file, load_scene, LoadOptions, SCENE_EXTENSIONS};
 pub use render::{Camera, Frame, Hit, ParryCaster, Raycaster, RenderOptions};
 pub use scene::{Bounds, Colors, MeshBuilder, Scene, SceneError, UpAxis};

@@ -252,6 +252,33 @@ impl Scene {
         self
     }
 
+    /// Adds a ground plane at height `y` (metres) under the whole scene,
+    /// 1 m beyond its bounds, and takes it as the floor: for models whose
+    /// floor lives elsewhere (Gazebo worlds put it in a separate ground
+    /// plane).
+    pub fn with_ground(mut self, y: f32) -> Self {
+        let (lo, hi) = (self.bounds.min - Vec3::ONE, self.bounds.max + Vec3::ONE);
+        let i = self.vertices.len() as u32;
+        let quad = [
+            Vec3::new(lo.x, y, lo.z),
+            Vec3::new(hi.x, y, lo.z),
+            Vec3::new(hi.x, y, hi.z),
+            Vec3::new(lo.x, y, hi.z),
+        ];
+        for v in quad {
+            self.bounds.grow(v);
+        }
+        self.vertices.extend(quad);
+        self.triangles.extend([[i, i + 1, i + 2], [i, i + 2, i + 3]]);
+        let grey = [150, 150, 150];
+        match &mut self.colors {
+            Colors::PerTriangle(c) => c.extend([grey; 2]),
+            Colors::PerVertex(c) => c.extend([grey; 4]),
+        }
+        self.floor_y = Some(y);
+        self
+    }
+
     /// Renames the scene.
     pub fn with_name(mut self, name: impl Into<String>) -> Self {
         self.name = name.into();
@@ -308,10 +335,11 @@ impl Scene {
     }
 
     /// Floor height, metres (world Y): the one set by the source, or else the
-    /// height of the lowest upward-facing surface that holds at least a
+    /// height of the lowest horizontal surface that holds at least a
     /// quarter of the largest such surface's area (5 cm bins), which finds
     /// the ground floor of multi-storey scans and ignores small steps and
-    /// furniture tops.
+    /// furniture tops. Surfaces facing up (by winding) are preferred, so the
+    /// top of a floor slab wins over its underside.
     pub fn floor_y(&self) -> f32 {
         if let Some(y) = self.floor_y {
             return y;
@@ -319,7 +347,9 @@ impl Scene {
         const BIN: f32 = 0.05;
         let lo = self.bounds.min.y;
         let bins = ((self.bounds.size().y / BIN) as usize + 1).min(1 << 16);
-        let mut area = vec![0.0f32; bins];
+        let mut up = vec![0.0f32; bins];
+        let mut down = vec![0.0f32; bins];
+        let mut moment = vec![0.0f32; bins];
         for t in 0..self.triangles.len() {
             let [a, b, c] = self.corners(t);
             let n = (b - a).cross(c - a);
@@ -329,14 +359,28 @@ impl Scene {
             }
             let y = (a.y + b.y + c.y) / 3.0;
             let bin = (((y - lo) / BIN) as usize).min(bins - 1);
-            area[bin] += 0.5 * len;
+            moment[bin] += 0.5 * len * y;
+            if n.y > 0.0 {
+                up[bin] += 0.5 * len;
+            } else {
+                down[bin] += 0.5 * len;
+            }
         }
+        // Windings that face down as often as up carry no information.
+        let (su, sd): (f32, f32) = (up.iter().sum(), down.iter().sum());
+        let both: Vec<f32> = up.iter().zip(&down).map(|(a, b)| a + b).collect();
+        let area = if su >= 0.25 * sd { &up } else { &both };
         let max = area.iter().copied().fold(0.0, f32::max);
         if max <= 0.0 {
             return lo;
         }
         let bin = area.iter().position(|&a| a >= 0.25 * max).unwrap_or(0);
-        lo + (bin as f32 + 0.5) * BIN
+        // Area-weighted mean height of that bin's surfaces.
+        if both[bin] > 0.0 {
+            moment[bin] / both[bin]
+        } else {
+            lo + (bin as f32 + 0.5) * BIN
+        }
     }
 
     /// Total surface area of the triangles, m2.

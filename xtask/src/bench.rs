@@ -322,12 +322,15 @@ pub fn ray_poses() -> Result<Vec<CameraPose>> {
         .enumerate()
         .map(|(i, p)| {
             let f = |k: &str| {
-                p[k].as_f64()
-                    .map(|x| x as f32)
-                    .ok_or_else(|| anyhow::anyhow!("{}: poses[{i}].{k} is not a number", path.display()))
+                p[k].as_f64().map(|x| x as f32).ok_or_else(|| {
+                    anyhow::anyhow!("{}: poses[{i}].{k} is not a number", path.display())
+                })
             };
             let position = sim::UpAxis::Z.to_world(Vec3::new(f("x")?, f("y")?, f("z")?));
-            Ok(CameraPose::from_yaw(position, f("yaw")? - std::f32::consts::FRAC_PI_2))
+            Ok(CameraPose::from_yaw(
+                position,
+                f("yaw")? - std::f32::consts::FRAC_PI_2,
+            ))
         })
         .collect()
 }
@@ -368,9 +371,14 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
         };
         let mut frame = sim::Frame::new(size, size);
         for threads in [1usize, 2] {
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
             for rgb in [false, true] {
-                let opts = sim::RenderOptions { rgb, parallel: threads > 1 };
+                let opts = sim::RenderOptions {
+                    rgb,
+                    parallel: threads > 1,
+                };
                 let mut i = 0;
                 let s = pool.install(|| {
                     timer.time_ms(|| {
@@ -379,14 +387,20 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
                     })
                 });
                 let r = rate(s, size * size);
-                let peer = (!rgb).then(|| embree_mrays(size, threads)).flatten().map(|m| Peer {
-                    tool: "Embree 4 (embreex)",
-                    median: m,
-                    speedup: r.median / m,
-                });
+                let peer = (!rgb)
+                    .then(|| embree_mrays(size, threads))
+                    .flatten()
+                    .map(|m| Peer {
+                        tool: "Embree 4 (embreex)",
+                        median: m,
+                        speedup: r.median / m,
+                    });
                 records.push(Record {
                     bench: "render".into(),
-                    case: format!("house {size}x{size} {}", if rgb { "depth + RGB" } else { "depth" }),
+                    case: format!(
+                        "house {size}x{size} {}",
+                        if rgb { "depth + RGB" } else { "depth" }
+                    ),
                     threads,
                     figure: "Mrays/s".into(),
                     summary: r,

@@ -47,7 +47,11 @@ pub struct RenderArgs {
 pub fn parse_vec3(s: &str) -> Result<Vec3, String> {
     let v: Vec<f32> = s
         .split(',')
-        .map(|x| x.trim().parse::<f32>().map_err(|_| format!("expected X,Y,Z numbers, got {s:?}")))
+        .map(|x| {
+            x.trim()
+                .parse::<f32>()
+                .map_err(|_| format!("expected X,Y,Z numbers, got {s:?}"))
+        })
         .collect::<Result<_, _>>()?;
     match v.as_slice() {
         [x, y, z] if v.iter().all(|c| c.is_finite()) => Ok(Vec3::new(*x, *y, *z)),
@@ -57,8 +61,15 @@ pub fn parse_vec3(s: &str) -> Result<Vec3, String> {
 
 /// Parses `WxH`.
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once(['x', 'X']).ok_or_else(|| format!("expected WxH, got {s:?}"))?;
-    let p = |x: &str| x.trim().parse::<usize>().ok().filter(|&n| (1..=16384).contains(&n));
+    let (w, h) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("expected WxH, got {s:?}"))?;
+    let p = |x: &str| {
+        x.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| (1..=16384).contains(&n))
+    };
     match (p(w), p(h)) {
         (Some(w), Some(h)) => Ok((w, h)),
         _ => Err(format!("expected WxH with sides 1..16384, got {s:?}")),
@@ -67,13 +78,16 @@ pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
 
 /// Runs the command.
 pub fn run(a: &RenderArgs) -> Result<()> {
-    if !(a.hfov > 0.0 && a.hfov < 180.0) {
+    if a.hfov.is_nan() || a.hfov <= 0.0 || a.hfov >= 180.0 {
         bail!("--hfov {} must be in (0, 180) degrees", a.hfov);
     }
-    if !(a.max_depth > 0.0) {
+    if a.max_depth.is_nan() || a.max_depth <= 0.0 {
         bail!("--max-depth {} must be positive", a.max_depth);
     }
-    let opts = LoadOptions { up: a.up, ..Default::default() };
+    let opts = LoadOptions {
+        up: a.up,
+        ..Default::default()
+    };
     let scene = sim::load_scene(&a.scene, &opts)?;
     let caster = Raycaster::new(&scene);
     let camera = Camera {
@@ -87,7 +101,10 @@ pub fn run(a: &RenderArgs) -> Result<()> {
     caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let depth: Vec<f64> = frame.depth.iter().map(|&d| f64::from(d)).collect();
-    crate::write_atomic(&a.out.join("depth.npy"), &npy::encode(&[camera.height, camera.width], npy::Dtype::F32, &depth))?;
+    crate::write_atomic(
+        &a.out.join("depth.npy"),
+        &npy::encode(&[camera.height, camera.width], npy::Dtype::F32, &depth),
+    )?;
     let mut png = Vec::new();
     image::RgbImage::from_raw(camera.width as u32, camera.height as u32, frame.rgb.clone())
         .context("RGB buffer size")?
@@ -113,7 +130,13 @@ pub fn run(a: &RenderArgs) -> Result<()> {
             t.elapsed().as_secs_f64()
         };
         let rgbd = time(RenderOptions::default(), &mut frame);
-        let depth_only = time(RenderOptions { rgb: false, parallel: true }, &mut frame);
+        let depth_only = time(
+            RenderOptions {
+                rgb: false,
+                parallel: true,
+            },
+            &mut frame,
+        );
         println!(
             "{}",
             serde_json::json!({

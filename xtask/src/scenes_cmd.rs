@@ -42,7 +42,10 @@ struct Row {
 
 /// Runs the command.
 pub fn run(a: &ScenesArgs) -> Result<()> {
-    let opts = LoadOptions { up: a.up, ..Default::default() };
+    let opts = LoadOptions {
+        up: a.up,
+        ..Default::default()
+    };
     let ds = Dataset::open(&a.dataset, &workspace_root().join("data"), &opts)?;
     let entries = ds.split(a.split);
     if let Some(dir) = &a.topdown {

@@ -89,7 +89,12 @@ impl World {
         let mut broad_phase = BroadPhaseBvh::new();
         let params = IntegrationParameters::default();
         let mesh = ColliderBuilder::trimesh(scene.vertices().to_vec(), scene.triangles().to_vec())
-            .map_err(|e| SceneError::parse(std::path::Path::new(scene.name()), format!("collision mesh: {e}")))?
+            .map_err(|e| {
+                SceneError::parse(
+                    std::path::Path::new(scene.name()),
+                    format!("collision mesh: {e}"),
+                )
+            })?
             .build();
         let h = colliders.insert(mesh);
         let aabb = colliders[h].compute_aabb();
@@ -97,7 +102,11 @@ impl World {
         let half = 0.5 * (spec.height_m - step_m).max(0.05);
         let agent = bodies.insert(RigidBodyBuilder::kinematic_position_based().build());
         let shape = Cylinder::new(half, spec.radius_m);
-        let ch = colliders.insert_with_parent(ColliderBuilder::cylinder(half, spec.radius_m).build(), agent, &mut bodies);
+        let ch = colliders.insert_with_parent(
+            ColliderBuilder::cylinder(half, spec.radius_m).build(),
+            agent,
+            &mut bodies,
+        );
         let aabb = colliders[ch].compute_aabb();
         broad_phase.set_aabb(&params, ch, aabb);
         let controller = KinematicCharacterController {
@@ -119,7 +128,11 @@ impl World {
             spec: spec.clone(),
             floor_y: scene.floor_y(),
             step_m,
-            pose: AgentPose { x: 0.0, z: 0.0, yaw: 0.0 },
+            pose: AgentPose {
+                x: 0.0,
+                z: 0.0,
+                yaw: 0.0,
+            },
         };
         world.place(world.pose);
         Ok(world)
@@ -160,7 +173,10 @@ impl World {
     /// The camera's pose (level, at the URDF's camera height).
     pub fn camera_pose(&self) -> CameraPose {
         let p = self.pose;
-        CameraPose::from_yaw(Vec3::new(p.x, self.floor_y + self.spec.camera_height_m, p.z), p.yaw)
+        CameraPose::from_yaw(
+            Vec3::new(p.x, self.floor_y + self.spec.camera_height_m, p.z),
+            p.yaw,
+        )
     }
 
     /// Whether the body overlaps the scene at `pose` (a bad start).
@@ -171,7 +187,10 @@ impl World {
             &self.colliders,
             QueryFilter::default().exclude_rigid_body(self.agent),
         );
-        let hit = qp.intersect_shape(self.body_pose(&pose), &self.shape).next().is_some();
+        let hit = qp
+            .intersect_shape(self.body_pose(&pose), &self.shape)
+            .next()
+            .is_some();
         hit
     }
 
@@ -179,7 +198,11 @@ impl World {
     pub fn act(&mut self, action: Action, cfg: &ActionConfig) -> MoveOutcome {
         match action {
             Action::TurnLeft | Action::TurnRight => {
-                let s = if action == Action::TurnLeft { 1.0 } else { -1.0 };
+                let s = if action == Action::TurnLeft {
+                    1.0
+                } else {
+                    -1.0
+                };
                 self.pose.yaw = (self.pose.yaw + s * cfg.turn_rad).rem_euclid(TAU);
                 MoveOutcome {
                     moved_m: 0.0,

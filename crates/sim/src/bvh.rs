@@ -130,7 +130,8 @@ impl Bvh {
                 let scale = BINS as f32 / extent[axis];
                 let mut bins = [Bin::EMPTY; BINS];
                 for &i in ids.iter() {
-                    let b = (((centre[i as usize][axis] - cmin[axis]) * scale) as usize).min(BINS - 1);
+                    let b =
+                        (((centre[i as usize][axis] - cmin[axis]) * scale) as usize).min(BINS - 1);
                     let bin = &mut bins[b];
                     bin.min = bin.min.min(lo[i as usize]);
                     bin.max = bin.max.max(hi[i as usize]);
@@ -154,25 +155,26 @@ impl Bvh {
             let d = bmax - bmin;
             let parent_area = (d.x * d.y + d.y * d.z + d.z * d.x).max(f32::MIN_POSITIVE);
             let split_cost = TRAVERSAL_COST + best.0 / parent_area;
-            let (mid, axis) = if best.0.is_finite() && (split_cost < count as f32 || count > MAX_LEAF) {
-                let (_, axis, bin) = best;
-                let scale = BINS as f32 / extent[axis];
-                let mut m = 0;
-                for k in 0..ids.len() {
-                    let c = centre[ids[k] as usize][axis];
-                    if ((((c - cmin[axis]) * scale) as usize).min(BINS - 1)) < bin {
-                        ids.swap(k, m);
-                        m += 1;
+            let (mid, axis) =
+                if best.0.is_finite() && (split_cost < count as f32 || count > MAX_LEAF) {
+                    let (_, axis, bin) = best;
+                    let scale = BINS as f32 / extent[axis];
+                    let mut m = 0;
+                    for k in 0..ids.len() {
+                        let c = centre[ids[k] as usize][axis];
+                        if ((((c - cmin[axis]) * scale) as usize).min(BINS - 1)) < bin {
+                            ids.swap(k, m);
+                            m += 1;
+                        }
                     }
-                }
-                (m, axis)
-            } else if count > MAX_LEAF {
-                // No useful split (all centres coincide): halve by index.
-                (count / 2, extent.max_position())
-            } else {
-                leaf(&mut nodes);
-                continue;
-            };
+                    (m, axis)
+                } else if count > MAX_LEAF {
+                    // No useful split (all centres coincide): halve by index.
+                    (count / 2, extent.max_position())
+                } else {
+                    leaf(&mut nodes);
+                    continue;
+                };
             let left = nodes.len();
             nodes[ni].first = left as u32;
             nodes[ni].count = 0;

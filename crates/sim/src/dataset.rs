@@ -43,9 +43,9 @@ pub enum SceneSource {
     },
 }
 
-/// One scene of a dataset.
+/// One scene of a dataset. (Unknown keys are rejected by [`SceneSource`],
+/// which receives every key but `id`.)
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct SceneEntry {
     /// Unique id within the dataset.
     pub id: String,
@@ -87,7 +87,11 @@ impl std::str::FromStr for Split {
             "val" => Split::Val,
             "test" => Split::Test,
             "all" => Split::All,
-            other => return Err(format!("unknown split `{other}` (expected train, val, test or all)")),
+            other => {
+                return Err(format!(
+                    "unknown split `{other}` (expected train, val, test or all)"
+                ))
+            }
         })
     }
 }
@@ -161,13 +165,20 @@ impl Dataset {
             "procgen-small" => Ok(procgen_dataset(name, Family::Small, 40, 8, 12)),
             "procgen-large" => Ok(procgen_dataset(name, Family::Large, 20, 4, 6)),
             "floorplans" => {
-                let mut a = Dataset::from_dir(&data.join("scenes/houseexpo"), &LoadOptions::default())?;
+                let mut a =
+                    Dataset::from_dir(&data.join("scenes/houseexpo"), &LoadOptions::default())?;
                 let b = Dataset::from_dir(&data.join("scenes/ros"), &LoadOptions::default())?;
                 let root = data.join("scenes");
                 let mut scenes: Vec<SceneEntry> = Vec::new();
                 for (ds, sub) in [(&mut a, "houseexpo"), (&mut b.clone(), "ros")] {
                     for e in ds.scenes.drain(..) {
-                        if let SceneSource::File { path, up, resolution_m, ground_y } = e.source {
+                        if let SceneSource::File {
+                            path,
+                            up,
+                            resolution_m,
+                            ground_y,
+                        } = e.source
+                        {
                             scenes.push(SceneEntry {
                                 id: e.id,
                                 source: SceneSource::File {
@@ -189,21 +200,27 @@ impl Dataset {
                 })
             }
             "meshes" => {
-                let file = |id: &str, f: &str, up: Option<&str>, ground_y: Option<f32>| SceneEntry {
-                    id: id.into(),
-                    source: SceneSource::File {
-                        path: f.into(),
-                        up: up.map(String::from),
-                        resolution_m: None,
-                        ground_y,
-                    },
-                };
+                let file =
+                    |id: &str, f: &str, up: Option<&str>, ground_y: Option<f32>| SceneEntry {
+                        id: id.into(),
+                        source: SceneSource::File {
+                            path: f.into(),
+                            up: up.map(String::from),
+                            resolution_m: None,
+                            ground_y,
+                        },
+                    };
                 // Habitat's simple_room stage is Z up (its stage config says
                 // so); Gazebo models have their floor in a separate ground plane.
                 let scenes = vec![
                     file("habitat-simple-room", "simple_room.glb", Some("z"), None),
                     file("habitat-stage-floor1", "stage_floor1.glb", None, None),
-                    file("osrf-first-office", "osrf_first_office.glb", None, Some(0.0)),
+                    file(
+                        "osrf-first-office",
+                        "osrf_first_office.glb",
+                        None,
+                        Some(0.0),
+                    ),
                 ];
                 let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
                 Ok(Dataset {
@@ -217,14 +234,20 @@ impl Dataset {
                     scenes,
                 })
             }
-            other => Err(SceneError::parse(Path::new(other), format!("unknown dataset (built-in: {})", BUILTIN.join(", ")))),
+            other => Err(SceneError::parse(
+                Path::new(other),
+                format!("unknown dataset (built-in: {})", BUILTIN.join(", ")),
+            )),
         }
     }
 
     /// Every supported scene file in `dir` (not recursive), sorted by name,
     /// split deterministically (every 4th test, every 8th from the 3rd val).
     pub fn from_dir(dir: &Path, opts: &LoadOptions) -> Result<Dataset, SceneError> {
-        let rd = std::fs::read_dir(dir).map_err(|source| SceneError::Io { path: dir.to_path_buf(), source })?;
+        let rd = std::fs::read_dir(dir).map_err(|source| SceneError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
         let mut files: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.is_file() && is_scene_file(p, opts))
@@ -233,7 +256,10 @@ impl Dataset {
         let scenes: Vec<SceneEntry> = files
             .iter()
             .map(|p| SceneEntry {
-                id: p.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+                id: p
+                    .file_stem()
+                    .map(|s| s.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
                 source: SceneSource::File {
                     path: p.file_name().map(PathBuf::from).unwrap_or_default(),
                     up: opts.up.map(|u| u.to_string()),
@@ -243,11 +269,17 @@ impl Dataset {
             })
             .collect();
         if scenes.is_empty() {
-            return Err(SceneError::parse(dir, "no supported scene files in this folder"));
+            return Err(SceneError::parse(
+                dir,
+                "no supported scene files in this folder",
+            ));
         }
         let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
         Ok(Dataset {
-            name: dir.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "scenes".into()),
+            name: dir
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "scenes".into()),
             root: dir.to_path_buf(),
             splits: split_ids(&ids),
             scenes,
@@ -257,13 +289,24 @@ impl Dataset {
     /// Reads a manifest; relative scene paths resolve against its folder.
     /// Every split entry must name a scene.
     pub fn from_manifest(path: &Path) -> Result<Dataset, SceneError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io { path: path.to_path_buf(), source })?;
-        let mut ds: Dataset = serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("manifest: {e}")))?;
+        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let mut ds: Dataset = serde_json::from_str(&text)
+            .map_err(|e| SceneError::parse(path, format!("manifest: {e}")))?;
         ds.root = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-        for (split, ids) in [("train", &ds.splits.train), ("val", &ds.splits.val), ("test", &ds.splits.test)] {
+        for (split, ids) in [
+            ("train", &ds.splits.train),
+            ("val", &ds.splits.val),
+            ("test", &ds.splits.test),
+        ] {
             for id in ids {
                 if !ds.scenes.iter().any(|s| &s.id == id) {
-                    return Err(SceneError::parse(path, format!("splits.{split}: `{id}` is not a scene id")));
+                    return Err(SceneError::parse(
+                        path,
+                        format!("splits.{split}: `{id}` is not a scene id"),
+                    ));
                 }
             }
         }
@@ -272,7 +315,11 @@ impl Dataset {
 
     /// Resolves a name: a built-in dataset, a manifest `.json`, or a folder
     /// of scene files.
-    pub fn open(name_or_path: &str, data: &Path, opts: &LoadOptions) -> Result<Dataset, SceneError> {
+    pub fn open(
+        name_or_path: &str,
+        data: &Path,
+        opts: &LoadOptions,
+    ) -> Result<Dataset, SceneError> {
         if BUILTIN.contains(&name_or_path) {
             return Dataset::builtin(name_or_path, data);
         }
@@ -282,7 +329,13 @@ impl Dataset {
         } else if p.is_file() {
             Dataset::from_manifest(p)
         } else {
-            Err(SceneError::parse(p, format!("not a built-in dataset ({}), a manifest or a folder", BUILTIN.join(", "))))
+            Err(SceneError::parse(
+                p,
+                format!(
+                    "not a built-in dataset ({}), a manifest or a folder",
+                    BUILTIN.join(", ")
+                ),
+            ))
         }
     }
 
@@ -300,12 +353,24 @@ impl Dataset {
     /// Loads one scene of this dataset.
     pub fn load(&self, entry: &SceneEntry) -> Result<Scene, SceneError> {
         match &entry.source {
-            SceneSource::File { path, up, resolution_m, ground_y } => {
-                let full = if path.is_absolute() { path.clone() } else { self.root.join(path) };
-                let up = match up {
-                    Some(u) => Some(u.parse::<UpAxis>().map_err(|why| SceneError::parse(&full, format!("field `up`: {why}")))?),
-                    None => None,
+            SceneSource::File {
+                path,
+                up,
+                resolution_m,
+                ground_y,
+            } => {
+                let full = if path.is_absolute() {
+                    path.clone()
+                } else {
+                    self.root.join(path)
                 };
+                let up =
+                    match up {
+                        Some(u) => Some(u.parse::<UpAxis>().map_err(|why| {
+                            SceneError::parse(&full, format!("field `up`: {why}"))
+                        })?),
+                        None => None,
+                    };
                 let opts = LoadOptions {
                     up,
                     image_resolution_m: *resolution_m,
@@ -318,9 +383,16 @@ impl Dataset {
                 let fam = match family.as_str() {
                     "small" => Family::Small,
                     "large" => Family::Large,
-                    other => return Err(SceneError::parse(Path::new(&entry.id), format!("field `family`: unknown `{other}` (small or large)"))),
+                    other => {
+                        return Err(SceneError::parse(
+                            Path::new(&entry.id),
+                            format!("field `family`: unknown `{other}` (small or large)"),
+                        ))
+                    }
                 };
-                Ok(procgen::generate(fam, *seed)?.scene.with_name(entry.id.clone()))
+                Ok(procgen::generate(fam, *seed)?
+                    .scene
+                    .with_name(entry.id.clone()))
             }
         }
     }
@@ -346,7 +418,9 @@ pub struct SceneAsset {
 
 /// FNV-1a of a string, for per-scene seeds.
 fn fnv1a(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+    s.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
 }
 
 impl SceneAsset {
@@ -359,7 +433,10 @@ impl SceneAsset {
         if component.cells == 0 {
             return Err(SceneError::parse(
                 Path::new(scene.name()),
-                format!("no navigable floor for an agent of radius {} m (floor at y = {:.2} m)", footprint.radius_m, topdown.floor_y),
+                format!(
+                    "no navigable floor for an agent of radius {} m (floor at y = {:.2} m)",
+                    footprint.radius_m, topdown.floor_y
+                ),
             ));
         }
         Ok(SceneAsset {
@@ -374,19 +451,34 @@ impl SceneAsset {
     /// uniformly from the largest navigable component, yaw uniform.
     pub fn start_poses(&self, seed: u64, k: usize) -> Vec<AgentPose> {
         let mut rng = SplitMix64::new(seed ^ fnv1a(self.scene.name()));
-        let cells: Vec<usize> = self.component.mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| i).collect();
+        let cells: Vec<usize> = self
+            .component
+            .mask
+            .iter()
+            .enumerate()
+            .filter(|(_, &m)| m)
+            .map(|(i, _)| i)
+            .collect();
         let g = &self.topdown.geometry;
         (0..k)
             .map(|_| {
                 let i = cells[rng.int(0, cells.len() as i64 - 1) as usize];
                 let (x, z) = g.cell_centre(i / g.cols, i % g.cols);
-                AgentPose { x, z, yaw: rng.unit() * TAU }
+                AgentPose {
+                    x,
+                    z,
+                    yaw: rng.unit() * TAU,
+                }
             })
             .collect()
     }
 
     /// Explorable area of an episode starting at `start`, in a map grid.
-    pub fn explorable_in(&self, start: &AgentPose, map: &mapping::GridGeometry) -> (mapping::BitGrid, f64) {
+    pub fn explorable_in(
+        &self,
+        start: &AgentPose,
+        map: &mapping::GridGeometry,
+    ) -> (mapping::BitGrid, f64) {
         let g = &self.topdown.geometry;
         let (r, c) = g.cell_of(start.x, start.z);
         let reach = if g.contains(r, c) {
@@ -416,7 +508,10 @@ pub struct PointNavStart {
 /// Reads a Habitat PointNav episode file (`.json.gz` or `.json`): scene id,
 /// start position and start rotation (quaternion `[x, y, z, w]`) per episode.
 pub fn load_pointnav(path: &Path) -> Result<Vec<PointNavStart>, SceneError> {
-    let bytes = std::fs::read(path).map_err(|source| SceneError::Io { path: path.to_path_buf(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| SceneError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let text = if bytes.starts_with(&[0x1f, 0x8b]) {
         let mut s = String::new();
         flate2::read::GzDecoder::new(bytes.as_slice())
@@ -426,21 +521,36 @@ pub fn load_pointnav(path: &Path) -> Result<Vec<PointNavStart>, SceneError> {
     } else {
         String::from_utf8(bytes).map_err(|_| SceneError::parse(path, "not UTF-8 JSON"))?
     };
-    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("JSON: {e}")))?;
-    let eps = json["episodes"].as_array().ok_or_else(|| SceneError::parse(path, "field `episodes` is missing or not a list"))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("JSON: {e}")))?;
+    let eps = json["episodes"]
+        .as_array()
+        .ok_or_else(|| SceneError::parse(path, "field `episodes` is missing or not a list"))?;
     eps.iter()
         .enumerate()
         .map(|(i, e)| {
             let nums = |k: &str, n: usize| -> Result<Vec<f32>, SceneError> {
-                let a = e[k].as_array().filter(|a| a.len() == n).ok_or_else(|| SceneError::parse(path, format!("episodes[{i}].{k} must be a list of {n} numbers")))?;
+                let a = e[k].as_array().filter(|a| a.len() == n).ok_or_else(|| {
+                    SceneError::parse(
+                        path,
+                        format!("episodes[{i}].{k} must be a list of {n} numbers"),
+                    )
+                })?;
                 a.iter()
                     .map(|v| v.as_f64().filter(|x| x.is_finite()).map(|x| x as f32))
                     .collect::<Option<Vec<f32>>>()
-                    .ok_or_else(|| SceneError::parse(path, format!("episodes[{i}].{k} must be a list of {n} finite numbers")))
+                    .ok_or_else(|| {
+                        SceneError::parse(
+                            path,
+                            format!("episodes[{i}].{k} must be a list of {n} finite numbers"),
+                        )
+                    })
             };
             let p = nums("start_position", 3)?;
             let q = nums("start_rotation", 4)?;
-            let scene_id = e["scene_id"].as_str().ok_or_else(|| SceneError::parse(path, format!("episodes[{i}].scene_id is missing")))?;
+            let scene_id = e["scene_id"].as_str().ok_or_else(|| {
+                SceneError::parse(path, format!("episodes[{i}].scene_id is missing"))
+            })?;
             let rot = Quat::from_xyzw(q[0], q[1], q[2], q[3]).normalize();
             // Heading of the rotated forward axis (-Z), projected on the floor.
             let f = rot * Vec3::NEG_Z;
@@ -454,7 +564,11 @@ pub fn load_pointnav(path: &Path) -> Result<Vec<PointNavStart>, SceneError> {
                 episode_id,
                 scene_id: scene_id.into(),
                 position: Vec3::new(p[0], p[1], p[2]),
-                pose: AgentPose { x: p[0], z: p[2], yaw },
+                pose: AgentPose {
+                    x: p[0],
+                    z: p[2],
+                    yaw,
+                },
             })
         })
         .collect()

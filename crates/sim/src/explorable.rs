@@ -63,11 +63,20 @@ pub struct Reachable {
 impl TopDown {
     /// Rasterises `scene` at `cell_m` metres per cell (the map's cell size,
     /// normally 0.05).
-    pub fn compute(scene: &Scene, caster: &Raycaster, footprint: &Footprint, cell_m: f32) -> TopDown {
+    pub fn compute(
+        scene: &Scene,
+        caster: &Raycaster,
+        footprint: &Footprint,
+        cell_m: f32,
+    ) -> TopDown {
         let b = scene.bounds();
         let margin = 2.0 * cell_m;
-        let cols = (((b.max.x - b.min.x) + 2.0 * margin) / cell_m).ceil().max(1.0) as usize;
-        let rows = (((b.max.z - b.min.z) + 2.0 * margin) / cell_m).ceil().max(1.0) as usize;
+        let cols = (((b.max.x - b.min.x) + 2.0 * margin) / cell_m)
+            .ceil()
+            .max(1.0) as usize;
+        let rows = (((b.max.z - b.min.z) + 2.0 * margin) / cell_m)
+            .ceil()
+            .max(1.0) as usize;
         let geometry = GridGeometry {
             rows,
             cols,
@@ -91,15 +100,28 @@ impl TopDown {
             for c in 0..cols {
                 let (x, z) = geometry.cell_centre(r, c);
                 let origin = Vec3::new(x, lo, z);
-                floor[r * cols + c] = caster.cast(origin, Vec3::NEG_Y, footprint.step_m + 0.15).is_some();
+                floor[r * cols + c] = caster
+                    .cast(origin, Vec3::NEG_Y, footprint.step_m + 0.15)
+                    .is_some();
             }
         }
-        let blocked: Vec<bool> = obstacle.iter().zip(&floor).map(|(&o, &f)| o || !f).collect();
+        let blocked: Vec<bool> = obstacle
+            .iter()
+            .zip(&floor)
+            .map(|(&o, &f)| o || !f)
+            .collect();
         let mut dilated = vec![false; rows * cols];
         // Cell centres closer than the radius to a blocked cell's centre are
         // out; half a cell more accounts for the blocked cell's extent.
         let radius_cells = footprint.radius_m / cell_m + 0.5;
-        dilate_disk(&blocked, rows, cols, radius_cells, &mut DilateScratch::default(), &mut dilated);
+        dilate_disk(
+            &blocked,
+            rows,
+            cols,
+            radius_cells,
+            &mut DilateScratch::default(),
+            &mut dilated,
+        );
         let navigable = dilated.iter().map(|d| !d).collect();
         TopDown {
             geometry,
@@ -215,7 +237,13 @@ impl TopDown {
 fn clip_to_band(tri: [Vec3; 3], lo: f32, hi: f32) -> Vec<Vec3> {
     let mut poly: Vec<Vec3> = tri.to_vec();
     for (plane, keep_above) in [(lo, true), (hi, false)] {
-        let inside = |p: &Vec3| if keep_above { p.y >= plane } else { p.y <= plane };
+        let inside = |p: &Vec3| {
+            if keep_above {
+                p.y >= plane
+            } else {
+                p.y <= plane
+            }
+        };
         let mut out = Vec::with_capacity(poly.len() + 2);
         for i in 0..poly.len() {
             let (a, b) = (poly[i], poly[(i + 1) % poly.len()]);
@@ -240,8 +268,16 @@ fn clip_to_band(tri: [Vec3; 3], lo: f32, hi: f32) -> Vec<Vec3> {
 /// floor (separating-axis test; works for degenerate, zero-area polygons
 /// such as vertical walls).
 fn raster_conservative(poly: &[Vec3], g: &GridGeometry, out: &mut [bool]) {
-    let pts: Vec<(f32, f32)> = poly.iter().map(|p| ((p.x - g.origin_x) / g.cell_m, (p.z - g.origin_z) / g.cell_m)).collect();
-    let (mut x0, mut x1, mut z0, mut z1) = (f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY);
+    let pts: Vec<(f32, f32)> = poly
+        .iter()
+        .map(|p| ((p.x - g.origin_x) / g.cell_m, (p.z - g.origin_z) / g.cell_m))
+        .collect();
+    let (mut x0, mut x1, mut z0, mut z1) = (
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+    );
     for &(x, z) in &pts {
         x0 = x0.min(x);
         x1 = x1.max(x);

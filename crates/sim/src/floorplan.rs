@@ -67,7 +67,12 @@ pub struct Palette {
 impl Default for Palette {
     fn default() -> Self {
         Palette {
-            walls: vec![[205, 200, 185], [170, 190, 210], [210, 180, 160], [185, 210, 175]],
+            walls: vec![
+                [205, 200, 185],
+                [170, 190, 210],
+                [210, 180, 160],
+                [185, 210, 175],
+            ],
             floor: [140, 110, 80],
             ceiling: [235, 235, 235],
         }
@@ -76,7 +81,11 @@ impl Default for Palette {
 
 impl OccupancyGrid {
     fn is_solid(&self, r: isize, c: isize) -> bool {
-        r < 0 || c < 0 || r as usize >= self.rows || c as usize >= self.cols || self.solid[r as usize * self.cols + c as usize]
+        r < 0
+            || c < 0
+            || r as usize >= self.rows
+            || c as usize >= self.cols
+            || self.solid[r as usize * self.cols + c as usize]
     }
 
     fn label_at(&self, r: isize, c: isize) -> u16 {
@@ -95,7 +104,13 @@ impl OccupancyGrid {
 /// Extrudes a grid: a wall quad along every run of solid/free cell edges
 /// (coloured by the free side's label), one floor and one ceiling quad over
 /// the grid's extent. Adds to `mesh`.
-pub fn extrude_into(grid: &OccupancyGrid, height: f32, palette: &Palette, floor: bool, mesh: &mut MeshBuilder) {
+pub fn extrude_into(
+    grid: &OccupancyGrid,
+    height: f32,
+    palette: &Palette,
+    floor: bool,
+    mesh: &mut MeshBuilder,
+) {
     let cell = grid.cell_m;
     let x = |c: usize| grid.x0 + c as f32 * cell;
     let z = |r: usize| grid.z0 + r as f32 * cell;
@@ -105,7 +120,10 @@ pub fn extrude_into(grid: &OccupancyGrid, height: f32, palette: &Palette, floor:
         let mut run: Option<(usize, (bool, u16))> = None;
         for c in 0..=grid.cols {
             let key = if c < grid.cols {
-                let (a, b) = (grid.is_solid(r as isize - 1, c as isize), grid.is_solid(r as isize, c as isize));
+                let (a, b) = (
+                    grid.is_solid(r as isize - 1, c as isize),
+                    grid.is_solid(r as isize, c as isize),
+                );
                 if a == b {
                     None
                 } else {
@@ -128,7 +146,10 @@ pub fn extrude_into(grid: &OccupancyGrid, height: f32, palette: &Palette, floor:
         let mut run: Option<(usize, (bool, u16))> = None;
         for r in 0..=grid.rows {
             let key = if r < grid.rows {
-                let (a, b) = (grid.is_solid(r as isize, c as isize - 1), grid.is_solid(r as isize, c as isize));
+                let (a, b) = (
+                    grid.is_solid(r as isize, c as isize - 1),
+                    grid.is_solid(r as isize, c as isize),
+                );
                 if a == b {
                     None
                 } else {
@@ -155,12 +176,25 @@ pub fn extrude_into(grid: &OccupancyGrid, height: f32, palette: &Palette, floor:
 
 /// Extrudes a grid into a scene with the default palette; the floor is at
 /// y = 0.
-pub fn extrude(grid: &OccupancyGrid, origin: &Path, opts: &FloorPlanOptions) -> Result<Scene, SceneError> {
+pub fn extrude(
+    grid: &OccupancyGrid,
+    origin: &Path,
+    opts: &FloorPlanOptions,
+) -> Result<Scene, SceneError> {
     if grid.free_cells() == 0 {
-        return Err(SceneError::parse(origin, "the floor plan has no free cells"));
+        return Err(SceneError::parse(
+            origin,
+            "the floor plan has no free cells",
+        ));
     }
     let mut mesh = MeshBuilder::default();
-    extrude_into(grid, opts.wall_height_m, &Palette::default(), true, &mut mesh);
+    extrude_into(
+        grid,
+        opts.wall_height_m,
+        &Palette::default(),
+        true,
+        &mut mesh,
+    );
     Ok(mesh.build(origin)?.with_floor_y(0.0))
 }
 
@@ -176,15 +210,23 @@ fn load_gray(path: &Path) -> Result<image::GrayImage, SceneError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let img = image::load_from_memory(&bytes).map_err(|e| SceneError::parse(path, format!("image: {e}")))?;
+    let img = image::load_from_memory(&bytes)
+        .map_err(|e| SceneError::parse(path, format!("image: {e}")))?;
     Ok(img.to_luma8())
 }
 
 /// Reads a plain occupancy image: dark pixels (< 128) are solid, light ones
 /// free; `cell_m` metres per pixel; row 0 at the north (smallest z).
-pub fn load_occupancy_image(path: &Path, cell_m: f32, opts: &FloorPlanOptions) -> Result<Scene, SceneError> {
+pub fn load_occupancy_image(
+    path: &Path,
+    cell_m: f32,
+    opts: &FloorPlanOptions,
+) -> Result<Scene, SceneError> {
     if !(cell_m.is_finite() && cell_m > 0.0) {
-        return Err(SceneError::parse(path, format!("resolution {cell_m} must be a positive number of metres per pixel")));
+        return Err(SceneError::parse(
+            path,
+            format!("resolution {cell_m} must be a positive number of metres per pixel"),
+        ));
     }
     let img = load_gray(path)?;
     let grid = OccupancyGrid {
@@ -221,13 +263,17 @@ impl RosMap {
     pub fn read(path: &Path) -> Result<RosMap, SceneError> {
         use yaml_rust2::{Yaml, YamlLoader};
         let text = read_text(path)?;
-        let docs = YamlLoader::load_from_str(&text).map_err(|e| SceneError::parse(path, format!("yaml: {e}")))?;
-        let doc = docs.first().ok_or_else(|| SceneError::parse(path, "yaml: empty document"))?;
+        let docs = YamlLoader::load_from_str(&text)
+            .map_err(|e| SceneError::parse(path, format!("yaml: {e}")))?;
+        let doc = docs
+            .first()
+            .ok_or_else(|| SceneError::parse(path, "yaml: empty document"))?;
         let num = |y: &Yaml| y.as_f64().or_else(|| y.as_i64().map(|i| i as f64));
         let field = |k: &str| -> Result<f64, SceneError> {
             match &doc[k] {
                 Yaml::BadValue => Err(SceneError::parse(path, format!("field `{k}` is missing"))),
-                y => num(y).ok_or_else(|| SceneError::parse(path, format!("field `{k}` is not a number"))),
+                y => num(y)
+                    .ok_or_else(|| SceneError::parse(path, format!("field `{k}` is not a number"))),
             }
         };
         let opt = |k: &str, default: f64| -> Result<f64, SceneError> {
@@ -241,27 +287,46 @@ impl RosMap {
             .ok_or_else(|| SceneError::parse(path, "field `image` is missing or not a string"))?;
         let resolution = field("resolution")? as f32;
         if !(resolution.is_finite() && resolution > 0.0) {
-            return Err(SceneError::parse(path, format!("field `resolution` = {resolution} must be positive")));
+            return Err(SceneError::parse(
+                path,
+                format!("field `resolution` = {resolution} must be positive"),
+            ));
         }
         let origin = match &doc["origin"] {
             Yaml::Array(a) if a.len() == 3 => {
                 let mut o = [0.0f32; 3];
                 for (k, y) in a.iter().enumerate() {
-                    o[k] = num(y).filter(|v| v.is_finite()).ok_or_else(|| SceneError::parse(path, format!("field `origin[{k}]` is not a finite number")))? as f32;
+                    o[k] = num(y).filter(|v| v.is_finite()).ok_or_else(|| {
+                        SceneError::parse(
+                            path,
+                            format!("field `origin[{k}]` is not a finite number"),
+                        )
+                    })? as f32;
                 }
                 o
             }
             Yaml::BadValue => [0.0; 3],
-            _ => return Err(SceneError::parse(path, "field `origin` must be a list [x, y, yaw]")),
+            _ => {
+                return Err(SceneError::parse(
+                    path,
+                    "field `origin` must be a list [x, y, yaw]",
+                ))
+            }
         };
         let negate = match &doc["negate"] {
             Yaml::Boolean(b) => *b,
             Yaml::BadValue => false,
-            y => num(y).ok_or_else(|| SceneError::parse(path, "field `negate` must be 0 or 1"))? != 0.0,
+            y => {
+                num(y).ok_or_else(|| SceneError::parse(path, "field `negate` must be 0 or 1"))?
+                    != 0.0
+            }
         };
         let occupied_thresh = opt("occupied_thresh", 0.65)? as f32;
         let free_thresh = opt("free_thresh", 0.196)? as f32;
-        if !(0.0..=1.0).contains(&free_thresh) || !(0.0..=1.0).contains(&occupied_thresh) || free_thresh > occupied_thresh {
+        if !(0.0..=1.0).contains(&free_thresh)
+            || !(0.0..=1.0).contains(&occupied_thresh)
+            || free_thresh > occupied_thresh
+        {
             return Err(SceneError::parse(
                 path,
                 format!("fields `free_thresh` = {free_thresh} and `occupied_thresh` = {occupied_thresh} must satisfy 0 <= free <= occupied <= 1"),
@@ -285,7 +350,13 @@ impl RosMap {
 pub fn load_ros_map(yaml: &Path, opts: &FloorPlanOptions) -> Result<Scene, SceneError> {
     let map = RosMap::read(yaml)?;
     if !map.image.exists() {
-        return Err(SceneError::parse(yaml, format!("field `image` points to {}, which does not exist", map.image.display())));
+        return Err(SceneError::parse(
+            yaml,
+            format!(
+                "field `image` points to {}, which does not exist",
+                map.image.display()
+            ),
+        ));
     }
     let img = load_gray(&map.image)?;
     let (rows, cols) = (img.height() as usize, img.width() as usize);
@@ -321,7 +392,13 @@ pub fn load_ros_map(yaml: &Path, opts: &FloorPlanOptions) -> Result<Scene, Scene
             Vec3::new(wx, v.y, -wy)
         })
         .collect();
-    Ok(Scene::new(yaml, vertices, scene.triangles().to_vec(), scene.colors().clone())?.with_floor_y(0.0))
+    Ok(Scene::new(
+        yaml,
+        vertices,
+        scene.triangles().to_vec(),
+        scene.colors().clone(),
+    )?
+    .with_floor_y(0.0))
 }
 
 /// Loads a HouseExpo JSON layout: the outline polygon `verts` (metres, y
@@ -330,29 +407,55 @@ pub fn load_ros_map(yaml: &Path, opts: &FloorPlanOptions) -> Result<Scene, Scene
 /// `opts.raster_cell_m` and extruded.
 pub fn load_houseexpo(path: &Path, opts: &FloorPlanOptions) -> Result<Scene, SceneError> {
     let text = read_text(path)?;
-    let json: serde_json::Value = serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("JSON: {e}")))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("JSON: {e}")))?;
     let polygon = |v: &serde_json::Value, field: &str| -> Result<Vec<[f64; 2]>, SceneError> {
-        let arr = v.as_array().ok_or_else(|| SceneError::parse(path, format!("field `{field}` must be a list of [x, y] points")))?;
+        let arr = v.as_array().ok_or_else(|| {
+            SceneError::parse(
+                path,
+                format!("field `{field}` must be a list of [x, y] points"),
+            )
+        })?;
         arr.iter()
             .enumerate()
             .map(|(i, p)| match p.as_array().map(Vec::as_slice) {
                 Some([x, y]) => match (x.as_f64(), y.as_f64()) {
                     (Some(x), Some(y)) if x.is_finite() && y.is_finite() => Ok([x, y]),
-                    _ => Err(SceneError::parse(path, format!("field `{field}[{i}]` is not a pair of finite numbers"))),
+                    _ => Err(SceneError::parse(
+                        path,
+                        format!("field `{field}[{i}]` is not a pair of finite numbers"),
+                    )),
                 },
-                _ => Err(SceneError::parse(path, format!("field `{field}[{i}]` is not an [x, y] pair"))),
+                _ => Err(SceneError::parse(
+                    path,
+                    format!("field `{field}[{i}]` is not an [x, y] pair"),
+                )),
             })
             .collect()
     };
-    let outline = polygon(json.get("verts").ok_or_else(|| SceneError::parse(path, "field `verts` is missing"))?, "verts")?;
+    let outline = polygon(
+        json.get("verts")
+            .ok_or_else(|| SceneError::parse(path, "field `verts` is missing"))?,
+        "verts",
+    )?;
     if outline.len() < 3 {
-        return Err(SceneError::parse(path, "field `verts` needs at least 3 points"));
+        return Err(SceneError::parse(
+            path,
+            "field `verts` needs at least 3 points",
+        ));
     }
     let list = |field: &str| -> Result<Vec<Vec<[f64; 2]>>, SceneError> {
         match json.get(field) {
             None | Some(serde_json::Value::Null) => Ok(Vec::new()),
-            Some(serde_json::Value::Array(a)) => a.iter().enumerate().map(|(i, p)| polygon(p, &format!("{field}[{i}]"))).collect(),
-            Some(_) => Err(SceneError::parse(path, format!("field `{field}` must be a list of polygons"))),
+            Some(serde_json::Value::Array(a)) => a
+                .iter()
+                .enumerate()
+                .map(|(i, p)| polygon(p, &format!("{field}[{i}]")))
+                .collect(),
+            Some(_) => Err(SceneError::parse(
+                path,
+                format!("field `{field}` must be a list of polygons"),
+            )),
         }
     };
     let holes = list("holes")?;
@@ -370,13 +473,17 @@ pub fn load_houseexpo(path: &Path, opts: &FloorPlanOptions) -> Result<Scene, Sce
     let cols = ((hi[0] - x0) / cell).ceil() as usize + 1;
     let rows = ((hi[1] - z0) / cell).ceil() as usize + 1;
     if rows * cols > 64 << 20 {
-        return Err(SceneError::parse(path, format!("field `verts` spans {rows} x {cols} cells, too large to rasterise")));
+        return Err(SceneError::parse(
+            path,
+            format!("field `verts` spans {rows} x {cols} cells, too large to rasterise"),
+        ));
     }
     let mut solid = vec![true; rows * cols];
     for r in 0..rows {
         for c in 0..cols {
             let p = [x0 + (c as f64 + 0.5) * cell, z0 + (r as f64 + 0.5) * cell];
-            let free = (inside(&outline, p) || extra.iter().any(|e| inside(e, p))) && !holes.iter().any(|h| inside(h, p));
+            let free = (inside(&outline, p) || extra.iter().any(|e| inside(e, p)))
+                && !holes.iter().any(|h| inside(h, p));
             solid[r * cols + c] = !free;
         }
     }
@@ -398,7 +505,9 @@ fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
     let mut j = poly.len() - 1;
     for i in 0..poly.len() {
         let (a, b) = (poly[i], poly[j]);
-        if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0] {
+        if (a[1] > p[1]) != (b[1] > p[1])
+            && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
+        {
             odd = !odd;
         }
         j = i;

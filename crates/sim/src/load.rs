@@ -35,11 +35,17 @@ fn extension(path: &Path) -> String {
 /// a resolution, and JSON only when it is not a manifest or stage config).
 pub fn is_scene_file(path: &Path, opts: &LoadOptions) -> bool {
     let ext = extension(path);
-    let name = path.file_name().map(|n| n.to_string_lossy().to_ascii_lowercase()).unwrap_or_default();
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().to_ascii_lowercase())
+        .unwrap_or_default();
     if ext == "json" {
-        return !name.ends_with("_config.json") && !name.ends_with(".info.json") && !name.starts_with("manifest");
+        return !name.ends_with("_config.json")
+            && !name.ends_with(".info.json")
+            && !name.starts_with("manifest");
     }
-    SCENE_EXTENSIONS.contains(&ext.as_str()) || (opts.image_resolution_m.is_some() && ["png", "pgm"].contains(&ext.as_str()))
+    SCENE_EXTENSIONS.contains(&ext.as_str())
+        || (opts.image_resolution_m.is_some() && ["png", "pgm"].contains(&ext.as_str()))
 }
 
 /// Loads any supported scene: `.glb` / `.gltf`, `.obj`, `.ply`, a ROS map

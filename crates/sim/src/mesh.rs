@@ -16,7 +16,13 @@ fn to_u8(c: f32) -> u8 {
     (c.clamp(0.0, 1.0) * 255.0).round() as u8
 }
 
-fn finish(path: &Path, up: UpAxis, mut vertices: Vec<Vec3>, triangles: Vec<[u32; 3]>, colors: Vec<[u8; 3]>) -> Result<Scene, SceneError> {
+fn finish(
+    path: &Path,
+    up: UpAxis,
+    mut vertices: Vec<Vec3>,
+    triangles: Vec<[u32; 3]>,
+    colors: Vec<[u8; 3]>,
+) -> Result<Scene, SceneError> {
     for v in &mut vertices {
         *v = up.to_world(*v);
     }
@@ -42,7 +48,8 @@ pub fn load_obj(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, materials) = tobj::load_obj(path, &opts).map_err(|e| SceneError::parse(path, format!("OBJ: {e}")))?;
+    let (models, materials) =
+        tobj::load_obj(path, &opts).map_err(|e| SceneError::parse(path, format!("OBJ: {e}")))?;
     // A missing or broken MTL file is not fatal: surfaces fall back to grey.
     let materials = materials.unwrap_or_default();
     let mut vertices = Vec::new();
@@ -59,7 +66,11 @@ pub fn load_obj(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
             .map(|d| d.map(to_u8))
             .unwrap_or(DEFAULT_GREY);
         for i in 0..n {
-            vertices.push(Vec3::new(m.positions[3 * i], m.positions[3 * i + 1], m.positions[3 * i + 2]));
+            vertices.push(Vec3::new(
+                m.positions[3 * i],
+                m.positions[3 * i + 1],
+                m.positions[3 * i + 2],
+            ));
             colors.push(if m.vertex_color.len() == 3 * n {
                 [0, 1, 2].map(|k| to_u8(m.vertex_color[3 * i + k]))
             } else {
@@ -131,23 +142,44 @@ pub fn load_ply(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
     let mut vcolors = Vec::with_capacity(verts.len());
     for (i, v) in verts.iter().enumerate() {
         let coord = |k: &str| {
-            number(v.get(k)).ok_or_else(|| SceneError::parse(path, format!("PLY: vertex {i} has no numeric property `{k}`")))
+            number(v.get(k)).ok_or_else(|| {
+                SceneError::parse(
+                    path,
+                    format!("PLY: vertex {i} has no numeric property `{k}`"),
+                )
+            })
         };
-        vertices.push(Vec3::new(coord("x")? as f32, coord("y")? as f32, coord("z")? as f32));
+        vertices.push(Vec3::new(
+            coord("x")? as f32,
+            coord("y")? as f32,
+            coord("z")? as f32,
+        ));
         vcolors.push(color_of(v));
     }
-    let faces = ply.payload.get("face").map(Vec::as_slice).unwrap_or_default();
+    let faces = ply
+        .payload
+        .get("face")
+        .map(Vec::as_slice)
+        .unwrap_or_default();
     let mut triangles = Vec::with_capacity(faces.len());
     let mut fcolors = Vec::with_capacity(faces.len());
     for (f, face) in faces.iter().enumerate() {
-        let idx: Vec<i64> = match face.get("vertex_indices").or_else(|| face.get("vertex_index")) {
+        let idx: Vec<i64> = match face
+            .get("vertex_indices")
+            .or_else(|| face.get("vertex_index"))
+        {
             Some(Property::ListInt(l)) => l.iter().map(|&x| i64::from(x)).collect(),
             Some(Property::ListUInt(l)) => l.iter().map(|&x| i64::from(x)).collect(),
             Some(Property::ListShort(l)) => l.iter().map(|&x| i64::from(x)).collect(),
             Some(Property::ListUShort(l)) => l.iter().map(|&x| i64::from(x)).collect(),
             Some(Property::ListUChar(l)) => l.iter().map(|&x| i64::from(x)).collect(),
             Some(Property::ListChar(l)) => l.iter().map(|&x| i64::from(x)).collect(),
-            _ => return Err(SceneError::parse(path, format!("PLY: face {f} has no integer list `vertex_indices`"))),
+            _ => {
+                return Err(SceneError::parse(
+                    path,
+                    format!("PLY: face {f} has no integer list `vertex_indices`"),
+                ))
+            }
         };
         let to_u32 = |x: i64| {
             u32::try_from(x).map_err(|_| SceneError::BadIndex {
@@ -165,14 +197,23 @@ pub fn load_ply(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
             }
         }
     }
-    if vcolors.iter().all(Option::is_some) || fcolors.iter().any(Option::is_none) || fcolors.is_empty() {
-        let colors = vcolors.into_iter().map(|c| c.unwrap_or(DEFAULT_GREY)).collect();
+    if vcolors.iter().all(Option::is_some)
+        || fcolors.iter().any(Option::is_none)
+        || fcolors.is_empty()
+    {
+        let colors = vcolors
+            .into_iter()
+            .map(|c| c.unwrap_or(DEFAULT_GREY))
+            .collect();
         finish(path, up, vertices, triangles, colors)
     } else {
         for v in &mut vertices {
             *v = up.to_world(*v);
         }
-        let colors = fcolors.into_iter().map(|c| c.unwrap_or(DEFAULT_GREY)).collect();
+        let colors = fcolors
+            .into_iter()
+            .map(|c| c.unwrap_or(DEFAULT_GREY))
+            .collect();
         Scene::new(path, vertices, triangles, Colors::PerTriangle(colors))
     }
 }
@@ -207,16 +248,21 @@ pub fn load_gltf(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
                 continue;
             }
             let reader = prim.reader(|b| buffers.get(b.index()).map(|d| d.0.as_slice()));
-            let Some(pos) = reader.read_positions() else { continue };
+            let Some(pos) = reader.read_positions() else {
+                continue;
+            };
             let base = vertices.len() as u32;
             vertices.extend(pos.map(|p| m.transform_point3(Vec3::from(p))));
             let n = vertices.len() - base as usize;
             let pbr = prim.material().pbr_metallic_roughness();
             let factor = pbr.base_color_factor();
-            let vcol: Option<Vec<[f32; 4]>> = reader.read_colors(0).map(|c| c.into_rgba_f32().collect());
+            let vcol: Option<Vec<[f32; 4]>> =
+                reader.read_colors(0).map(|c| c.into_rgba_f32().collect());
             let texture = pbr.base_color_texture().and_then(|info| {
                 let img = images.get(info.texture().source().index())?;
-                let uv: Vec<[f32; 2]> = reader.read_tex_coords(info.tex_coord()).map(|t| t.into_f32().collect())?;
+                let uv: Vec<[f32; 2]> = reader
+                    .read_tex_coords(info.tex_coord())
+                    .map(|t| t.into_f32().collect())?;
                 Some((img, uv))
             });
             for i in 0..n {

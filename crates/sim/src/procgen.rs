@@ -116,7 +116,10 @@ impl Rect {
     }
     /// Centre in world metres `(x, z)`.
     pub fn centre(&self) -> (f32, f32) {
-        ((self.x0 + self.x1) as f32 * 0.5 * CELL, (self.z0 + self.z1) as f32 * 0.5 * CELL)
+        (
+            (self.x0 + self.x1) as f32 * 0.5 * CELL,
+            (self.z0 + self.z1) as f32 * 0.5 * CELL,
+        )
     }
 }
 
@@ -140,7 +143,11 @@ fn pastel(rng: &mut SplitMix64) -> [u8; 3] {
 
 fn wood_or_tile(rng: &mut SplitMix64) -> [u8; 3] {
     if rng.chance(0.5) {
-        [rng.int(110, 170) as u8, rng.int(75, 115) as u8, rng.int(40, 70) as u8]
+        [
+            rng.int(110, 170) as u8,
+            rng.int(75, 115) as u8,
+            rng.int(40, 70) as u8,
+        ]
     } else {
         let g = rng.int(120, 200) as u8;
         [g, g, (g as i64 - rng.int(0, 20)) as u8]
@@ -154,13 +161,23 @@ fn split(rng: &mut SplitMix64, r: Rect, max_area_cells: i64, min_side: i64, out:
         out.push(r);
         return;
     }
-    let along_x = if can_x && can_z { r.w() >= r.d() } else { can_x };
+    let along_x = if can_x && can_z {
+        r.w() >= r.d()
+    } else {
+        can_x
+    };
     if along_x {
-        let s = rng.int(r.x0 + min_side.max(r.w() * 35 / 100), r.x1 - min_side.max(r.w() * 35 / 100));
+        let s = rng.int(
+            r.x0 + min_side.max(r.w() * 35 / 100),
+            r.x1 - min_side.max(r.w() * 35 / 100),
+        );
         split(rng, Rect { x1: s, ..r }, max_area_cells, min_side, out);
         split(rng, Rect { x0: s, ..r }, max_area_cells, min_side, out);
     } else {
-        let s = rng.int(r.z0 + min_side.max(r.d() * 35 / 100), r.z1 - min_side.max(r.d() * 35 / 100));
+        let s = rng.int(
+            r.z0 + min_side.max(r.d() * 35 / 100),
+            r.z1 - min_side.max(r.d() * 35 / 100),
+        );
         split(rng, Rect { z1: s, ..r }, max_area_cells, min_side, out);
         split(rng, Rect { z0: s, ..r }, max_area_cells, min_side, out);
     }
@@ -193,7 +210,13 @@ fn find(parent: &mut [usize], mut i: usize) -> usize {
 /// Generates house `seed` of a family.
 pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
     let origin = format!("procgen-{}-{seed}", family.name());
-    let mut rng = SplitMix64::new(seed ^ if family == Family::Large { 0x5EED_1A46E } else { 0x5EED_5A11 });
+    let mut rng = SplitMix64::new(
+        seed ^ if family == Family::Large {
+            0x5EED_1A46E
+        } else {
+            0x5EED_5A11
+        },
+    );
     let m = |x: f32| (x / CELL).round() as i64;
     let (area, max_room, min_side) = match family {
         Family::Small => (rng.range(35.0, 140.0), rng.range(9.0, 20.0), m(2.2)),
@@ -207,25 +230,60 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         w = 0.5 * (w + target / w);
     }
     let (fw, fd) = (m(w), m(area / w));
-    let footprint = Rect { x0: 0, z0: 0, x1: fw, z1: fd };
+    let footprint = Rect {
+        x0: 0,
+        z0: 0,
+        x1: fw,
+        z1: fd,
+    };
     let max_area_cells = (max_room / (CELL * CELL)) as i64;
     let mut rooms = Vec::new();
     if family == Family::Large {
         // A corridor across the long side, rooms on both sides of it.
         let cw = m(rng.range(1.4, 1.9));
         let horizontal = fw >= fd;
-        let (lo, hi) = if horizontal { (fd * 2 / 5, fd * 3 / 5) } else { (fw * 2 / 5, fw * 3 / 5) };
+        let (lo, hi) = if horizontal {
+            (fd * 2 / 5, fd * 3 / 5)
+        } else {
+            (fw * 2 / 5, fw * 3 / 5)
+        };
         let c0 = rng.int(lo, hi - cw);
         let corridor = if horizontal {
-            Rect { z0: c0, z1: c0 + cw, ..footprint }
+            Rect {
+                z0: c0,
+                z1: c0 + cw,
+                ..footprint
+            }
         } else {
-            Rect { x0: c0, x1: c0 + cw, ..footprint }
+            Rect {
+                x0: c0,
+                x1: c0 + cw,
+                ..footprint
+            }
         };
         rooms.push(corridor);
         let (side_a, side_b) = if horizontal {
-            (Rect { z1: c0, ..footprint }, Rect { z0: c0 + cw, ..footprint })
+            (
+                Rect {
+                    z1: c0,
+                    ..footprint
+                },
+                Rect {
+                    z0: c0 + cw,
+                    ..footprint
+                },
+            )
         } else {
-            (Rect { x1: c0, ..footprint }, Rect { x0: c0 + cw, ..footprint })
+            (
+                Rect {
+                    x1: c0,
+                    ..footprint
+                },
+                Rect {
+                    x0: c0 + cw,
+                    ..footprint
+                },
+            )
         };
         split(&mut rng, side_a, max_area_cells, min_side, &mut rooms);
         split(&mut rng, side_b, max_area_cells, min_side, &mut rooms);
@@ -264,7 +322,10 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         door_cells.push((vertical, pos, s, s + door_w));
     }
     if (1..n).any(|i| find(&mut parent, i) != find(&mut parent, 0)) {
-        return Err(SceneError::parse(Path::new(&origin), "generated rooms are not connected (a room shares no wall long enough for a door)"));
+        return Err(SceneError::parse(
+            Path::new(&origin),
+            "generated rooms are not connected (a room shares no wall long enough for a door)",
+        ));
     }
     // The plan grid: a margin of solid cells, walls 2 cells thick between rooms.
     let pad = 4i64;
@@ -280,7 +341,12 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
             }
         }
     }
-    let interior = |r: &Rect| Rect { x0: r.x0 + 1, z0: r.z0 + 1, x1: r.x1 - 1, z1: r.z1 - 1 };
+    let interior = |r: &Rect| Rect {
+        x0: r.x0 + 1,
+        z0: r.z0 + 1,
+        x1: r.x1 - 1,
+        z1: r.z1 - 1,
+    };
     for &(vertical, pos, s, e) in &door_cells {
         for t in s..e {
             for d in [-1, 0] {
@@ -324,18 +390,44 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
             }
             let s = rng.int(0, span - len);
             let f = match side {
-                0 => Rect { x0: inner.x0 + s, x1: inner.x0 + s + len, z0: inner.z0, z1: inner.z0 + dep },
-                1 => Rect { x0: inner.x0 + s, x1: inner.x0 + s + len, z0: inner.z1 - dep, z1: inner.z1 },
-                2 => Rect { z0: inner.z0 + s, z1: inner.z0 + s + len, x0: inner.x0, x1: inner.x0 + dep },
-                _ => Rect { z0: inner.z0 + s, z1: inner.z0 + s + len, x0: inner.x1 - dep, x1: inner.x1 },
+                0 => Rect {
+                    x0: inner.x0 + s,
+                    x1: inner.x0 + s + len,
+                    z0: inner.z0,
+                    z1: inner.z0 + dep,
+                },
+                1 => Rect {
+                    x0: inner.x0 + s,
+                    x1: inner.x0 + s + len,
+                    z0: inner.z1 - dep,
+                    z1: inner.z1,
+                },
+                2 => Rect {
+                    z0: inner.z0 + s,
+                    z1: inner.z0 + s + len,
+                    x0: inner.x0,
+                    x1: inner.x0 + dep,
+                },
+                _ => Rect {
+                    z0: inner.z0 + s,
+                    z1: inner.z0 + s + len,
+                    x0: inner.x1 - dep,
+                    x1: inner.x1,
+                },
             };
             // Keep 1 m clear of every door and 0.6 m from other furniture.
             let near_door = door_cells.iter().any(|&(vertical, pos, ds, de)| {
-                let (dx0, dx1, dz0, dz1) = if vertical { (pos - m(1.0), pos + m(1.0), ds - m(0.3), de + m(0.3)) } else { (ds - m(0.3), de + m(0.3), pos - m(1.0), pos + m(1.0)) };
+                let (dx0, dx1, dz0, dz1) = if vertical {
+                    (pos - m(1.0), pos + m(1.0), ds - m(0.3), de + m(0.3))
+                } else {
+                    (ds - m(0.3), de + m(0.3), pos - m(1.0), pos + m(1.0))
+                };
                 f.x0 < dx1 && f.x1 > dx0 && f.z0 < dz1 && f.z1 > dz0
             });
             let g = m(0.6);
-            let crowded = furniture.iter().any(|(o, _, _)| f.x0 < o.x1 + g && f.x1 > o.x0 - g && f.z0 < o.z1 + g && f.z1 > o.z0 - g);
+            let crowded = furniture.iter().any(|(o, _, _)| {
+                f.x0 < o.x1 + g && f.x1 > o.x0 - g && f.z0 < o.z1 + g && f.z1 > o.z0 - g
+            });
             if near_door || crowded {
                 continue;
             }
@@ -355,7 +447,10 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         }
     }
     if !connected(&blocked, rows, cols, &rooms, pad) {
-        return Err(SceneError::parse(Path::new(&origin), "generated house is not connected"));
+        return Err(SceneError::parse(
+            Path::new(&origin),
+            "generated house is not connected",
+        ));
     }
     let grid = OccupancyGrid {
         rows,
@@ -374,13 +469,24 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         mesh.horizontal(0.0, (w(i.x0), w(i.z0)), (w(i.x1), w(i.z1)), floors[k]);
     }
     for (&(vertical, pos, s, e), &(a, _)) in door_cells.iter().zip(&doors) {
-        let (p0, p1) = if vertical { ((w(pos - 1), w(s)), (w(pos + 1), w(e))) } else { ((w(s), w(pos - 1)), (w(e), w(pos + 1))) };
+        let (p0, p1) = if vertical {
+            ((w(pos - 1), w(s)), (w(pos + 1), w(e)))
+        } else {
+            ((w(s), w(pos - 1)), (w(e), w(pos + 1)))
+        };
         mesh.horizontal(0.0, p0, p1, floors[a]);
     }
     for (f, h, c) in &furniture {
-        mesh.cuboid(Vec3::new(w(f.x0), 0.0, w(f.z0)), Vec3::new(w(f.x1), *h, w(f.z1)), *c);
+        mesh.cuboid(
+            Vec3::new(w(f.x0), 0.0, w(f.z0)),
+            Vec3::new(w(f.x1), *h, w(f.z1)),
+            *c,
+        );
     }
-    let scene = mesh.build(Path::new(&origin))?.with_floor_y(0.0).with_name(origin.clone());
+    let scene = mesh
+        .build(Path::new(&origin))?
+        .with_floor_y(0.0)
+        .with_name(origin.clone());
     Ok(House {
         scene,
         rooms: rooms.iter().map(interior).collect(),
@@ -423,7 +529,9 @@ fn connected(blocked: &[bool], rows: usize, cols: usize, rooms: &[Rect], pad: i6
         }
         None
     };
-    let Some(seed) = free_in(&rooms[0]) else { return false };
+    let Some(seed) = free_in(&rooms[0]) else {
+        return false;
+    };
     let mut seen = vec![false; rows * cols];
     let mut stack = vec![seed];
     seen[seed] = true;
@@ -438,6 +546,8 @@ fn connected(blocked: &[bool], rows: usize, cols: usize, rooms: &[Rect], pad: i6
         }
     }
     rooms.iter().all(|room| {
-        (room.z0..room.z1).any(|z| (room.x0..room.x1).any(|x| seen[(z + pad) as usize * cols + (x + pad) as usize]))
+        (room.z0..room.z1).any(|z| {
+            (room.x0..room.x1).any(|x| seen[(z + pad) as usize * cols + (x + pad) as usize])
+        })
     })
 }

@@ -15,12 +15,19 @@
 //! baseline in `cargo xtask bench render`.
 
 use glam::{Mat3, Vec3};
-use parry3d::query::RayCast;
 use mapping::{CameraPose, Intrinsics};
+use parry3d::query::RayCast;
 use rayon::prelude::*;
 
 use crate::bvh::{Bvh, MAX_DEPTH};
 use crate::scene::Scene;
+
+/// One band's slices of the frame buffers: depth, triangle ids,
+/// barycentrics, RGB.
+type BandBufs<'a> = (
+    ((&'a mut [f32], &'a mut [u32]), &'a mut [[f32; 2]]),
+    &'a mut [u8],
+);
 
 /// Packet width and height in pixels.
 const TW: usize = 4;
@@ -217,7 +224,9 @@ fn safe_inv(x: f32) -> f32 {
 impl Raycaster {
     /// Builds the hierarchy for a scene.
     pub fn new(scene: &Scene) -> Raycaster {
-        let corners: Vec<[Vec3; 3]> = (0..scene.triangles().len()).map(|t| scene.corners(t)).collect();
+        let corners: Vec<[Vec3; 3]> = (0..scene.triangles().len())
+            .map(|t| scene.corners(t))
+            .collect();
         let normals = corners
             .iter()
             .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
@@ -235,13 +244,20 @@ impl Raycaster {
 
     /// Renders depth (and RGB if asked) for a camera at `pose` into `frame`,
     /// resizing it to the camera's image size if needed.
-    pub fn render(&self, scene: &Scene, camera: &Camera, pose: &CameraPose, opts: RenderOptions, frame: &mut Frame) {
+    pub fn render(
+        &self,
+        scene: &Scene,
+        camera: &Camera,
+        pose: &CameraPose,
+        opts: RenderOptions,
+        frame: &mut Frame,
+    ) {
         frame.resize(camera.width, camera.height);
         let basis = RayBasis::new(camera, pose);
         let w = camera.width;
         let band = TH * w;
         let max_depth = camera.max_depth_m;
-        let work = |(bi, (((depth, tri), bary), rgb)): (usize, (((&mut [f32], &mut [u32]), &mut [[f32; 2]]), &mut [u8]))| {
+        let work = |(bi, (((depth, tri), bary), rgb)): (usize, BandBufs<'_>)| {
             self.trace_band(&basis, max_depth, bi * TH, w, depth, tri, bary);
             if opts.rgb {
                 self.shade_band(scene, &basis, bi * TH, w, tri, bary, rgb);
@@ -350,7 +366,11 @@ impl Raycaster {
                 // axis (first lane; rays of a packet almost always agree).
                 let axis = node.axis as usize;
                 let neg = [p.dx[0], p.dy[0], p.dz[0]][axis] < 0.0;
-                let (near, far, hn, hf) = if neg { (l + 1, l, hr, hl) } else { (l, l + 1, hl, hr) };
+                let (near, far, hn, hf) = if neg {
+                    (l + 1, l, hr, hl)
+                } else {
+                    (l, l + 1, hl, hr)
+                };
                 match (hn, hf) {
                     (true, true) => {
                         stack[sp] = far as u32;
@@ -508,7 +528,12 @@ impl Raycaster {
                 let q = s.cross(e1);
                 let v = dir.dot(q) * inv_det;
                 let t = e2.dot(q) * inv_det;
-                if u >= -EDGE_EPS && v >= -EDGE_EPS && u + v <= 1.0 + EDGE_EPS && t > NEAR && t < best.t {
+                if u >= -EDGE_EPS
+                    && v >= -EDGE_EPS
+                    && u + v <= 1.0 + EDGE_EPS
+                    && t > NEAR
+                    && t < best.t
+                {
                     best = Hit {
                         t,
                         triangle: tr.id,
@@ -530,7 +555,8 @@ pub struct ParryCaster {
 impl ParryCaster {
     /// Builds parry's mesh (and its BVH) for a scene.
     pub fn new(scene: &Scene) -> Result<ParryCaster, parry3d::shape::TriMeshBuilderError> {
-        let mesh = parry3d::shape::TriMesh::new(scene.vertices().to_vec(), scene.triangles().to_vec())?;
+        let mesh =
+            parry3d::shape::TriMesh::new(scene.vertices().to_vec(), scene.triangles().to_vec())?;
         Ok(ParryCaster { mesh })
     }
 

@@ -269,7 +269,8 @@ impl Scene {
             self.bounds.grow(v);
         }
         self.vertices.extend(quad);
-        self.triangles.extend([[i, i + 1, i + 2], [i, i + 2, i + 3]]);
+        self.triangles
+            .extend([[i, i + 1, i + 2], [i, i + 2, i + 3]]);
         let grey = [150, 150, 150];
         match &mut self.colors {
             Colors::PerTriangle(c) => c.extend([grey; 2]),
@@ -414,7 +415,13 @@ impl MeshBuilder {
     }
 
     /// Adds a horizontal rectangle at height `y` spanning `[x0, x1] x [z0, z1]`.
-    pub fn horizontal(&mut self, y: f32, (x0, z0): (f32, f32), (x1, z1): (f32, f32), color: [u8; 3]) {
+    pub fn horizontal(
+        &mut self,
+        y: f32,
+        (x0, z0): (f32, f32),
+        (x1, z1): (f32, f32),
+        color: [u8; 3],
+    ) {
         self.quad(
             [
                 Vec3::new(x0, y, z0),
@@ -428,7 +435,14 @@ impl MeshBuilder {
 
     /// Adds a vertical wall from `(x0, z0)` to `(x1, z1)` between heights
     /// `y0` and `y1`.
-    pub fn wall(&mut self, (x0, z0): (f32, f32), (x1, z1): (f32, f32), y0: f32, y1: f32, color: [u8; 3]) {
+    pub fn wall(
+        &mut self,
+        (x0, z0): (f32, f32),
+        (x1, z1): (f32, f32),
+        y0: f32,
+        y1: f32,
+        color: [u8; 3],
+    ) {
         self.quad(
             [
                 Vec3::new(x0, y0, z0),

@@ -1,5 +1,18 @@
-//! The agent side: the exploration environment over the simulator, the map and
-//! the planner; the macro-actions (navigate to a frontier, look around); the
-//! option-critic policy and the baselines; PPO training and evaluation.
-//!
-//! Status: not yet implemented; see `docs/ARCHITECTURE.md`.
+//! The agent side: the exploration environment over the simulator, the map
+//! and the planner ([`env`]); the macro-actions, navigate to a goal and look
+//! around ([`macros`]); the classic frontier agent ([`frontier`]); whole
+//! episodes with their records ([`episode`]); a physics-free fake
+//! environment for tests ([`fake`]); and N environments stepped in parallel
+//! ([`vec_env`]).
+
+pub mod env;
+pub mod episode;
+pub mod fake;
+pub mod frontier;
+pub mod macros;
+pub mod vec_env;
+
+pub use env::{Env, EnvConfig, EnvError, Episode, ExploreEnv, Obs, SensorConfig, StepInfo, StepResult};
+pub use episode::{run_frontier, EpisodeRecord, FinalMap, MacroRecord, Recorder};
+pub use frontier::{FrontierChooser, FrontierGoal};
+pub use macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};

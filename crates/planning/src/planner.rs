@@ -54,6 +54,8 @@ pub struct Planner {
     fmm: Fmm,
     scratch: DilateScratch,
     traversable: Vec<bool>,
+    sub_blocked: Vec<bool>,
+    sub_dilated: Vec<bool>,
     field: DistanceField,
     descent: Descent,
 }
@@ -101,21 +103,69 @@ impl Planner {
                 want: rows * cols,
             });
         }
+        self.plan_with(|r, c| blocked[r * cols + c], rows, cols, agent, goal)
+    }
+
+    /// Like [`Planner::plan`], with obstacles given by a predicate. With
+    /// [`PlannerConfig::window_margin`] set, only the cells of the solve
+    /// window (grown by the agent radius) are queried and dilated, so a
+    /// plan costs in proportion to the window, not the map; the
+    /// [`Planner::traversable`] mask is then valid inside that window only.
+    ///
+    /// # Errors
+    /// A goal or agent outside the grid.
+    pub fn plan_with(
+        &mut self,
+        blocked: impl Fn(usize, usize) -> bool,
+        rows: usize,
+        cols: usize,
+        agent: (usize, usize),
+        goal: (usize, usize),
+    ) -> Result<Plan, PlanError> {
         if goal.0 >= rows || goal.1 >= cols {
             return Err(PlanError::GoalOutside { goal, rows, cols });
         }
-        // Dilate into the traversable buffer, then invert it in place.
-        self.traversable.resize(rows * cols, false);
+        if agent.0 >= rows || agent.1 >= cols {
+            return Err(PlanError::GoalOutside { goal: agent, rows, cols });
+        }
+        let window = self
+            .config
+            .window_margin
+            .and_then(|m| Window::around(&[agent, goal], m, rows, cols));
+        // The region to dilate: the window grown by the radius (whole grid
+        // without a window).
+        let grow = self.config.agent_radius_cells.max(0.0).ceil() as usize + 1;
+        let region = match window {
+            Some(w) => Window {
+                row0: w.row0.saturating_sub(grow),
+                col0: w.col0.saturating_sub(grow),
+                rows: w.rows + 2 * grow,
+                cols: w.cols + 2 * grow,
+            }
+            .clipped(rows, cols)
+            .unwrap_or(w),
+            None => Window::full(rows, cols),
+        };
+        let n = region.rows * region.cols;
+        self.sub_blocked.clear();
+        for r in region.row0..region.row0 + region.rows {
+            for c in region.col0..region.col0 + region.cols {
+                self.sub_blocked.push(blocked(r, c));
+            }
+        }
+        self.sub_dilated.resize(n, false);
         dilate_disk(
-            blocked,
-            rows,
-            cols,
+            &self.sub_blocked,
+            region.rows,
+            region.cols,
             self.config.agent_radius_cells,
             &mut self.scratch,
-            &mut self.traversable,
+            &mut self.sub_dilated,
         );
-        for t in &mut self.traversable {
-            *t = !*t;
+        self.traversable.resize(rows * cols, false);
+        for (k, &d) in self.sub_dilated.iter().enumerate() {
+            let (r, c) = (region.row0 + k / region.cols, region.col0 + k % region.cols);
+            self.traversable[r * cols + c] = !d;
         }
         let fr = self.config.free_radius_cells;
         let fri = fr.ceil() as i64;
@@ -129,7 +179,7 @@ impl Planner {
                     && (c as usize) < cols
                 {
                     let i = r as usize * cols + c as usize;
-                    if !blocked[i] {
+                    if !blocked(r as usize, c as usize) {
                         self.traversable[i] = true;
                     }
                 }
@@ -144,10 +194,6 @@ impl Planner {
             self.field.reset(rows, cols);
             return Ok(unreachable);
         }
-        let window = self
-            .config
-            .window_margin
-            .and_then(|m| Window::around(&[agent, goal], m, rows, cols));
         let opts = SolveOptions {
             order: self.config.order,
             dx: 1.0,

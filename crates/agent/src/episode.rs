@@ -1,0 +1,272 @@
+//! Running whole episodes of a method and recording what happened: coverage
+//! and trajectory length after every step, the macro-actions chosen, the
+//! final map.
+
+use serde::{Deserialize, Serialize};
+use sim::AgentPose;
+
+use crate::env::{Env, StepResult};
+use crate::frontier::FrontierChooser;
+use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
+use mapping::{Layer, MapState};
+
+/// One macro-action of an episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MacroRecord {
+    /// Atomic step at which it started.
+    pub step: usize,
+    /// Option index for methods with options (0 = navigate, 1 = look
+    /// around); `None` for methods without.
+    pub option: Option<u8>,
+    /// What was asked.
+    pub action: MacroAction,
+    /// How it ended.
+    pub status: MacroStatus,
+    /// Atomic steps it took.
+    pub steps: usize,
+    /// Coverage gained, fraction of the explorable area.
+    pub reward: f64,
+}
+
+/// The final map as a class per cell, run-length encoded row-major.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FinalMap {
+    /// Rows.
+    pub rows: usize,
+    /// Columns.
+    pub cols: usize,
+    /// Cell size, metres.
+    pub cell_m: f32,
+    /// World x of column 0's left edge, metres.
+    pub origin_x: f32,
+    /// World z of row 0's top edge, metres.
+    pub origin_z: f32,
+    /// `[class, run length]` pairs; classes: 0 unexplored, 1 explored free,
+    /// 2 obstacle, 3 frontier, 4 visited by the agent.
+    pub rle: Vec<[u32; 2]>,
+}
+
+/// Map classes of [`FinalMap`].
+pub mod class {
+    /// Not seen.
+    pub const UNEXPLORED: u8 = 0;
+    /// Seen, free.
+    pub const FREE: u8 = 1;
+    /// Obstacle (seen occupied or collided).
+    pub const OBSTACLE: u8 = 2;
+    /// Frontier.
+    pub const FRONTIER: u8 = 3;
+    /// On the agent's trajectory.
+    pub const VISITED: u8 = 4;
+}
+
+impl FinalMap {
+    /// Encodes a map.
+    pub fn of(map: &MapState) -> FinalMap {
+        let g = *map.geometry();
+        let mut rle: Vec<[u32; 2]> = Vec::new();
+        let (explored, frontier, traj) = (map.layer(Layer::Explored), map.layer(Layer::Frontier), map.layer(Layer::Trajectory));
+        for r in 0..g.rows {
+            for c in 0..g.cols {
+                let k = if traj.get(r, c) {
+                    class::VISITED
+                } else if map.is_blocked(r, c) {
+                    class::OBSTACLE
+                } else if frontier.get(r, c) {
+                    class::FRONTIER
+                } else if explored.get(r, c) {
+                    class::FREE
+                } else {
+                    class::UNEXPLORED
+                };
+                match rle.last_mut() {
+                    Some([last, n]) if *last == u32::from(k) => *n += 1,
+                    _ => rle.push([u32::from(k), 1]),
+                }
+            }
+        }
+        FinalMap {
+            rows: g.rows,
+            cols: g.cols,
+            cell_m: g.cell_m,
+            origin_x: g.origin_x,
+            origin_z: g.origin_z,
+            rle,
+        }
+    }
+
+    /// Decodes into one class per cell, row-major.
+    pub fn decode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(self.rows * self.cols);
+        for &[k, n] in &self.rle {
+            out.extend(std::iter::repeat_n(k as u8, n as usize));
+        }
+        out.resize(self.rows * self.cols, class::UNEXPLORED);
+        out
+    }
+}
+
+/// Everything recorded about one episode.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    /// Method name.
+    pub method: String,
+    /// Dataset name.
+    pub dataset: String,
+    /// Scene id.
+    pub scene: String,
+    /// Episode index within the scene.
+    pub index: usize,
+    /// Seed of the start poses.
+    pub seed: u64,
+    /// Start pose.
+    pub start: AgentPose,
+    /// Explorable area of the episode, m2.
+    pub explorable_m2: f64,
+    /// Coverage ratio after every atomic step (index 0 = after the first).
+    pub coverage: Vec<f32>,
+    /// Covered area after every step, m2.
+    pub coverage_m2: Vec<f32>,
+    /// Forward actions so far, after every step (the paper's trajectory length).
+    pub forward_actions: Vec<u32>,
+    /// Distance travelled so far after every step, metres.
+    pub path_m: Vec<f32>,
+    /// Agent position `(x, z)` after every step, metres.
+    pub trajectory: Vec<[f32; 2]>,
+    /// The macro-actions in order.
+    pub macros: Vec<MacroRecord>,
+    /// Why the episode ended: `budget`, or `explored` (no reachable
+    /// frontier left; the curves are padded with the last value).
+    pub ended: String,
+    /// Atomic steps actually taken.
+    pub steps_taken: usize,
+    /// The final map.
+    pub final_map: FinalMap,
+}
+
+/// Per-step bookkeeping shared by every method.
+#[derive(Default)]
+pub struct Recorder {
+    coverage: Vec<f32>,
+    coverage_m2: Vec<f32>,
+    forward: Vec<u32>,
+    path_m: Vec<f32>,
+    trajectory: Vec<[f32; 2]>,
+    forward_count: u32,
+    path: f32,
+    macros: Vec<MacroRecord>,
+}
+
+impl Recorder {
+    /// Records one atomic step.
+    pub fn step(&mut self, r: &StepResult) {
+        if r.info.action == sim::Action::MoveForward {
+            self.forward_count += 1;
+            self.path += r.info.moved_m;
+        }
+        self.coverage.push(r.obs.coverage.ratio as f32);
+        self.coverage_m2.push(r.obs.coverage.covered_m2 as f32);
+        self.forward.push(self.forward_count);
+        self.path_m.push(self.path);
+        self.trajectory.push([r.obs.pose.x, r.obs.pose.z]);
+    }
+
+    /// Records a macro-action.
+    pub fn macro_action(&mut self, step: usize, option: Option<u8>, action: MacroAction, o: &MacroOutcome) {
+        self.macros.push(MacroRecord {
+            step,
+            option,
+            action,
+            status: o.status,
+            steps: o.steps,
+            reward: o.reward,
+        });
+    }
+
+    /// Finishes the record, padding the curves to `budget` steps.
+    #[allow(clippy::too_many_arguments)]
+    pub fn finish(mut self, method: &str, dataset: &str, scene: &str, index: usize, seed: u64, start: AgentPose, explorable_m2: f64, map: &MapState, budget: usize) -> EpisodeRecord {
+        let taken = self.coverage.len();
+        let ended = if taken >= budget { "budget" } else { "explored" };
+        let pad = |v: &mut Vec<f32>, first: f32| {
+            let last = v.last().copied().unwrap_or(first);
+            v.resize(budget, last);
+        };
+        pad(&mut self.coverage, 0.0);
+        pad(&mut self.coverage_m2, 0.0);
+        pad(&mut self.path_m, 0.0);
+        let lf = self.forward.last().copied().unwrap_or(0);
+        self.forward.resize(budget, lf);
+        let lt = self.trajectory.last().copied().unwrap_or([start.x, start.z]);
+        self.trajectory.resize(budget, lt);
+        EpisodeRecord {
+            method: method.into(),
+            dataset: dataset.into(),
+            scene: scene.into(),
+            index,
+            seed,
+            start,
+            explorable_m2,
+            coverage: self.coverage,
+            coverage_m2: self.coverage_m2,
+            forward_actions: self.forward,
+            path_m: self.path_m,
+            trajectory: self.trajectory,
+            macros: self.macros,
+            ended: ended.into(),
+            steps_taken: taken,
+            final_map: FinalMap::of(map),
+        }
+    }
+}
+
+/// Runs the frontier agent on `env` (already reset) until the budget is
+/// used or no reachable frontier is left. `on_step` sees every step.
+pub fn run_frontier<E: Env>(env: &mut E, cfg: &MacroConfig, rec: &mut Recorder, mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction)) {
+    let mut runner = MacroRunner::new(*cfg);
+    let mut chooser = FrontierChooser::default();
+    let radius = cfg.planner.agent_radius_cells;
+    let approach = radius.ceil() as u32 + 2;
+    let mut last: Option<(usize, usize)> = None;
+    // Every decision either takes a step or blacklists a frontier cell, so
+    // this ends; the cap is a guard against a planner bug only.
+    for _ in 0..100_000 {
+        if env.done() {
+            return;
+        }
+        let g = *env.map().geometry();
+        let pose = env.pose();
+        let (r, c) = g.cell_of(pose.x, pose.z);
+        if !g.contains(r, c) {
+            return;
+        }
+        let Some(goal) = chooser.nearest(env.map(), (r as usize, c as usize), radius, approach) else {
+            return;
+        };
+        let nav = MacroAction::Navigate { goal: goal.approach };
+        let start = env.steps();
+        let o = runner.run(env, nav, |e, s| {
+            rec.step(s);
+            on_step(e, s, &nav);
+        });
+        rec.macro_action(start, None, nav, &o);
+        let arrived = matches!(o.status, MacroStatus::Done | MacroStatus::Explored);
+        if o.steps == 0 && last == Some(goal.frontier) {
+            // Standing at a frontier that a full turn did not clear (seen
+            // too close or too obliquely): give it up.
+            env.map_mut().blacklist_disk(goal.frontier.0, goal.frontier.1, cfg.blacklist_radius_cells);
+            continue;
+        }
+        last = Some(goal.frontier);
+        if arrived {
+            let rot = MacroAction::Rotate { angle_rad: std::f32::consts::TAU };
+            let start = env.steps();
+            let mut runner_rot = MacroRunner::new(MacroConfig { max_steps: 36.max(cfg.max_steps), ..*cfg });
+            let o = runner_rot.run(env, rot, |e, s| {
+                rec.step(s);
+                on_step(e, s, &rot);
+            });
+            rec.macro_action(start, None, rot, &o);
+        }
+    }
+}

@@ -19,7 +19,7 @@ use crate::{grid, workspace_root};
 /// Arguments of `cargo xtask bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Groups to run (fmm, mapping, render); all when none is given.
+    /// Groups to run (fmm, mapping, render, env); all when none is given.
     pub groups: Vec<String>,
     /// Fewer repetitions (for a smoke run).
     #[arg(long)]
@@ -122,7 +122,7 @@ impl Timer {
 
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let all = ["fmm", "mapping", "render"];
+    let all = ["fmm", "mapping", "render", "env"];
     let groups: Vec<&str> = if args.groups.is_empty() {
         all.to_vec()
     } else {
@@ -146,6 +146,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "fmm" => bench_fmm(&timer)?,
             "mapping" => bench_mapping(&timer)?,
             "render" => bench_render(&timer)?,
+            "env" => bench_env(args.quick)?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
         print_table(g, &records);
@@ -422,6 +423,118 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
             summary: rate(s, size * size),
             peer: None,
         });
+    }
+    Ok(records)
+}
+
+/// Whole environment steps driven by the frontier agent (render + physics +
+/// map update + planning) on procedural small houses, 512 map.
+fn bench_env(quick: bool) -> Result<Vec<Record>> {
+    use agent::{
+        run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroConfig, Recorder, SensorConfig,
+    };
+    use rayon::prelude::*;
+    use std::sync::Arc;
+    let spec = crate::eval_cmd::bundled_agent()?;
+    let ds = sim::Dataset::builtin("procgen-small", &workspace_root().join("data"))?;
+    let assets = crate::eval_cmd::load_assets(&ds, sim::Split::Test, &spec, 0.05)?;
+    let steps = if quick { 200 } else { 1000 };
+    let mut records = Vec::new();
+    for (label, sensor) in [
+        (
+            "training sensors: 128x128 depth every step, 128x128 RGB per decision",
+            SensorConfig::default(),
+        ),
+        ("full 256x256 RGB-D every step", SensorConfig::full_256()),
+    ] {
+        for n_envs in [1usize, 2, 4, 8] {
+            if quick && n_envs > 2 {
+                continue;
+            }
+            let threads = n_envs.min(2);
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()?;
+            let cfg = EnvConfig {
+                max_steps: steps,
+                sensor,
+                ..Default::default()
+            };
+            let jobs: Vec<(Arc<sim::SceneAsset>, sim::AgentPose)> = (0..n_envs)
+                .map(|i| {
+                    let a = assets[i % assets.len()].clone();
+                    let start = a.start_poses(7, 1)[0];
+                    (a, start)
+                })
+                .collect();
+            let t0 = Instant::now();
+            let per_env: Vec<Result<(usize, f64, agent::EnvTimings)>> = pool.install(|| {
+                jobs.par_iter()
+                    .map(|(asset, start)| {
+                        let mut env = ExploreEnv::new(cfg, spec.clone())?;
+                        env.reset(&Episode {
+                            scene: asset.clone(),
+                            start: *start,
+                        })?;
+                        let t = Instant::now();
+                        let mut rec = Recorder::default();
+                        let mut last: Option<agent::MacroAction> = None;
+                        run_frontier(&mut env, &MacroConfig::default(), &mut rec, |e, _, m| {
+                            // A policy reads RGB once per decision.
+                            if last != Some(*m) && !e.config().sensor.rgb_every_step {
+                                let _ = e.rgb();
+                            }
+                            last = Some(*m);
+                        });
+                        Ok((env.steps(), t.elapsed().as_secs_f64(), env.timings()))
+                    })
+                    .collect()
+            });
+            let wall = t0.elapsed().as_secs_f64();
+            let per_env = per_env.into_iter().collect::<Result<Vec<_>>>()?;
+            let total_steps: usize = per_env.iter().map(|p| p.0).sum();
+            let cpu: f64 = per_env.iter().map(|p| p.1).sum();
+            let sum =
+                |f: fn(&agent::EnvTimings) -> f64| per_env.iter().map(|p| f(&p.2)).sum::<f64>();
+            let (physics, depth, rgb, map) = (
+                sum(|t| t.physics_s),
+                sum(|t| t.depth_s),
+                sum(|t| t.rgb_s),
+                sum(|t| t.map_s),
+            );
+            let planning = cpu - physics - depth - rgb - map;
+            let sps = total_steps as f64 / wall;
+            let one = |v: f64| Summary {
+                median: v,
+                min: v,
+                max: v,
+            };
+            records.push(Record {
+                bench: "env".into(),
+                case: format!("{label}; {n_envs} env(s)"),
+                threads,
+                figure: "steps/s".into(),
+                summary: one(sps),
+                peer: None,
+            });
+            let ms = |v: f64| 1e3 * v / total_steps as f64;
+            for (part, v) in [
+                ("depth render", depth),
+                ("RGB render", rgb),
+                ("map update", map),
+                ("physics", physics),
+                ("planning + decisions", planning),
+            ] {
+                records.push(Record {
+                    bench: "env".into(),
+                    case: format!("  {part} ({n_envs} env(s), {label})"),
+                    threads,
+                    figure: "ms/step (per env)".into(),
+                    summary: one(ms(v)),
+                    peer: None,
+                });
+            }
+        }
     }
     Ok(records)
 }

@@ -3,10 +3,13 @@
 //! the command line.
 
 pub mod bench;
+pub mod eval_cmd;
 pub mod fmm_cmd;
 pub mod grid;
 pub mod npy;
+pub mod record_cmd;
 pub mod render_cmd;
+pub mod report_cmd;
 pub mod scenes_cmd;
 
 use std::io::Write;

@@ -20,6 +20,15 @@ enum Command {
     /// Measures the hot paths, prints a table beside the peers' figures and
     /// writes target/bench/<group>.json.
     Bench(xtask::bench::BenchArgs),
+    /// Runs a method's episodes on a dataset split and writes
+    /// DIR/results.json (coverage and trajectory length per step, macro-actions,
+    /// final maps).
+    Eval(xtask::eval_cmd::EvalArgs),
+    /// Records one episode as MCAP (Foxglove schemas, JSON): RGB, depth,
+    /// map layers, pose, path, goal and decisions.
+    Record(xtask::record_cmd::RecordArgs),
+    /// The paper's table and figures (PNG and SVG) from eval results.
+    Report(xtask::report_cmd::ReportArgs),
     /// Renders one RGB-D frame of a scene: depth.npy (float32, planar
     /// metres) and rgb.png; with --repeat, prints the throughput.
     Render(xtask::render_cmd::RenderArgs),
@@ -33,6 +42,9 @@ fn main() -> std::process::ExitCode {
     let result = match &cli.command {
         Command::Fmm(a) => xtask::fmm_cmd::run(a),
         Command::Bench(a) => xtask::bench::run(a),
+        Command::Eval(a) => xtask::eval_cmd::run(a).map(|_| ()),
+        Command::Record(a) => xtask::record_cmd::run(a),
+        Command::Report(a) => xtask::report_cmd::run(a),
         Command::Render(a) => xtask::render_cmd::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
     };

@@ -3,6 +3,7 @@
 //! raycaster) and the map ([`mapping::MapState`]).
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use mapping::{BitGrid, CameraPose, Coverage, Intrinsics, MapConfig, MapError, MapState};
 use serde::{Deserialize, Serialize};
@@ -198,8 +199,23 @@ pub struct Episode {
     pub start: AgentPose,
 }
 
+/// Time spent per part of the environment since the last reset, seconds.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct EnvTimings {
+    /// Moving the body (rapier).
+    pub physics_s: f64,
+    /// Rendering depth for the map (and RGB with it when both images share
+    /// the camera).
+    pub depth_s: f64,
+    /// Rendering RGB.
+    pub rgb_s: f64,
+    /// Integrating depth, frontier refresh, coverage.
+    pub map_s: f64,
+}
+
 /// The exploration environment on a simulated scene.
 pub struct ExploreEnv {
+    timings: EnvTimings,
     cfg: EnvConfig,
     scene: Option<Arc<SceneAsset>>,
     world: Option<World>,
@@ -228,17 +244,33 @@ impl ExploreEnv {
             ("sensor.rgb_height", s.rgb_height),
         ] {
             if v == 0 || v > 4096 {
-                return Err(EnvError::Config { field, value: v.to_string(), why: "pixels, expected 1..=4096" });
+                return Err(EnvError::Config {
+                    field,
+                    value: v.to_string(),
+                    why: "pixels, expected 1..=4096",
+                });
             }
         }
         if !(s.hfov_deg > 0.0 && s.hfov_deg < 180.0) {
-            return Err(EnvError::Config { field: "sensor.hfov_deg", value: s.hfov_deg.to_string(), why: "degrees, expected (0, 180)" });
+            return Err(EnvError::Config {
+                field: "sensor.hfov_deg",
+                value: s.hfov_deg.to_string(),
+                why: "degrees, expected (0, 180)",
+            });
         }
-        if !(s.max_depth_m > 0.0) {
-            return Err(EnvError::Config { field: "sensor.max_depth_m", value: s.max_depth_m.to_string(), why: "metres, expected > 0" });
+        if s.max_depth_m.is_nan() || s.max_depth_m <= 0.0 {
+            return Err(EnvError::Config {
+                field: "sensor.max_depth_m",
+                value: s.max_depth_m.to_string(),
+                why: "metres, expected > 0",
+            });
         }
         if cfg.max_steps == 0 {
-            return Err(EnvError::Config { field: "max_steps", value: "0".into(), why: "expected at least 1" });
+            return Err(EnvError::Config {
+                field: "max_steps",
+                value: "0".into(),
+                why: "expected at least 1",
+            });
         }
         let cam = |w, h| Camera {
             width: w,
@@ -249,6 +281,7 @@ impl ExploreEnv {
         let map = MapState::new(cfg.map, 0.0, 0.0)?;
         let n = cfg.map.size;
         Ok(ExploreEnv {
+            timings: EnvTimings::default(),
             depth_cam: cam(s.depth_width, s.depth_height),
             rgb_cam: cam(s.rgb_width, s.rgb_height),
             depth: Frame::new(s.depth_width, s.depth_height),
@@ -264,6 +297,11 @@ impl ExploreEnv {
             forward_actions: 0,
             path_m: 0.0,
         })
+    }
+
+    /// Time per part since the last reset.
+    pub fn timings(&self) -> EnvTimings {
+        self.timings
     }
 
     /// The current scene.
@@ -306,29 +344,58 @@ impl ExploreEnv {
     }
 
     fn render_rgb(&mut self) {
+        let t = Instant::now();
         if let (Some(scene), Some(world)) = (&self.scene, &self.world) {
-            let opts = RenderOptions { rgb: true, parallel: false };
-            scene.caster.render(&scene.scene, &self.rgb_cam, &world.camera_pose(), opts, &mut self.rgb);
+            let opts = RenderOptions {
+                rgb: true,
+                parallel: false,
+            };
+            scene.caster.render(
+                &scene.scene,
+                &self.rgb_cam,
+                &world.camera_pose(),
+                opts,
+                &mut self.rgb,
+            );
         }
+        self.timings.rgb_s += t.elapsed().as_secs_f64();
     }
 
     /// Renders depth at the current pose and integrates it into the map.
     fn sense(&mut self) {
-        let (Some(scene), Some(world)) = (&self.scene, &self.world) else { return };
+        let (Some(scene), Some(world)) = (&self.scene, &self.world) else {
+            return;
+        };
+        let t = Instant::now();
         let pose = world.camera_pose();
-        let opts = RenderOptions { rgb: false, parallel: false };
-        scene.caster.render(&scene.scene, &self.depth_cam, &pose, opts, &mut self.depth);
+        // One pass serves both images when they share the camera.
+        let shared = self.cfg.sensor.rgb_every_step && self.rgb_cam == self.depth_cam;
+        let opts = RenderOptions {
+            rgb: shared,
+            parallel: false,
+        };
+        scene
+            .caster
+            .render(&scene.scene, &self.depth_cam, &pose, opts, &mut self.depth);
+        if shared {
+            self.rgb.clone_from(&self.depth);
+        }
+        let t1 = Instant::now();
+        self.timings.depth_s += (t1 - t).as_secs_f64();
         let k: Intrinsics = self.depth_cam.intrinsics();
         // Sizes match by construction.
-        let _ = self.map.integrate_depth(&self.depth.depth, &k, &pose, world.floor_y());
+        let _ = self
+            .map
+            .integrate_depth(&self.depth.depth, &k, &pose, world.floor_y());
         let p = world.pose();
         self.map.set_agent(p.x, p.z);
-        if self.cfg.sensor.rgb_every_step {
-            self.render_rgb();
-        }
         // Shapes match by construction.
         if let Ok(c) = self.map.coverage(&self.explorable) {
             self.coverage = c;
+        }
+        self.timings.map_s += t1.elapsed().as_secs_f64();
+        if self.cfg.sensor.rgb_every_step && !shared {
+            self.render_rgb();
         }
     }
 
@@ -361,7 +428,10 @@ impl Env for ExploreEnv {
     type Episode = Episode;
 
     fn reset(&mut self, ep: &Episode) -> Result<Obs, EnvError> {
-        let same = self.scene.as_ref().is_some_and(|s| Arc::ptr_eq(s, &ep.scene));
+        let same = self
+            .scene
+            .as_ref()
+            .is_some_and(|s| Arc::ptr_eq(s, &ep.scene));
         if !same || self.world.is_none() {
             self.world = Some(World::new(&ep.scene.scene, &self.spec, self.cfg.step_m)?);
             self.scene = Some(ep.scene.clone());
@@ -376,6 +446,7 @@ impl Env for ExploreEnv {
         self.forward_actions = 0;
         self.path_m = 0.0;
         self.coverage = ZERO_COVERAGE;
+        self.timings = EnvTimings::default();
         self.sense();
         Ok(self.obs())
     }
@@ -387,14 +458,23 @@ impl Env for ExploreEnv {
                 reward: 0.0,
                 terminated: false,
                 truncated: true,
-                info: StepInfo { action, collided: false, moved_m: 0.0 },
+                info: StepInfo {
+                    action,
+                    collided: false,
+                    moved_m: 0.0,
+                },
             };
         }
         let before = self.coverage;
+        let t = Instant::now();
         let outcome = match &mut self.world {
             Some(w) => w.act(action, &self.cfg.actions),
-            None => sim::MoveOutcome { moved_m: 0.0, collided: false },
+            None => sim::MoveOutcome {
+                moved_m: 0.0,
+                collided: false,
+            },
         };
+        self.timings.physics_s += t.elapsed().as_secs_f64();
         self.steps += 1;
         let mut collided = false;
         if action == Action::MoveForward {
@@ -411,7 +491,11 @@ impl Env for ExploreEnv {
             reward: self.coverage.reward_since(&before),
             terminated: false,
             truncated: self.done(),
-            info: StepInfo { action, collided, moved_m: outcome.moved_m },
+            info: StepInfo {
+                action,
+                collided,
+                moved_m: outcome.moved_m,
+            },
         }
     }
 
@@ -424,7 +508,11 @@ impl Env for ExploreEnv {
     }
 
     fn pose(&self) -> AgentPose {
-        self.world.as_ref().map(World::pose).unwrap_or(AgentPose { x: 0.0, z: 0.0, yaw: 0.0 })
+        self.world.as_ref().map(World::pose).unwrap_or(AgentPose {
+            x: 0.0,
+            z: 0.0,
+            yaw: 0.0,
+        })
     }
 
     fn steps(&self) -> usize {

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use sim::AgentPose;
 
 use crate::env::{Env, StepResult};
-use crate::frontier::FrontierChooser;
+use crate::frontier::{ChooserConfig, FrontierChooser};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
 use mapping::{Layer, MapState};
 
@@ -65,7 +65,11 @@ impl FinalMap {
     pub fn of(map: &MapState) -> FinalMap {
         let g = *map.geometry();
         let mut rle: Vec<[u32; 2]> = Vec::new();
-        let (explored, frontier, traj) = (map.layer(Layer::Explored), map.layer(Layer::Frontier), map.layer(Layer::Trajectory));
+        let (explored, frontier, traj) = (
+            map.layer(Layer::Explored),
+            map.layer(Layer::Frontier),
+            map.layer(Layer::Trajectory),
+        );
         for r in 0..g.rows {
             for c in 0..g.cols {
                 let k = if traj.get(r, c) {
@@ -172,7 +176,13 @@ impl Recorder {
     }
 
     /// Records a macro-action.
-    pub fn macro_action(&mut self, step: usize, option: Option<u8>, action: MacroAction, o: &MacroOutcome) {
+    pub fn macro_action(
+        &mut self,
+        step: usize,
+        option: Option<u8>,
+        action: MacroAction,
+        o: &MacroOutcome,
+    ) {
         self.macros.push(MacroRecord {
             step,
             option,
@@ -185,9 +195,24 @@ impl Recorder {
 
     /// Finishes the record, padding the curves to `budget` steps.
     #[allow(clippy::too_many_arguments)]
-    pub fn finish(mut self, method: &str, dataset: &str, scene: &str, index: usize, seed: u64, start: AgentPose, explorable_m2: f64, map: &MapState, budget: usize) -> EpisodeRecord {
+    pub fn finish(
+        mut self,
+        method: &str,
+        dataset: &str,
+        scene: &str,
+        index: usize,
+        seed: u64,
+        start: AgentPose,
+        explorable_m2: f64,
+        map: &MapState,
+        budget: usize,
+    ) -> EpisodeRecord {
         let taken = self.coverage.len();
-        let ended = if taken >= budget { "budget" } else { "explored" };
+        let ended = if taken >= budget {
+            "budget"
+        } else {
+            "explored"
+        };
         let pad = |v: &mut Vec<f32>, first: f32| {
             let last = v.last().copied().unwrap_or(first);
             v.resize(budget, last);
@@ -197,7 +222,11 @@ impl Recorder {
         pad(&mut self.path_m, 0.0);
         let lf = self.forward.last().copied().unwrap_or(0);
         self.forward.resize(budget, lf);
-        let lt = self.trajectory.last().copied().unwrap_or([start.x, start.z]);
+        let lt = self
+            .trajectory
+            .last()
+            .copied()
+            .unwrap_or([start.x, start.z]);
         self.trajectory.resize(budget, lt);
         EpisodeRecord {
             method: method.into(),
@@ -220,16 +249,63 @@ impl Recorder {
     }
 }
 
+/// Parameters of the frontier agent.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrontierConfig {
+    /// Goal choice.
+    pub chooser: ChooserConfig,
+    /// Rotate a full turn on arrival only when the last turn was made at
+    /// least this far away, metres (a second sweep from nearly the same spot
+    /// sees nothing new).
+    pub min_sweep_spacing_m: f32,
+    /// After a full turn, frontier cells this close to the agent that are
+    /// still frontiers cannot be cleared from here and are blacklisted,
+    /// metres.
+    pub clear_radius_m: f32,
+}
+
+impl Default for FrontierConfig {
+    fn default() -> Self {
+        FrontierConfig {
+            chooser: ChooserConfig::default(),
+            min_sweep_spacing_m: 1.0,
+            clear_radius_m: 1.0,
+        }
+    }
+}
+
 /// Runs the frontier agent on `env` (already reset) until the budget is
 /// used or no reachable frontier is left. `on_step` sees every step.
-pub fn run_frontier<E: Env>(env: &mut E, cfg: &MacroConfig, rec: &mut Recorder, mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction)) {
+pub fn run_frontier<E: Env>(
+    env: &mut E,
+    cfg: &MacroConfig,
+    rec: &mut Recorder,
+    on_step: impl FnMut(&mut E, &StepResult, &MacroAction),
+) {
+    run_frontier_with(env, cfg, &FrontierConfig::default(), rec, on_step)
+}
+
+/// [`run_frontier`] with explicit frontier-agent parameters.
+pub fn run_frontier_with<E: Env>(
+    env: &mut E,
+    cfg: &MacroConfig,
+    fcfg: &FrontierConfig,
+    rec: &mut Recorder,
+    mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction),
+) {
     let mut runner = MacroRunner::new(*cfg);
+    let mut rotator = MacroRunner::new(MacroConfig {
+        max_steps: cfg.max_steps.max(36),
+        ..*cfg
+    });
     let mut chooser = FrontierChooser::default();
-    let radius = cfg.planner.agent_radius_cells;
-    let approach = radius.ceil() as u32 + 2;
-    let mut last: Option<(usize, usize)> = None;
-    // Every decision either takes a step or blacklists a frontier cell, so
-    // this ends; the cap is a guard against a planner bug only.
+    let chooser_cfg = ChooserConfig {
+        radius_cells: cfg.planner.agent_radius_cells,
+        ..fcfg.chooser
+    };
+    let mut last_sweep: Option<(f32, f32)> = None;
+    // Every decision either takes a step or blacklists frontier cells, so
+    // this ends; the cap guards against a bug only.
     for _ in 0..100_000 {
         if env.done() {
             return;
@@ -240,33 +316,64 @@ pub fn run_frontier<E: Env>(env: &mut E, cfg: &MacroConfig, rec: &mut Recorder, 
         if !g.contains(r, c) {
             return;
         }
-        let Some(goal) = chooser.nearest(env.map(), (r as usize, c as usize), radius, approach) else {
+        let Some(goal) = chooser.nearest(env.map(), (r as usize, c as usize), &chooser_cfg) else {
             return;
         };
-        let nav = MacroAction::Navigate { goal: goal.approach };
+        let nav = MacroAction::Navigate {
+            goal: goal.approach,
+        };
         let start = env.steps();
         let o = runner.run(env, nav, |e, s| {
             rec.step(s);
             on_step(e, s, &nav);
         });
         rec.macro_action(start, None, nav, &o);
-        let arrived = matches!(o.status, MacroStatus::Done | MacroStatus::Explored);
-        if o.steps == 0 && last == Some(goal.frontier) {
-            // Standing at a frontier that a full turn did not clear (seen
-            // too close or too obliquely): give it up.
-            env.map_mut().blacklist_disk(goal.frontier.0, goal.frontier.1, cfg.blacklist_radius_cells);
+        if !matches!(o.status, MacroStatus::Done | MacroStatus::Explored) {
+            if matches!(o.status, MacroStatus::Unreachable | MacroStatus::Stalled) {
+                // The macro layer blacklisted the approach cell; the frontier
+                // itself goes too, or it would be chosen again.
+                env.map_mut().blacklist_disk(
+                    goal.frontier.0,
+                    goal.frontier.1,
+                    cfg.blacklist_radius_cells,
+                );
+            }
             continue;
         }
-        last = Some(goal.frontier);
-        if arrived {
-            let rot = MacroAction::Rotate { angle_rad: std::f32::consts::TAU };
+        let p = env.pose();
+        let far =
+            last_sweep.is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
+        if far {
+            let rot = MacroAction::Rotate {
+                angle_rad: std::f32::consts::TAU,
+            };
             let start = env.steps();
-            let mut runner_rot = MacroRunner::new(MacroConfig { max_steps: 36.max(cfg.max_steps), ..*cfg });
-            let o = runner_rot.run(env, rot, |e, s| {
+            let o = rotator.run(env, rot, |e, s| {
                 rec.step(s);
                 on_step(e, s, &rot);
             });
             rec.macro_action(start, None, rot, &o);
+            last_sweep = Some((p.x, p.z));
         }
+        if o.steps == 0 || far {
+            // What is still a frontier this close after a sweep (or when we
+            // arrived without moving) cannot be cleared from here.
+            clear_near(env.map_mut(), (p.x, p.z), fcfg.clear_radius_m);
+        }
+    }
+}
+
+/// Blacklists the frontier cells within `radius_m` of `(x, z)`.
+fn clear_near(map: &mut MapState, (x, z): (f32, f32), radius_m: f32) {
+    let g = *map.geometry();
+    let (r0, c0) = g.cell_of(x, z);
+    let k = (radius_m / g.cell_m).ceil() as i64;
+    let cells: Vec<(usize, usize)> = map
+        .layer(Layer::Frontier)
+        .iter_ones()
+        .filter(|&(r, c)| (r as i64 - r0).pow(2) + (c as i64 - c0).pow(2) <= k * k)
+        .collect();
+    for (r, c) in cells {
+        map.blacklist_cell(r, c);
     }
 }

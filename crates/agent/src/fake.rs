@@ -61,7 +61,10 @@ pub struct FakeEnv {
 impl FakeEnv {
     /// A fake environment over `world` (its size becomes the map size).
     pub fn new(mut cfg: EnvConfig, world: FakeWorld) -> Result<FakeEnv, EnvError> {
-        cfg.map = MapConfig { size: world.size, ..cfg.map };
+        cfg.map = MapConfig {
+            size: world.size,
+            ..cfg.map
+        };
         let map = MapState::new(cfg.map, 0.0, 0.0)?;
         let n = world.size;
         Ok(FakeEnv {
@@ -69,9 +72,19 @@ impl FakeEnv {
             world,
             map,
             explorable: BitGrid::new(n, n),
-            pose: AgentPose { x: 0.0, z: 0.0, yaw: 0.0 },
+            pose: AgentPose {
+                x: 0.0,
+                z: 0.0,
+                yaw: 0.0,
+            },
             steps: 0,
-            coverage: Coverage { covered_cells: 0, explorable_cells: 0, ratio: 0.0, covered_m2: 0.0, explorable_m2: 0.0 },
+            coverage: Coverage {
+                covered_cells: 0,
+                explorable_cells: 0,
+                ratio: 0.0,
+                covered_m2: 0.0,
+                explorable_m2: 0.0,
+            },
             range_cells: 50.0,
             radius_cells: 3.0,
         })
@@ -91,7 +104,12 @@ impl FakeEnv {
         let g = self.map.geometry();
         let (r, c) = g.cell_of(x, z);
         let k = self.radius_cells.ceil() as i64;
-        (-k..=k).all(|dr| (-k..=k).all(|dc| (dr * dr + dc * dc) as f32 > self.radius_cells * self.radius_cells || !self.wall(r + dr, c + dc)))
+        (-k..=k).all(|dr| {
+            (-k..=k).all(|dc| {
+                (dr * dr + dc * dc) as f32 > self.radius_cells * self.radius_cells
+                    || !self.wall(r + dr, c + dc)
+            })
+        })
     }
 
     fn sense(&mut self) {
@@ -137,7 +155,11 @@ impl FakeEnv {
     }
 
     fn obs(&self) -> Obs {
-        Obs { pose: self.pose, step: self.steps, coverage: self.coverage }
+        Obs {
+            pose: self.pose,
+            step: self.steps,
+            coverage: self.coverage,
+        }
     }
 }
 
@@ -170,18 +192,35 @@ impl Env for FakeEnv {
 
     fn step(&mut self, action: Action) -> StepResult {
         if self.done() {
-            return StepResult { obs: self.obs(), reward: 0.0, terminated: false, truncated: true, info: StepInfo { action, collided: false, moved_m: 0.0 } };
+            return StepResult {
+                obs: self.obs(),
+                reward: 0.0,
+                terminated: false,
+                truncated: true,
+                info: StepInfo {
+                    action,
+                    collided: false,
+                    moved_m: 0.0,
+                },
+            };
         }
         let before = self.coverage;
         let a = self.cfg.actions;
         let mut moved = 0.0;
         let mut collided = false;
         match action {
-            Action::TurnLeft => self.pose.yaw = (self.pose.yaw + a.turn_rad).rem_euclid(std::f32::consts::TAU),
-            Action::TurnRight => self.pose.yaw = (self.pose.yaw - a.turn_rad).rem_euclid(std::f32::consts::TAU),
+            Action::TurnLeft => {
+                self.pose.yaw = (self.pose.yaw + a.turn_rad).rem_euclid(std::f32::consts::TAU)
+            }
+            Action::TurnRight => {
+                self.pose.yaw = (self.pose.yaw - a.turn_rad).rem_euclid(std::f32::consts::TAU)
+            }
             Action::MoveForward => {
                 let (dx, dz) = mapping::yaw_forward(self.pose.yaw);
-                let (x, z) = (self.pose.x + dx * a.forward_m, self.pose.z + dz * a.forward_m);
+                let (x, z) = (
+                    self.pose.x + dx * a.forward_m,
+                    self.pose.z + dz * a.forward_m,
+                );
                 if self.free_disk(x, z) {
                     self.pose.x = x;
                     self.pose.z = z;
@@ -202,7 +241,11 @@ impl Env for FakeEnv {
             reward: self.coverage.reward_since(&before),
             terminated: false,
             truncated: self.done(),
-            info: StepInfo { action, collided, moved_m: moved },
+            info: StepInfo {
+                action,
+                collided,
+                moved_m: moved,
+            },
         }
     }
 

@@ -12,7 +12,12 @@ pub mod frontier;
 pub mod macros;
 pub mod vec_env;
 
-pub use env::{Env, EnvConfig, EnvError, Episode, ExploreEnv, Obs, SensorConfig, StepInfo, StepResult};
-pub use episode::{run_frontier, EpisodeRecord, FinalMap, MacroRecord, Recorder};
-pub use frontier::{FrontierChooser, FrontierGoal};
+pub use env::{
+    Env, EnvConfig, EnvError, EnvTimings, Episode, ExploreEnv, Obs, SensorConfig, StepInfo,
+    StepResult,
+};
+pub use episode::{
+    run_frontier, run_frontier_with, EpisodeRecord, FinalMap, FrontierConfig, MacroRecord, Recorder,
+};
+pub use frontier::{ChooserConfig, FrontierChooser, FrontierGoal};
 pub use macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};

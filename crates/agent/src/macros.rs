@@ -50,7 +50,8 @@ pub struct MacroConfig {
     pub max_steps: usize,
     /// The goal counts as reached within this distance, cells.
     pub reach_radius_cells: f64,
-    /// Give a goal up after this many steps without getting one cell closer.
+    /// Give a goal up after this many forward moves without getting one
+    /// cell closer.
     pub stall_steps: u32,
     /// End navigation once no frontier cell is left near the goal.
     pub stop_when_explored: bool,
@@ -68,7 +69,7 @@ impl Default for MacroConfig {
         MacroConfig {
             max_steps: 50,
             reach_radius_cells: 3.0,
-            stall_steps: 12,
+            stall_steps: 8,
             stop_when_explored: true,
             explored_radius_cells: 6,
             blacklist_radius_cells: 2,
@@ -113,7 +114,12 @@ impl MacroRunner {
     }
 
     /// Runs `m` on `env`, calling `on_step` after every atomic step.
-    pub fn run<E: Env>(&mut self, env: &mut E, m: MacroAction, mut on_step: impl FnMut(&mut E, &StepResult)) -> MacroOutcome {
+    pub fn run<E: Env>(
+        &mut self,
+        env: &mut E,
+        m: MacroAction,
+        mut on_step: impl FnMut(&mut E, &StepResult),
+    ) -> MacroOutcome {
         let mut out = MacroOutcome {
             status: MacroStatus::Done,
             steps: 0,
@@ -124,7 +130,11 @@ impl MacroRunner {
             MacroAction::Rotate { angle_rad } => {
                 let turn = env.config().actions.turn_rad;
                 let n = (angle_rad.abs() / turn).round() as usize;
-                let action = if angle_rad >= 0.0 { Action::TurnLeft } else { Action::TurnRight };
+                let action = if angle_rad >= 0.0 {
+                    Action::TurnLeft
+                } else {
+                    Action::TurnRight
+                };
                 for i in 0..n {
                     if env.done() {
                         out.status = MacroStatus::Budget;
@@ -143,6 +153,10 @@ impl MacroRunner {
             }
             MacroAction::Navigate { goal } => {
                 let mut monitor = ProgressMonitor::new(self.config.stall_steps, 1.0);
+                // Progress is judged on forward moves only: turning toward
+                // the waypoint does not shorten the distance.
+                let mut moved_last = true;
+                let mut waypoint: Option<(usize, usize)> = None;
                 loop {
                     if env.done() {
                         out.status = MacroStatus::Budget;
@@ -157,11 +171,15 @@ impl MacroRunner {
                         return out;
                     }
                     let agent = (ar as usize, ac as usize);
-                    let d2 = (agent.0 as f64 - goal.0 as f64).powi(2) + (agent.1 as f64 - goal.1 as f64).powi(2);
+                    let d2 = (agent.0 as f64 - goal.0 as f64).powi(2)
+                        + (agent.1 as f64 - goal.1 as f64).powi(2);
                     if d2 <= self.config.reach_radius_cells.powi(2) {
                         return out;
                     }
-                    if self.config.stop_when_explored && out.steps > 0 && !frontier_near(map, goal, self.config.explored_radius_cells) {
+                    if self.config.stop_when_explored
+                        && out.steps > 0
+                        && !frontier_near(map, goal, self.config.explored_radius_cells)
+                    {
                         out.status = MacroStatus::Explored;
                         return out;
                     }
@@ -169,36 +187,69 @@ impl MacroRunner {
                         out.status = MacroStatus::StepCap;
                         return out;
                     }
-                    let plan = self
-                        .planner
-                        .plan_with(|r, c| map.is_blocked(r, c), g.rows, g.cols, agent, goal);
-                    let plan = match plan {
-                        Ok(p) => p,
-                        Err(_) => {
-                            out.status = MacroStatus::Unreachable;
-                            env.map_mut().blacklist_disk(goal.0, goal.1, self.config.blacklist_radius_cells);
-                            return out;
+                    let turn = env.config().actions.turn_rad;
+                    // While turning in place toward a waypoint, keep it: the
+                    // agent's cell has not changed. Any forward move is
+                    // decided on a fresh plan.
+                    let cached = waypoint
+                        .filter(|_| !moved_last)
+                        .and_then(|wp: (usize, usize)| {
+                            let (wx, wz) = g.cell_centre(wp.0, wp.1);
+                            let cmd = steer(pose.x, pose.z, pose.yaw, (wx, wz), turn);
+                            (cmd != Command::Forward).then_some(cmd)
+                        });
+                    let cmd = match cached {
+                        Some(cmd) => cmd,
+                        None => {
+                            let plan = match self.planner.plan_with(
+                                |r, c| map.is_blocked(r, c),
+                                g.rows,
+                                g.cols,
+                                agent,
+                                goal,
+                            ) {
+                                Ok(p) => p,
+                                Err(_) => {
+                                    out.status = MacroStatus::Unreachable;
+                                    env.map_mut().blacklist_disk(
+                                        goal.0,
+                                        goal.1,
+                                        self.config.blacklist_radius_cells,
+                                    );
+                                    return out;
+                                }
+                            };
+                            let verdict = if plan.distance.is_none() || moved_last {
+                                monitor.observe(plan.distance)
+                            } else {
+                                Progress::Moving
+                            };
+                            let give_up = match verdict {
+                                Progress::Unreachable => Some(MacroStatus::Unreachable),
+                                Progress::Stalled => Some(MacroStatus::Stalled),
+                                Progress::Moving => None,
+                            };
+                            let Some(wp) = plan.waypoint.filter(|_| give_up.is_none()) else {
+                                out.status = give_up.unwrap_or(MacroStatus::Unreachable);
+                                env.map_mut().blacklist_disk(
+                                    goal.0,
+                                    goal.1,
+                                    self.config.blacklist_radius_cells,
+                                );
+                                return out;
+                            };
+                            waypoint = Some(wp);
+                            let (wx, wz) = g.cell_centre(wp.0, wp.1);
+                            steer(pose.x, pose.z, pose.yaw, (wx, wz), turn)
                         }
                     };
-                    let verdict = monitor.observe(plan.distance);
-                    let give_up = match verdict {
-                        Progress::Unreachable => Some(MacroStatus::Unreachable),
-                        Progress::Stalled => Some(MacroStatus::Stalled),
-                        Progress::Moving => None,
-                    };
-                    let Some(wp) = plan.waypoint.filter(|_| give_up.is_none()) else {
-                        out.status = give_up.unwrap_or(MacroStatus::Unreachable);
-                        env.map_mut().blacklist_disk(goal.0, goal.1, self.config.blacklist_radius_cells);
-                        return out;
-                    };
-                    let (wx, wz) = g.cell_centre(wp.0, wp.1);
-                    let cmd = steer(pose.x, pose.z, pose.yaw, (wx, wz), env.config().actions.turn_rad);
                     let action = match cmd {
                         Command::Forward => Action::MoveForward,
                         Command::TurnLeft => Action::TurnLeft,
                         Command::TurnRight => Action::TurnRight,
                     };
                     let r = env.step(action);
+                    moved_last = action == Action::MoveForward;
                     out.steps += 1;
                     out.reward += r.reward;
                     on_step(env, &r);
@@ -214,6 +265,8 @@ pub fn frontier_near(map: &mapping::MapState, cell: (usize, usize), radius: u32)
     let r = i64::from(radius);
     let (r0, c0) = (cell.0 as i64, cell.1 as i64);
     (-r..=r).any(|dr| {
-        (-r..=r).any(|dc| dr * dr + dc * dc <= r * r && f.get_checked(r0 + dr, c0 + dc).unwrap_or(false))
+        (-r..=r).any(|dc| {
+            dr * dr + dc * dc <= r * r && f.get_checked(r0 + dr, c0 + dc).unwrap_or(false)
+        })
     })
 }

@@ -33,13 +33,25 @@ impl<E: Env + Send> VecEnv<E> {
     /// # Panics
     /// If `actions` does not have one action per environment.
     pub fn step(&mut self, actions: &[Action], out: &mut Vec<StepResult>) {
-        assert_eq!(actions.len(), self.envs.len(), "VecEnv::step: one action per environment");
-        self.envs.par_iter_mut().zip(actions).map(|(e, &a)| e.step(a)).collect_into_vec(out);
+        assert_eq!(
+            actions.len(),
+            self.envs.len(),
+            "VecEnv::step: one action per environment"
+        );
+        self.envs
+            .par_iter_mut()
+            .zip(actions)
+            .map(|(e, &a)| e.step(a))
+            .collect_into_vec(out);
     }
 
     /// Runs `f` on every environment in parallel (e.g. a whole macro-action
     /// each), collecting the results in environment order.
     pub fn map<T: Send>(&mut self, f: impl Fn(usize, &mut E) -> T + Sync) -> Vec<T> {
-        self.envs.par_iter_mut().enumerate().map(|(i, e)| f(i, e)).collect()
+        self.envs
+            .par_iter_mut()
+            .enumerate()
+            .map(|(i, e)| f(i, e))
+            .collect()
     }
 }

@@ -6,14 +6,20 @@ use std::path::Path;
 use std::sync::Arc;
 
 use agent::fake::{FakeEnv, FakeWorld};
-use agent::{run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroAction, MacroConfig, MacroRunner, MacroStatus, Recorder};
+use agent::{
+    run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroAction, MacroConfig, MacroRunner,
+    MacroStatus, Recorder,
+};
 use mapping::Layer;
 use sim::dataset::SceneAsset;
 use sim::floorplan::{extrude, FloorPlanOptions, OccupancyGrid};
 use sim::{AgentPose, AgentSpec, Footprint};
 
 fn cfg(max_steps: usize) -> EnvConfig {
-    EnvConfig { max_steps, ..Default::default() }
+    EnvConfig {
+        max_steps,
+        ..Default::default()
+    }
 }
 
 fn two_rooms(max_steps: usize) -> FakeEnv {
@@ -37,8 +43,18 @@ fn rotation_takes_one_turn_per_ten_degrees_and_respects_the_cap() {
     let mut runner = MacroRunner::new(MacroConfig::default());
     let o = runner.run(&mut env, MacroAction::Rotate { angle_rad: TAU }, |_, _| {});
     assert_eq!((o.status, o.steps), (MacroStatus::Done, 36));
-    assert!((env.pose().yaw - 0.0).abs() < 1e-4 || (env.pose().yaw - TAU).abs() < 1e-4, "a full turn: yaw {}", env.pose().yaw);
-    let o = runner.run(&mut env, MacroAction::Rotate { angle_rad: -2.0 * TAU }, |_, _| {});
+    assert!(
+        (env.pose().yaw - 0.0).abs() < 1e-4 || (env.pose().yaw - TAU).abs() < 1e-4,
+        "a full turn: yaw {}",
+        env.pose().yaw
+    );
+    let o = runner.run(
+        &mut env,
+        MacroAction::Rotate {
+            angle_rad: -2.0 * TAU,
+        },
+        |_, _| {},
+    );
     assert_eq!((o.status, o.steps), (MacroStatus::StepCap, 50));
 }
 
@@ -49,7 +65,17 @@ fn the_episode_budget_is_exact() {
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
     assert_eq!(env.steps(), 37);
-    let r = rec.finish("frontier", "fake", "two-rooms", 0, 0, at(&env, 64, 45, 0.0), 0.0, env.map(), 37);
+    let r = rec.finish(
+        "frontier",
+        "fake",
+        "two-rooms",
+        0,
+        0,
+        at(&env, 64, 45, 0.0),
+        0.0,
+        env.map(),
+        37,
+    );
     assert_eq!(r.steps_taken, 37);
     assert_eq!(r.ended, "budget");
     // Extra steps after the budget change nothing.
@@ -62,11 +88,18 @@ fn navigation_reaches_a_goal_through_the_door() {
     let mut env = two_rooms(1000);
     env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
     let goal = (64, 98); // in the other room, behind the inner wall
-    let mut runner = MacroRunner::new(MacroConfig { max_steps: 400, stop_when_explored: false, ..MacroConfig::default() });
+    let mut runner = MacroRunner::new(MacroConfig {
+        max_steps: 400,
+        stop_when_explored: false,
+        ..MacroConfig::default()
+    });
     let o = runner.run(&mut env, MacroAction::Navigate { goal }, |_, _| {});
     assert_eq!(o.status, MacroStatus::Done, "{o:?}");
     let (r, c) = env.map().geometry().cell_of(env.pose().x, env.pose().z);
-    assert!((r - 64).abs() <= 3 && (c - 98).abs() <= 3, "ended at ({r}, {c})");
+    assert!(
+        (r - 64).abs() <= 3 && (c - 98).abs() <= 3,
+        "ended at ({r}, {c})"
+    );
 }
 
 #[test]
@@ -93,10 +126,24 @@ fn frontier_agent_explores_the_fake_house_completely() {
     env.reset(&start).expect("reset");
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
-    let r = rec.finish("frontier", "fake", "two-rooms", 0, 0, start, 0.0, env.map(), 3000);
+    let r = rec.finish(
+        "frontier",
+        "fake",
+        "two-rooms",
+        0,
+        0,
+        start,
+        0.0,
+        env.map(),
+        3000,
+    );
     let last = *r.coverage.last().expect("steps");
     assert!(last > 0.97, "coverage {last}");
-    assert_eq!(r.ended, "explored", "stops when no reachable frontier is left ({} steps)", r.steps_taken);
+    assert_eq!(
+        r.ended, "explored",
+        "stops when no reachable frontier is left ({} steps)",
+        r.steps_taken
+    );
     // Coverage never decreases and the record is self-consistent.
     assert!(r.coverage.windows(2).all(|w| w[1] >= w[0]));
     assert_eq!(r.coverage.len(), 3000);
@@ -116,28 +163,72 @@ fn box_house() -> Arc<SceneAsset> {
             solid[r * cols + c] = border || wall;
         }
     }
-    let grid = OccupancyGrid { rows, cols, cell_m: cell, x0: 0.0, z0: 0.0, solid, label: None };
-    let scene = extrude(&grid, Path::new("two-rooms"), &FloorPlanOptions::default()).expect("extrude");
+    let grid = OccupancyGrid {
+        rows,
+        cols,
+        cell_m: cell,
+        x0: 0.0,
+        z0: 0.0,
+        solid,
+        label: None,
+    };
+    let scene =
+        extrude(&grid, Path::new("two-rooms"), &FloorPlanOptions::default()).expect("extrude");
     Arc::new(SceneAsset::new(scene, &Footprint::default(), 0.05).expect("asset"))
 }
 
 #[test]
 fn frontier_agent_finishes_a_small_simulated_house() {
     let asset = box_house();
-    let spec = AgentSpec::from_file(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf")).expect("urdf");
+    let spec = AgentSpec::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
+    )
+    .expect("urdf");
     let mut env = ExploreEnv::new(cfg(1000), spec).expect("env");
-    let start = AgentPose { x: 2.5, z: 2.0, yaw: 0.5 };
-    let ep = Episode { scene: asset.clone(), start };
+    let start = AgentPose {
+        x: 2.5,
+        z: 2.0,
+        yaw: 0.5,
+    };
+    let ep = Episode {
+        scene: asset.clone(),
+        start,
+    };
     env.reset(&ep).expect("reset");
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
-    let r = rec.finish("frontier", "test", "two-rooms", 0, 0, start, asset.component.area_m2, env.map(), 1000);
+    let r = rec.finish(
+        "frontier",
+        "test",
+        "two-rooms",
+        0,
+        0,
+        start,
+        asset.component.area_m2,
+        env.map(),
+        1000,
+    );
     let last = *r.coverage.last().expect("steps");
-    assert!(last > 0.95, "coverage {last} after {} steps ({})", r.steps_taken, r.ended);
+    assert!(
+        last > 0.95,
+        "coverage {last} after {} steps ({})",
+        r.steps_taken,
+        r.ended
+    );
     // Deterministic: the same episode again gives the same record.
     env.reset(&ep).expect("reset");
     let mut rec2 = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec2, |_, _, _| {});
-    let r2 = rec2.finish("frontier", "test", "two-rooms", 0, 0, start, asset.component.area_m2, env.map(), 1000);
+    let r2 = rec2.finish(
+        "frontier",
+        "test",
+        "two-rooms",
+        0,
+        0,
+        start,
+        asset.component.area_m2,
+        env.map(),
+        1000,
+    );
     assert_eq!(r, r2);
 }

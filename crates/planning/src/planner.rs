@@ -126,7 +126,11 @@ impl Planner {
             return Err(PlanError::GoalOutside { goal, rows, cols });
         }
         if agent.0 >= rows || agent.1 >= cols {
-            return Err(PlanError::GoalOutside { goal: agent, rows, cols });
+            return Err(PlanError::GoalOutside {
+                goal: agent,
+                rows,
+                cols,
+            });
         }
         let window = self
             .config

@@ -20,7 +20,7 @@ use parry3d::query::RayCast;
 use rayon::prelude::*;
 
 use crate::bvh::{Bvh, MAX_DEPTH};
-use crate::scene::Scene;
+use crate::scene::{Colors, Scene};
 
 /// One band's slices of the frame buffers: depth, triangle ids,
 /// barycentrics, RGB.
@@ -144,6 +144,8 @@ pub struct Raycaster {
     bvh: Bvh,
     /// Unit normal per scene triangle.
     normals: Vec<Vec3>,
+    /// Per-triangle colour as f32 (zero for per-vertex colours).
+    flat: Vec<[f32; 3]>,
 }
 
 /// The per-frame ray basis: direction of pixel `(u, v)` is
@@ -231,9 +233,14 @@ impl Raycaster {
             .iter()
             .map(|[a, b, c]| (*b - *a).cross(*c - *a).normalize_or_zero())
             .collect();
+        let flat = match scene.colors() {
+            Colors::PerTriangle(c) => c.iter().map(|c| c.map(f32::from)).collect(),
+            Colors::PerVertex(_) => vec![[0.0; 3]; corners.len()],
+        };
         Raycaster {
             bvh: Bvh::build(&corners),
             normals,
+            flat,
         }
     }
 
@@ -473,17 +480,34 @@ impl Raycaster {
         bary: &[[f32; 2]],
         rgb: &mut [u8],
     ) {
-        for (i, (&t, &[u, v])) in tri.iter().zip(bary).enumerate() {
-            let px = &mut rgb[3 * i..3 * i + 3];
+        let per_vertex = match scene.colors() {
+            Colors::PerVertex(c) => Some(c.as_slice()),
+            Colors::PerTriangle(_) => None,
+        };
+        for (i, ((&t, &[u, v]), px)) in tri
+            .iter()
+            .zip(bary)
+            .zip(rgb.chunks_exact_mut(3))
+            .enumerate()
+        {
             if t == NO_HIT {
                 px.copy_from_slice(&[0, 0, 0]);
                 continue;
             }
-            let d = basis.dir(i % w, v0 + i / w).normalize();
-            let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs();
-            let c = scene.color_at(t as usize, u, v);
+            let d = basis.dir(i % w, v0 + i / w);
+            // |n . d| / |d|: one reciprocal square root, no normalised vector.
+            let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs() / d.length();
+            let c = match per_vertex {
+                None => self.flat[t as usize],
+                Some(c) => {
+                    let [a, b, e] = scene.triangles()[t as usize].map(|k| c[k as usize]);
+                    let wa = 1.0 - u - v;
+                    [0, 1, 2]
+                        .map(|k| wa * f32::from(a[k]) + u * f32::from(b[k]) + v * f32::from(e[k]))
+                }
+            };
             for k in 0..3 {
-                px[k] = (c[k] * shade).round().clamp(0.0, 255.0) as u8;
+                px[k] = (c[k] * shade + 0.5).min(255.0) as u8;
             }
         }
     }

@@ -1,0 +1,294 @@
+//! `cargo xtask eval`: runs every episode of a method on a dataset split
+//! (in parallel, with a progress bar) and writes `DIR/results.json`.
+//!
+//! Each finished episode is first written on its own
+//! (`DIR/episodes/<scene>-<index>.json`, atomically), so an interrupted run
+//! keeps what it finished, and a rerun with the same arguments and
+//! `--resume` picks those episodes up instead of running them again.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use agent::{
+    run_frontier, Env, EnvConfig, Episode, EpisodeRecord, ExploreEnv, MacroConfig, Recorder,
+};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sim::dataset::{Dataset, SceneAsset, Split};
+use sim::{AgentSpec, Footprint, LoadOptions, UpAxis};
+
+use crate::workspace_root;
+
+/// Methods `eval` can run.
+pub const METHODS: &[&str] = &["frontier"];
+
+/// Arguments of `cargo xtask eval`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct EvalArgs {
+    /// Method: frontier.
+    #[arg(long, default_value = "frontier")]
+    pub method: String,
+    /// Built-in dataset (procgen-small, procgen-large, floorplans, meshes) or
+    /// a manifest .json.
+    #[arg(long, conflicts_with = "scenes")]
+    pub dataset: Option<String>,
+    /// Any folder of supported scene files (meshes, ROS maps, HouseExpo JSON).
+    #[arg(long)]
+    pub scenes: Option<PathBuf>,
+    /// Up axis of mesh files in --scenes.
+    #[arg(long)]
+    pub up: Option<UpAxis>,
+    /// Split: train, val, test or all (a --scenes folder is split too; use
+    /// `all` for every file).
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    /// Start poses per scene.
+    #[arg(long, default_value_t = 5)]
+    pub episodes_per_scene: usize,
+    /// Atomic steps per episode.
+    #[arg(long, default_value_t = 1000)]
+    pub steps: usize,
+    /// Seed of the start poses.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+    /// Keep the episodes an interrupted run of the same command already
+    /// wrote to DIR/episodes (same method, seed, steps and start pose)
+    /// instead of running them again.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// `results.json`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Results {
+    /// Method.
+    pub method: String,
+    /// Dataset name.
+    pub dataset: String,
+    /// Split.
+    pub split: String,
+    /// Steps per episode.
+    pub steps: usize,
+    /// Start-pose seed.
+    pub seed: u64,
+    /// Episodes, sorted by scene and index.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+/// The agent description bundled in `data/agents/`.
+pub fn bundled_agent() -> Result<AgentSpec> {
+    Ok(AgentSpec::from_file(
+        &workspace_root().join("data/agents/agent.urdf"),
+    )?)
+}
+
+/// Loads the scenes of a split with their ground truth, in parallel.
+pub fn load_assets(
+    ds: &Dataset,
+    split: Split,
+    spec: &AgentSpec,
+    cell_m: f32,
+) -> Result<Vec<Arc<SceneAsset>>> {
+    let fp = Footprint {
+        radius_m: spec.radius_m,
+        height_m: spec.height_m,
+        step_m: EnvConfig::default().step_m,
+    };
+    let entries = ds.split(split);
+    if entries.is_empty() {
+        bail!("dataset {} has no scenes in split {split:?}", ds.name);
+    }
+    entries
+        .par_iter()
+        .map(|e| {
+            let scene = ds.load(e)?;
+            Ok(Arc::new(SceneAsset::new(scene, &fp, cell_m)?))
+        })
+        .collect()
+}
+
+fn episode_path(out: &Path, scene: &str, index: usize) -> PathBuf {
+    out.join("episodes")
+        .join(format!("{scene}-{index:03}.json"))
+}
+
+/// One episode to run: a scene, the index and seed of its start pose.
+#[derive(Clone)]
+pub struct EpisodeJob {
+    /// The scene.
+    pub asset: Arc<SceneAsset>,
+    /// Index of the start pose within the scene.
+    pub index: usize,
+    /// Seed of the start poses.
+    pub seed: u64,
+    /// The start pose.
+    pub start: sim::AgentPose,
+}
+
+/// Runs one episode of `method`.
+pub fn run_episode(
+    method: &str,
+    dataset: &str,
+    job: &EpisodeJob,
+    env_cfg: EnvConfig,
+    spec: &AgentSpec,
+) -> Result<EpisodeRecord> {
+    let mut env = ExploreEnv::new(env_cfg, spec.clone())?;
+    let ep = Episode {
+        scene: job.asset.clone(),
+        start: job.start,
+    };
+    env.reset(&ep)?;
+    let mut rec = Recorder::default();
+    match method {
+        "frontier" => run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {}),
+        other => bail!("unknown method {other:?} (known: {})", METHODS.join(", ")),
+    }
+    let area =
+        env.explorable().count_ones() as f64 * f64::from(env.map().geometry().cell_area_m2());
+    Ok(rec.finish(
+        method,
+        dataset,
+        job.asset.scene.name(),
+        job.index,
+        job.seed,
+        job.start,
+        area,
+        env.map(),
+        env_cfg.max_steps,
+    ))
+}
+
+/// Runs the command; returns the results it wrote.
+pub fn run(a: &EvalArgs) -> Result<Results> {
+    if !METHODS.contains(&a.method.as_str()) {
+        bail!(
+            "unknown --method {:?} (known: {})",
+            a.method,
+            METHODS.join(", ")
+        );
+    }
+    if a.steps == 0 || a.episodes_per_scene == 0 {
+        bail!("--steps and --episodes-per-scene must be at least 1");
+    }
+    let opts = LoadOptions {
+        up: a.up,
+        ..Default::default()
+    };
+    let data = workspace_root().join("data");
+    let ds = match (&a.dataset, &a.scenes) {
+        (Some(name), None) => Dataset::open(name, &data, &opts)?,
+        (None, Some(dir)) => Dataset::from_dir(dir, &opts)?,
+        _ => bail!("give --dataset NAME or --scenes DIR"),
+    };
+    let spec = bundled_agent()?;
+    let env_cfg = EnvConfig {
+        max_steps: a.steps,
+        ..Default::default()
+    };
+    let assets = load_assets(&ds, a.split, &spec, env_cfg.map.cell_m)?;
+    let mut jobs = Vec::new();
+    for asset in &assets {
+        for (index, start) in asset
+            .start_poses(a.seed, a.episodes_per_scene)
+            .into_iter()
+            .enumerate()
+        {
+            jobs.push(EpisodeJob {
+                asset: asset.clone(),
+                index,
+                seed: a.seed,
+                start,
+            });
+        }
+    }
+    std::fs::create_dir_all(a.out.join("episodes"))
+        .with_context(|| format!("creating {}", a.out.display()))?;
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(jobs.len() as u64)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("{} on {}/{:?}", a.method, ds.name, a.split));
+    let records: Vec<Result<EpisodeRecord>> = jobs
+        .par_iter()
+        .map(|job| {
+            let (asset, i, start) = (&job.asset, &job.index, &job.start);
+            let path = episode_path(&a.out, asset.scene.name(), *i);
+            // With --resume, reuse a finished episode of the same run.
+            if let Some(r) = std::fs::read(&path)
+                .ok()
+                .filter(|_| a.resume)
+                .and_then(|b| serde_json::from_slice::<EpisodeRecord>(&b).ok())
+            {
+                if r.method == a.method
+                    && r.seed == a.seed
+                    && r.coverage.len() == a.steps
+                    && r.start == *start
+                {
+                    bar.inc(1);
+                    return Ok(r);
+                }
+            }
+            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec)
+                .with_context(|| format!("{} episode {i}", asset.scene.name()))?;
+            crate::write_atomic(&path, &serde_json::to_vec(&r)?)?;
+            bar.inc(1);
+            bar.set_message(format!(
+                "last: {} {:.2}",
+                r.scene,
+                r.coverage.last().copied().unwrap_or(0.0)
+            ));
+            Ok(r)
+        })
+        .collect();
+    bar.finish_and_clear();
+    let mut episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
+    episodes.sort_by(|x, y| (&x.scene, x.index).cmp(&(&y.scene, y.index)));
+    let results = Results {
+        method: a.method.clone(),
+        dataset: ds.name.clone(),
+        split: format!("{:?}", a.split).to_lowercase(),
+        steps: a.steps,
+        seed: a.seed,
+        episodes,
+    };
+    let path = a.out.join("results.json");
+    crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;
+    let mean = |k: usize| {
+        results
+            .episodes
+            .iter()
+            .map(|e| f64::from(e.coverage[k.min(e.coverage.len() - 1)]))
+            .sum::<f64>()
+            / results.episodes.len() as f64
+    };
+    eprintln!(
+        "{} episodes of {} on {}/{}: mean coverage {:.3} at {} steps, {:.3} at {} steps; wrote {}",
+        results.episodes.len(),
+        a.method,
+        results.dataset,
+        results.split,
+        mean(a.steps.min(500) - 1),
+        a.steps.min(500),
+        mean(a.steps - 1),
+        a.steps,
+        path.display()
+    );
+    Ok(results)
+}

@@ -1,0 +1,352 @@
+//! `cargo xtask record`: one episode as an MCAP file with Foxglove's
+//! well-known schemas in JSON encoding: RGB and depth images
+//! (`foxglove.RawImage`), the five map layers as one grid with five fields
+//! (`foxglove.Grid`), the agent pose (`foxglove.PoseInFrame`) and path
+//! (`foxglove.PosesInFrame`), the current goal (`foxglove.PoseInFrame`) and
+//! the current macro-action / option (`lexo.Decision`).
+//!
+//! Every step's messages are closed into their own chunk, so a run cut
+//! short (Ctrl-C finishes the file properly; a kill leaves every completed
+//! step readable by streaming readers).
+
+use std::collections::BTreeMap;
+use std::io::BufWriter;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use agent::{
+    run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroAction, MacroConfig, Recorder,
+};
+use anyhow::{bail, Context, Result};
+use base64::Engine;
+use mapping::Layer;
+use serde_json::{json, Value};
+use sim::dataset::{Dataset, SceneAsset};
+use sim::{Footprint, LoadOptions, UpAxis};
+
+use crate::eval_cmd::bundled_agent;
+use crate::workspace_root;
+
+/// Arguments of `cargo xtask record`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct RecordArgs {
+    /// Method: frontier.
+    #[arg(long, default_value = "frontier")]
+    pub method: String,
+    /// A scene file, or DATASET:SCENE_ID of a built-in dataset (e.g.
+    /// procgen-small:small-0048).
+    #[arg(long)]
+    pub scene: String,
+    /// Up axis of a mesh file.
+    #[arg(long)]
+    pub up: Option<UpAxis>,
+    /// Start pose: index of the seeded start poses of the scene.
+    #[arg(long, default_value_t = 0)]
+    pub episode: usize,
+    /// Seed of the start poses.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Atomic steps.
+    #[arg(long, default_value_t = 1000)]
+    pub steps: usize,
+    /// Write the map grid every N steps (it is the largest message).
+    #[arg(long, default_value_t = 5)]
+    pub map_every: usize,
+    /// Output .mcap file.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+fn schema(name: &str) -> Value {
+    let num = json!({"type": "number"});
+    let time = json!({"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}});
+    let vec3 = json!({"type": "object", "properties": {"x": num, "y": num, "z": num}});
+    let quat = json!({"type": "object", "properties": {"x": num, "y": num, "z": num, "w": num}});
+    let pose = json!({"type": "object", "properties": {"position": vec3, "orientation": quat}});
+    let props = match name {
+        "foxglove.RawImage" => json!({
+            "timestamp": time, "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
+            "encoding": {"type": "string"}, "step": {"type": "integer"},
+            "data": {"type": "string", "contentEncoding": "base64"}
+        }),
+        "foxglove.Grid" => json!({
+            "timestamp": time, "frame_id": {"type": "string"}, "pose": pose, "column_count": {"type": "integer"},
+            "cell_size": {"type": "object", "properties": {"x": num, "y": num}},
+            "row_stride": {"type": "integer"}, "cell_stride": {"type": "integer"},
+            "fields": {"type": "array", "items": {"type": "object", "properties": {"name": {"type": "string"}, "offset": {"type": "integer"}, "type": {"type": "integer"}}}},
+            "data": {"type": "string", "contentEncoding": "base64"}
+        }),
+        "foxglove.PoseInFrame" => {
+            json!({"timestamp": time, "frame_id": {"type": "string"}, "pose": pose})
+        }
+        "foxglove.PosesInFrame" => {
+            json!({"timestamp": time, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": pose}})
+        }
+        _ => {
+            json!({"step": {"type": "integer"}, "option": {"type": ["integer", "null"]}, "macro_action": {"type": "string"}, "goal": {}})
+        }
+    };
+    json!({"title": name, "type": "object", "properties": props})
+}
+
+/// Simulated time of a step: 10 steps per second.
+fn stamp(step: usize) -> (Value, u64) {
+    let ns = step as u64 * 100_000_000;
+    (
+        json!({"sec": ns / 1_000_000_000, "nsec": ns % 1_000_000_000}),
+        ns,
+    )
+}
+
+/// A floor pose as a Foxglove pose: position (x, floor, z); heading as a
+/// rotation about +Y.
+fn pose_json(x: f32, y: f32, z: f32, yaw: f32) -> Value {
+    let (s, c) = (0.5 * yaw).sin_cos();
+    json!({"position": {"x": x, "y": y, "z": z}, "orientation": {"x": 0.0, "y": s, "z": 0.0, "w": c}})
+}
+
+struct Out {
+    w: mcap::Writer<BufWriter<std::fs::File>>,
+    channels: BTreeMap<&'static str, u16>,
+    seq: u32,
+}
+
+impl Out {
+    fn write(&mut self, topic: &str, step: usize, msg: &Value) -> Result<()> {
+        let Some(&ch) = self.channels.get(topic) else {
+            bail!("no channel {topic}")
+        };
+        let (_, t) = stamp(step);
+        self.seq += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: ch,
+            sequence: self.seq,
+            log_time: t,
+            publish_time: t,
+        };
+        self.w
+            .write_to_known_channel(&header, &serde_json::to_vec(msg)?)?;
+        Ok(())
+    }
+}
+
+fn load_scene(a: &RecordArgs) -> Result<Arc<SceneAsset>> {
+    let spec = bundled_agent()?;
+    let fp = Footprint {
+        radius_m: spec.radius_m,
+        height_m: spec.height_m,
+        step_m: EnvConfig::default().step_m,
+    };
+    let data = workspace_root().join("data");
+    let scene = match a.scene.split_once(':') {
+        Some((ds, id)) if sim::dataset::BUILTIN.contains(&ds) => {
+            let ds = Dataset::builtin(ds, &data)?;
+            let Some(e) = ds.scenes.iter().find(|e| e.id == id) else {
+                bail!("dataset {} has no scene {id:?}", ds.name);
+            };
+            ds.load(e)?
+        }
+        _ => sim::load_scene(
+            std::path::Path::new(&a.scene),
+            &LoadOptions {
+                up: a.up,
+                ..Default::default()
+            },
+        )?,
+    };
+    Ok(Arc::new(SceneAsset::new(
+        scene,
+        &fp,
+        EnvConfig::default().map.cell_m,
+    )?))
+}
+
+/// Runs the command.
+pub fn run(a: &RecordArgs) -> Result<()> {
+    if a.method != "frontier" {
+        bail!("unknown --method {:?} (known: frontier)", a.method);
+    }
+    let asset = load_scene(a)?;
+    let spec = bundled_agent()?;
+    let start = *asset
+        .start_poses(a.seed, a.episode + 1)
+        .last()
+        .context("no start pose")?;
+    let cfg = EnvConfig {
+        max_steps: a.steps,
+        ..Default::default()
+    };
+    let mut env = ExploreEnv::new(cfg, spec)?;
+    env.reset(&Episode {
+        scene: asset.clone(),
+        start,
+    })?;
+    let file =
+        std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(None)
+        .profile("")
+        .create(BufWriter::new(file))?;
+    let mut channels = BTreeMap::new();
+    for (topic, ty) in [
+        ("/camera/rgb", "foxglove.RawImage"),
+        ("/camera/depth", "foxglove.RawImage"),
+        ("/map", "foxglove.Grid"),
+        ("/agent/pose", "foxglove.PoseInFrame"),
+        ("/agent/path", "foxglove.PosesInFrame"),
+        ("/agent/goal", "foxglove.PoseInFrame"),
+        ("/agent/decision", "lexo.Decision"),
+    ] {
+        let sid = w.add_schema(ty, "jsonschema", &serde_json::to_vec(&schema(ty))?)?;
+        let ch = w.add_channel(sid, topic, "json", &BTreeMap::new())?;
+        channels.insert(topic, ch);
+    }
+    let mut out = Out {
+        w,
+        channels,
+        seq: 0,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        // A second handler cannot be installed (tests call run twice); then
+        // Ctrl-C just kills, and the per-step chunks keep the file readable.
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
+    }
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let mut path: Vec<Value> = Vec::new();
+    let mut error: Option<anyhow::Error> = None;
+    let mut write_step =
+        |e: &mut ExploreEnv, step: usize, decision: &MacroAction, out: &mut Out| -> Result<()> {
+            let (ts, _) = stamp(step);
+            let p = e.pose();
+            let rgb = e.rgb().clone();
+            out.write(
+                "/camera/rgb",
+                step,
+                &json!({
+                    "timestamp": ts, "frame_id": "camera", "width": rgb.width, "height": rgb.height,
+                    "encoding": "rgb8", "step": 3 * rgb.width, "data": b64.encode(&rgb.rgb)
+                }),
+            )?;
+            let d = e.depth();
+            let bytes: Vec<u8> = d.depth.iter().flat_map(|v| v.to_le_bytes()).collect();
+            out.write(
+                "/camera/depth",
+                step,
+                &json!({
+                    "timestamp": ts, "frame_id": "camera", "width": d.width, "height": d.height,
+                    "encoding": "32FC1", "step": 4 * d.width, "data": b64.encode(&bytes)
+                }),
+            )?;
+            out.write(
+            "/agent/pose",
+            step,
+            &json!({"timestamp": ts, "frame_id": "world", "pose": pose_json(p.x, 0.0, p.z, p.yaw)}),
+        )?;
+            path.push(pose_json(p.x, 0.0, p.z, p.yaw));
+            let (kind, goal) = match decision {
+                MacroAction::Navigate { goal } => ("navigate", Some(*goal)),
+                MacroAction::Rotate { .. } => ("look_around", None),
+            };
+            out.write(
+                "/agent/decision",
+                step,
+                &json!({"step": step, "option": Value::Null, "macro_action": kind, "goal": goal}),
+            )?;
+            if let Some((r, c)) = goal {
+                let (gx, gz) = e.map().geometry().cell_centre(r, c);
+                out.write(
+                "/agent/goal",
+                step,
+                &json!({"timestamp": ts, "frame_id": "world", "pose": pose_json(gx, 0.0, gz, 0.0)}),
+            )?;
+            }
+            if step.is_multiple_of(a.map_every.max(1)) || e.done() {
+                out.write(
+                    "/agent/path",
+                    step,
+                    &json!({"timestamp": ts, "frame_id": "world", "poses": path}),
+                )?;
+                out.write("/map", step, &map_grid(e, &ts))?;
+            }
+            out.w.flush()?;
+            Ok(())
+        };
+    let mut rec = Recorder::default();
+    run_frontier(&mut env, &MacroConfig::default(), &mut rec, |e, s, m| {
+        if error.is_some() || stop.load(Ordering::SeqCst) {
+            return;
+        }
+        if let Err(err) = write_step(e, s.obs.step, m, &mut out) {
+            error = Some(err);
+        }
+    });
+    out.w.finish()?;
+    if let Some(e) = error {
+        return Err(e);
+    }
+    eprintln!(
+        "recorded {} steps of {} on {} ({} messages) to {}",
+        env.steps(),
+        a.method,
+        asset.scene.name(),
+        out.seq,
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// The five layers as one grid with a UINT8 field each, cropped to the
+/// explored region. The grid lies in the floor plane: rows along +Z,
+/// columns along +X (a +90 degree rotation about X takes the grid's XY
+/// plane to our XZ plane).
+fn map_grid(e: &ExploreEnv, ts: &Value) -> Value {
+    let map = e.map();
+    let g = *map.geometry();
+    let explored = map.layer(Layer::Explored);
+    let (mut r0, mut r1, mut c0, mut c1) = (g.rows, 0, g.cols, 0);
+    for (r, c) in explored.iter_ones() {
+        r0 = r0.min(r);
+        r1 = r1.max(r);
+        c0 = c0.min(c);
+        c1 = c1.max(c);
+    }
+    if r0 > r1 {
+        (r0, r1, c0, c1) = (0, 0, 0, 0);
+    }
+    let (r0, c0) = (r0.saturating_sub(4), c0.saturating_sub(4));
+    let (r1, c1) = ((r1 + 4).min(g.rows - 1), (c1 + 4).min(g.cols - 1));
+    let (rows, cols) = (r1 + 1 - r0, c1 + 1 - c0);
+    let layers = [
+        Layer::Occupancy,
+        Layer::Explored,
+        Layer::Trajectory,
+        Layer::Location,
+        Layer::Frontier,
+    ];
+    let mut data = Vec::with_capacity(rows * cols * 5);
+    for r in r0..=r1 {
+        for c in c0..=c1 {
+            for l in layers {
+                data.push(if map.layer(l).get(r, c) { 255u8 } else { 0 });
+            }
+        }
+    }
+    let s = std::f32::consts::FRAC_1_SQRT_2;
+    json!({
+        "timestamp": ts,
+        "frame_id": "world",
+        "pose": {
+            "position": {"x": g.origin_x + c0 as f32 * g.cell_m, "y": 0.01, "z": g.origin_z + r0 as f32 * g.cell_m},
+            "orientation": {"x": s, "y": 0.0, "z": 0.0, "w": s}
+        },
+        "column_count": cols,
+        "cell_size": {"x": g.cell_m, "y": g.cell_m},
+        "row_stride": cols * 5,
+        "cell_stride": 5,
+        "fields": layers.iter().enumerate().map(|(i, l)| json!({"name": l.name(), "offset": i, "type": 1})).collect::<Vec<_>>(),
+        "data": base64::engine::general_purpose::STANDARD.encode(&data),
+    })
+}

@@ -1,0 +1,505 @@
+//! `cargo xtask report DIR...`: the paper's table and figures from
+//! evaluation results (`DIR/results.json` of `cargo xtask eval`).
+//!
+//! Writes `table.md` (coverage at 500 and 1000 steps per method and dataset,
+//! mean with a 95 % confidence interval over episodes, and the episode
+//! count), and as PNG and SVG: coverage vs time steps, coverage vs
+//! trajectory length (forward actions), the trajectories drawn over the
+//! final maps, and for methods with options the option chosen per
+//! macro-step and a histogram of the choices.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use agent::episode::class;
+use agent::EpisodeRecord;
+use anyhow::{bail, Context, Result};
+use plotters::coord::Shift;
+use plotters::prelude::*;
+
+use crate::eval_cmd::Results;
+
+/// Arguments of `cargo xtask report`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct ReportArgs {
+    /// Evaluation folders (each with a results.json).
+    #[arg(required = true)]
+    pub dirs: Vec<PathBuf>,
+    /// Output folder (default: the first input folder).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Episodes drawn in each trajectory figure.
+    #[arg(long, default_value_t = 4)]
+    pub trajectories: usize,
+}
+
+static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSansMono.ttf");
+
+fn register_font() {
+    // Registering twice is harmless; a bad font only loses the labels.
+    let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+}
+
+/// Mean and 95 % confidence half-width (normal approximation).
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = xs.iter().sum::<f64>() / n;
+    if xs.len() < 2 {
+        return (m, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    (m, 1.96 * (var / n).sqrt())
+}
+
+/// A (method, dataset) group of episodes.
+struct Group {
+    method: String,
+    dataset: String,
+    episodes: Vec<EpisodeRecord>,
+}
+
+fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
+    let mut groups: BTreeMap<(String, String), Vec<EpisodeRecord>> = BTreeMap::new();
+    for d in dirs {
+        let path = d.join("results.json");
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let r: Results = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not an eval results file", path.display()))?;
+        if r.episodes.is_empty() {
+            bail!("{}: no episodes", path.display());
+        }
+        groups
+            .entry((r.method.clone(), r.dataset.clone()))
+            .or_default()
+            .extend(r.episodes);
+    }
+    Ok(groups
+        .into_iter()
+        .map(|((method, dataset), episodes)| Group {
+            method,
+            dataset,
+            episodes,
+        })
+        .collect())
+}
+
+fn at(e: &EpisodeRecord, step: usize) -> Option<f64> {
+    (step >= 1 && step <= e.coverage.len()).then(|| f64::from(e.coverage[step - 1]))
+}
+
+fn table(groups: &[Group]) -> String {
+    let mut s = String::from(
+        "| Method | Dataset | Episodes | Coverage @ 500 | Coverage @ 1000 | Covered m2 @ 500 | Covered m2 @ 1000 |\n|---|---|---|---|---|---|---|\n",
+    );
+    let cell = |xs: Vec<f64>, digits: usize| {
+        if xs.is_empty() {
+            return "-".to_string();
+        }
+        let (m, ci) = mean_ci(&xs);
+        format!("{m:.digits$} ± {ci:.digits$}")
+    };
+    for g in groups {
+        let cov = |k: usize| {
+            g.episodes
+                .iter()
+                .filter_map(|e| at(e, k))
+                .collect::<Vec<_>>()
+        };
+        let m2 = |k: usize| {
+            g.episodes
+                .iter()
+                .filter(|e| e.coverage_m2.len() >= k)
+                .map(|e| f64::from(e.coverage_m2[k - 1]))
+                .collect::<Vec<_>>()
+        };
+        s += &format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            g.method,
+            g.dataset,
+            g.episodes.len(),
+            cell(cov(500), 3),
+            cell(cov(1000), 3),
+            cell(m2(500), 1),
+            cell(m2(1000), 1)
+        );
+    }
+    s += "\nCoverage = explored part of the explorable area (navigable floor reachable from the start); mean ± 95 % confidence half-width over episodes.\n";
+    s
+}
+
+/// Mean and band (95 % CI) of a per-episode curve sampled at `xs`.
+fn curve(
+    groups: &Group,
+    xs: &[usize],
+    f: impl Fn(&EpisodeRecord, usize) -> f64,
+) -> Vec<(f64, f64, f64)> {
+    xs.iter()
+        .map(|&x| {
+            let v: Vec<f64> = groups.episodes.iter().map(|e| f(e, x)).collect();
+            let (m, ci) = mean_ci(&v);
+            (x as f64, m, ci)
+        })
+        .collect()
+}
+
+/// Coverage of an episode once it has taken `k` forward actions.
+fn coverage_at_length(e: &EpisodeRecord, k: usize) -> f64 {
+    // forward_actions is non-decreasing: the last step with at most k forwards.
+    let i = e.forward_actions.partition_point(|&f| (f as usize) <= k);
+    if i == 0 {
+        0.0
+    } else {
+        f64::from(e.coverage[i - 1])
+    }
+}
+
+fn colour(i: usize) -> RGBColor {
+    const P: [RGBColor; 6] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+    ];
+    P[i % P.len()]
+}
+
+type Series = (String, Vec<(f64, f64, f64)>);
+
+fn line_chart<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    xlabel: &str,
+    series: &[Series],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let xmax = series
+        .iter()
+        .flat_map(|(_, s)| s.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let mut chart = ChartBuilder::on(root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0.0..xmax, 0.0..1.0)
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    chart
+        .configure_mesh()
+        .x_desc(xlabel)
+        .y_desc("coverage")
+        .label_style(("sans-serif", 14))
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let c = colour(i);
+        let band: Vec<(f64, f64)> = pts
+            .iter()
+            .map(|p| (p.0, (p.1 + p.2).min(1.0)))
+            .chain(pts.iter().rev().map(|p| (p.0, (p.1 - p.2).max(0.0))))
+            .collect();
+        chart
+            .draw_series(std::iter::once(Polygon::new(band, c.mix(0.2))))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        chart
+            .draw_series(LineSeries::new(
+                pts.iter().map(|p| (p.0, p.1)),
+                c.stroke_width(2),
+            ))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?
+            .label(name.clone())
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 14))
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok(())
+}
+
+const CLASS_RGB: [RGBColor; 5] = [
+    RGBColor(255, 255, 255), // unexplored
+    RGBColor(180, 215, 240), // free, explored
+    RGBColor(60, 60, 60),    // obstacle
+    RGBColor(250, 160, 40),  // frontier
+    RGBColor(120, 190, 120), // visited
+];
+
+/// Final maps with the trajectory, one panel per episode, cropped to the
+/// explored region; cells drawn as row runs.
+fn trajectories<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    title: &str,
+    eps: &[&EpisodeRecord],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let panels = root.split_evenly((1, eps.len().max(1)));
+    for (panel, e) in panels.iter().zip(eps) {
+        let m = &e.final_map;
+        let cells = m.decode();
+        let (mut r0, mut r1, mut c0, mut c1) = (m.rows, 0, m.cols, 0);
+        for (i, &k) in cells.iter().enumerate() {
+            if k != class::UNEXPLORED {
+                let (r, c) = (i / m.cols, i % m.cols);
+                r0 = r0.min(r);
+                r1 = r1.max(r);
+                c0 = c0.min(c);
+                c1 = c1.max(c);
+            }
+        }
+        if r0 > r1 {
+            continue;
+        }
+        let side = (r1 - r0).max(c1 - c0) + 10;
+        let (rc, cc) = ((r0 + r1) / 2, (c0 + c1) / 2);
+        let (rs, cs) = (rc.saturating_sub(side / 2), cc.saturating_sub(side / 2));
+        let cov = e.coverage.last().copied().unwrap_or(0.0);
+        let mut chart = ChartBuilder::on(panel)
+            .caption(
+                format!("{} #{}: {:.2}", e.scene, e.index, cov),
+                ("sans-serif", 14),
+            )
+            .margin(6)
+            .build_cartesian_2d(0.0..side as f64, side as f64..0.0)
+            .map_err(err)?;
+        let mut rects = Vec::new();
+        for r in rs..(rs + side).min(m.rows) {
+            let row = &cells[r * m.cols..(r + 1) * m.cols];
+            let mut c = cs;
+            let end = (cs + side).min(m.cols);
+            while c < end {
+                let k = row[c];
+                let mut c2 = c + 1;
+                while c2 < end && row[c2] == k {
+                    c2 += 1;
+                }
+                if k != class::UNEXPLORED {
+                    let (x0, y0) = ((c - cs) as f64, (r - rs) as f64);
+                    rects.push(Rectangle::new(
+                        [(x0, y0), ((c2 - cs) as f64, y0 + 1.0)],
+                        CLASS_RGB[k as usize].filled(),
+                    ));
+                }
+                c = c2;
+            }
+        }
+        chart.draw_series(rects).map_err(err)?;
+        let to_cell = |p: &[f32; 2]| {
+            (
+                f64::from((p[0] - m.origin_x) / m.cell_m) - cs as f64,
+                f64::from((p[1] - m.origin_z) / m.cell_m) - rs as f64,
+            )
+        };
+        let path: Vec<(f64, f64)> = std::iter::once(to_cell(&[e.start.x, e.start.z]))
+            .chain(e.trajectory.iter().map(to_cell))
+            .collect();
+        chart
+            .draw_series(LineSeries::new(path, RGBColor(200, 30, 30).stroke_width(2)))
+            .map_err(err)?;
+        let s = to_cell(&[e.start.x, e.start.z]);
+        chart
+            .draw_series(std::iter::once(Circle::new(
+                s,
+                4,
+                RGBColor(20, 20, 160).filled(),
+            )))
+            .map_err(err)?;
+    }
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// Options chosen per macro-step (first episodes) and their histogram.
+fn options<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, title: &str, g: &Group) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let (left, right) = root.split_horizontally((60).percent_width());
+    let seqs: Vec<Vec<u8>> = g
+        .episodes
+        .iter()
+        .take(5)
+        .map(|e| e.macros.iter().filter_map(|m| m.option).collect())
+        .collect();
+    let n = seqs.iter().map(Vec::len).max().unwrap_or(1).max(1);
+    let mut chart = ChartBuilder::on(&left)
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(45)
+        .build_cartesian_2d(0..n, -0.5..(seqs.len() as f64 - 0.5))
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("macro-step")
+        .y_desc("episode")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    for (i, s) in seqs.iter().enumerate() {
+        chart
+            .draw_series(s.iter().enumerate().map(|(k, &o)| {
+                Rectangle::new(
+                    [(k, i as f64 - 0.4), (k + 1, i as f64 + 0.4)],
+                    colour(o as usize).filled(),
+                )
+            }))
+            .map_err(err)?;
+    }
+    let mut counts = [0usize; 2];
+    for e in &g.episodes {
+        for m in &e.macros {
+            if let Some(o) = m.option {
+                counts[(o as usize).min(1)] += 1;
+            }
+        }
+    }
+    let max = counts.iter().copied().max().unwrap_or(1).max(1);
+    let mut hist = ChartBuilder::on(&right)
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(0..2usize, 0..max + max / 10 + 1)
+        .map_err(err)?;
+    hist.configure_mesh()
+        .x_desc("option (0 navigate, 1 look around)")
+        .y_desc("macro-steps")
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(err)?;
+    hist.draw_series(
+        counts
+            .iter()
+            .enumerate()
+            .map(|(o, &c)| Rectangle::new([(o, 0), (o + 1, c)], colour(o).filled())),
+    )
+    .map_err(err)?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+fn save_png(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<()> {
+    let img = image::RgbImage::from_raw(w, h, buf).context("PNG buffer size")?;
+    let mut bytes = Vec::new();
+    img.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )?;
+    crate::write_atomic(path, &bytes)
+}
+
+macro_rules! figure {
+    ($out:expr, $name:expr, ($w:expr, $h:expr), |$root:ident| $body:expr) => {{
+        let (w, h): (u32, u32) = ($w, $h);
+        let mut buf = vec![0u8; (w * h * 3) as usize];
+        {
+            let $root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+            $body?;
+        }
+        save_png(&$out.join(format!("{}.png", $name)), w, h, buf)?;
+        let mut svg = String::new();
+        {
+            let $root = SVGBackend::with_string(&mut svg, (w, h)).into_drawing_area();
+            $body?;
+        }
+        crate::write_atomic(&$out.join(format!("{}.svg", $name)), svg.as_bytes())?;
+    }};
+}
+
+/// Runs the command.
+pub fn run(a: &ReportArgs) -> Result<()> {
+    register_font();
+    let groups = load(&a.dirs)?;
+    let out = a.out.clone().unwrap_or_else(|| a.dirs[0].clone());
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let t = table(&groups);
+    crate::write_atomic(&out.join("table.md"), t.as_bytes())?;
+    print!("{t}");
+    let steps = groups
+        .iter()
+        .flat_map(|g| g.episodes.iter().map(|e| e.coverage.len()))
+        .max()
+        .unwrap_or(1);
+    let xs: Vec<usize> = (1..=steps)
+        .step_by((steps / 200).max(1))
+        .chain(std::iter::once(steps))
+        .collect();
+    let by_steps: Vec<Series> = groups
+        .iter()
+        .map(|g| {
+            (
+                format!("{} ({})", g.method, g.dataset),
+                curve(g, &xs, |e, k| at(e, k).unwrap_or(0.0)),
+            )
+        })
+        .collect();
+    figure!(out, "coverage_vs_steps", (800, 520), |root| line_chart(
+        &root,
+        "Coverage vs time steps",
+        "time steps",
+        &by_steps
+    ));
+    let max_len = groups
+        .iter()
+        .flat_map(|g| {
+            g.episodes
+                .iter()
+                .map(|e| e.forward_actions.last().copied().unwrap_or(0) as usize)
+        })
+        .max()
+        .unwrap_or(1)
+        .max(1);
+    let ls: Vec<usize> = (0..=max_len).step_by((max_len / 200).max(1)).collect();
+    let by_len: Vec<Series> = groups
+        .iter()
+        .map(|g| {
+            (
+                format!("{} ({})", g.method, g.dataset),
+                curve(g, &ls, coverage_at_length),
+            )
+        })
+        .collect();
+    figure!(out, "coverage_vs_length", (800, 520), |root| line_chart(
+        &root,
+        "Coverage vs trajectory length",
+        "forward actions",
+        &by_len
+    ));
+    for g in &groups {
+        let eps: Vec<&EpisodeRecord> = g.episodes.iter().take(a.trajectories.max(1)).collect();
+        let name = format!("trajectories_{}_{}", g.method, g.dataset);
+        let title = format!("{} on {}: final maps and trajectories", g.method, g.dataset);
+        figure!(out, name, (300 * eps.len() as u32, 340), |root| {
+            trajectories(&root, &title, &eps)
+        });
+        if g.episodes
+            .iter()
+            .any(|e| e.macros.iter().any(|m| m.option.is_some()))
+        {
+            let name = format!("options_{}_{}", g.method, g.dataset);
+            let title = format!("{} on {}: options per macro-step", g.method, g.dataset);
+            figure!(out, name, (900, 360), |root| options(&root, &title, g));
+        }
+    }
+    eprintln!("wrote table.md and figures (PNG, SVG) to {}", out.display());
+    Ok(())
+}

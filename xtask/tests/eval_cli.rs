@@ -1,0 +1,240 @@
+//! `cargo xtask eval | report | record` end to end on the bundled data.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use base64::Engine;
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
+        .args(args)
+        .output()
+        .expect("run xtask");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("xtask-eval-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("tmp");
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
+
+#[test]
+fn eval_and_report_on_the_bundled_floor_plans() {
+    let out = tmp("floorplans");
+    let args = [
+        "eval",
+        "--method",
+        "frontier",
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "150",
+        "--quiet",
+        "--out",
+        s(&out),
+    ];
+    let (ok, _, err) = run(&args);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(out.join("results.json")).expect("results.json");
+    let r: serde_json::Value = serde_json::from_slice(&bytes).expect("JSON");
+    let eps = r["episodes"].as_array().expect("episodes");
+    assert!(eps.len() >= 5, "{} episodes", eps.len());
+    for e in eps {
+        let cov: Vec<f64> = e["coverage"]
+            .as_array()
+            .expect("coverage")
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect();
+        assert_eq!(cov.len(), 150);
+        assert!(cov.windows(2).all(|w| w[1] >= w[0]), "coverage never drops");
+        assert!(
+            cov[149] > 0.05 && cov[149] <= 1.0,
+            "{}: coverage {}",
+            e["scene"],
+            cov[149]
+        );
+        let taken = e["steps_taken"].as_u64().expect("steps");
+        assert!(
+            taken == 150 || e["ended"] == "explored",
+            "{}: stalled after {taken} steps",
+            e["scene"]
+        );
+        assert!(!e["macros"].as_array().expect("macros").is_empty());
+    }
+    // Resuming reuses the finished episodes and gives the same file; a
+    // fresh run gives it too (deterministic).
+    std::fs::remove_file(out.join("results.json")).expect("rm");
+    let mut resume = args.to_vec();
+    resume.push("--resume");
+    assert!(run(&resume).0);
+    let resumed = std::fs::read(out.join("results.json")).expect("results");
+    assert!(
+        resumed == bytes,
+        "resumed results differ ({} vs {} bytes)",
+        resumed.len(),
+        bytes.len()
+    );
+    let again = tmp("floorplans-again");
+    let mut fresh = args.to_vec();
+    let last = fresh.len() - 1;
+    fresh[last] = s(&again);
+    assert!(run(&fresh).0);
+    let fresh_bytes = std::fs::read(again.join("results.json")).expect("results");
+    assert!(
+        fresh_bytes == bytes,
+        "same seed, different results ({} vs {} bytes)",
+        fresh_bytes.len(),
+        bytes.len()
+    );
+
+    let (ok, stdout, err) = run(&["report", s(&out)]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("| frontier | floorplans |"), "{stdout}");
+    let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
+    assert!(table.contains("Coverage @ 500"));
+    for f in [
+        "coverage_vs_steps",
+        "coverage_vs_length",
+        "trajectories_frontier_floorplans",
+    ] {
+        let png =
+            image::open(out.join(format!("{f}.png"))).unwrap_or_else(|e| panic!("{f}.png: {e}"));
+        assert!(png.width() > 100);
+        let svg = std::fs::read_to_string(out.join(format!("{f}.svg"))).expect("svg");
+        assert!(svg.starts_with("<svg") && svg.contains("</svg>"), "{f}.svg");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+    let _ = std::fs::remove_dir_all(&again);
+}
+
+#[test]
+fn record_writes_readable_mcap_even_when_cut_short() {
+    let out = tmp("record");
+    let file = out.join("ep.mcap");
+    let (ok, _, err) = run(&[
+        "record",
+        "--scene",
+        "procgen-small:small-0050",
+        "--steps",
+        "25",
+        "--map-every",
+        "5",
+        "--out",
+        s(&file),
+    ]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&file).expect("mcap");
+    let mut topics = std::collections::BTreeMap::<String, usize>::new();
+    let mut checked_image = false;
+    for m in mcap::MessageStream::new(&bytes).expect("mcap header") {
+        let m = m.expect("valid message");
+        *topics.entry(m.channel.topic.clone()).or_default() += 1;
+        let schema = m.channel.schema.as_ref().expect("schema");
+        assert_eq!(schema.encoding, "jsonschema");
+        assert_eq!(m.channel.message_encoding, "json");
+        let v: serde_json::Value = serde_json::from_slice(&m.data).expect("JSON message");
+        if m.channel.topic == "/camera/rgb" && !checked_image {
+            assert_eq!(schema.name, "foxglove.RawImage");
+            let data = base64::engine::general_purpose::STANDARD
+                .decode(v["data"].as_str().expect("data"))
+                .expect("base64");
+            let (w, h) = (
+                v["width"].as_u64().expect("w"),
+                v["height"].as_u64().expect("h"),
+            );
+            assert_eq!(data.len() as u64, w * h * 3);
+            checked_image = true;
+        }
+        if m.channel.topic == "/map" {
+            assert_eq!(schema.name, "foxglove.Grid");
+            assert_eq!(v["fields"].as_array().expect("fields").len(), 5);
+        }
+    }
+    assert!(checked_image);
+    assert_eq!(topics["/camera/rgb"], 25);
+    assert_eq!(topics["/camera/depth"], 25);
+    assert_eq!(topics["/agent/pose"], 25);
+    assert!(topics["/map"] >= 5);
+    // Cut the file as a killed run would leave it: every complete step
+    // before the cut still reads.
+    let cut = &bytes[..bytes.len() * 3 / 5];
+    let mut n = 0;
+    for m in mcap::MessageStream::new_with_options(cut, mcap::read::Options::IgnoreEndMagic.into())
+        .expect("header")
+    {
+        match m {
+            Ok(_) => n += 1,
+            Err(_) => break,
+        }
+    }
+    assert!(
+        n >= 40,
+        "only {n} messages readable from the truncated file"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn bad_arguments_fail_cleanly() {
+    for (args, needle) in [
+        (
+            vec![
+                "eval",
+                "--method",
+                "magic",
+                "--dataset",
+                "floorplans",
+                "--out",
+                "/tmp/x",
+            ],
+            "magic",
+        ),
+        (vec!["eval", "--dataset", "nope", "--out", "/tmp/x"], "nope"),
+        (
+            vec![
+                "eval",
+                "--dataset",
+                "floorplans",
+                "--steps",
+                "0",
+                "--out",
+                "/tmp/x",
+            ],
+            "--steps",
+        ),
+        (vec!["report", "/nonexistent/dir"], "results.json"),
+        (
+            vec![
+                "record",
+                "--scene",
+                "procgen-small:no-such",
+                "--out",
+                "/tmp/x.mcap",
+            ],
+            "no-such",
+        ),
+    ] {
+        let (ok, _, err) = run(&args);
+        assert!(!ok, "{args:?} should fail");
+        assert!(!err.contains("panicked"), "{args:?} panicked: {err}");
+        assert!(
+            err.contains(needle),
+            "{args:?}: expected {needle:?} in {err}"
+        );
+    }
+}

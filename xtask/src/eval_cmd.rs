@@ -64,6 +64,9 @@ pub struct EvalArgs {
     /// instead of running them again.
     #[arg(long)]
     pub resume: bool,
+    /// Also write the table and figures (`cargo xtask report DIR`) when done.
+    #[arg(long)]
+    pub report: bool,
 }
 
 /// `results.json`.
@@ -290,5 +293,12 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         a.steps,
         path.display()
     );
+    if a.report {
+        crate::report_cmd::run(&crate::report_cmd::ReportArgs {
+            dirs: vec![a.out.clone()],
+            out: None,
+            trajectories: 4,
+        })?;
+    }
     Ok(results)
 }

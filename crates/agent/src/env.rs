@@ -225,6 +225,7 @@ pub struct ExploreEnv {
     depth_cam: Camera,
     rgb_cam: Camera,
     depth: Frame,
+    map_depth: Vec<f32>,
     rgb: Frame,
     steps: usize,
     coverage: Coverage,
@@ -285,6 +286,7 @@ impl ExploreEnv {
             depth_cam: cam(s.depth_width, s.depth_height),
             rgb_cam: cam(s.rgb_width, s.rgb_height),
             depth: Frame::new(s.depth_width, s.depth_height),
+            map_depth: Vec::new(),
             rgb: Frame::new(s.rgb_width, s.rgb_height),
             cfg,
             scene: None,
@@ -314,7 +316,9 @@ impl ExploreEnv {
         &self.explorable
     }
 
-    /// The last depth frame (mapping resolution).
+    /// The last depth frame (mapping resolution, planar metres). Unless it
+    /// doubles as the RGB frame, it is traced only up to the map's range
+    /// (`MapConfig::max_range_m`), and pixels with nothing closer read 0.
     pub fn depth(&self) -> &Frame {
         &self.depth
     }
@@ -374,19 +378,46 @@ impl ExploreEnv {
             rgb: shared,
             parallel: false,
         };
+        // The map ignores everything beyond its range (a planar depth past
+        // the range is past it horizontally too), so rays stop there unless
+        // the frame is also the RGB image.
+        let range = self.cfg.map.max_range_m;
+        let limited = !shared && self.depth_cam.max_depth_m > range;
+        let cam = if limited {
+            Camera {
+                max_depth_m: range,
+                ..self.depth_cam
+            }
+        } else {
+            self.depth_cam
+        };
         scene
             .caster
-            .render(&scene.scene, &self.depth_cam, &pose, opts, &mut self.depth);
+            .render(&scene.scene, &cam, &pose, opts, &mut self.depth);
         if shared {
             self.rgb.clone_from(&self.depth);
         }
         let t1 = Instant::now();
         self.timings.depth_s += (t1 - t).as_secs_f64();
         let k: Intrinsics = self.depth_cam.intrinsics();
+        // A ray that hit nothing within the range saw free space up to it:
+        // give the map a depth beyond the range (only the ray's direction
+        // matters there), exactly what the full-range depth would give.
+        let depth: &[f32] = if limited {
+            self.map_depth.clear();
+            self.map_depth.extend(self.depth.depth.iter().map(|&d| {
+                if d > 0.0 {
+                    d
+                } else {
+                    2.0 * range
+                }
+            }));
+            &self.map_depth
+        } else {
+            &self.depth.depth
+        };
         // Sizes match by construction.
-        let _ = self
-            .map
-            .integrate_depth(&self.depth.depth, &k, &pose, world.floor_y());
+        let _ = self.map.integrate_depth(depth, &k, &pose, world.floor_y());
         let p = world.pose();
         self.map.set_agent(p.x, p.z);
         // Shapes match by construction.

@@ -9,6 +9,7 @@ use crate::env::{Env, StepResult};
 use crate::frontier::{ChooserConfig, FrontierChooser};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
 use mapping::{Layer, MapState};
+use planning::PlannerConfig;
 
 /// One macro-action of an episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -294,6 +295,17 @@ pub fn run_frontier_with<E: Env>(
     mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction),
 ) {
     let mut runner = MacroRunner::new(*cfg);
+    // In a tight spot (pressed against furniture) the full dilation can close
+    // every way out; goals found only with half of it are driven to with a
+    // planner that dilates as little.
+    let thin_cfg = MacroConfig {
+        planner: PlannerConfig {
+            agent_radius_cells: 0.5 * cfg.planner.agent_radius_cells,
+            ..cfg.planner
+        },
+        ..*cfg
+    };
+    let mut thin_runner = MacroRunner::new(thin_cfg);
     let mut rotator = MacroRunner::new(MacroConfig {
         max_steps: cfg.max_steps.max(36),
         ..*cfg
@@ -304,6 +316,7 @@ pub fn run_frontier_with<E: Env>(
         ..fcfg.chooser
     };
     let mut last_sweep: Option<(f32, f32)> = None;
+    let mut stuck_on: Option<(usize, usize)> = None;
     // Every decision either takes a step or blacklists frontier cells, so
     // this ends; the cap guards against a bug only.
     for _ in 0..100_000 {
@@ -316,14 +329,23 @@ pub fn run_frontier_with<E: Env>(
         if !g.contains(r, c) {
             return;
         }
-        let Some(goal) = chooser.nearest(env.map(), (r as usize, c as usize), &chooser_cfg) else {
-            return;
+        let agent = (r as usize, c as usize);
+        let thin = ChooserConfig {
+            radius_cells: 0.5 * chooser_cfg.radius_cells,
+            ..chooser_cfg
+        };
+        let (goal, driver) = match chooser.nearest(env.map(), agent, &chooser_cfg) {
+            Some(goal) => (goal, &mut runner),
+            None => match chooser.nearest(env.map(), agent, &thin) {
+                Some(goal) => (goal, &mut thin_runner),
+                None => return,
+            },
         };
         let nav = MacroAction::Navigate {
             goal: goal.approach,
         };
         let start = env.steps();
-        let o = runner.run(env, nav, |e, s| {
+        let o = driver.run(env, nav, |e, s| {
             rec.step(s);
             on_step(e, s, &nav);
         });
@@ -343,21 +365,47 @@ pub fn run_frontier_with<E: Env>(
         let p = env.pose();
         let far =
             last_sweep.is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
-        if far {
-            let rot = MacroAction::Rotate {
-                angle_rad: std::f32::consts::TAU,
-            };
-            let start = env.steps();
-            let o = rotator.run(env, rot, |e, s| {
-                rec.step(s);
-                on_step(e, s, &rot);
-            });
-            rec.macro_action(start, None, rot, &o);
+        let turn = if far {
             last_sweep = Some((p.x, p.z));
+            std::f32::consts::TAU
+        } else if o.steps > 0 {
+            // Arrived by moving, which faced the goal on the way.
+            0.0
+        } else {
+            // Swept nearby already and standing at the goal: face the
+            // frontier cell.
+            let (fx, fz) = g.cell_centre(goal.frontier.0, goal.frontier.1);
+            let want = (-(fx - p.x)).atan2(-(fz - p.z));
+            planning::wrap_angle(want - p.yaw)
+        };
+        let rot = MacroAction::Rotate { angle_rad: turn };
+        let start = env.steps();
+        let r = rotator.run(env, rot, |e, s| {
+            rec.step(s);
+            on_step(e, s, &rot);
+        });
+        if r.steps > 0 {
+            rec.macro_action(start, None, rot, &r);
         }
-        if o.steps == 0 || far {
-            // What is still a frontier this close after a sweep (or when we
-            // arrived without moving) cannot be cleared from here.
+        // Arrived without a step and still a frontier after looking at it:
+        // it cannot be cleared from here (seen too obliquely, or a sliver
+        // behind an edge). Only this frontier goes, not its neighbourhood.
+        let still = env
+            .map()
+            .layer(Layer::Frontier)
+            .get(goal.frontier.0, goal.frontier.1);
+        if o.steps == 0 && still && stuck_on == Some(goal.frontier) {
+            env.map_mut().blacklist_disk(
+                goal.frontier.0,
+                goal.frontier.1,
+                cfg.blacklist_radius_cells,
+            );
+        }
+        stuck_on = (o.steps == 0 && still).then_some(goal.frontier);
+        if far {
+            // After a full sweep, frontier cells this close that are still
+            // frontiers (slivers behind furniture, corners seen edge-on)
+            // cannot be cleared from here.
             clear_near(env.map_mut(), (p.x, p.z), fcfg.clear_radius_m);
         }
     }

@@ -87,11 +87,16 @@ impl FrontierChooser {
         for d in &mut self.traversable {
             *d = !*d;
         }
-        // The agent stands where it stands, whatever the dilation says.
-        for dr in -2i64..=2 {
-            for dc in -2i64..=2 {
+        // The agent stands where it stands, whatever the dilation says: the
+        // cells around its centre that are not obstacles are free.
+        let k = 2i64;
+        for dr in -k..=k {
+            for dc in -k..=k {
                 let (r, c) = (agent.0 as i64 + dr, agent.1 as i64 + dc);
-                if g.contains(r, c) && !self.blocked[r as usize * cols + c as usize] {
+                if dr * dr + dc * dc <= k * k
+                    && g.contains(r, c)
+                    && !self.blocked[r as usize * cols + c as usize]
+                {
                     self.traversable[r as usize * cols + c as usize] = true;
                 }
             }

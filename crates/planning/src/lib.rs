@@ -14,7 +14,7 @@ mod fmm;
 mod heap;
 mod planner;
 
-pub use control::{steer, Command, Progress, ProgressMonitor};
+pub use control::{steer, wrap_angle, Command, Progress, ProgressMonitor};
 pub use descent::{descend, Descent};
 pub use dilate::{dilate_disk, DilateScratch};
 pub use fmm::{Fmm, Order, SolveOptions, SolveStats, Stop};

@@ -111,6 +111,8 @@ impl Planner {
     /// window (grown by the agent radius) are queried and dilated, so a
     /// plan costs in proportion to the window, not the map; the
     /// [`Planner::traversable`] mask is then valid inside that window only.
+    /// The window never changes reachability: when no path exists inside
+    /// it (the way round leaves the window), the whole grid is solved.
     ///
     /// # Errors
     /// A goal or agent outside the grid.
@@ -122,6 +124,23 @@ impl Planner {
         agent: (usize, usize),
         goal: (usize, usize),
     ) -> Result<Plan, PlanError> {
+        let margin = self.config.window_margin;
+        let plan = self.plan_in(&blocked, rows, cols, agent, goal, margin)?;
+        if plan.distance.is_none() && margin.is_some() {
+            return self.plan_in(&blocked, rows, cols, agent, goal, None);
+        }
+        Ok(plan)
+    }
+
+    fn plan_in(
+        &mut self,
+        blocked: &impl Fn(usize, usize) -> bool,
+        rows: usize,
+        cols: usize,
+        agent: (usize, usize),
+        goal: (usize, usize),
+        window_margin: Option<usize>,
+    ) -> Result<Plan, PlanError> {
         if goal.0 >= rows || goal.1 >= cols {
             return Err(PlanError::GoalOutside { goal, rows, cols });
         }
@@ -132,10 +151,7 @@ impl Planner {
                 cols,
             });
         }
-        let window = self
-            .config
-            .window_margin
-            .and_then(|m| Window::around(&[agent, goal], m, rows, cols));
+        let window = window_margin.and_then(|m| Window::around(&[agent, goal], m, rows, cols));
         // The region to dilate: the window grown by the radius (whole grid
         // without a window).
         let grow = self.config.agent_radius_cells.max(0.0).ceil() as usize + 1;

@@ -3,4 +3,45 @@
 //! ResNet18 in torchvision's layout, SGD and Adam, and safetensors checkpoints,
 //! built on faer's matrix kernels.
 //!
-//! Status: not yet implemented; see `docs/ARCHITECTURE.md`.
+//! A forward pass runs on a [`Graph`] (a Wengert list: nodes in push order,
+//! so backward is one reverse loop). Parameters live in a [`ParamStore`] under
+//! PyTorch's dotted names; the graph reads them in place and
+//! [`Graph::backward`] writes their gradients into a [`Grads`]. A graph made
+//! with [`Graph::no_grad`] keeps values only: rollouts and evaluation pay no
+//! backward bookkeeping. Buffers come from a [`Workspace`] that a training
+//! loop hands from one step to the next, so repeated steps reuse memory.
+//!
+//! The crate does no I/O: checkpoints are bytes in, bytes out
+//! ([`ParamStore::to_safetensors`], [`ParamStore::load_safetensors`]).
+
+mod error;
+mod graph;
+mod kernels;
+pub mod models;
+mod optim;
+mod params;
+mod rng;
+mod tensor;
+
+pub use error::NnError;
+pub use graph::{Graph, Var, Workspace};
+pub use optim::{clip_grad_norm, Adam, AdamConfig, Sgd, SgdConfig};
+pub use params::{read_all, read_view, Grads, Kind, ParamId, ParamStore};
+pub use rng::Rng;
+pub use tensor::Tensor;
+
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+static THREADS: AtomicUsize = AtomicUsize::new(1);
+
+/// Threads the matrix kernels and the im2col loops may use (1 = sequential;
+/// 0 = all of rayon's pool). The default is 1: parallel environments
+/// usually own the cores.
+pub fn set_threads(n: usize) {
+    THREADS.store(n, Ordering::Relaxed);
+}
+
+/// The thread setting of [`set_threads`].
+pub fn threads() -> usize {
+    THREADS.load(Ordering::Relaxed)
+}

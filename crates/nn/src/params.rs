@@ -1,0 +1,335 @@
+//! Parameters and buffers under PyTorch's dotted names, their gradients, and
+//! safetensors (de)serialisation.
+
+use std::collections::HashMap;
+
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+
+use crate::{NnError, Tensor};
+
+/// Index of an entry of a [`ParamStore`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct ParamId(pub(crate) usize);
+
+impl ParamId {
+    /// Position in the store.
+    pub fn index(self) -> usize {
+        self.0
+    }
+}
+
+/// What an entry is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    /// Trained by the optimiser; has a gradient.
+    Param,
+    /// State that is saved but not trained (batch-norm running statistics).
+    Buffer,
+    /// An integer counter saved as `I64` (`num_batches_tracked`).
+    Counter,
+}
+
+#[derive(Clone, Debug)]
+struct Entry {
+    name: String,
+    kind: Kind,
+    value: Tensor,
+}
+
+/// Named parameters and buffers in creation order.
+#[derive(Clone, Debug, Default)]
+pub struct ParamStore {
+    entries: Vec<Entry>,
+    index: HashMap<String, usize>,
+}
+
+impl ParamStore {
+    /// An empty store.
+    pub fn new() -> ParamStore {
+        ParamStore::default()
+    }
+
+    /// Adds an entry.
+    ///
+    /// # Errors
+    /// The name is taken.
+    pub fn add(&mut self, name: &str, kind: Kind, value: Tensor) -> Result<ParamId, NnError> {
+        if self.index.contains_key(name) {
+            return Err(NnError::Param {
+                name: name.into(),
+                what: "defined twice".into(),
+            });
+        }
+        let id = self.entries.len();
+        self.entries.push(Entry {
+            name: name.into(),
+            kind,
+            value,
+        });
+        self.index.insert(name.into(), id);
+        Ok(ParamId(id))
+    }
+
+    /// Number of entries.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether there is no entry.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// The id of `name`.
+    pub fn id(&self, name: &str) -> Option<ParamId> {
+        self.index.get(name).map(|&i| ParamId(i))
+    }
+
+    /// All ids in creation order.
+    pub fn ids(&self) -> impl Iterator<Item = ParamId> + '_ {
+        (0..self.entries.len()).map(ParamId)
+    }
+
+    /// The name of `id`.
+    pub fn name(&self, id: ParamId) -> &str {
+        &self.entries[id.0].name
+    }
+
+    /// The kind of `id`.
+    pub fn kind(&self, id: ParamId) -> Kind {
+        self.entries[id.0].kind
+    }
+
+    /// The value of `id`.
+    pub fn get(&self, id: ParamId) -> &Tensor {
+        &self.entries[id.0].value
+    }
+
+    /// The value of `id`, mutable.
+    pub fn get_mut(&mut self, id: ParamId) -> &mut Tensor {
+        &mut self.entries[id.0].value
+    }
+
+    /// The value of `name`.
+    pub fn by_name(&self, name: &str) -> Option<&Tensor> {
+        self.id(name).map(|id| self.get(id))
+    }
+
+    /// Number of trainable scalars.
+    pub fn num_trainable(&self) -> usize {
+        self.entries
+            .iter()
+            .filter(|e| e.kind == Kind::Param)
+            .map(|e| e.value.numel())
+            .sum()
+    }
+
+    /// Serialises every entry (parameters, buffers, counters) as
+    /// safetensors bytes, with `metadata` in the header.
+    ///
+    /// # Errors
+    /// Serialisation failed (cannot happen for well-formed tensors).
+    pub fn to_safetensors(&self, metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>, NnError> {
+        let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = self
+            .entries
+            .iter()
+            .map(|e| match e.kind {
+                Kind::Counter => (
+                    e.name.clone(),
+                    Dtype::I64,
+                    e.value.shape().to_vec(),
+                    e.value
+                        .data()
+                        .iter()
+                        .flat_map(|&v| (v as i64).to_le_bytes())
+                        .collect(),
+                ),
+                _ => (
+                    e.name.clone(),
+                    Dtype::F32,
+                    e.value.shape().to_vec(),
+                    e.value.data().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                ),
+            })
+            .collect();
+        let views = bytes
+            .iter()
+            .map(|(n, d, s, b)| {
+                TensorView::new(*d, s.clone(), b).map(|v| (n.as_str(), v)).map_err(|e| NnError::SafeTensors {
+                    tensor: Some(n.clone()),
+                    what: e.to_string(),
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        safetensors::serialize(views, metadata).map_err(|e| NnError::SafeTensors {
+            tensor: None,
+            what: e.to_string(),
+        })
+    }
+
+    /// Loads entries by name from safetensors bytes. With `strict`, every
+    /// entry of the store must be present and every tensor of the file must
+    /// be an entry; otherwise missing entries keep their values and extra
+    /// tensors are ignored. Shapes must match. `prefix` is prepended to
+    /// the store's names when looking them up in the file (e.g. `"w."`).
+    /// Returns the names loaded.
+    ///
+    /// # Errors
+    /// Unreadable bytes (truncated, bad header), a tensor whose shape or
+    /// dtype does not fit, a missing or extra tensor under `strict`; the
+    /// error names the tensor.
+    pub fn load_safetensors(&mut self, bytes: &[u8], prefix: &str, strict: bool) -> Result<Vec<String>, NnError> {
+        let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::SafeTensors {
+            tensor: None,
+            what: e.to_string(),
+        })?;
+        let mut loaded = Vec::new();
+        for e in &mut self.entries {
+            let key = format!("{prefix}{}", e.name);
+            let view = match st.tensor(&key) {
+                Ok(v) => v,
+                Err(_) if !strict => continue,
+                Err(_) => {
+                    return Err(NnError::SafeTensors {
+                        tensor: Some(key),
+                        what: "missing from the file".into(),
+                    })
+                }
+            };
+            let t = read_view(&key, &view)?;
+            if t.shape() != e.value.shape() {
+                return Err(NnError::SafeTensors {
+                    tensor: Some(key),
+                    what: format!("shape {:?} in the file, the model needs {:?}", t.shape(), e.value.shape()),
+                });
+            }
+            e.value = t;
+            loaded.push(key);
+        }
+        if strict {
+            for (name, _) in st.tensors() {
+                let ours = name.strip_prefix(prefix).is_some_and(|n| self.index.contains_key(n));
+                if !ours {
+                    return Err(NnError::SafeTensors {
+                        tensor: Some(name),
+                        what: "not a parameter or buffer of the model".into(),
+                    });
+                }
+            }
+        }
+        Ok(loaded)
+    }
+}
+
+/// Reads one tensor of a safetensors file as `f32` (F32, F64, F16, BF16,
+/// I64, I32 are converted).
+///
+/// # Errors
+/// An unsupported dtype; the error names the tensor.
+pub fn read_view(name: &str, view: &TensorView<'_>) -> Result<Tensor, NnError> {
+    let b = view.data();
+    let data: Vec<f32> = match view.dtype() {
+        Dtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::F64 => b
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+            .collect(),
+        Dtype::I64 => b
+            .chunks_exact(8)
+            .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+            .collect(),
+        Dtype::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect(),
+        Dtype::BF16 => b
+            .chunks_exact(2)
+            .map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16))
+            .collect(),
+        Dtype::F16 => b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+        other => {
+            return Err(NnError::SafeTensors {
+                tensor: Some(name.into()),
+                what: format!("dtype {other:?} is not supported"),
+            })
+        }
+    };
+    Tensor::new(view.shape(), data).map_err(|e| NnError::SafeTensors {
+        tensor: Some(name.into()),
+        what: e.to_string(),
+    })
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = (h >> 10) & 0x1f;
+    let man = u32::from(h & 0x3ff);
+    let bits = match exp {
+        0 if man == 0 => sign,
+        0 => {
+            // Subnormal: normalise.
+            let mut e = 127 - 15 + 1;
+            let mut m = man;
+            while m & 0x400 == 0 {
+                m <<= 1;
+                e -= 1;
+            }
+            sign | ((e as u32) << 23) | ((m & 0x3ff) << 13)
+        }
+        0x1f => sign | 0x7f80_0000 | (man << 13),
+        _ => sign | ((u32::from(exp) + 127 - 15) << 23) | (man << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// Reads every tensor of safetensors bytes as `f32`, by name.
+///
+/// # Errors
+/// Unreadable bytes or an unsupported dtype.
+pub fn read_all(bytes: &[u8]) -> Result<HashMap<String, Tensor>, NnError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::SafeTensors {
+        tensor: None,
+        what: e.to_string(),
+    })?;
+    st.tensors()
+        .into_iter()
+        .map(|(n, v)| read_view(&n, &v).map(|t| (n, t)))
+        .collect()
+}
+
+/// Gradients of the trainable entries of a store, by [`ParamId`]; reused
+/// from step to step.
+#[derive(Clone, Debug, Default)]
+pub struct Grads {
+    pub(crate) g: Vec<Option<Tensor>>,
+}
+
+impl Grads {
+    /// Empty gradients.
+    pub fn new() -> Grads {
+        Grads::default()
+    }
+
+    /// The gradient of `id`, when one was computed.
+    pub fn get(&self, id: ParamId) -> Option<&Tensor> {
+        self.g.get(id.0).and_then(Option::as_ref)
+    }
+
+    /// Sets every gradient to zero (keeping the buffers).
+    pub fn zero(&mut self) {
+        for t in self.g.iter_mut().flatten() {
+            t.data_mut().fill(0.0);
+        }
+    }
+
+    /// All gradients, mutable.
+    pub fn iter_mut(&mut self) -> impl Iterator<Item = &mut Tensor> {
+        self.g.iter_mut().flatten()
+    }
+
+    /// The accumulation buffer of `id` shaped like `like`.
+    pub(crate) fn slot(&mut self, id: ParamId, like: &[usize]) -> &mut Tensor {
+        if self.g.len() <= id.0 {
+            self.g.resize(id.0 + 1, None);
+        }
+        self.g[id.0].get_or_insert_with(|| Tensor::zeros(like))
+    }
+}

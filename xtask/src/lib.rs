@@ -6,6 +6,7 @@ pub mod bench;
 pub mod eval_cmd;
 pub mod fmm_cmd;
 pub mod grid;
+pub mod nn_check;
 pub mod npy;
 pub mod record_cmd;
 pub mod render_cmd;

@@ -32,6 +32,9 @@ enum Command {
     /// Renders one RGB-D frame of a scene: depth.npy (float32, planar
     /// metres) and rgb.png; with --repeat, prints the throughput.
     Render(xtask::render_cmd::RenderArgs),
+    /// Checks ResNet18 or the map encoder against reference tensors
+    /// (PyTorch): eval and train outputs, gradients; fails above tolerance.
+    NnCheck(xtask::nn_check::NnCheckArgs),
     /// Lists a dataset's scenes (triangles, size, explorable area); can draw
     /// each from above.
     Scenes(xtask::scenes_cmd::ScenesArgs),
@@ -46,6 +49,7 @@ fn main() -> std::process::ExitCode {
         Command::Record(a) => xtask::record_cmd::run(a),
         Command::Report(a) => xtask::report_cmd::run(a),
         Command::Render(a) => xtask::render_cmd::run(a),
+        Command::NnCheck(a) => xtask::nn_check::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
     };
     match result {

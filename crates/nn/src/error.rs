@@ -48,7 +48,12 @@ pub enum NnError {
 }
 
 impl NnError {
-    pub(crate) fn shape(op: &'static str, detail: impl Into<String>, a: &[usize], b: &[usize]) -> NnError {
+    pub(crate) fn shape(
+        op: &'static str,
+        detail: impl Into<String>,
+        a: &[usize],
+        b: &[usize],
+    ) -> NnError {
         NnError::Shape {
             op,
             detail: detail.into(),

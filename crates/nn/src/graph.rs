@@ -48,34 +48,77 @@ struct Node {
 enum Op {
     Leaf,
     Param(ParamId),
-    Conv { x: Var, w: Var, b: Option<Var>, win: Window },
-    Bn { x: Var, w: Var, b: Var, xhat: Tensor, inv_std: Vec<f32>, train: bool },
+    Conv {
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        win: Window,
+    },
+    Bn {
+        x: Var,
+        w: Var,
+        b: Var,
+        xhat: Tensor,
+        inv_std: Vec<f32>,
+        train: bool,
+    },
     Relu(Var),
     Sigmoid(Var),
     Tanh(Var),
     Exp(Var),
-    MaxPool { x: Var, arg: Vec<u32> },
-    AvgPool { x: Var, oh: usize, ow: usize },
-    Linear { x: Var, w: Var, b: Option<Var> },
+    MaxPool {
+        x: Var,
+        arg: Vec<u32>,
+    },
+    AvgPool {
+        x: Var,
+        oh: usize,
+        ow: usize,
+    },
+    Linear {
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+    },
     Add(Var, Var),
     Sub(Var, Var),
     Mul(Var, Var),
     Scale(Var, f32),
     Offset(Var),
-    Clamp { x: Var, lo: f32, hi: f32 },
+    Clamp {
+        x: Var,
+        lo: f32,
+        hi: f32,
+    },
     Minimum(Var, Var),
-    Concat { parts: Vec<Var>, outer: usize },
+    Concat {
+        parts: Vec<Var>,
+        outer: usize,
+    },
     Reshape(Var),
     Softmax(Var),
     LogSoftmax(Var),
-    Gather { x: Var, idx: Vec<usize> },
+    Gather {
+        x: Var,
+        idx: Vec<usize>,
+    },
     SumLast(Var),
-    BroadcastRows { x: Var },
+    BroadcastRows {
+        x: Var,
+    },
     Sum(Var),
     Mean(Var),
     Mse(Var, Var),
-    Huber { a: Var, b: Var, delta: f32 },
-    GaussLogProb { mean: Var, log_std: Var, x: Var },
+    Huber {
+        a: Var,
+        b: Var,
+        delta: f32,
+    },
+    GaussLogProb {
+        mean: Var,
+        log_std: Var,
+        x: Var,
+    },
 }
 
 /// A forward pass being recorded (or, with [`Graph::no_grad`], only
@@ -88,6 +131,7 @@ pub struct Graph<'p> {
     record: bool,
     train: bool,
     updates: Vec<(ParamId, Tensor)>,
+    leaf_grads: Vec<(Var, Tensor)>,
 }
 
 /// A tensor in a pooled buffer: the smallest one that is large enough.
@@ -145,6 +189,7 @@ impl<'p> Graph<'p> {
             record: true,
             train: false,
             updates: Vec::new(),
+            leaf_grads: Vec::new(),
         }
     }
 
@@ -181,7 +226,13 @@ impl<'p> Graph<'p> {
 
     /// Ends the graph; its buffers go back to a workspace for the next one.
     pub fn into_workspace(self) -> Workspace {
-        let Graph { mut nodes, mut pool, .. } = self;
+        let Graph {
+            mut nodes,
+            mut pool,
+            leaf_grads,
+            ..
+        } = self;
+        pool.extend(leaf_grads.into_iter().map(|(_, t)| t.into_data()));
         for n in nodes.drain(..) {
             if let Val::Own(t) = n.val {
                 pool.push(t.into_data());
@@ -244,6 +295,21 @@ impl<'p> Graph<'p> {
         self.push(t, Op::Leaf, false)
     }
 
+    /// An input whose gradient [`Graph::backward`] keeps
+    /// ([`Graph::leaf_grad`]).
+    pub fn leaf(&mut self, t: Tensor) -> Var {
+        let grad = self.record;
+        self.push(t, Op::Leaf, grad)
+    }
+
+    /// The gradient of a [`Graph::leaf`] after backward.
+    pub fn leaf_grad(&self, v: Var) -> Option<&Tensor> {
+        self.leaf_grads
+            .iter()
+            .find(|(w, _)| *w == v)
+            .map(|(_, t)| t)
+    }
+
     /// A copy of `t` as a constant input, in a pooled buffer.
     pub fn input_from(&mut self, t: &Tensor) -> Var {
         let mut o = self.alloc(t.shape(), 0.0);
@@ -272,7 +338,12 @@ impl<'p> Graph<'p> {
 
     fn same_shape(&self, op: &'static str, a: Var, b: Var) -> Result<(), NnError> {
         if self.shape(a) != self.shape(b) {
-            return Err(NnError::shape(op, "shapes must be equal", self.shape(a), self.shape(b)));
+            return Err(NnError::shape(
+                op,
+                "shapes must be equal",
+                self.shape(a),
+                self.shape(b),
+            ));
         }
         Ok(())
     }
@@ -282,28 +353,71 @@ impl<'p> Graph<'p> {
     ///
     /// # Errors
     /// Shapes that do not fit; the message names both.
-    pub fn conv2d(&mut self, x: Var, w: Var, b: Option<Var>, stride: usize, pad: usize) -> Result<Var, NnError> {
+    pub fn conv2d(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Var, NnError> {
         let xs = self.dims4("conv2d", x)?;
         let ws = self.dims4("conv2d", w)?;
         if ws[1] != xs[1] {
-            return Err(NnError::shape("conv2d", "input channels differ from the weight's", &xs, &ws));
+            return Err(NnError::shape(
+                "conv2d",
+                "input channels differ from the weight's",
+                &xs,
+                &ws,
+            ));
         }
         if let Some(b) = b {
             if self.shape(b) != [ws[0]] {
-                return Err(NnError::shape("conv2d", "bias must be [out channels]", self.shape(b), &ws));
+                return Err(NnError::shape(
+                    "conv2d",
+                    "bias must be [out channels]",
+                    self.shape(b),
+                    &ws,
+                ));
             }
         }
-        let win = Window::new(xs, ws[2], ws[3], stride, pad)
-            .ok_or_else(|| NnError::shape("conv2d", "kernel larger than the padded input, or stride 0", &xs, &ws))?;
+        let win = Window::new(xs, ws[2], ws[3], stride, pad).ok_or_else(|| {
+            NnError::shape(
+                "conv2d",
+                "kernel larger than the padded input, or stride 0",
+                &xs,
+                &ws,
+            )
+        })?;
         let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
         let mut cols = self.alloc(&[ckk, nl], 0.0);
         im2col(self.value(x).data(), &win, cols.data_mut());
         let mut y = self.alloc(&[win.n, o, win.oh, win.ow], 0.0);
         if win.n == 1 {
-            gemm(y.data_mut(), o, l, ckk, self.value(w).data(), false, cols.data(), false, false);
+            gemm(
+                y.data_mut(),
+                o,
+                l,
+                ckk,
+                self.value(w).data(),
+                false,
+                cols.data(),
+                false,
+                false,
+            );
         } else {
             let mut tmp = self.alloc(&[o, nl], 0.0);
-            gemm(tmp.data_mut(), o, nl, ckk, self.value(w).data(), false, cols.data(), false, false);
+            gemm(
+                tmp.data_mut(),
+                o,
+                nl,
+                ckk,
+                self.value(w).data(),
+                false,
+                cols.data(),
+                false,
+                false,
+            );
             let (t, yd) = (tmp.data(), y.data_mut());
             for n in 0..win.n {
                 for oc in 0..o {
@@ -346,7 +460,12 @@ impl<'p> Graph<'p> {
         let c = xs[1];
         for v in [w, b] {
             if self.shape(v) != [c] {
-                return Err(NnError::shape("batch_norm", "weight and bias must be [channels]", self.shape(v), &xs));
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "weight and bias must be [channels]",
+                    self.shape(v),
+                    &xs,
+                ));
             }
         }
         for id in [running_mean, running_var] {
@@ -365,14 +484,22 @@ impl<'p> Graph<'p> {
         let mut inv_std = self.alloc(&[c], 0.0).into_data();
         if self.train {
             if m < 2 {
-                return Err(NnError::shape("batch_norm", "training needs more than one value per channel", &xs, &[]));
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "training needs more than one value per channel",
+                    &xs,
+                    &[],
+                ));
             }
             let xv = self.value(x).data();
             let mut var = vec![0.0f32; c];
             for ch in 0..c {
                 let mut s = 0.0f64;
                 for i in 0..n {
-                    s += xv[(i * c + ch) * hw..][..hw].iter().map(|&v| f64::from(v)).sum::<f64>();
+                    s += xv[(i * c + ch) * hw..][..hw]
+                        .iter()
+                        .map(|&v| f64::from(v))
+                        .sum::<f64>();
                 }
                 let mu = s / m as f64;
                 let mut q = 0.0f64;
@@ -389,7 +516,9 @@ impl<'p> Graph<'p> {
             let rm = self.params.get(running_mean).data();
             let rv = self.params.get(running_var).data();
             let unbias = m as f32 / (m as f32 - 1.0);
-            let new_m: Vec<f32> = (0..c).map(|i| (1.0 - BN_MOMENTUM) * rm[i] + BN_MOMENTUM * mean[i]).collect();
+            let new_m: Vec<f32> = (0..c)
+                .map(|i| (1.0 - BN_MOMENTUM) * rm[i] + BN_MOMENTUM * mean[i])
+                .collect();
             let new_v: Vec<f32> = (0..c)
                 .map(|i| (1.0 - BN_MOMENTUM) * rv[i] + BN_MOMENTUM * var[i] * unbias)
                 .collect();
@@ -411,9 +540,17 @@ impl<'p> Graph<'p> {
         let mut y = self.alloc(&xs, 0.0);
         let grad = self.needs(x) || self.needs(w) || self.needs(b);
         let keep = self.record && grad;
-        let mut xhat = if keep { self.alloc(&xs, 0.0) } else { Tensor::default() };
+        let mut xhat = if keep {
+            self.alloc(&xs, 0.0)
+        } else {
+            Tensor::default()
+        };
         {
-            let (xv, wv, bv) = (self.value(x).data(), self.value(w).data(), self.value(b).data());
+            let (xv, wv, bv) = (
+                self.value(x).data(),
+                self.value(w).data(),
+                self.value(b).data(),
+            );
             let yd = y.data_mut();
             for i in 0..n {
                 for ch in 0..c {
@@ -437,7 +574,18 @@ impl<'p> Graph<'p> {
             }
         }
         let train = self.train;
-        Ok(self.push(y, Op::Bn { x, w, b, xhat, inv_std, train }, grad))
+        Ok(self.push(
+            y,
+            Op::Bn {
+                x,
+                w,
+                b,
+                xhat,
+                inv_std,
+                train,
+            },
+            grad,
+        ))
     }
 
     fn unary(&mut self, x: Var, f: impl Fn(f32) -> f32, op: Op) -> Var {
@@ -492,7 +640,14 @@ impl<'p> Graph<'p> {
         let xs = self.dims4("max_pool2d", x)?;
         let win = Window::new(xs, k, k, s, p)
             .filter(|_| 2 * p <= k)
-            .ok_or_else(|| NnError::shape("max_pool2d", format!("kernel {k}, stride {s}, padding {p} do not fit"), &xs, &[]))?;
+            .ok_or_else(|| {
+                NnError::shape(
+                    "max_pool2d",
+                    format!("kernel {k}, stride {s}, padding {p} do not fit"),
+                    &xs,
+                    &[],
+                )
+            })?;
         let mut y = self.alloc(&[xs[0], xs[1], win.oh, win.ow], 0.0);
         let mut arg = vec![0u32; y.numel()];
         max_pool(self.value(x).data(), &win, y.data_mut(), &mut arg);
@@ -507,7 +662,12 @@ impl<'p> Graph<'p> {
     pub fn adaptive_avg_pool2d(&mut self, x: Var, oh: usize, ow: usize) -> Result<Var, NnError> {
         let [n, c, h, w] = self.dims4("adaptive_avg_pool2d", x)?;
         if oh == 0 || ow == 0 || h == 0 || w == 0 {
-            return Err(NnError::shape("adaptive_avg_pool2d", "empty input or output", &[n, c, h, w], &[oh, ow]));
+            return Err(NnError::shape(
+                "adaptive_avg_pool2d",
+                "empty input or output",
+                &[n, c, h, w],
+                &[oh, ow],
+            ));
         }
         let mut y = self.alloc(&[n, c, oh, ow], 0.0);
         {
@@ -539,18 +699,43 @@ impl<'p> Graph<'p> {
     pub fn linear(&mut self, x: Var, w: Var, b: Option<Var>) -> Result<Var, NnError> {
         let (xs, ws) = (self.shape(x).to_vec(), self.shape(w).to_vec());
         let (&[n, i], &[o, wi]) = (xs.as_slice(), ws.as_slice()) else {
-            return Err(NnError::shape("linear", "input [N, in] and weight [out, in] expected", &xs, &ws));
+            return Err(NnError::shape(
+                "linear",
+                "input [N, in] and weight [out, in] expected",
+                &xs,
+                &ws,
+            ));
         };
         if i != wi {
-            return Err(NnError::shape("linear", "input features differ from the weight's", &xs, &ws));
+            return Err(NnError::shape(
+                "linear",
+                "input features differ from the weight's",
+                &xs,
+                &ws,
+            ));
         }
         if let Some(b) = b {
             if self.shape(b) != [o] {
-                return Err(NnError::shape("linear", "bias must be [out]", self.shape(b), &ws));
+                return Err(NnError::shape(
+                    "linear",
+                    "bias must be [out]",
+                    self.shape(b),
+                    &ws,
+                ));
             }
         }
         let mut y = self.alloc(&[n, o], 0.0);
-        gemm(y.data_mut(), n, o, i, self.value(x).data(), false, self.value(w).data(), true, false);
+        gemm(
+            y.data_mut(),
+            n,
+            o,
+            i,
+            self.value(x).data(),
+            false,
+            self.value(w).data(),
+            true,
+            false,
+        );
         if let Some(b) = b {
             let bv = self.value(b).data();
             for row in y.data_mut().chunks_mut(o) {
@@ -561,10 +746,22 @@ impl<'p> Graph<'p> {
         Ok(self.push(y, Op::Linear { x, w, b }, grad))
     }
 
-    fn binary(&mut self, op_name: &'static str, a: Var, b: Var, f: impl Fn(f32, f32) -> f32, op: Op) -> Result<Var, NnError> {
+    fn binary(
+        &mut self,
+        op_name: &'static str,
+        a: Var,
+        b: Var,
+        f: impl Fn(f32, f32) -> f32,
+        op: Op,
+    ) -> Result<Var, NnError> {
         self.same_shape(op_name, a, b)?;
         let mut y = self.alloc(self.shape(a).to_vec().as_slice(), 0.0);
-        for ((o, &p), &q) in y.data_mut().iter_mut().zip(self.value(a).data()).zip(self.value(b).data()) {
+        for ((o, &p), &q) in y
+            .data_mut()
+            .iter_mut()
+            .zip(self.value(a).data())
+            .zip(self.value(b).data())
+        {
             *o = f(p, q);
         }
         let grad = self.needs(a) || self.needs(b);
@@ -615,13 +812,23 @@ impl<'p> Graph<'p> {
         };
         let s0 = self.shape(first).to_vec();
         if s0.len() < 2 {
-            return Err(NnError::shape("concat", "parts need at least 2 dimensions", &s0, &[]));
+            return Err(NnError::shape(
+                "concat",
+                "parts need at least 2 dimensions",
+                &s0,
+                &[],
+            ));
         }
         let mut d = 0;
         for &p in parts {
             let s = self.shape(p);
             if s.len() != s0.len() || s[0] != s0[0] || s[2..] != s0[2..] {
-                return Err(NnError::shape("concat", "parts differ outside dimension 1", &s0, s));
+                return Err(NnError::shape(
+                    "concat",
+                    "parts differ outside dimension 1",
+                    &s0,
+                    s,
+                ));
             }
             d += s[1];
         }
@@ -640,7 +847,14 @@ impl<'p> Graph<'p> {
             at += inner;
         }
         let grad = parts.iter().any(|&p| self.needs(p));
-        Ok(self.push(y, Op::Concat { parts: parts.to_vec(), outer }, grad))
+        Ok(self.push(
+            y,
+            Op::Concat {
+                parts: parts.to_vec(),
+                outer,
+            },
+            grad,
+        ))
     }
 
     /// The same values under `shape`.
@@ -649,7 +863,12 @@ impl<'p> Graph<'p> {
     /// Element counts differ.
     pub fn reshape(&mut self, x: Var, shape: &[usize]) -> Result<Var, NnError> {
         if shape.iter().product::<usize>() != self.value(x).numel() {
-            return Err(NnError::shape("reshape", "element counts differ", self.shape(x), shape));
+            return Err(NnError::shape(
+                "reshape",
+                "element counts differ",
+                self.shape(x),
+                shape,
+            ));
         }
         let mut y = self.alloc(shape, 0.0);
         y.data_mut().copy_from_slice(self.value(x).data());
@@ -664,7 +883,12 @@ impl<'p> Graph<'p> {
     pub fn flatten(&mut self, x: Var) -> Result<Var, NnError> {
         let s = self.shape(x).to_vec();
         let Some(&n) = s.first() else {
-            return Err(NnError::shape("flatten", "cannot flatten a scalar", &s, &[]));
+            return Err(NnError::shape(
+                "flatten",
+                "cannot flatten a scalar",
+                &s,
+                &[],
+            ));
         };
         self.reshape(x, &[n, s[1..].iter().product()])
     }
@@ -672,7 +896,12 @@ impl<'p> Graph<'p> {
     fn last_dim(&self, op: &'static str, x: Var) -> Result<usize, NnError> {
         match self.shape(x).last() {
             Some(&k) if k > 0 => Ok(k),
-            _ => Err(NnError::shape(op, "needs a non-empty last dimension", self.shape(x), &[])),
+            _ => Err(NnError::shape(
+                op,
+                "needs a non-empty last dimension",
+                self.shape(x),
+                &[],
+            )),
         }
     }
 
@@ -695,18 +924,29 @@ impl<'p> Graph<'p> {
     fn softmax_impl(&mut self, x: Var, log: bool) -> Result<Var, NnError> {
         let k = self.last_dim(if log { "log_softmax" } else { "softmax" }, x)?;
         let mut y = self.alloc(self.shape(x).to_vec().as_slice(), 0.0);
-        for (src, dst) in self.value(x).data().chunks(k).zip(y.data_mut().chunks_mut(k)) {
+        for (src, dst) in self
+            .value(x)
+            .data()
+            .chunks(k)
+            .zip(y.data_mut().chunks_mut(k))
+        {
             let m = src.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
             let s: f32 = src.iter().map(|&v| (v - m).exp()).sum();
             if log {
                 let ls = s.ln();
                 dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v - m - ls);
             } else {
-                dst.iter_mut().zip(src).for_each(|(d, &v)| *d = (v - m).exp() / s);
+                dst.iter_mut()
+                    .zip(src)
+                    .for_each(|(d, &v)| *d = (v - m).exp() / s);
             }
         }
         let grad = self.needs(x);
-        let op = if log { Op::LogSoftmax(x) } else { Op::Softmax(x) };
+        let op = if log {
+            Op::LogSoftmax(x)
+        } else {
+            Op::Softmax(x)
+        };
         Ok(self.push(y, op, grad))
     }
 
@@ -717,10 +957,20 @@ impl<'p> Graph<'p> {
     pub fn gather(&mut self, x: Var, idx: &[usize]) -> Result<Var, NnError> {
         let s = self.shape(x).to_vec();
         let &[n, k] = s.as_slice() else {
-            return Err(NnError::shape("gather", "expected [N, K]", &s, &[idx.len()]));
+            return Err(NnError::shape(
+                "gather",
+                "expected [N, K]",
+                &s,
+                &[idx.len()],
+            ));
         };
         if idx.len() != n || idx.iter().any(|&i| i >= k) {
-            return Err(NnError::shape("gather", "one index below K per row expected", &s, &[idx.len()]));
+            return Err(NnError::shape(
+                "gather",
+                "one index below K per row expected",
+                &s,
+                &[idx.len()],
+            ));
         }
         let mut y = self.alloc(&[n], 0.0);
         let xv = self.value(x).data();
@@ -728,7 +978,14 @@ impl<'p> Graph<'p> {
             *o = xv[r * k + i];
         }
         let grad = self.needs(x);
-        Ok(self.push(y, Op::Gather { x, idx: idx.to_vec() }, grad))
+        Ok(self.push(
+            y,
+            Op::Gather {
+                x,
+                idx: idx.to_vec(),
+            },
+            grad,
+        ))
     }
 
     /// Sum over the last dimension.
@@ -752,7 +1009,12 @@ impl<'p> Graph<'p> {
     /// `x` is not 1-d.
     pub fn broadcast_rows(&mut self, x: Var, n: usize) -> Result<Var, NnError> {
         let &[d] = self.shape(x) else {
-            return Err(NnError::shape("broadcast_rows", "expected a 1-d input", self.shape(x), &[n]));
+            return Err(NnError::shape(
+                "broadcast_rows",
+                "expected a 1-d input",
+                self.shape(x),
+                &[n],
+            ));
         };
         let mut y = self.alloc(&[n, d], 0.0);
         let xv = self.value(x).data();
@@ -789,7 +1051,13 @@ impl<'p> Graph<'p> {
     pub fn mse(&mut self, a: Var, b: Var) -> Result<Var, NnError> {
         self.same_shape("mse", a, b)?;
         let n = self.value(a).numel().max(1) as f32;
-        let s: f32 = self.value(a).data().iter().zip(self.value(b).data()).map(|(p, q)| (p - q) * (p - q)).sum();
+        let s: f32 = self
+            .value(a)
+            .data()
+            .iter()
+            .zip(self.value(b).data())
+            .map(|(p, q)| (p - q) * (p - q))
+            .sum();
         let mut y = self.alloc(&[], 0.0);
         y.data_mut()[0] = s / n;
         let grad = self.needs(a) || self.needs(b);
@@ -835,7 +1103,11 @@ impl<'p> Graph<'p> {
         let half_ln_tau = 0.5 * std::f32::consts::TAU.ln();
         let mut y = self.alloc(self.shape(mean).to_vec().as_slice(), 0.0);
         {
-            let (m, ls, xv) = (self.value(mean).data(), self.value(log_std).data(), self.value(x).data());
+            let (m, ls, xv) = (
+                self.value(mean).data(),
+                self.value(log_std).data(),
+                self.value(x).data(),
+            );
             for (i, o) in y.data_mut().iter_mut().enumerate() {
                 let z = (xv[i] - m[i]) * (-ls[i]).exp();
                 *o = -0.5 * z * z - ls[i] - half_ln_tau;
@@ -879,7 +1151,12 @@ impl<'p> Graph<'p> {
     /// The graph records nothing, or `root` is not a scalar.
     pub fn backward(&mut self, root: Var, grads: &mut Grads) -> Result<(), NnError> {
         if self.value(root).numel() != 1 {
-            return Err(NnError::shape("backward", "the root must be a scalar (use backward_with)", self.shape(root), &[]));
+            return Err(NnError::shape(
+                "backward",
+                "the root must be a scalar (use backward_with)",
+                self.shape(root),
+                &[],
+            ));
         }
         let seed = Tensor::full(self.shape(root), 1.0);
         self.backward_with(root, &seed, grads)
@@ -890,12 +1167,24 @@ impl<'p> Graph<'p> {
     ///
     /// # Errors
     /// The graph records nothing, or `seed` has another shape than `root`.
-    pub fn backward_with(&mut self, root: Var, seed: &Tensor, grads: &mut Grads) -> Result<(), NnError> {
+    pub fn backward_with(
+        &mut self,
+        root: Var,
+        seed: &Tensor,
+        grads: &mut Grads,
+    ) -> Result<(), NnError> {
         if !self.record {
-            return Err(NnError::Graph("backward on a graph made with no_grad".into()));
+            return Err(NnError::Graph(
+                "backward on a graph made with no_grad".into(),
+            ));
         }
         if seed.shape() != self.shape(root) {
-            return Err(NnError::shape("backward", "seed and root shapes differ", seed.shape(), self.shape(root)));
+            return Err(NnError::shape(
+                "backward",
+                "seed and root shapes differ",
+                seed.shape(),
+                self.shape(root),
+            ));
         }
         let mut g: Vec<Option<Tensor>> = Vec::new();
         g.resize_with(root.0 + 1, || None);
@@ -908,6 +1197,11 @@ impl<'p> Graph<'p> {
                 self.free(gy);
                 continue;
             }
+            if matches!(self.nodes[i].op, Op::Leaf) {
+                self.leaf_grads.retain(|(w, _)| w.0 != i);
+                self.leaf_grads.push((Var(i), gy));
+                continue;
+            }
             self.backprop(i, &gy, &mut g, grads)?;
             self.free(gy);
         }
@@ -918,7 +1212,13 @@ impl<'p> Graph<'p> {
     }
 
     #[allow(clippy::too_many_lines)]
-    fn backprop(&mut self, i: usize, gy: &Tensor, g: &mut [Option<Tensor>], grads: &mut Grads) -> Result<(), NnError> {
+    fn backprop(
+        &mut self,
+        i: usize,
+        gy: &Tensor,
+        g: &mut [Option<Tensor>],
+        grads: &mut Grads,
+    ) -> Result<(), NnError> {
         // Take the op out while its inputs' gradients are written; put back after.
         let op = std::mem::replace(&mut self.nodes[i].op, Op::Leaf);
         let gyd = gy.data();
@@ -930,7 +1230,10 @@ impl<'p> Graph<'p> {
             Op::Leaf => {}
             Op::Param(id) => {
                 let slot = grads.slot(*id, gy.shape());
-                slot.data_mut().iter_mut().zip(gyd).for_each(|(a, b)| *a += b);
+                slot.data_mut()
+                    .iter_mut()
+                    .zip(gyd)
+                    .for_each(|(a, b)| *a += b);
             }
             Op::Conv { x, w, b, win } => {
                 let (o, ckk, l, nl) = (v(*w).shape()[0], win.ckk(), win.l(), win.n * win.l());
@@ -942,7 +1245,8 @@ impl<'p> Graph<'p> {
                     let td = t.data_mut();
                     for n in 0..win.n {
                         for oc in 0..o {
-                            td[oc * nl + n * l..][..l].copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
+                            td[oc * nl + n * l..][..l]
+                                .copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
                         }
                     }
                     Some(t)
@@ -965,7 +1269,17 @@ impl<'p> Graph<'p> {
                 }
                 if needs(*x) {
                     let mut dcols = alloc(pool, &[ckk, nl], 0.0);
-                    gemm(dcols.data_mut(), ckk, nl, o, v(*w).data(), true, dy, false, false);
+                    gemm(
+                        dcols.data_mut(),
+                        ckk,
+                        nl,
+                        o,
+                        v(*w).data(),
+                        true,
+                        dy,
+                        false,
+                        false,
+                    );
                     if let Some(dx) = slot(nodes, params, pool, g, *x) {
                         col2im_add(dcols.data(), win, dx);
                     }
@@ -975,7 +1289,14 @@ impl<'p> Graph<'p> {
                     pool.push(t.into_data());
                 }
             }
-            Op::Bn { x, w, b, xhat, inv_std, train } => {
+            Op::Bn {
+                x,
+                w,
+                b,
+                xhat,
+                inv_std,
+                train,
+            } => {
                 let xs = v(*x).shape().to_vec();
                 let (n, c, hw) = (xs[0], xs[1], xs[2] * xs[3]);
                 let m = (n * hw) as f32;
@@ -1003,7 +1324,8 @@ impl<'p> Graph<'p> {
                             for ch in 0..c {
                                 let off = (i * c + ch) * hw;
                                 let k = wv[ch] * inv_std[ch];
-                                let (gs, hs, ds) = (&gyd[off..][..hw], &xh[off..][..hw], &mut dx[off..][..hw]);
+                                let (gs, hs, ds) =
+                                    (&gyd[off..][..hw], &xh[off..][..hw], &mut dx[off..][..hw]);
                                 if *train {
                                     let (a, bb) = (sg[ch] / m, sgx[ch] / m);
                                     for j in 0..hw {
@@ -1038,11 +1360,12 @@ impl<'p> Graph<'p> {
                 };
                 if let Some(dx) = slot(nodes, params, pool, g, *x) {
                     for ((d, &gv), &yv) in dx.iter_mut().zip(gyd).zip(y) {
-                        *d += gv * match kind {
-                            0 => yv * (1.0 - yv),
-                            1 => 1.0 - yv * yv,
-                            _ => yv,
-                        };
+                        *d += gv
+                            * match kind {
+                                0 => yv * (1.0 - yv),
+                                1 => 1.0 - yv * yv,
+                                _ => yv,
+                            };
                     }
                 }
             }
@@ -1085,7 +1408,8 @@ impl<'p> Graph<'p> {
                             let (r0, r1) = adaptive_bin(i, oh, h);
                             for j in 0..ow {
                                 let (c0, c1) = adaptive_bin(j, ow, w);
-                                let v = gyd[p * oh * ow + i * ow + j] / ((r1 - r0) * (c1 - c0)) as f32;
+                                let v =
+                                    gyd[p * oh * ow + i * ow + j] / ((r1 - r0) * (c1 - c0)) as f32;
                                 for r in r0..r1 {
                                     dx[p * h * w + r * w + c0..p * h * w + r * w + c1]
                                         .iter_mut()
@@ -1109,7 +1433,17 @@ impl<'p> Graph<'p> {
                 if needs(*x) {
                     // dx += gy w
                     let mut tmp = alloc(pool, &[n, i_], 0.0);
-                    gemm(tmp.data_mut(), n, i_, o, gyd, false, v(*w).data(), false, false);
+                    gemm(
+                        tmp.data_mut(),
+                        n,
+                        i_,
+                        o,
+                        gyd,
+                        false,
+                        v(*w).data(),
+                        false,
+                        false,
+                    );
                     if let Some(dx) = slot(nodes, params, pool, g, *x) {
                         dx.iter_mut().zip(tmp.data()).for_each(|(d, v)| *d += v);
                     }
@@ -1117,7 +1451,17 @@ impl<'p> Graph<'p> {
                 }
                 if needs(*w) {
                     let mut tmp = alloc(pool, &[o, i_], 0.0);
-                    gemm(tmp.data_mut(), o, i_, n, gyd, true, v(*x).data(), false, false);
+                    gemm(
+                        tmp.data_mut(),
+                        o,
+                        i_,
+                        n,
+                        gyd,
+                        true,
+                        v(*x).data(),
+                        false,
+                        false,
+                    );
                     if let Some(dw) = slot(nodes, params, pool, g, *w) {
                         dw.iter_mut().zip(tmp.data()).for_each(|(d, v)| *d += v);
                     }
@@ -1225,7 +1569,11 @@ impl<'p> Graph<'p> {
             }
             Op::Sum(x) | Op::Mean(x) => {
                 let n = v(*x).numel().max(1) as f32;
-                let v = if matches!(op, Op::Mean(_)) { gyd[0] / n } else { gyd[0] };
+                let v = if matches!(op, Op::Mean(_)) {
+                    gyd[0] / n
+                } else {
+                    gyd[0]
+                };
                 if let Some(dx) = slot(nodes, params, pool, g, *x) {
                     dx.iter_mut().for_each(|d| *d += v);
                 }
@@ -1258,11 +1606,7 @@ impl<'p> Graph<'p> {
                 }
             }
             Op::GaussLogProb { mean, log_std, x } => {
-                let (m, ls, xv) = (
-                    v(*mean).data(),
-                    v(*log_std).data(),
-                    v(*x).data(),
-                );
+                let (m, ls, xv) = (v(*mean).data(), v(*log_std).data(), v(*x).data());
                 let z: Vec<(f32, f32)> = (0..m.len())
                     .map(|k| {
                         let inv = (-ls[k]).exp();

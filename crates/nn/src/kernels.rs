@@ -18,16 +18,30 @@ fn for_chunks(data: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sy
         return;
     }
     if crate::threads() == 1 {
-        data.chunks_mut(chunk).enumerate().for_each(|(i, c)| f(i, c));
+        data.chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
     } else {
-        data.par_chunks_mut(chunk).enumerate().for_each(|(i, c)| f(i, c));
+        data.par_chunks_mut(chunk)
+            .enumerate()
+            .for_each(|(i, c)| f(i, c));
     }
 }
 
 /// `dst (m x n) (+)= op(a) * op(b)`, all row-major. `a` is `m x k`, or
 /// `k x m` when `ta`; `b` is `k x n`, or `n x k` when `tb`.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], ta: bool, b: &[f32], tb: bool, add: bool) {
+pub(crate) fn gemm(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    ta: bool,
+    b: &[f32],
+    tb: bool,
+    add: bool,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -120,12 +134,20 @@ pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
                     // Contiguous run with zero borders.
                     for (ow, v) in orow.iter_mut().enumerate() {
                         let iw = (ow + kj) as isize - g.pad as isize;
-                        *v = if iw >= 0 && (iw as usize) < g.w { src[iw as usize] } else { 0.0 };
+                        *v = if iw >= 0 && (iw as usize) < g.w {
+                            src[iw as usize]
+                        } else {
+                            0.0
+                        };
                     }
                 } else {
                     for (ow, v) in orow.iter_mut().enumerate() {
                         let iw = (ow * g.stride + kj) as isize - g.pad as isize;
-                        *v = if iw >= 0 && (iw as usize) < g.w { src[iw as usize] } else { 0.0 };
+                        *v = if iw >= 0 && (iw as usize) < g.w {
+                            src[iw as usize]
+                        } else {
+                            0.0
+                        };
                     }
                 }
             }

@@ -44,7 +44,10 @@ impl Sgd {
     /// One step over every trainable entry that has a gradient.
     pub fn step(&mut self, store: &mut ParamStore, grads: &Grads) {
         let c = self.config;
-        let ids: Vec<_> = store.ids().filter(|&id| store.kind(id) == Kind::Param).collect();
+        let ids: Vec<_> = store
+            .ids()
+            .filter(|&id| store.kind(id) == Kind::Param)
+            .collect();
         if self.velocity.len() < store.len() {
             self.velocity.resize(store.len(), None);
         }
@@ -127,7 +130,10 @@ impl Adam {
             self.m.resize(store.len(), None);
             self.v.resize(store.len(), None);
         }
-        let ids: Vec<_> = store.ids().filter(|&id| store.kind(id) == Kind::Param).collect();
+        let ids: Vec<_> = store
+            .ids()
+            .filter(|&id| store.kind(id) == Kind::Param)
+            .collect();
         for id in ids {
             let Some(g) = grads.get(id) else { continue };
             let p = store.get_mut(id);
@@ -175,7 +181,12 @@ impl Adam {
 pub fn clip_grad_norm(grads: &mut Grads, max_norm: f32) -> f32 {
     let sq: f64 = grads
         .iter_mut()
-        .map(|t| t.data().iter().map(|&v| f64::from(v) * f64::from(v)).sum::<f64>())
+        .map(|t| {
+            t.data()
+                .iter()
+                .map(|&v| f64::from(v) * f64::from(v))
+                .sum::<f64>()
+        })
         .sum();
     let norm = sq.sqrt() as f32;
     let k = max_norm / (norm + 1e-6);

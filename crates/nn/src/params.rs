@@ -130,7 +130,10 @@ impl ParamStore {
     ///
     /// # Errors
     /// Serialisation failed (cannot happen for well-formed tensors).
-    pub fn to_safetensors(&self, metadata: Option<HashMap<String, String>>) -> Result<Vec<u8>, NnError> {
+    pub fn to_safetensors(
+        &self,
+        metadata: Option<HashMap<String, String>>,
+    ) -> Result<Vec<u8>, NnError> {
         let bytes: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = self
             .entries
             .iter()
@@ -149,17 +152,23 @@ impl ParamStore {
                     e.name.clone(),
                     Dtype::F32,
                     e.value.shape().to_vec(),
-                    e.value.data().iter().flat_map(|v| v.to_le_bytes()).collect(),
+                    e.value
+                        .data()
+                        .iter()
+                        .flat_map(|v| v.to_le_bytes())
+                        .collect(),
                 ),
             })
             .collect();
         let views = bytes
             .iter()
             .map(|(n, d, s, b)| {
-                TensorView::new(*d, s.clone(), b).map(|v| (n.as_str(), v)).map_err(|e| NnError::SafeTensors {
-                    tensor: Some(n.clone()),
-                    what: e.to_string(),
-                })
+                TensorView::new(*d, s.clone(), b)
+                    .map(|v| (n.as_str(), v))
+                    .map_err(|e| NnError::SafeTensors {
+                        tensor: Some(n.clone()),
+                        what: e.to_string(),
+                    })
             })
             .collect::<Result<Vec<_>, _>>()?;
         safetensors::serialize(views, metadata).map_err(|e| NnError::SafeTensors {
@@ -172,14 +181,20 @@ impl ParamStore {
     /// entry of the store must be present and every tensor of the file must
     /// be an entry; otherwise missing entries keep their values and extra
     /// tensors are ignored. Shapes must match. `prefix` is prepended to
-    /// the store's names when looking them up in the file (e.g. `"w."`).
+    /// the store's names when looking them up in the file (e.g. `"w."`);
+    /// tensors outside the prefix are not looked at.
     /// Returns the names loaded.
     ///
     /// # Errors
     /// Unreadable bytes (truncated, bad header), a tensor whose shape or
     /// dtype does not fit, a missing or extra tensor under `strict`; the
     /// error names the tensor.
-    pub fn load_safetensors(&mut self, bytes: &[u8], prefix: &str, strict: bool) -> Result<Vec<String>, NnError> {
+    pub fn load_safetensors(
+        &mut self,
+        bytes: &[u8],
+        prefix: &str,
+        strict: bool,
+    ) -> Result<Vec<String>, NnError> {
         let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::SafeTensors {
             tensor: None,
             what: e.to_string(),
@@ -201,7 +216,11 @@ impl ParamStore {
             if t.shape() != e.value.shape() {
                 return Err(NnError::SafeTensors {
                     tensor: Some(key),
-                    what: format!("shape {:?} in the file, the model needs {:?}", t.shape(), e.value.shape()),
+                    what: format!(
+                        "shape {:?} in the file, the model needs {:?}",
+                        t.shape(),
+                        e.value.shape()
+                    ),
                 });
             }
             e.value = t;
@@ -209,8 +228,11 @@ impl ParamStore {
         }
         if strict {
             for (name, _) in st.tensors() {
-                let ours = name.strip_prefix(prefix).is_some_and(|n| self.index.contains_key(n));
-                if !ours {
+                // Under a prefix, the file may hold other things beside.
+                let Some(rest) = name.strip_prefix(prefix) else {
+                    continue;
+                };
+                if !self.index.contains_key(rest) {
                     return Err(NnError::SafeTensors {
                         tensor: Some(name),
                         what: "not a parameter or buffer of the model".into(),
@@ -230,7 +252,10 @@ impl ParamStore {
 pub fn read_view(name: &str, view: &TensorView<'_>) -> Result<Tensor, NnError> {
     let b = view.data();
     let data: Vec<f32> = match view.dtype() {
-        Dtype::F32 => b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        Dtype::F32 => b
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect(),
         Dtype::F64 => b
             .chunks_exact(8)
             .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
@@ -239,12 +264,18 @@ pub fn read_view(name: &str, view: &TensorView<'_>) -> Result<Tensor, NnError> {
             .chunks_exact(8)
             .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
             .collect(),
-        Dtype::I32 => b.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32).collect(),
+        Dtype::I32 => b
+            .chunks_exact(4)
+            .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32)
+            .collect(),
         Dtype::BF16 => b
             .chunks_exact(2)
             .map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16))
             .collect(),
-        Dtype::F16 => b.chunks_exact(2).map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]]))).collect(),
+        Dtype::F16 => b
+            .chunks_exact(2)
+            .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+            .collect(),
         other => {
             return Err(NnError::SafeTensors {
                 tensor: Some(name.into()),

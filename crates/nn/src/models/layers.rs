@@ -70,7 +70,9 @@ impl Conv2d {
         let fan_in = (cin * k * k).max(1) as f32;
         let w = match init {
             Init::Default => uniform(rng, &shape, 1.0 / fan_in.sqrt()),
-            Init::KaimingNormalFanOut => normal(rng, &shape, (2.0 / (cout * k * k).max(1) as f32).sqrt()),
+            Init::KaimingNormalFanOut => {
+                normal(rng, &shape, (2.0 / (cout * k * k).max(1) as f32).sqrt())
+            }
         };
         let weight = store.add(&join(prefix, "weight"), Kind::Param, w)?;
         let bias = if bias {
@@ -122,11 +124,27 @@ impl BatchNorm2d {
     /// A name already taken.
     pub fn new(store: &mut ParamStore, prefix: &str, c: usize) -> Result<BatchNorm2d, NnError> {
         Ok(BatchNorm2d {
-            weight: store.add(&join(prefix, "weight"), Kind::Param, Tensor::full(&[c], 1.0))?,
+            weight: store.add(
+                &join(prefix, "weight"),
+                Kind::Param,
+                Tensor::full(&[c], 1.0),
+            )?,
             bias: store.add(&join(prefix, "bias"), Kind::Param, Tensor::zeros(&[c]))?,
-            running_mean: store.add(&join(prefix, "running_mean"), Kind::Buffer, Tensor::zeros(&[c]))?,
-            running_var: store.add(&join(prefix, "running_var"), Kind::Buffer, Tensor::full(&[c], 1.0))?,
-            num_batches_tracked: store.add(&join(prefix, "num_batches_tracked"), Kind::Counter, Tensor::zeros(&[]))?,
+            running_mean: store.add(
+                &join(prefix, "running_mean"),
+                Kind::Buffer,
+                Tensor::zeros(&[c]),
+            )?,
+            running_var: store.add(
+                &join(prefix, "running_var"),
+                Kind::Buffer,
+                Tensor::full(&[c], 1.0),
+            )?,
+            num_batches_tracked: store.add(
+                &join(prefix, "num_batches_tracked"),
+                Kind::Counter,
+                Tensor::zeros(&[]),
+            )?,
         })
     }
 
@@ -137,7 +155,14 @@ impl BatchNorm2d {
     pub fn forward(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
         let w = g.param(self.weight);
         let b = g.param(self.bias);
-        g.batch_norm(x, w, b, self.running_mean, self.running_var, Some(self.num_batches_tracked))
+        g.batch_norm(
+            x,
+            w,
+            b,
+            self.running_mean,
+            self.running_var,
+            Some(self.num_batches_tracked),
+        )
     }
 }
 
@@ -156,11 +181,26 @@ impl Linear {
     ///
     /// # Errors
     /// A name already taken.
-    pub fn new(store: &mut ParamStore, prefix: &str, cin: usize, cout: usize, bias: bool, rng: &mut Rng) -> Result<Linear, NnError> {
+    pub fn new(
+        store: &mut ParamStore,
+        prefix: &str,
+        cin: usize,
+        cout: usize,
+        bias: bool,
+        rng: &mut Rng,
+    ) -> Result<Linear, NnError> {
         let bound = 1.0 / (cin.max(1) as f32).sqrt();
-        let weight = store.add(&join(prefix, "weight"), Kind::Param, uniform(rng, &[cout, cin], bound))?;
+        let weight = store.add(
+            &join(prefix, "weight"),
+            Kind::Param,
+            uniform(rng, &[cout, cin], bound),
+        )?;
         let bias = if bias {
-            Some(store.add(&join(prefix, "bias"), Kind::Param, uniform(rng, &[cout], bound))?)
+            Some(store.add(
+                &join(prefix, "bias"),
+                Kind::Param,
+                uniform(rng, &[cout], bound),
+            )?)
         } else {
             None
         };

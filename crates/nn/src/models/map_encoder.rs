@@ -54,7 +54,12 @@ impl MapEncoder {
     /// # Errors
     /// A name already taken, or an input too small for seven stride-2
     /// convolutions.
-    pub fn new(store: &mut ParamStore, prefix: &str, config: MapEncoderConfig, rng: &mut Rng) -> Result<MapEncoder, NnError> {
+    pub fn new(
+        store: &mut ParamStore,
+        prefix: &str,
+        config: MapEncoderConfig,
+        rng: &mut Rng,
+    ) -> Result<MapEncoder, NnError> {
         if config.input_size < 2 {
             return Err(NnError::Param {
                 name: format!("{prefix}.input_size"),
@@ -71,7 +76,18 @@ impl MapEncoder {
         let mut convs = Vec::new();
         let mut cin = config.in_channels;
         for (k, &cout) in config.channels.iter().enumerate() {
-            let conv = Conv2d::new(store, &p(3 * k), cin, cout, 3, 2, 1, true, Init::Default, rng)?;
+            let conv = Conv2d::new(
+                store,
+                &p(3 * k),
+                cin,
+                cout,
+                3,
+                2,
+                1,
+                true,
+                Init::Default,
+                rng,
+            )?;
             let bn = BatchNorm2d::new(store, &p(3 * k + 1), cout)?;
             convs.push((conv, bn));
             cin = cout;
@@ -80,7 +96,12 @@ impl MapEncoder {
         let flat = cin * side * side;
         let fc1 = Linear::new(store, &p(22), flat, config.hidden, true, rng)?;
         let fc2 = Linear::new(store, &p(24), config.hidden, config.hidden, true, rng)?;
-        Ok(MapEncoder { convs, fc1, fc2, config })
+        Ok(MapEncoder {
+            convs,
+            fc1,
+            fc2,
+            config,
+        })
     }
 
     /// Features `[N, hidden]` of maps `[N, in_channels, S, S]`.
@@ -91,7 +112,12 @@ impl MapEncoder {
         let c = &self.config;
         let want = [c.in_channels, c.input_size, c.input_size];
         if g.shape(x).len() != 4 || g.shape(x)[1..] != want {
-            return Err(NnError::shape("map_encoder", "input must be [N, channels, size, size]", g.shape(x), &want));
+            return Err(NnError::shape(
+                "map_encoder",
+                "input must be [N, channels, size, size]",
+                g.shape(x),
+                &want,
+            ));
         }
         let mut y = x;
         for (conv, bn) in &self.convs {

@@ -75,13 +75,25 @@ impl ResNet18 {
             for b in 0..2 {
                 let stride = if stage > 0 && b == 0 { 2 } else { 1 };
                 let n = |s: &str| p(&format!("layer{}.{b}.{s}", stage + 1));
-                let conv1 = Conv2d::new(store, &n("conv1"), cin, cout, 3, stride, 1, false, he, rng)?;
+                let conv1 =
+                    Conv2d::new(store, &n("conv1"), cin, cout, 3, stride, 1, false, he, rng)?;
                 let bn1 = BatchNorm2d::new(store, &n("bn1"), cout)?;
                 let conv2 = Conv2d::new(store, &n("conv2"), cout, cout, 3, 1, 1, false, he, rng)?;
                 let bn2 = BatchNorm2d::new(store, &n("bn2"), cout)?;
                 let downsample = if stride != 1 || cin != cout {
                     Some((
-                        Conv2d::new(store, &n("downsample.0"), cin, cout, 1, stride, 0, false, he, rng)?,
+                        Conv2d::new(
+                            store,
+                            &n("downsample.0"),
+                            cin,
+                            cout,
+                            1,
+                            stride,
+                            0,
+                            false,
+                            he,
+                            rng,
+                        )?,
                         BatchNorm2d::new(store, &n("downsample.1"), cout)?,
                     ))
                 } else {
@@ -101,7 +113,12 @@ impl ResNet18 {
             Some(k) => Some(Linear::new(store, &p("fc"), 512, k, true, rng)?),
             None => None,
         };
-        Ok(ResNet18 { conv1, bn1, layers, fc })
+        Ok(ResNet18 {
+            conv1,
+            bn1,
+            layers,
+            fc,
+        })
     }
 
     /// Features `[N, 512]` after the global average pool.

@@ -134,16 +134,26 @@ pub struct Graph<'p> {
     leaf_grads: Vec<(Var, Tensor)>,
 }
 
-/// A tensor in a pooled buffer: the smallest one that is large enough.
+/// A tensor in a pooled buffer: one of exactly the size when there is one,
+/// else the smallest that is large enough but not more than twice the
+/// size (a small request must not take a large buffer that a later large
+/// request of the same step needs), else a new one.
 fn alloc(pool: &mut Vec<Vec<f32>>, shape: &[usize], fill: f32) -> Tensor {
     let n: usize = shape.iter().product();
-    let mut best: Option<usize> = None;
+    let mut best: Option<(usize, usize)> = None;
     for (i, v) in pool.iter().enumerate() {
-        if v.capacity() >= n && best.is_none_or(|b| pool[b].capacity() > v.capacity()) {
-            best = Some(i);
+        let c = v.capacity();
+        if c == n {
+            best = Some((i, c));
+            break;
+        }
+        if c > n && c <= 2 * n.max(8) && best.is_none_or(|(_, b)| c < b) {
+            best = Some((i, c));
         }
     }
-    let buf = best.map(|i| pool.swap_remove(i)).unwrap_or_default();
+    let buf = best
+        .map(|(i, _)| pool.swap_remove(i))
+        .unwrap_or_else(|| Vec::with_capacity(n));
     Tensor::from_buffer(shape, buf, fill)
 }
 

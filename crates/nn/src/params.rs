@@ -195,10 +195,7 @@ impl ParamStore {
         prefix: &str,
         strict: bool,
     ) -> Result<Vec<String>, NnError> {
-        let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::SafeTensors {
-            tensor: None,
-            what: e.to_string(),
-        })?;
+        let st = SafeTensors::deserialize(bytes).map_err(|e| unreadable(bytes, &e))?;
         let mut loaded = Vec::new();
         for e in &mut self.entries {
             let key = format!("{prefix}{}", e.name);
@@ -241,6 +238,55 @@ impl ParamStore {
             }
         }
         Ok(loaded)
+    }
+}
+
+/// Explains why safetensors bytes do not parse, naming the tensor when one
+/// is to blame (a truncated file cuts the data of its last tensors).
+fn unreadable(bytes: &[u8], e: &safetensors::SafeTensorError) -> NnError {
+    let generic = NnError::SafeTensors {
+        tensor: None,
+        what: e.to_string(),
+    };
+    let Some(n) = bytes
+        .get(..8)
+        .map(|b| u64::from_le_bytes(b.try_into().unwrap_or([0; 8])) as usize)
+    else {
+        return NnError::SafeTensors {
+            tensor: None,
+            what: format!("{} bytes: too short for a safetensors header", bytes.len()),
+        };
+    };
+    let Some(header) = n.checked_add(8).and_then(|end| bytes.get(8..end)) else {
+        return NnError::SafeTensors {
+            tensor: None,
+            what: format!(
+                "header of {n} bytes announced, the file has {} (truncated?)",
+                bytes.len()
+            ),
+        };
+    };
+    let Ok(serde_json::Value::Object(map)) = serde_json::from_slice::<serde_json::Value>(header)
+    else {
+        return generic;
+    };
+    let data_len = bytes.len() - 8 - n;
+    let mut cut: Vec<(u64, u64, &String)> = map
+        .iter()
+        .filter(|(k, _)| k.as_str() != "__metadata__")
+        .filter_map(|(k, v)| {
+            let o = v.get("data_offsets")?.as_array()?;
+            Some((o.first()?.as_u64()?, o.get(1)?.as_u64()?, k))
+        })
+        .filter(|&(_, end, _)| end > data_len as u64)
+        .collect();
+    cut.sort();
+    match cut.first() {
+        Some(&(start, end, name)) => NnError::SafeTensors {
+            tensor: Some(name.clone()),
+            what: format!("its data spans bytes {start}..{end} but the file holds {data_len} bytes of data (truncated?)"),
+        },
+        None => generic,
     }
 }
 
@@ -316,10 +362,7 @@ fn f16_to_f32(h: u16) -> f32 {
 /// # Errors
 /// Unreadable bytes or an unsupported dtype.
 pub fn read_all(bytes: &[u8]) -> Result<HashMap<String, Tensor>, NnError> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::SafeTensors {
-        tensor: None,
-        what: e.to_string(),
-    })?;
+    let st = SafeTensors::deserialize(bytes).map_err(|e| unreadable(bytes, &e))?;
     st.tensors()
         .into_iter()
         .map(|(n, v)| read_view(&n, &v).map(|t| (n, t)))

@@ -17,14 +17,14 @@ pub enum Init {
 
 fn uniform(rng: &mut Rng, shape: &[usize], bound: f32) -> Tensor {
     let n = shape.iter().product();
-    let data = (0..n).map(|_| rng.uniform_in(-bound, bound)).collect();
-    Tensor::from_buffer(shape, data, 0.0)
+    let data: Vec<f32> = (0..n).map(|_| rng.uniform_in(-bound, bound)).collect();
+    Tensor::new(shape, data).unwrap_or_default()
 }
 
 fn normal(rng: &mut Rng, shape: &[usize], std: f32) -> Tensor {
     let n = shape.iter().product();
-    let data = (0..n).map(|_| rng.normal() * std).collect();
-    Tensor::from_buffer(shape, data, 0.0)
+    let data: Vec<f32> = (0..n).map(|_| rng.normal() * std).collect();
+    Tensor::new(shape, data).unwrap_or_default()
 }
 
 fn join(prefix: &str, name: &str) -> String {

@@ -1,0 +1,73 @@
+//! SGD and gradient clipping against hand-computed steps (Adam is checked
+//! against PyTorch in `ops_vs_pytorch`).
+
+use nn::{clip_grad_norm, Grads, Graph, Kind, ParamStore, Sgd, SgdConfig, Tensor, Workspace};
+
+fn grads_of(store: &ParamStore, seed: &[f32]) -> Grads {
+    let mut grads = Grads::new();
+    let mut g = Graph::new(store, Workspace::new());
+    let id = store.id("p").expect("p");
+    let v = g.param(id);
+    g.backward_with(
+        v,
+        &Tensor::new(&[seed.len()], seed.to_vec()).expect("seed"),
+        &mut grads,
+    )
+    .expect("backward");
+    grads
+}
+
+#[test]
+fn sgd_with_momentum_and_weight_decay_follows_pytorch() {
+    let mut store = ParamStore::new();
+    store
+        .add(
+            "p",
+            Kind::Param,
+            Tensor::new(&[2], vec![1.0, -2.0]).expect("t"),
+        )
+        .expect("add");
+    let mut sgd = Sgd::new(SgdConfig {
+        lr: 0.1,
+        momentum: 0.9,
+        weight_decay: 0.5,
+    });
+    // Step 1: d = g + wd p = [1 + 0.5, 1 - 1] = [1.5, 0]; v = d; p -= 0.1 v.
+    sgd.step(&mut store, &grads_of(&store, &[1.0, 1.0]));
+    let p1 = store.by_name("p").expect("p").data().to_vec();
+    assert!(
+        (p1[0] - 0.85).abs() < 1e-6 && (p1[1] + 2.0).abs() < 1e-6,
+        "{p1:?}"
+    );
+    // Step 2: d = [2 + 0.425, 0 - 1] ; v = 0.9 v + d = [1.35 + 2.425, -1].
+    sgd.step(&mut store, &grads_of(&store, &[2.0, 0.0]));
+    let p2 = store.by_name("p").expect("p").data().to_vec();
+    assert!((p2[0] - (0.85 - 0.1 * 3.775)).abs() < 1e-6, "{p2:?}");
+    assert!((p2[1] - (-2.0 + 0.1)).abs() < 1e-6, "{p2:?}");
+}
+
+#[test]
+fn clipping_scales_to_the_max_norm_only_when_above() {
+    let mut store = ParamStore::new();
+    store
+        .add("p", Kind::Param, Tensor::zeros(&[2]))
+        .expect("add");
+    let mut g = grads_of(&store, &[3.0, 4.0]);
+    let norm = clip_grad_norm(&mut g, 1.0);
+    assert!((norm - 5.0).abs() < 1e-6);
+    let d = g
+        .get(store.id("p").expect("p"))
+        .expect("grad")
+        .data()
+        .to_vec();
+    assert!(
+        (d[0] - 0.6).abs() < 1e-5 && (d[1] - 0.8).abs() < 1e-5,
+        "{d:?}"
+    );
+    let mut g = grads_of(&store, &[0.3, 0.4]);
+    assert!((clip_grad_norm(&mut g, 1.0) - 0.5).abs() < 1e-6);
+    assert_eq!(
+        g.get(store.id("p").expect("p")).expect("grad").data(),
+        &[0.3, 0.4]
+    );
+}

@@ -33,14 +33,16 @@ fn sgd_with_momentum_and_weight_decay_follows_pytorch() {
         weight_decay: 0.5,
     });
     // Step 1: d = g + wd p = [1 + 0.5, 1 - 1] = [1.5, 0]; v = d; p -= 0.1 v.
-    sgd.step(&mut store, &grads_of(&store, &[1.0, 1.0]));
+    let g = grads_of(&store, &[1.0, 1.0]);
+    sgd.step(&mut store, &g);
     let p1 = store.by_name("p").expect("p").data().to_vec();
     assert!(
         (p1[0] - 0.85).abs() < 1e-6 && (p1[1] + 2.0).abs() < 1e-6,
         "{p1:?}"
     );
     // Step 2: d = [2 + 0.425, 0 - 1] ; v = 0.9 v + d = [1.35 + 2.425, -1].
-    sgd.step(&mut store, &grads_of(&store, &[2.0, 0.0]));
+    let g = grads_of(&store, &[2.0, 0.0]);
+    sgd.step(&mut store, &g);
     let p2 = store.by_name("p").expect("p").data().to_vec();
     assert!((p2[0] - (0.85 - 0.1 * 3.775)).abs() < 1e-6, "{p2:?}");
     assert!((p2[1] - (-2.0 + 0.1)).abs() < 1e-6, "{p2:?}");

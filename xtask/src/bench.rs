@@ -19,7 +19,7 @@ use crate::{grid, workspace_root};
 /// Arguments of `cargo xtask bench`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct BenchArgs {
-    /// Groups to run (fmm, mapping, render, env); all when none is given.
+    /// Groups to run (fmm, mapping, render, env, nn); all when none is given.
     pub groups: Vec<String>,
     /// Fewer repetitions (for a smoke run).
     #[arg(long)]
@@ -122,7 +122,7 @@ impl Timer {
 
 /// Runs the command.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    let all = ["fmm", "mapping", "render", "env"];
+    let all = ["fmm", "mapping", "render", "env", "nn"];
     let groups: Vec<&str> = if args.groups.is_empty() {
         all.to_vec()
     } else {
@@ -147,6 +147,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "mapping" => bench_mapping(&timer)?,
             "render" => bench_render(&timer)?,
             "env" => bench_env(args.quick)?,
+            "nn" => crate::bench_nn::bench_nn(args.quick)?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
         print_table(g, &records);

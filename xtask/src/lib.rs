@@ -3,6 +3,7 @@
 //! the command line.
 
 pub mod bench;
+pub mod bench_nn;
 pub mod eval_cmd;
 pub mod fmm_cmd;
 pub mod grid;

@@ -1,7 +1,10 @@
 //! The tape: a Wengert list of nodes in push order, each with its value and
 //! the op that made it; backward is one reverse loop over it.
 
-use crate::kernels::{adaptive_bin, col2im_add, gemm, im2col, max_pool, Window};
+use crate::kernels::{
+    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, map1, map2, max_pool, plane_sums,
+    sum_f64, Window,
+};
 use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};
 
@@ -134,12 +137,29 @@ pub struct Graph<'p> {
     leaf_grads: Vec<(Var, Tensor)>,
 }
 
+/// Whether a convolution runs image by image (large outputs, where one
+/// product per image is efficient and needs no reordering) or as one
+/// product over the batch (small outputs).
+fn per_image(win: &Window) -> bool {
+    win.n == 1 || win.l() >= 256
+}
+
 /// A tensor in a pooled buffer: one of exactly the size when there is one,
 /// else the smallest that is large enough but not more than twice the
 /// size (a small request must not take a large buffer that a later large
 /// request of the same step needs), else a new one.
 fn alloc(pool: &mut Vec<Vec<f32>>, shape: &[usize], fill: f32) -> Tensor {
-    let n: usize = shape.iter().product();
+    let buf = take(pool, shape.iter().product());
+    Tensor::from_buffer(shape, buf, fill)
+}
+
+/// [`alloc`] without the fill: for outputs that are written entirely.
+fn alloc_dirty(pool: &mut Vec<Vec<f32>>, shape: &[usize]) -> Tensor {
+    let buf = take(pool, shape.iter().product());
+    Tensor::from_buffer_dirty(shape, buf)
+}
+
+fn take(pool: &mut Vec<Vec<f32>>, n: usize) -> Vec<f32> {
     let mut best: Option<(usize, usize)> = None;
     for (i, v) in pool.iter().enumerate() {
         let c = v.capacity();
@@ -151,10 +171,8 @@ fn alloc(pool: &mut Vec<Vec<f32>>, shape: &[usize], fill: f32) -> Tensor {
             best = Some((i, c));
         }
     }
-    let buf = best
-        .map(|(i, _)| pool.swap_remove(i))
-        .unwrap_or_else(|| Vec::with_capacity(n));
-    Tensor::from_buffer(shape, buf, fill)
+    best.map(|(i, _)| pool.swap_remove(i))
+        .unwrap_or_else(|| Vec::with_capacity(n))
 }
 
 fn val<'a>(nodes: &'a [Node], params: &'a ParamStore, v: Var) -> &'a Tensor {
@@ -269,6 +287,11 @@ impl<'p> Graph<'p> {
         alloc(&mut self.pool, shape, fill)
     }
 
+    /// A pooled tensor whose contents the caller overwrites entirely.
+    fn alloc_dirty(&mut self, shape: &[usize]) -> Tensor {
+        alloc_dirty(&mut self.pool, shape)
+    }
+
     fn free(&mut self, t: Tensor) {
         self.pool.push(t.into_data());
     }
@@ -322,7 +345,7 @@ impl<'p> Graph<'p> {
 
     /// A copy of `t` as a constant input, in a pooled buffer.
     pub fn input_from(&mut self, t: &Tensor) -> Var {
-        let mut o = self.alloc(t.shape(), 0.0);
+        let mut o = self.alloc_dirty(t.shape());
         o.data_mut().copy_from_slice(t.data());
         self.input(o)
     }
@@ -400,34 +423,24 @@ impl<'p> Graph<'p> {
             )
         })?;
         let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
-        let mut cols = self.alloc(&[ckk, nl], 0.0);
-        im2col(self.value(x).data(), &win, cols.data_mut());
-        let mut y = self.alloc(&[win.n, o, win.oh, win.ow], 0.0);
-        if win.n == 1 {
-            gemm(
-                y.data_mut(),
-                o,
-                l,
-                ckk,
-                self.value(w).data(),
-                false,
-                cols.data(),
-                false,
-                false,
-            );
+        let mut y = self.alloc_dirty(&[win.n, o, win.oh, win.ow]);
+        let cols = if per_image(&win) {
+            // One image at a time: the product lands in place.
+            let one = Window { n: 1, ..win };
+            let chw = xs[1] * xs[2] * xs[3];
+            let mut cols = self.alloc_dirty(&[ckk, l]);
+            for n in 0..win.n {
+                im2col(&self.value(x).data()[n * chw..][..chw], &one, cols.data_mut());
+                let yn = &mut y.data_mut()[n * o * l..][..o * l];
+                gemm(yn, o, l, ckk, self.value(w).data(), false, cols.data(), false, false);
+            }
+            cols
         } else {
-            let mut tmp = self.alloc(&[o, nl], 0.0);
-            gemm(
-                tmp.data_mut(),
-                o,
-                nl,
-                ckk,
-                self.value(w).data(),
-                false,
-                cols.data(),
-                false,
-                false,
-            );
+            // Small images: one product over the batch, then reorder.
+            let mut cols = self.alloc_dirty(&[ckk, nl]);
+            im2col(self.value(x).data(), &win, cols.data_mut());
+            let mut tmp = self.alloc_dirty(&[o, nl]);
+            gemm(tmp.data_mut(), o, nl, ckk, self.value(w).data(), false, cols.data(), false, false);
             let (t, yd) = (tmp.data(), y.data_mut());
             for n in 0..win.n {
                 for oc in 0..o {
@@ -435,7 +448,8 @@ impl<'p> Graph<'p> {
                 }
             }
             self.free(tmp);
-        }
+            cols
+        };
         self.free(cols);
         if let Some(b) = b {
             let bv = self.value(b).data();
@@ -503,24 +517,19 @@ impl<'p> Graph<'p> {
             }
             let xv = self.value(x).data();
             let mut var = vec![0.0f32; c];
+            // Per-plane sums in parallel, reduced per channel in f64; the
+            // variance as the mean squared deviation (two passes).
+            let sums = plane_sums(xv, hw, |_, p| sum_f64(p, |v| v));
             for ch in 0..c {
-                let mut s = 0.0f64;
-                for i in 0..n {
-                    s += xv[(i * c + ch) * hw..][..hw]
-                        .iter()
-                        .map(|&v| f64::from(v))
-                        .sum::<f64>();
-                }
-                let mu = s / m as f64;
-                let mut q = 0.0f64;
-                for i in 0..n {
-                    q += xv[(i * c + ch) * hw..][..hw]
-                        .iter()
-                        .map(|&v| (f64::from(v) - mu).powi(2))
-                        .sum::<f64>();
-                }
-                mean[ch] = mu as f32;
-                var[ch] = (q / m as f64) as f32;
+                mean[ch] = ((0..n).map(|i| sums[i * c + ch]).sum::<f64>() / m as f64) as f32;
+            }
+            let mu = &mean;
+            let sq = plane_sums(xv, hw, |nc, p| {
+                let m = mu[nc % c];
+                sum_f64(p, |v| (v - m) * (v - m))
+            });
+            for ch in 0..c {
+                var[ch] = ((0..n).map(|i| sq[i * c + ch]).sum::<f64>() / m as f64) as f32;
                 inv_std[ch] = 1.0 / (var[ch] + BN_EPS).sqrt();
             }
             let rm = self.params.get(running_mean).data();
@@ -547,40 +556,39 @@ impl<'p> Graph<'p> {
                 inv_std[ch] = 1.0 / (rv[ch] + BN_EPS).sqrt();
             }
         }
-        let mut y = self.alloc(&xs, 0.0);
+        let mut y = self.alloc_dirty(&xs);
         let grad = self.needs(x) || self.needs(w) || self.needs(b);
         let keep = self.record && grad;
         let mut xhat = if keep {
-            self.alloc(&xs, 0.0)
+            self.alloc_dirty(&xs)
         } else {
             Tensor::default()
         };
         {
-            let (xv, wv, bv) = (
-                self.value(x).data(),
-                self.value(w).data(),
-                self.value(b).data(),
-            );
-            let yd = y.data_mut();
-            for i in 0..n {
-                for ch in 0..c {
-                    let off = (i * c + ch) * hw;
-                    let (mu, is, wc, bc) = (mean[ch], inv_std[ch], wv[ch], bv[ch]);
-                    let src = &xv[off..][..hw];
-                    let dst = &mut yd[off..][..hw];
-                    if keep {
-                        let xh = &mut xhat.data_mut()[off..][..hw];
-                        for k in 0..hw {
-                            let h = (src[k] - mu) * is;
-                            xh[k] = h;
-                            dst[k] = h * wc + bc;
-                        }
-                    } else {
-                        for k in 0..hw {
-                            dst[k] = (src[k] - mu) * is * wc + bc;
-                        }
+            let (xv, wv, bv) = (self.value(x).data(), self.value(w).data(), self.value(b).data());
+            let (mean, inv_std) = (&mean, &inv_std);
+            let coef = |nc: usize| {
+                let ch = nc % c;
+                (mean[ch], inv_std[ch], wv[ch], bv[ch])
+            };
+            if keep {
+                for_planes2(y.data_mut(), xhat.data_mut(), hw, |nc, dst, xh| {
+                    let (mu, is, wc, bc) = coef(nc);
+                    let src = &xv[nc * hw..][..hw];
+                    for k in 0..hw {
+                        let h = (src[k] - mu) * is;
+                        xh[k] = h;
+                        dst[k] = h * wc + bc;
                     }
-                }
+                });
+            } else {
+                for_planes(y.data_mut(), hw, |nc, dst| {
+                    let (mu, is, wc, bc) = coef(nc);
+                    let (k1, k0) = (is * wc, bc - mu * is * wc);
+                    for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
+                        *d = v * k1 + k0;
+                    }
+                });
             }
         }
         let train = self.train;
@@ -598,11 +606,9 @@ impl<'p> Graph<'p> {
         ))
     }
 
-    fn unary(&mut self, x: Var, f: impl Fn(f32) -> f32, op: Op) -> Var {
-        let mut y = self.alloc(self.shape(x).to_vec().as_slice(), 0.0);
-        for (o, &v) in y.data_mut().iter_mut().zip(self.value(x).data()) {
-            *o = f(v);
-        }
+    fn unary(&mut self, x: Var, f: impl Fn(f32) -> f32 + Sync + Send, op: Op) -> Var {
+        let mut y = self.alloc_dirty(&self.shape(x).to_vec());
+        map1(y.data_mut(), self.value(x).data(), f);
         let grad = self.needs(x);
         self.push(y, op, grad)
     }
@@ -658,7 +664,7 @@ impl<'p> Graph<'p> {
                     &[],
                 )
             })?;
-        let mut y = self.alloc(&[xs[0], xs[1], win.oh, win.ow], 0.0);
+        let mut y = self.alloc_dirty(&[xs[0], xs[1], win.oh, win.ow]);
         let mut arg = vec![0u32; y.numel()];
         max_pool(self.value(x).data(), &win, y.data_mut(), &mut arg);
         let grad = self.needs(x);
@@ -679,7 +685,7 @@ impl<'p> Graph<'p> {
                 &[oh, ow],
             ));
         }
-        let mut y = self.alloc(&[n, c, oh, ow], 0.0);
+        let mut y = self.alloc_dirty(&[n, c, oh, ow]);
         {
             let xv = self.value(x).data();
             let yd = y.data_mut();
@@ -734,7 +740,7 @@ impl<'p> Graph<'p> {
                 ));
             }
         }
-        let mut y = self.alloc(&[n, o], 0.0);
+        let mut y = self.alloc_dirty(&[n, o]);
         gemm(
             y.data_mut(),
             n,
@@ -761,19 +767,12 @@ impl<'p> Graph<'p> {
         op_name: &'static str,
         a: Var,
         b: Var,
-        f: impl Fn(f32, f32) -> f32,
+        f: impl Fn(f32, f32) -> f32 + Sync + Send,
         op: Op,
     ) -> Result<Var, NnError> {
         self.same_shape(op_name, a, b)?;
-        let mut y = self.alloc(self.shape(a).to_vec().as_slice(), 0.0);
-        for ((o, &p), &q) in y
-            .data_mut()
-            .iter_mut()
-            .zip(self.value(a).data())
-            .zip(self.value(b).data())
-        {
-            *o = f(p, q);
-        }
+        let mut y = self.alloc_dirty(&self.shape(a).to_vec());
+        map2(y.data_mut(), self.value(a).data(), self.value(b).data(), f);
         let grad = self.needs(a) || self.needs(b);
         Ok(self.push(y, op, grad))
     }
@@ -845,7 +844,7 @@ impl<'p> Graph<'p> {
         let mut shape = s0.clone();
         shape[1] = d;
         let outer = s0[0];
-        let mut y = self.alloc(&shape, 0.0);
+        let mut y = self.alloc_dirty(&shape);
         let row: usize = y.numel() / outer.max(1);
         let mut at = 0;
         for &p in parts {
@@ -880,7 +879,7 @@ impl<'p> Graph<'p> {
                 shape,
             ));
         }
-        let mut y = self.alloc(shape, 0.0);
+        let mut y = self.alloc_dirty(shape);
         y.data_mut().copy_from_slice(self.value(x).data());
         let grad = self.needs(x);
         Ok(self.push(y, Op::Reshape(x), grad))
@@ -933,7 +932,7 @@ impl<'p> Graph<'p> {
 
     fn softmax_impl(&mut self, x: Var, log: bool) -> Result<Var, NnError> {
         let k = self.last_dim(if log { "log_softmax" } else { "softmax" }, x)?;
-        let mut y = self.alloc(self.shape(x).to_vec().as_slice(), 0.0);
+        let mut y = self.alloc_dirty(&self.shape(x).to_vec());
         for (src, dst) in self
             .value(x)
             .data()
@@ -982,7 +981,7 @@ impl<'p> Graph<'p> {
                 &[idx.len()],
             ));
         }
-        let mut y = self.alloc(&[n], 0.0);
+        let mut y = self.alloc_dirty(&[n]);
         let xv = self.value(x).data();
         for (r, (o, &i)) in y.data_mut().iter_mut().zip(idx).enumerate() {
             *o = xv[r * k + i];
@@ -1005,7 +1004,7 @@ impl<'p> Graph<'p> {
     pub fn sum_last(&mut self, x: Var) -> Result<Var, NnError> {
         let k = self.last_dim("sum_last", x)?;
         let s = self.shape(x).to_vec();
-        let mut y = self.alloc(&s[..s.len() - 1], 0.0);
+        let mut y = self.alloc_dirty(&s[..s.len() - 1]);
         for (o, src) in y.data_mut().iter_mut().zip(self.value(x).data().chunks(k)) {
             *o = src.iter().sum();
         }
@@ -1026,7 +1025,7 @@ impl<'p> Graph<'p> {
                 &[n],
             ));
         };
-        let mut y = self.alloc(&[n, d], 0.0);
+        let mut y = self.alloc_dirty(&[n, d]);
         let xv = self.value(x).data();
         for row in y.data_mut().chunks_mut(d.max(1)) {
             row.copy_from_slice(xv);
@@ -1038,7 +1037,7 @@ impl<'p> Graph<'p> {
     /// Sum of all elements (a scalar).
     pub fn sum(&mut self, x: Var) -> Var {
         let s: f32 = self.value(x).data().iter().sum();
-        let mut y = self.alloc(&[], 0.0);
+        let mut y = self.alloc_dirty(&[]);
         y.data_mut()[0] = s;
         let grad = self.needs(x);
         self.push(y, Op::Sum(x), grad)
@@ -1048,7 +1047,7 @@ impl<'p> Graph<'p> {
     pub fn mean(&mut self, x: Var) -> Var {
         let n = self.value(x).numel().max(1) as f32;
         let s: f32 = self.value(x).data().iter().sum();
-        let mut y = self.alloc(&[], 0.0);
+        let mut y = self.alloc_dirty(&[]);
         y.data_mut()[0] = s / n;
         let grad = self.needs(x);
         self.push(y, Op::Mean(x), grad)
@@ -1068,7 +1067,7 @@ impl<'p> Graph<'p> {
             .zip(self.value(b).data())
             .map(|(p, q)| (p - q) * (p - q))
             .sum();
-        let mut y = self.alloc(&[], 0.0);
+        let mut y = self.alloc_dirty(&[]);
         y.data_mut()[0] = s / n;
         let grad = self.needs(a) || self.needs(b);
         Ok(self.push(y, Op::Mse(a, b), grad))
@@ -1096,7 +1095,7 @@ impl<'p> Graph<'p> {
                 }
             })
             .sum();
-        let mut y = self.alloc(&[], 0.0);
+        let mut y = self.alloc_dirty(&[]);
         y.data_mut()[0] = s / n;
         let grad = self.needs(a) || self.needs(b);
         Ok(self.push(y, Op::Huber { a, b, delta }, grad))
@@ -1111,7 +1110,7 @@ impl<'p> Graph<'p> {
         self.same_shape("gaussian_log_prob", mean, log_std)?;
         self.same_shape("gaussian_log_prob", mean, x)?;
         let half_ln_tau = 0.5 * std::f32::consts::TAU.ln();
-        let mut y = self.alloc(self.shape(mean).to_vec().as_slice(), 0.0);
+        let mut y = self.alloc_dirty(&self.shape(mean).to_vec());
         {
             let (m, ls, xv) = (
                 self.value(mean).data(),
@@ -1198,7 +1197,7 @@ impl<'p> Graph<'p> {
         }
         let mut g: Vec<Option<Tensor>> = Vec::new();
         g.resize_with(root.0 + 1, || None);
-        let mut s = self.alloc(seed.shape(), 0.0);
+        let mut s = self.alloc_dirty(seed.shape());
         s.data_mut().copy_from_slice(seed.data());
         g[root.0] = Some(s);
         for i in (0..=root.0).rev() {
@@ -1247,55 +1246,58 @@ impl<'p> Graph<'p> {
             }
             Op::Conv { x, w, b, win } => {
                 let (o, ckk, l, nl) = (v(*w).shape()[0], win.ckk(), win.l(), win.n * win.l());
-                // dY as [O, N L].
-                let dyt = if win.n == 1 {
-                    None
+                if let Some(b) = b {
+                    if let Some(db) = slot(nodes, params, pool, g, *b) {
+                        for (p, plane) in gyd.chunks(l).enumerate() {
+                            db[p % o] += plane.iter().sum::<f32>();
+                        }
+                    }
+                }
+                if per_image(win) {
+                    let one = Window { n: 1, ..*win };
+                    let xs = v(*x).shape();
+                    let chw = xs[1] * xs[2] * xs[3];
+                    let mut cols = alloc_dirty(pool, &[ckk, l]);
+                    for n in 0..win.n {
+                        let dy = &gyd[n * o * l..][..o * l];
+                        if needs(*w) {
+                            im2col(&v(*x).data()[n * chw..][..chw], &one, cols.data_mut());
+                            if let Some(dw) = slot(nodes, params, pool, g, *w) {
+                                gemm(dw, o, ckk, l, dy, false, cols.data(), true, true);
+                            }
+                        }
+                        if needs(*x) {
+                            gemm(cols.data_mut(), ckk, l, o, v(*w).data(), true, dy, false, false);
+                            if let Some(dx) = slot(nodes, params, pool, g, *x) {
+                                col2im_add(cols.data(), &one, &mut dx[n * chw..][..chw]);
+                            }
+                        }
+                    }
+                    pool.push(cols.into_data());
                 } else {
-                    let mut t = alloc(pool, &[o, nl], 0.0);
+                    // dY as [O, N L].
+                    let mut t = alloc_dirty(pool, &[o, nl]);
                     let td = t.data_mut();
                     for n in 0..win.n {
                         for oc in 0..o {
-                            td[oc * nl + n * l..][..l]
-                                .copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
+                            td[oc * nl + n * l..][..l].copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
                         }
                     }
-                    Some(t)
-                };
-                let dy: &[f32] = dyt.as_ref().map_or(gyd, Tensor::data);
-                if let Some(b) = b {
-                    if let Some(db) = slot(nodes, params, pool, g, *b) {
-                        for (oc, d) in db.iter_mut().enumerate() {
-                            *d += dy[oc * nl..][..nl].iter().sum::<f32>();
+                    let dy = t.data();
+                    let mut cols = alloc_dirty(pool, &[ckk, nl]);
+                    if needs(*w) {
+                        im2col(v(*x).data(), win, cols.data_mut());
+                        if let Some(dw) = slot(nodes, params, pool, g, *w) {
+                            gemm(dw, o, ckk, nl, dy, false, cols.data(), true, true);
                         }
                     }
-                }
-                if needs(*w) {
-                    let mut cols = alloc(pool, &[ckk, nl], 0.0);
-                    im2col(v(*x).data(), win, cols.data_mut());
-                    if let Some(dw) = slot(nodes, params, pool, g, *w) {
-                        gemm(dw, o, ckk, nl, dy, false, cols.data(), true, true);
+                    if needs(*x) {
+                        gemm(cols.data_mut(), ckk, nl, o, v(*w).data(), true, dy, false, false);
+                        if let Some(dx) = slot(nodes, params, pool, g, *x) {
+                            col2im_add(cols.data(), win, dx);
+                        }
                     }
                     pool.push(cols.into_data());
-                }
-                if needs(*x) {
-                    let mut dcols = alloc(pool, &[ckk, nl], 0.0);
-                    gemm(
-                        dcols.data_mut(),
-                        ckk,
-                        nl,
-                        o,
-                        v(*w).data(),
-                        true,
-                        dy,
-                        false,
-                        false,
-                    );
-                    if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                        col2im_add(dcols.data(), win, dx);
-                    }
-                    pool.push(dcols.into_data());
-                }
-                if let Some(t) = dyt {
                     pool.push(t.into_data());
                 }
             }
@@ -1311,16 +1313,19 @@ impl<'p> Graph<'p> {
                 let (n, c, hw) = (xs[0], xs[1], xs[2] * xs[3]);
                 let m = (n * hw) as f32;
                 let xh = xhat.data();
-                let mut sg = vec![0.0f32; c];
-                let mut sgx = vec![0.0f32; c];
-                for i in 0..n {
-                    for ch in 0..c {
-                        let off = (i * c + ch) * hw;
-                        let (gs, hs) = (&gyd[off..][..hw], &xh[off..][..hw]);
-                        sg[ch] += gs.iter().sum::<f32>();
-                        sgx[ch] += gs.iter().zip(hs).map(|(a, b)| a * b).sum::<f32>();
+                let pg = plane_sums(gyd, hw, |_, p| sum_f64(p, |v| v));
+                let pgx = plane_sums(gyd, hw, |nc, p| {
+                    let h = &xh[nc * hw..][..hw];
+                    let mut t = 0.0f64;
+                    for (pb, hb) in p.chunks(256).zip(h.chunks(256)) {
+                        t += f64::from(pb.iter().zip(hb).map(|(a, b)| a * b).sum::<f32>());
                     }
-                }
+                    t
+                });
+                let per_channel = |s: &[f64]| -> Vec<f32> {
+                    (0..c).map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32).collect()
+                };
+                let (sg, sgx) = (per_channel(&pg), per_channel(&pgx));
                 if let Some(db) = slot(nodes, params, pool, g, *b) {
                     db.iter_mut().zip(&sg).for_each(|(d, s)| *d += s);
                 }
@@ -1329,36 +1334,30 @@ impl<'p> Graph<'p> {
                 }
                 if needs(*x) {
                     let wv = v(*w).data();
+                    let train = *train;
                     if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                        for i in 0..n {
-                            for ch in 0..c {
-                                let off = (i * c + ch) * hw;
-                                let k = wv[ch] * inv_std[ch];
-                                let (gs, hs, ds) =
-                                    (&gyd[off..][..hw], &xh[off..][..hw], &mut dx[off..][..hw]);
-                                if *train {
-                                    let (a, bb) = (sg[ch] / m, sgx[ch] / m);
-                                    for j in 0..hw {
-                                        ds[j] += k * (gs[j] - a - hs[j] * bb);
-                                    }
-                                } else {
-                                    for j in 0..hw {
-                                        ds[j] += k * gs[j];
-                                    }
+                        for_planes(dx, hw, |nc, ds| {
+                            let ch = nc % c;
+                            let k = wv[ch] * inv_std[ch];
+                            let (gs, hs) = (&gyd[nc * hw..][..hw], &xh[nc * hw..][..hw]);
+                            if train {
+                                let (a, bb) = (sg[ch] / m, sgx[ch] / m);
+                                for j in 0..hw {
+                                    ds[j] += k * (gs[j] - a - hs[j] * bb);
+                                }
+                            } else {
+                                for j in 0..hw {
+                                    ds[j] += k * gs[j];
                                 }
                             }
-                        }
+                        });
                     }
                 }
             }
             Op::Relu(x) => {
                 let y = v(Var(i)).data();
                 if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                    for ((d, &gv), &yv) in dx.iter_mut().zip(gyd).zip(y) {
-                        if yv > 0.0 {
-                            *d += gv;
-                        }
-                    }
+                    acc2(dx, gyd, y, |gv, yv| if yv > 0.0 { gv } else { 0.0 });
                 }
             }
             Op::Sigmoid(x) | Op::Tanh(x) | Op::Exp(x) => {
@@ -1442,7 +1441,7 @@ impl<'p> Graph<'p> {
                 }
                 if needs(*x) {
                     // dx += gy w
-                    let mut tmp = alloc(pool, &[n, i_], 0.0);
+                    let mut tmp = alloc_dirty(pool, &[n, i_]);
                     gemm(
                         tmp.data_mut(),
                         n,
@@ -1460,7 +1459,7 @@ impl<'p> Graph<'p> {
                     pool.push(tmp.into_data());
                 }
                 if needs(*w) {
-                    let mut tmp = alloc(pool, &[o, i_], 0.0);
+                    let mut tmp = alloc_dirty(pool, &[o, i_]);
                     gemm(
                         tmp.data_mut(),
                         o,
@@ -1481,10 +1480,10 @@ impl<'p> Graph<'p> {
             Op::Add(a, b) | Op::Sub(a, b) => {
                 let sign = if matches!(op, Op::Sub(..)) { -1.0 } else { 1.0 };
                 if let Some(da) = slot(nodes, params, pool, g, *a) {
-                    da.iter_mut().zip(gyd).for_each(|(d, &gv)| *d += gv);
+                    acc2(da, gyd, gyd, |gv, _| gv);
                 }
                 if let Some(db) = slot(nodes, params, pool, g, *b) {
-                    db.iter_mut().zip(gyd).for_each(|(d, &gv)| *d += sign * gv);
+                    acc2(db, gyd, gyd, move |gv, _| sign * gv);
                 }
             }
             Op::Mul(a, b) => {

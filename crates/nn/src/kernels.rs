@@ -13,7 +13,7 @@ fn par() -> Par {
 }
 
 /// Runs `f` over `chunks` of `data`, in parallel when threads allow.
-fn for_chunks(data: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+pub(crate) fn for_chunks(data: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
     if chunk == 0 {
         return;
     }
@@ -26,6 +26,54 @@ fn for_chunks(data: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sy
             .enumerate()
             .for_each(|(i, c)| f(i, c));
     }
+}
+
+/// `f(plane index, plane)` over the `hw`-sized planes of `data`.
+pub(crate) fn for_planes(data: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    for_chunks(data, hw, f);
+}
+
+/// `f(plane index, plane of a, plane of b)` over two tensors of planes.
+pub(crate) fn for_planes2(a: &mut [f32], b: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync + Send) {
+    if hw == 0 {
+        return;
+    }
+    if crate::threads() == 1 {
+        a.chunks_mut(hw).zip(b.chunks_mut(hw)).enumerate().for_each(|(i, (p, q))| f(i, p, q));
+    } else {
+        a.par_chunks_mut(hw).zip(b.par_chunks_mut(hw)).enumerate().for_each(|(i, (p, q))| f(i, p, q));
+    }
+}
+
+/// `f(plane index, plane)` for every `hw`-sized plane of `data`, in
+/// parallel when allowed.
+pub(crate) fn plane_sums(data: &[f32], hw: usize, f: impl Fn(usize, &[f32]) -> f64 + Sync + Send) -> Vec<f64> {
+    if hw == 0 {
+        return Vec::new();
+    }
+    if crate::threads() == 1 {
+        data.chunks(hw).enumerate().map(|(i, p)| f(i, p)).collect()
+    } else {
+        data.par_chunks(hw).enumerate().map(|(i, p)| f(i, p)).collect()
+    }
+}
+
+/// `sum(g(v))` over `p`: 16 f32 lanes per block of 256 values, blocks
+/// added in f64 (vectorises, and stays accurate on large planes).
+pub(crate) fn sum_f64(p: &[f32], g: impl Fn(f32) -> f32) -> f64 {
+    let mut total = 0.0f64;
+    for block in p.chunks(256) {
+        let mut lanes = [0.0f32; 16];
+        let mut it = block.chunks_exact(16);
+        for c in &mut it {
+            for (l, &v) in lanes.iter_mut().zip(c) {
+                *l += g(v);
+            }
+        }
+        let s: f32 = it.remainder().iter().map(|&v| g(v)).sum::<f32>() + lanes.iter().sum::<f32>();
+        total += f64::from(s);
+    }
+    total
 }
 
 /// `dst (m x n) (+)= op(a) * op(b)`, all row-major. `a` is `m x k`, or
@@ -130,29 +178,31 @@ pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
                     continue;
                 }
                 let src = &plane[ih as usize * g.w..][..g.w];
-                if g.stride == 1 {
-                    // Contiguous run with zero borders.
-                    for (ow, v) in orow.iter_mut().enumerate() {
-                        let iw = (ow + kj) as isize - g.pad as isize;
-                        *v = if iw >= 0 && (iw as usize) < g.w {
-                            src[iw as usize]
-                        } else {
-                            0.0
-                        };
-                    }
-                } else {
-                    for (ow, v) in orow.iter_mut().enumerate() {
-                        let iw = (ow * g.stride + kj) as isize - g.pad as isize;
-                        *v = if iw >= 0 && (iw as usize) < g.w {
-                            src[iw as usize]
-                        } else {
-                            0.0
-                        };
+                let (lo, hi) = valid_range(g.ow, g.stride, kj, g.pad, g.w);
+                orow[..lo].fill(0.0);
+                orow[hi..].fill(0.0);
+                if lo < hi {
+                    let first = lo * g.stride + kj - g.pad;
+                    if g.stride == 1 {
+                        orow[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
+                    } else {
+                        for (o, v) in orow[lo..hi].iter_mut().zip(src[first..].iter().step_by(g.stride)) {
+                            *o = *v;
+                        }
                     }
                 }
             }
         }
     });
+}
+
+/// Output columns `[lo, hi)` whose input column `ow * stride + k - pad`
+/// lies in `0..w`.
+fn valid_range(ow: usize, stride: usize, k: usize, pad: usize, w: usize) -> (usize, usize) {
+    // ow * stride + k >= pad  and  ow * stride + k - pad < w.
+    let lo = if k >= pad { 0 } else { (pad - k).div_ceil(stride) };
+    let hi = if w + pad > k { ((w + pad - k - 1) / stride + 1).min(ow) } else { 0 };
+    (lo.min(hi), hi)
 }
 
 /// Folds `cols` back and adds into `dx` (NCHW): the adjoint of [`im2col`].
@@ -172,10 +222,17 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
                 }
                 let drow = &mut plane[ih as usize * g.w..][..g.w];
                 let srow = &src[oh * g.ow..][..g.ow];
-                for (ow, &v) in srow.iter().enumerate() {
-                    let iw = (ow * g.stride + kj) as isize - g.pad as isize;
-                    if iw >= 0 && (iw as usize) < g.w {
-                        drow[iw as usize] += v;
+                let (lo, hi) = valid_range(g.ow, g.stride, kj, g.pad, g.w);
+                if lo < hi {
+                    let first = lo * g.stride + kj - g.pad;
+                    if g.stride == 1 {
+                        for (d, v) in drow[first..first + (hi - lo)].iter_mut().zip(&srow[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        for (d, v) in drow[first..].iter_mut().step_by(g.stride).zip(&srow[lo..hi]) {
+                            *d += v;
+                        }
                     }
                 }
             }
@@ -186,39 +243,78 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
 /// Max pooling (padding counts as -inf); writes the flat input index of
 /// each maximum into `arg` (first maximum on ties, as PyTorch).
 pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
-    let hw = g.h * g.w;
-    for nc in 0..g.n * g.c {
+    let (hw, l) = (g.h * g.w, g.l());
+    let planes = y.chunks_mut(l).zip(arg.chunks_mut(l)).enumerate();
+    let run = |(nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
         let plane = &x[nc * hw..][..hw];
         for oh in 0..g.oh {
+            let r0 = (oh * g.stride).saturating_sub(g.pad);
+            let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
             for ow in 0..g.ow {
+                let c0 = (ow * g.stride).saturating_sub(g.pad);
+                let c1 = (ow * g.stride + g.kw).saturating_sub(g.pad).min(g.w);
                 let mut best = f32::NEG_INFINITY;
                 let mut at = u32::MAX;
-                for ki in 0..g.kh {
-                    let ih = (oh * g.stride + ki) as isize - g.pad as isize;
-                    if ih < 0 || ih >= g.h as isize {
-                        continue;
-                    }
-                    for kj in 0..g.kw {
-                        let iw = (ow * g.stride + kj) as isize - g.pad as isize;
-                        if iw < 0 || iw >= g.w as isize {
-                            continue;
-                        }
-                        let i = ih as usize * g.w + iw as usize;
-                        let v = plane[i];
-                        if v > best || v.is_nan() || at == u32::MAX {
+                'window: for r in r0..r1 {
+                    for c in c0..c1 {
+                        let v = plane[r * g.w + c];
+                        // First maximum wins ties; NaN propagates (PyTorch).
+                        if v > best || at == u32::MAX || v.is_nan() {
                             best = v;
-                            at = (nc * hw + i) as u32;
+                            at = (nc * hw + r * g.w + c) as u32;
                             if v.is_nan() {
-                                break;
+                                break 'window;
                             }
                         }
                     }
                 }
-                let o = nc * g.l() + oh * g.ow + ow;
-                y[o] = best;
-                arg[o] = at;
+                yp[oh * g.ow + ow] = best;
+                ap[oh * g.ow + ow] = at;
             }
         }
+    };
+    if crate::threads() == 1 {
+        planes.for_each(run);
+    } else {
+        planes.collect::<Vec<_>>().into_par_iter().for_each(run);
+    }
+}
+
+/// `out[i] = f(a[i])`, in parallel chunks when threads allow.
+pub(crate) fn map1(out: &mut [f32], a: &[f32], f: impl Fn(f32) -> f32 + Sync + Send) {
+    const CHUNK: usize = 1 << 15;
+    if crate::threads() == 1 || out.len() < 2 * CHUNK {
+        out.iter_mut().zip(a).for_each(|(o, &v)| *o = f(v));
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .for_each(|(o, a)| o.iter_mut().zip(a).for_each(|(o, &v)| *o = f(v)));
+    }
+}
+
+/// `out[i] = f(a[i], b[i])`, in parallel chunks when threads allow.
+pub(crate) fn map2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) {
+    const CHUNK: usize = 1 << 15;
+    if crate::threads() == 1 || out.len() < 2 * CHUNK {
+        out.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o = f(p, q));
+    } else {
+        out.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .zip(b.par_chunks(CHUNK))
+            .for_each(|((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o = f(p, q)));
+    }
+}
+
+/// `acc[i] += f(a[i], b[i])`, in parallel chunks when threads allow.
+pub(crate) fn acc2(acc: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) {
+    const CHUNK: usize = 1 << 15;
+    if crate::threads() == 1 || acc.len() < 2 * CHUNK {
+        acc.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o += f(p, q));
+    } else {
+        acc.par_chunks_mut(CHUNK)
+            .zip(a.par_chunks(CHUNK))
+            .zip(b.par_chunks(CHUNK))
+            .for_each(|((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o += f(p, q)));
     }
 }
 

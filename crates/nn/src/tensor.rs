@@ -62,6 +62,21 @@ impl Tensor {
         }
     }
 
+    /// Builds from a reused buffer whose stale contents the caller
+    /// overwrites (only a missing tail is zeroed).
+    pub(crate) fn from_buffer_dirty(shape: &[usize], mut data: Vec<f32>) -> Tensor {
+        let n = shape.iter().product();
+        if data.len() >= n {
+            data.truncate(n);
+        } else {
+            data.resize(n, 0.0);
+        }
+        Tensor {
+            shape: shape.to_vec(),
+            data,
+        }
+    }
+
     /// The shape.
     pub fn shape(&self) -> &[usize] {
         &self.shape

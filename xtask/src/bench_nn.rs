@@ -1,0 +1,174 @@
+//! `cargo xtask bench nn`: ResNet18 and the map encoder, forward and
+//! training step, beside PyTorch's CPU figures on this kind of machine.
+
+use std::time::{Duration, Instant};
+
+use anyhow::Result;
+use nn::models::{MapEncoder, MapEncoderConfig, ResNet18};
+use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
+
+use crate::bench::{Peer, Record, Summary};
+
+/// PyTorch 2.15 CPU medians, ms (`data/peers/RESULTS.md`): (case, threads,
+/// figure) -> ms.
+fn torch_ms(case: &str, threads: usize, figure: &str) -> Option<f64> {
+    Some(match (case, threads, figure) {
+        ("resnet18_256_b1", 1, "fwd") => 50.6979,
+        ("resnet18_256_b1", 1, "train") => 197.8082,
+        ("resnet18_256_b8", 1, "fwd") => 348.0892,
+        ("resnet18_256_b8", 1, "train") => 1080.2978,
+        ("resnet18_128_b1", 1, "fwd") => 16.0288,
+        ("resnet18_128_b1", 1, "train") => 101.9344,
+        ("resnet18_128_b8", 1, "fwd") => 92.4401,
+        ("resnet18_128_b8", 1, "train") => 316.3698,
+        ("map_encoder_512_b1", 1, "fwd") => 21.8574,
+        ("map_encoder_512_b1", 1, "fwd_bwd") => 100.5036,
+        ("map_encoder_512_b8", 1, "fwd") => 186.4198,
+        ("map_encoder_512_b8", 1, "fwd_bwd") => 898.4504,
+        ("resnet18_256_b1", 2, "fwd") => 26.5108,
+        ("resnet18_256_b1", 2, "train") => 109.2789,
+        ("resnet18_256_b8", 2, "fwd") => 169.6387,
+        ("resnet18_256_b8", 2, "train") => 554.7518,
+        ("resnet18_128_b1", 2, "fwd") => 9.1504,
+        ("resnet18_128_b1", 2, "train") => 60.6155,
+        ("resnet18_128_b8", 2, "fwd") => 47.4304,
+        ("resnet18_128_b8", 2, "train") => 181.1619,
+        ("map_encoder_512_b1", 2, "fwd") => 12.6415,
+        ("map_encoder_512_b1", 2, "fwd_bwd") => 54.7401,
+        ("map_encoder_512_b8", 2, "fwd") => 83.7132,
+        ("map_encoder_512_b8", 2, "fwd_bwd") => 591.7574,
+        _ => return None,
+    })
+}
+
+fn time_ms(min_samples: usize, min_time: Duration, mut f: impl FnMut() -> Result<()>) -> Result<Summary> {
+    f()?; // warm-up: the workspace fills
+    let mut samples = Vec::new();
+    let start = Instant::now();
+    while samples.len() < min_samples || start.elapsed() < min_time {
+        let t = Instant::now();
+        f()?;
+        samples.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok(Summary::of(&samples))
+}
+
+enum Net {
+    Resnet(ResNet18),
+    Map(MapEncoder),
+}
+
+impl Net {
+    fn forward(&self, g: &mut Graph<'_>, x: nn::Var) -> Result<nn::Var> {
+        Ok(match self {
+            Net::Resnet(m) => m.forward(g, x)?,
+            Net::Map(m) => m.forward(g, x)?,
+        })
+    }
+}
+
+/// One case: forward without a tape (eval), and a training step (train
+/// mode forward, backward of the mean output, and for ResNet an Adam step;
+/// the map encoder's peer figure is forward + backward only).
+#[allow(clippy::too_many_arguments)]
+fn bench_case(
+    name: &str,
+    net: &Net,
+    store: &mut ParamStore,
+    x: &Tensor,
+    threads: usize,
+    adam: bool,
+    quick: bool,
+    out: &mut Vec<Record>,
+) -> Result<()> {
+    let (samples, min_time) = if quick { (2, Duration::from_millis(50)) } else { (5, Duration::from_secs(2)) };
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    nn::set_threads(threads);
+    let mut ws = Some(Workspace::new());
+    let fwd = pool.install(|| {
+        time_ms(samples, min_time, || {
+            let mut g = Graph::no_grad(store, ws.take().unwrap_or_default());
+            let xv = g.input_from(x);
+            net.forward(&mut g, xv)?;
+            ws = Some(g.into_workspace());
+            Ok(())
+        })
+    })?;
+    let mut opt = Adam::new(AdamConfig::default());
+    let mut grads = Grads::new();
+    let train = pool.install(|| {
+        time_ms(samples, min_time, || {
+            grads.zero();
+            let updates = {
+                let mut g = Graph::new(store, ws.take().unwrap_or_default());
+                g.set_train(true);
+                let xv = g.input_from(x);
+                let y = net.forward(&mut g, xv)?;
+                let l = g.mean(y);
+                g.backward(l, &mut grads)?;
+                let u = g.take_buffer_updates();
+                ws = Some(g.into_workspace());
+                u
+            };
+            store.apply_updates(updates);
+            if adam {
+                opt.step(store, &grads);
+            }
+            Ok(())
+        })
+    })?;
+    let train_fig = if adam { "train" } else { "fwd_bwd" };
+    for (figure, s) in [("fwd", fwd), (train_fig, train)] {
+        let peer = torch_ms(name, threads, figure).map(|m| Peer {
+            tool: "PyTorch 2.15 CPU",
+            median: m,
+            speedup: m / s.median,
+        });
+        println!("{name} {figure} {threads} thr: {:.1} ms", s.median);
+        out.push(Record {
+            bench: "nn".into(),
+            case: format!("{name} {figure}"),
+            threads,
+            figure: "ms".into(),
+            summary: s,
+            peer,
+        });
+    }
+    Ok(())
+}
+
+/// Runs the group.
+pub fn bench_nn(quick: bool) -> Result<Vec<Record>> {
+    let mut out = Vec::new();
+    let mut rng = Rng::new(0);
+    let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();
+    let wanted = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
+    for threads in [1usize, 2] {
+        let mut store = ParamStore::new();
+        let net = Net::Resnet(ResNet18::new(&mut store, "", 3, Some(1000), &mut rng)?);
+        for size in [128usize, 256] {
+            for batch in [1usize, 8] {
+                let name = format!("resnet18_{size}_b{batch}");
+                if !wanted(&name) {
+                    continue;
+                }
+                let n = batch * 3 * size * size;
+                let x = Tensor::new(&[batch, 3, size, size], (0..n).map(|_| rng.normal()).collect())?;
+                bench_case(&name, &net, &mut store, &x, threads, true, quick, &mut out)?;
+            }
+        }
+        let mut store = ParamStore::new();
+        let net = Net::Map(MapEncoder::new(&mut store, "", MapEncoderConfig::default(), &mut rng)?);
+        for batch in [1usize, 8] {
+            let name = format!("map_encoder_512_b{batch}");
+            if !wanted(&name) {
+                continue;
+            }
+            let n = batch * 5 * 512 * 512;
+            let x = Tensor::new(&[batch, 5, 512, 512], (0..n).map(|_| rng.uniform()).collect())?;
+            bench_case(&name, &net, &mut store, &x, threads, false, quick, &mut out)?;
+        }
+    }
+    nn::set_threads(1);
+    Ok(out)
+}

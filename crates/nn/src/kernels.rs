@@ -241,42 +241,74 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
 }
 
 /// Max pooling (padding counts as -inf); writes the flat input index of
-/// each maximum into `arg` (first maximum on ties, as PyTorch).
+/// each maximum into `arg` (first maximum in row-major window order on
+/// ties, as PyTorch; NaN wins and propagates). Separable: a maximum over
+/// each row's window columns, then one over the window rows, which the
+/// compiler vectorises across the output row.
 pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
     let (hw, l) = (g.h * g.w, g.l());
-    let planes = y.chunks_mut(l).zip(arg.chunks_mut(l)).enumerate();
     let run = |(nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
         let plane = &x[nc * hw..][..hw];
-        for oh in 0..g.oh {
-            let r0 = (oh * g.stride).saturating_sub(g.pad);
-            let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
-            for ow in 0..g.ow {
-                let c0 = (ow * g.stride).saturating_sub(g.pad);
-                let c1 = (ow * g.stride + g.kw).saturating_sub(g.pad).min(g.w);
-                let mut best = f32::NEG_INFINITY;
-                let mut at = u32::MAX;
-                'window: for r in r0..r1 {
-                    for c in c0..c1 {
-                        let v = plane[r * g.w + c];
-                        // First maximum wins ties; NaN propagates (PyTorch).
-                        if v > best || at == u32::MAX || v.is_nan() {
-                            best = v;
-                            at = (nc * hw + r * g.w + c) as u32;
-                            if v.is_nan() {
-                                break 'window;
-                            }
-                        }
-                    }
-                }
-                yp[oh * g.ow + ow] = best;
-                ap[oh * g.ow + ow] = at;
-            }
+        if plane.iter().any(|v| v.is_nan()) {
+            max_pool_plane(plane, nc, g, yp, ap, |v, best| v > best || (v.is_nan() && !best.is_nan()));
+        } else {
+            max_pool_plane(plane, nc, g, yp, ap, |v, best| v > best);
         }
     };
+    let planes = y.chunks_mut(l).zip(arg.chunks_mut(l)).enumerate();
     if crate::threads() == 1 {
         planes.for_each(run);
     } else {
         planes.collect::<Vec<_>>().into_par_iter().for_each(run);
+    }
+}
+
+/// One plane of [`max_pool`]; `gt(v, best)`: `v` replaces `best`.
+fn max_pool_plane(plane: &[f32], nc: usize, g: &Window, yp: &mut [f32], ap: &mut [u32], gt: impl Fn(f32, f32) -> bool) {
+    let hw = g.h * g.w;
+    {
+        // Row pass: per input row, the best over each output column's window.
+        let mut hv = vec![f32::NEG_INFINITY; g.h * g.ow];
+        let mut hc = vec![0u32; g.h * g.ow];
+        for r in 0..g.h {
+            let row = &plane[r * g.w..][..g.w];
+            for ow in 0..g.ow {
+                let c0 = (ow * g.stride).saturating_sub(g.pad);
+                let c1 = (ow * g.stride + g.kw).saturating_sub(g.pad).min(g.w);
+                let (mut best, mut at) = (row[c0], c0);
+                for (c, &v) in row.iter().enumerate().take(c1).skip(c0 + 1) {
+                    // Selects, not branches: maxima of noisy data are
+                    // unpredictable.
+                    let take = gt(v, best);
+                    best = if take { v } else { best };
+                    at = if take { c } else { at };
+                }
+                hv[r * g.ow + ow] = best;
+                hc[r * g.ow + ow] = at as u32;
+            }
+        }
+        // Column pass over the window rows, whole output rows at a time.
+        for oh in 0..g.oh {
+            let r0 = (oh * g.stride).saturating_sub(g.pad);
+            let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
+            let yrow = &mut yp[oh * g.ow..][..g.ow];
+            let arow = &mut ap[oh * g.ow..][..g.ow];
+            yrow.copy_from_slice(&hv[r0 * g.ow..][..g.ow]);
+            for (a, &c) in arow.iter_mut().zip(&hc[r0 * g.ow..][..g.ow]) {
+                *a = (r0 * g.w) as u32 + c;
+            }
+            for r in r0 + 1..r1 {
+                let (vr, cr) = (&hv[r * g.ow..][..g.ow], &hc[r * g.ow..][..g.ow]);
+                let rb = (r * g.w) as u32;
+                for k in 0..g.ow {
+                    let take = gt(vr[k], yrow[k]);
+                    yrow[k] = if take { vr[k] } else { yrow[k] };
+                    arow[k] = if take { rb + cr[k] } else { arow[k] };
+                }
+            }
+            let base = (nc * hw) as u32;
+            arow.iter_mut().for_each(|a| *a += base);
+        }
     }
 }
 

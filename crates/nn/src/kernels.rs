@@ -355,3 +355,57 @@ pub(crate) fn acc2(acc: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -
 pub(crate) fn adaptive_bin(i: usize, o: usize, n: usize) -> (usize, usize) {
     ((i * n) / o, ((i + 1) * n).div_ceil(o))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The separable pooling against a direct scan of each window in
+    /// row-major order, on values with many ties and a few NaNs.
+    #[test]
+    fn max_pool_matches_direct_scan() {
+        let mut state = 12345u32;
+        let mut next = || {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            state >> 8
+        };
+        for &(h, w, k, s, p) in &[(7, 9, 3, 2, 1), (8, 8, 2, 2, 0), (5, 6, 3, 1, 1), (9, 7, 4, 3, 2)] {
+            let (n, c) = (2, 3);
+            let x: Vec<f32> = (0..n * c * h * w)
+                .map(|_| match next() % 50 {
+                    0 => f32::NAN,
+                    v => (v % 4) as f32,
+                })
+                .collect();
+            let g = Window::new([n, c, h, w], k, k, s, p).unwrap();
+            let mut y = vec![0.0; n * c * g.l()];
+            let mut arg = vec![0u32; y.len()];
+            max_pool(&x, &g, &mut y, &mut arg);
+            for nc in 0..n * c {
+                for oh in 0..g.oh {
+                    for ow in 0..g.ow {
+                        let (mut best, mut at) = (f32::NEG_INFINITY, usize::MAX);
+                        for r in (oh * s) as isize - p as isize..(oh * s + k) as isize - p as isize {
+                            for q in (ow * s) as isize - p as isize..(ow * s + k) as isize - p as isize {
+                                if r < 0 || q < 0 || r >= h as isize || q >= w as isize {
+                                    continue;
+                                }
+                                let i = nc * h * w + r as usize * w + q as usize;
+                                if best.is_nan() {
+                                    continue;
+                                }
+                                if at == usize::MAX || x[i] > best || x[i].is_nan() {
+                                    best = x[i];
+                                    at = i;
+                                }
+                            }
+                        }
+                        let o = nc * g.l() + oh * g.ow + ow;
+                        assert_eq!(arg[o] as usize, at, "window {nc},{oh},{ow} of {h}x{w} k{k} s{s} p{p}");
+                        assert!(y[o] == best || (y[o].is_nan() && best.is_nan()));
+                    }
+                }
+            }
+        }
+    }
+}

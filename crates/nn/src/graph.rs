@@ -2,7 +2,7 @@
 //! the op that made it; backward is one reverse loop over it.
 
 use crate::kernels::{
-    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, map1, map2, max_pool, plane_sums,
+    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, im2col_rows, map1, map2, max_pool, plane_sums,
     sum_f64, Window,
 };
 use crate::params::{Grads, Kind, ParamId, ParamStore};
@@ -136,6 +136,10 @@ pub struct Graph<'p> {
     updates: Vec<(ParamId, Tensor)>,
     leaf_grads: Vec<(Var, Tensor)>,
 }
+
+/// Values of the column matrix per forward tile (256 KiB of f32): the
+/// unfolded input of a tile is multiplied while it is still in cache.
+const COL_TILE: usize = 1 << 16;
 
 /// Whether a convolution runs image by image (large outputs, where one
 /// product per image is efficient and needs no reordering) or as one
@@ -428,11 +432,37 @@ impl<'p> Graph<'p> {
             // One image at a time: the product lands in place.
             let one = Window { n: 1, ..win };
             let chw = xs[1] * xs[2] * xs[3];
-            let mut cols = self.alloc_dirty(&[ckk, l]);
+            // Output rows in tiles whose columns stay in cache.
+            let tile = (COL_TILE / (ckk * win.ow).max(1)).clamp(1, win.oh);
+            let mut cols = self.alloc_dirty(&[ckk, tile * win.ow]);
+            let mut part = if tile < win.oh {
+                self.alloc_dirty(&[o, tile * win.ow])
+            } else {
+                Tensor::default()
+            };
             for n in 0..win.n {
-                im2col(&self.value(x).data()[n * chw..][..chw], &one, cols.data_mut());
+                let xn = &self.value(x).data()[n * chw..][..chw];
                 let yn = &mut y.data_mut()[n * o * l..][..o * l];
-                gemm(yn, o, l, ckk, self.value(w).data(), false, cols.data(), false, false);
+                let wv = self.value(w).data();
+                if tile == win.oh {
+                    im2col(xn, &one, cols.data_mut());
+                    gemm(yn, o, l, ckk, wv, false, cols.data(), false, false);
+                    continue;
+                }
+                for r0 in (0..win.oh).step_by(tile) {
+                    let r1 = (r0 + tile).min(win.oh);
+                    let nc = (r1 - r0) * win.ow;
+                    let c = &mut cols.data_mut()[..ckk * nc];
+                    im2col_rows(xn, &one, r0..r1, c);
+                    let p = &mut part.data_mut()[..o * nc];
+                    gemm(p, o, nc, ckk, wv, false, c, false, false);
+                    for (oc, src) in p.chunks(nc).enumerate() {
+                        yn[oc * l + r0 * win.ow..][..nc].copy_from_slice(src);
+                    }
+                }
+            }
+            if tile < win.oh {
+                self.free(part);
             }
             cols
         } else {

@@ -162,6 +162,14 @@ impl Window {
 
 /// Unfolds `x` (NCHW) into `cols`, `(C kh kw) x (N oh ow)` row-major.
 pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
+    im2col_rows(x, g, 0..g.oh, cols);
+}
+
+/// [`im2col`] of the output rows `rows` only: `cols` is
+/// `(C kh kw) x (N rows.len() ow)`.
+pub(crate) fn im2col_rows(x: &[f32], full: &Window, rows: std::ops::Range<usize>, cols: &mut [f32]) {
+    let g = &Window { oh: rows.len(), ..*full };
+    let row0 = rows.start;
     let (l, nl) = (g.l(), g.n * g.l());
     for_chunks(cols, nl, |row, out| {
         let c = row / (g.kh * g.kw);
@@ -171,7 +179,7 @@ pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
             let plane = &x[(n * g.c + c) * g.h * g.w..][..g.h * g.w];
             let o = &mut out[n * l..][..l];
             for oh in 0..g.oh {
-                let ih = (oh * g.stride + ki) as isize - g.pad as isize;
+                let ih = ((row0 + oh) * g.stride + ki) as isize - g.pad as isize;
                 let orow = &mut o[oh * g.ow..][..g.ow];
                 if ih < 0 || ih >= g.h as isize {
                     orow.fill(0.0);
@@ -183,17 +191,35 @@ pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
                 orow[hi..].fill(0.0);
                 if lo < hi {
                     let first = lo * g.stride + kj - g.pad;
-                    if g.stride == 1 {
-                        orow[lo..hi].copy_from_slice(&src[first..first + (hi - lo)]);
-                    } else {
-                        for (o, v) in orow[lo..hi].iter_mut().zip(src[first..].iter().step_by(g.stride)) {
-                            *o = *v;
-                        }
+                    let (o, n) = (&mut orow[lo..hi], hi - lo);
+                    match g.stride {
+                        1 => o.copy_from_slice(&src[first..first + n]),
+                        2 => gather_strided::<2>(o, &src[first..first + 2 * (n - 1) + 1]),
+                        s => o.iter_mut().zip(src[first..].iter().step_by(s)).for_each(|(o, v)| *o = *v),
                     }
                 }
             }
         }
     });
+}
+
+/// `o[j] = src[S * j]`, with the stride known to the compiler.
+#[inline]
+fn gather_strided<const S: usize>(o: &mut [f32], src: &[f32]) {
+    let n = o.len();
+    assert!(n == 0 || src.len() > S * (n - 1));
+    let mut chunks = o.chunks_exact_mut(8);
+    let mut j = 0;
+    for c in &mut chunks {
+        let s = &src[S * j..S * j + S * 7 + 1];
+        for (k, v) in c.iter_mut().enumerate() {
+            *v = s[S * k];
+        }
+        j += 8;
+    }
+    for (k, v) in chunks.into_remainder().iter_mut().enumerate() {
+        *v = src[S * (j + k)];
+    }
 }
 
 /// Output columns `[lo, hi)` whose input column `ow * stride + k - pad`

@@ -1,0 +1,93 @@
+//! Convolution on inputs large enough for every code path (one product per
+//! image, the forward in row tiles, one product over the batch) against a
+//! direct seven-loop convolution in f64, values and gradients.
+
+use nn::{Grads, Graph, Rng, Tensor, Workspace};
+
+fn rand(rng: &mut Rng, shape: &[usize]) -> Tensor {
+    let n = shape.iter().product();
+    Tensor::new(shape, (0..n).map(|_| rng.uniform_in(-1.0, 1.0)).collect()).expect("shape")
+}
+
+struct Case {
+    n: usize,
+    c: usize,
+    h: usize,
+    w: usize,
+    o: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+}
+
+/// Direct convolution: y, and for the seed gy, dx and dw.
+fn direct(cs: &Case, x: &[f32], wt: &[f32], gy: &[f32]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let oh = (cs.h + 2 * cs.pad - cs.k) / cs.stride + 1;
+    let ow = (cs.w + 2 * cs.pad - cs.k) / cs.stride + 1;
+    let mut y = vec![0.0f64; cs.n * cs.o * oh * ow];
+    let mut dx = vec![0.0f64; x.len()];
+    let mut dw = vec![0.0f64; wt.len()];
+    for n in 0..cs.n {
+        for o in 0..cs.o {
+            for i in 0..oh {
+                for j in 0..ow {
+                    let yi = ((n * cs.o + o) * oh + i) * ow + j;
+                    for c in 0..cs.c {
+                        for a in 0..cs.k {
+                            for b in 0..cs.k {
+                                let r = (i * cs.stride + a) as isize - cs.pad as isize;
+                                let q = (j * cs.stride + b) as isize - cs.pad as isize;
+                                if r < 0 || q < 0 || r >= cs.h as isize || q >= cs.w as isize {
+                                    continue;
+                                }
+                                let xi = ((n * cs.c + c) * cs.h + r as usize) * cs.w + q as usize;
+                                let wi = ((o * cs.c + c) * cs.k + a) * cs.k + b;
+                                y[yi] += f64::from(x[xi]) * f64::from(wt[wi]);
+                                dx[xi] += f64::from(gy[yi]) * f64::from(wt[wi]);
+                                dw[wi] += f64::from(gy[yi]) * f64::from(x[xi]);
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (y, dx, dw)
+}
+
+fn close(name: &str, got: &[f32], want: &[f64]) {
+    assert_eq!(got.len(), want.len(), "{name}: length");
+    let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    let err = got.iter().zip(want).fold(0.0f64, |m, (&g, &w)| m.max((f64::from(g) - w).abs()));
+    assert!(err <= 1e-5 * scale, "{name}: max error {err:e} (scale {scale})");
+}
+
+#[test]
+fn convolution_matches_the_direct_loops_on_every_path() {
+    let mut rng = Rng::new(3);
+    let cases = [
+        // Tiled forward: 3 * 9 * 70 * 40 column values per image > one tile.
+        Case { n: 2, c: 3, h: 40, w: 70, o: 5, k: 3, stride: 1, pad: 1 },
+        Case { n: 2, c: 4, h: 81, w: 75, o: 3, k: 3, stride: 2, pad: 1 },
+        Case { n: 1, c: 5, h: 130, w: 129, o: 4, k: 3, stride: 2, pad: 1 },
+        // Small outputs, batched product.
+        Case { n: 3, c: 6, h: 9, w: 8, o: 7, k: 3, stride: 2, pad: 1 },
+        Case { n: 2, c: 3, h: 30, w: 30, o: 4, k: 7, stride: 2, pad: 3 },
+    ];
+    for (ci, cs) in cases.iter().enumerate() {
+        let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);
+        let wt = rand(&mut rng, &[cs.o, cs.c, cs.k, cs.k]);
+        let store = nn::ParamStore::new();
+        let mut g = Graph::new(&store, Workspace::new());
+        let xv = g.leaf(x.clone());
+        let wv = g.leaf(wt.clone());
+        let y = g.conv2d(xv, wv, None, cs.stride, cs.pad).expect("conv");
+        let gy = rand(&mut rng, g.shape(y));
+        let (yd, dxd, dwd) = direct(cs, x.data(), wt.data(), gy.data());
+        close(&format!("case {ci} y"), g.value(y).data(), &yd);
+        let mut grads = Grads::new();
+        g.backward_with(y, &gy, &mut grads).expect("backward");
+        close(&format!("case {ci} dx"), g.leaf_grad(xv).expect("dx").data(), &dxd);
+        close(&format!("case {ci} dw"), g.leaf_grad(wv).expect("dw").data(), &dwd);
+    }
+}

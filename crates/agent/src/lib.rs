@@ -10,6 +10,7 @@ pub mod episode;
 pub mod fake;
 pub mod frontier;
 pub mod macros;
+pub mod oc;
 pub mod vec_env;
 
 pub use env::{

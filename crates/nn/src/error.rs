@@ -48,7 +48,8 @@ pub enum NnError {
 }
 
 impl NnError {
-    pub(crate) fn shape(
+    /// A [`NnError::Shape`] for `op`.
+    pub fn shape(
         op: &'static str,
         detail: impl Into<String>,
         a: &[usize],

@@ -1,0 +1,292 @@
+//! Targets and losses, checked on hand-computed numbers in the tests.
+
+use nn::{Graph, NnError, Tensor, Var};
+
+/// One macro-step of a rollout, as the targets need it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Transition {
+    /// The option taken at `s_t` (0 = navigate to a frontier, 1 = look around).
+    pub option: usize,
+    /// Reward over the macro-action (coverage increase).
+    pub reward: f32,
+    /// The episode ended with this macro-step.
+    pub done: bool,
+}
+
+/// `V(s_{t+1}, w_t)`, `max_w V(s_{t+1}, w)` and `beta(s_{t+1}, w_t)` for
+/// transition `t`: everything about the state after the macro-action.
+fn next(values: &[[f32; 2]], betas: &[[f32; 2]], tr: &Transition, t: usize) -> (f32, f32, f32) {
+    let v = values[t + 1];
+    (v[tr.option], v[0].max(v[1]), betas[t + 1][tr.option])
+}
+
+fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]) {
+    assert_eq!(values.len(), rollout.len() + 1, "values: one per state, T + 1");
+    assert_eq!(betas.len(), rollout.len() + 1, "betas: one per state, T + 1");
+    assert!(rollout.iter().all(|t| t.option < 2), "option index out of range");
+}
+
+/// The option-value regression target of the paper:
+/// `U_t = r_t + gamma ((1 - beta(s', w)) V(s', w) + beta(s', w) max V(s', .))`
+/// with `s' = s_{t+1}`, and `U_t = r_t` when the episode ended.
+///
+/// # Panics
+/// `values` or `betas` not of length `rollout.len() + 1`, or an option
+/// index above 1 (programming errors, not user input).
+pub fn value_targets(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition], gamma: f32) -> Vec<f32> {
+    check_lengths(values, betas, rollout);
+    rollout
+        .iter()
+        .enumerate()
+        .map(|(t, tr)| {
+            if tr.done {
+                return tr.reward;
+            }
+            let (vw, vmax, beta) = next(values, betas, tr, t);
+            tr.reward + gamma * ((1.0 - beta) * vw + beta * vmax)
+        })
+        .collect()
+}
+
+/// Advantages of the intra-option policies: the paper's one-step
+/// `delta_t = r_t + gamma V(s_{t+1}, w_t) - V(s_t, w_t)` (no bootstrap
+/// after `done`), accumulated as GAE, `A_t = delta_t + gamma tau A_{t+1}`,
+/// cut at episode ends and where the option changes (the next macro-step
+/// belongs to another intra-option policy). `tau = 0` is the paper's form.
+///
+/// # Panics
+/// As [`value_targets`].
+pub fn advantages(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition], gamma: f32, tau: f32) -> Vec<f32> {
+    check_lengths(values, betas, rollout);
+    let mut out = vec![0.0f32; rollout.len()];
+    let mut carry = 0.0f32;
+    for (t, tr) in rollout.iter().enumerate().rev() {
+        let (vw, _, _) = next(values, betas, tr, t);
+        let boot = if tr.done { 0.0 } else { gamma * vw };
+        let delta = tr.reward + boot - values[t][tr.option];
+        let chained = !tr.done && rollout.get(t + 1).is_some_and(|n| n.option == tr.option);
+        carry = delta + if chained { gamma * tau * carry } else { 0.0 };
+        out[t] = carry;
+    }
+    out
+}
+
+/// PPO's clipped surrogate, as a loss to minimise:
+/// `-mean(min(rho A, clip(rho, 1 - eps, 1 + eps) A))` with
+/// `rho = exp(logp - logp_old)`. `logp` is `[B]`, on the tape.
+///
+/// # Errors
+/// `logp` not of length `logp_old.len() == adv.len()`.
+pub fn ppo_clip_loss(g: &mut Graph<'_>, logp: Var, logp_old: &[f32], adv: &[f32], eps: f32) -> Result<Var, NnError> {
+    let b = logp_old.len();
+    if adv.len() != b || g.shape(logp) != [b] {
+        return Err(NnError::shape(
+            "ppo_clip_loss",
+            "log-probabilities, old log-probabilities and advantages differ in length",
+            g.shape(logp),
+            &[b, adv.len()],
+        ));
+    }
+    let old = g.input(Tensor::new(&[b], logp_old.to_vec())?);
+    let a = g.input(Tensor::new(&[b], adv.to_vec())?);
+    let d = g.sub(logp, old)?;
+    let rho = g.exp(d);
+    let s1 = g.mul(rho, a)?;
+    let clipped = g.clamp(rho, 1.0 - eps, 1.0 + eps);
+    let s2 = g.mul(clipped, a)?;
+    let m = g.minimum(s1, s2)?;
+    let mean = g.mean(m);
+    Ok(g.scale(mean, -1.0))
+}
+
+/// The termination loss, `mean(beta(s_{t+1}, w_t) (V(s_{t+1}, w_t) -
+/// max V(s_{t+1}, .) + xi))` over transitions that did not end the
+/// episode (zero for those that did). `beta_next` is `[B]` on the tape,
+/// evaluated at the state *after* each macro-action for the option taken;
+/// the values are constants (no gradient). Minimising it raises beta where
+/// the option is worse than the best by more than the margin `xi`.
+///
+/// # Errors
+/// `beta_next` not `[rollout.len()]`.
+pub fn termination_loss(
+    g: &mut Graph<'_>,
+    beta_next: Var,
+    values: &[[f32; 2]],
+    rollout: &[Transition],
+    xi: f32,
+) -> Result<Var, NnError> {
+    let b = rollout.len();
+    if g.shape(beta_next) != [b] || values.len() != b + 1 {
+        return Err(NnError::shape(
+            "termination_loss",
+            "beta_next must be [transitions] and values [transitions + 1]",
+            g.shape(beta_next),
+            &[b, values.len()],
+        ));
+    }
+    let coef: Vec<f32> = rollout
+        .iter()
+        .enumerate()
+        .map(|(t, tr)| {
+            if tr.done {
+                return 0.0;
+            }
+            let v = values[t + 1];
+            v[tr.option] - v[0].max(v[1]) + xi
+        })
+        .collect();
+    let c = g.input(Tensor::new(&[b], coef)?);
+    let m = g.mul(beta_next, c)?;
+    Ok(g.mean(m))
+}
+
+/// The option-value regression loss, `mean((V(s_t, w_t) - U_t)^2)`; `v`
+/// is `[B]` on the tape (the value of the option taken).
+///
+/// # Errors
+/// Different lengths.
+pub fn value_loss(g: &mut Graph<'_>, v: Var, targets: &[f32]) -> Result<Var, NnError> {
+    let u = g.input(Tensor::new(&[targets.len()], targets.to_vec())?);
+    g.mse(v, u)
+}
+
+/// Log-density of `a = tanh(u)` under the squashed Gaussian with `mean`
+/// and `log_std` (`[B, D]`), given the pre-squash sample `u` (`[B, D]`):
+/// `sum_d (log N(u; mean, std) - ln(1 - tanh(u)^2 + 1e-6))`, `[B]`. The
+/// correction does not depend on the parameters, so PPO ratios are those
+/// of the Gaussian; it is kept so that the value is the true density.
+///
+/// # Errors
+/// Different shapes.
+pub fn squashed_log_prob(g: &mut Graph<'_>, mean: Var, log_std: Var, u: &Tensor) -> Result<Var, NnError> {
+    let uv = g.input(u.clone());
+    let lp = g.gaussian_log_prob(mean, log_std, uv)?;
+    let s = g.sum_last(lp)?;
+    let d = *u.shape().last().unwrap_or(&1);
+    let corr: Vec<f32> = u
+        .data()
+        .chunks(d.max(1))
+        .map(|row| row.iter().map(|&x| (1.0 - x.tanh().powi(2) + 1e-6).ln()).sum())
+        .collect();
+    let c = g.input(Tensor::new(&[corr.len()], corr)?);
+    g.sub(s, c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nn::{Grads, ParamStore, Workspace};
+
+    fn tr(option: usize, reward: f32, done: bool) -> Transition {
+        Transition { option, reward, done }
+    }
+
+    fn close(a: f32, b: f32) {
+        assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+    }
+
+    #[test]
+    fn value_target_uses_beta_and_values_of_the_next_state_for_the_option_taken() {
+        // s0 -(option 0, r 0.1)-> s1 -(option 1, r 0.2, done)-> s2 (new episode).
+        let values = [[1.5, 9.0], [2.0, 4.0], [100.0, 100.0]];
+        let betas = [[0.9, 0.9], [0.25, 0.7], [0.5, 0.5]];
+        let rollout = [tr(0, 0.1, false), tr(1, 0.2, true)];
+        let u = value_targets(&values, &betas, &rollout, 0.99);
+        // 0.1 + 0.99 * ((1 - 0.25) * 2 + 0.25 * 4): beta(s1, option 0) = 0.25.
+        close(u[0], 0.1 + 0.99 * (0.75 * 2.0 + 0.25 * 4.0));
+        close(u[0], 2.575);
+        // Episode end: no bootstrap from the next episode's state.
+        close(u[1], 0.2);
+    }
+
+    #[test]
+    fn one_step_advantage_and_gae() {
+        let values = [[1.5, 0.0], [2.0, 3.0], [1.0, 0.5], [7.0, 7.0]];
+        let betas = [[0.0; 2]; 4];
+        let rollout = [tr(0, 0.1, false), tr(0, 0.3, false), tr(0, 0.2, true)];
+        let a = advantages(&values, &betas, &rollout, 0.99, 0.0);
+        close(a[0], 0.1 + 0.99 * 2.0 - 1.5); // 0.58
+        close(a[1], 0.3 + 0.99 * 1.0 - 2.0); // -0.71
+        close(a[2], 0.2 - 1.0); // done: -0.8
+        let g = advantages(&values, &betas, &rollout, 0.99, 0.95);
+        let k = 0.99 * 0.95;
+        close(g[2], -0.8);
+        close(g[1], -0.71 + k * -0.8);
+        close(g[0], 0.58 + k * (-0.71 + k * -0.8));
+        // A change of option cuts the chain.
+        let switched = [tr(0, 0.1, false), tr(1, 0.3, false), tr(1, 0.2, true)];
+        let s = advantages(&values, &betas, &switched, 0.99, 0.95);
+        close(s[0], 0.1 + 0.99 * 2.0 - 1.5);
+        close(s[1], 0.3 + 0.99 * 0.5 - 3.0 + k * s[2]);
+    }
+
+    /// Loss value and its gradient with respect to the `[B]` input.
+    fn with_grad(x: &[f32], f: impl Fn(&mut Graph<'_>, Var) -> Var) -> (f32, Vec<f32>) {
+        let store = ParamStore::new();
+        let mut g = Graph::new(&store, Workspace::new());
+        let v = g.leaf(Tensor::new(&[x.len()], x.to_vec()).unwrap());
+        let l = f(&mut g, v);
+        let val = g.value(l).data()[0];
+        let mut grads = Grads::new();
+        g.backward(l, &mut grads).unwrap();
+        (val, g.leaf_grad(v).unwrap().data().to_vec())
+    }
+
+    #[test]
+    fn ppo_clip_sign_and_clipping() {
+        let old = [0.0f32, 0.0, 0.0, 0.0];
+        let r = 1.5f32.ln();
+        // ratio 1.5 with A = +2: clipped at 1.2 (no gradient); with A = -2:
+        // the unclipped -3 is the minimum (gradient flows); ratio 1 with
+        // A = 1: plain; ratio 0.5 with A = +1: unclipped 0.5 is the minimum.
+        let logp = [r, r, 0.0, 0.5f32.ln()];
+        let adv = [2.0, -2.0, 1.0, 1.0];
+        let (l, gr) = with_grad(&logp, |g, v| ppo_clip_loss(g, v, &old, &adv, 0.2).unwrap());
+        close(l, -(2.4 - 3.0 + 1.0 + 0.5) / 4.0);
+        // d/dlogp of -mean(rho A) = -rho A / B where unclipped.
+        close(gr[0], 0.0);
+        close(gr[1], 1.5 * 2.0 / 4.0);
+        close(gr[2], -1.0 / 4.0);
+        close(gr[3], -0.5 / 4.0);
+    }
+
+    #[test]
+    fn termination_pushes_beta_up_where_the_option_is_worse_and_ignores_episode_ends() {
+        let values = [[0.0, 0.0], [1.0, 3.0], [5.0, 2.0], [1.0, 9.0]];
+        let rollout = [tr(0, 0.0, false), tr(0, 0.0, false), tr(0, 0.0, true)];
+        let beta_next = [0.5f32, 0.5, 0.5];
+        let (l, gr) = with_grad(&beta_next, |g, v| termination_loss(g, v, &values, &rollout, 0.01).unwrap());
+        // s1: option 0 worth 1 vs best 3: coefficient 1 - 3 + 0.01 = -1.99;
+        // s2: option 0 is the best: 0 + 0.01; s3 belongs to the next episode.
+        close(l, 0.5 * (-1.99 + 0.01) / 3.0);
+        close(gr[0], -1.99 / 3.0); // negative: descent raises beta
+        close(gr[1], 0.01 / 3.0);
+        close(gr[2], 0.0);
+    }
+
+    #[test]
+    fn value_loss_is_the_mean_squared_error() {
+        let (l, gr) = with_grad(&[1.0, 2.0], |g, v| value_loss(g, v, &[0.5, 3.0]).unwrap());
+        close(l, (0.25 + 1.0) / 2.0);
+        close(gr[0], 2.0 * 0.5 / 2.0);
+        close(gr[1], 2.0 * -1.0 / 2.0);
+    }
+
+    #[test]
+    fn squashed_log_prob_matches_the_change_of_variables() {
+        let store = ParamStore::new();
+        let mut g = Graph::no_grad(&store, Workspace::new());
+        let mean = g.input(Tensor::new(&[1, 2], vec![0.1, -0.2]).unwrap());
+        let ls = g.input(Tensor::new(&[1, 2], vec![-0.5, 0.3]).unwrap());
+        let u = Tensor::new(&[1, 2], vec![0.4, -1.0]).unwrap();
+        let lp = squashed_log_prob(&mut g, mean, ls, &u).unwrap();
+        let mut want = 0.0f64;
+        for (((&m, &s), &x), _) in [0.1f64, -0.2].iter().zip(&[-0.5f64, 0.3]).zip(&[0.4f64, -1.0]).zip(0..2) {
+            let sd = s.exp();
+            let z = (x - m) / sd;
+            want += -0.5 * z * z - s - 0.5 * std::f64::consts::TAU.ln();
+            want -= (1.0 - x.tanh().powi(2) + 1e-6).ln();
+        }
+        close(g.value(lp).data()[0], want as f32);
+    }
+}

@@ -1,0 +1,18 @@
+//! The option-critic's learning side: value targets, advantages and the
+//! three loss terms of the paper (section 3.2), over a rollout of
+//! macro-steps.
+//!
+//! Indexing convention for a rollout of one environment with `T`
+//! macro-steps: the network is evaluated on `T + 1` states `s_0..s_T`
+//! (the last one only to bootstrap), giving option values `V(s_t, .)` and
+//! terminations `beta(s_t, .)`. Transition `t` took option `w_t` from `s_t`,
+//! earned `r_t` (the coverage gained over the macro-action) and ended the
+//! episode when `done_t`; then `s_{t+1}` belongs to the next episode and is
+//! never used for `t`'s targets.
+
+pub mod loss;
+
+pub use loss::{
+    advantages, ppo_clip_loss, squashed_log_prob, termination_loss, value_loss, value_targets,
+    Transition,
+};

@@ -10,9 +10,16 @@
 //! episode when `done_t`; then `s_{t+1}` belongs to the next episode and is
 //! never used for `t`'s targets.
 
+pub mod act;
 pub mod loss;
+pub mod net;
 
+pub use act::{
+    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates, EpsilonSchedule,
+    LOOK, NAVIGATE,
+};
 pub use loss::{
     advantages, ppo_clip_loss, squashed_log_prob, termination_loss, value_loss, value_targets,
     Transition,
 };
+pub use net::{NetConfig, NetOut, OptionCriticNet};

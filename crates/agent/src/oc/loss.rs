@@ -99,32 +99,14 @@ pub fn ppo_clip_loss(g: &mut Graph<'_>, logp: Var, logp_old: &[f32], adv: &[f32]
     Ok(g.scale(mean, -1.0))
 }
 
-/// The termination loss, `mean(beta(s_{t+1}, w_t) (V(s_{t+1}, w_t) -
-/// max V(s_{t+1}, .) + xi))` over transitions that did not end the
-/// episode (zero for those that did). `beta_next` is `[B]` on the tape,
-/// evaluated at the state *after* each macro-action for the option taken;
-/// the values are constants (no gradient). Minimising it raises beta where
-/// the option is worse than the best by more than the margin `xi`.
+/// Coefficients of the termination loss, `V(s_{t+1}, w_t) - max V(s_{t+1}, .)
+/// + xi` per transition, 0 for transitions that ended the episode.
 ///
-/// # Errors
-/// `beta_next` not `[rollout.len()]`.
-pub fn termination_loss(
-    g: &mut Graph<'_>,
-    beta_next: Var,
-    values: &[[f32; 2]],
-    rollout: &[Transition],
-    xi: f32,
-) -> Result<Var, NnError> {
-    let b = rollout.len();
-    if g.shape(beta_next) != [b] || values.len() != b + 1 {
-        return Err(NnError::shape(
-            "termination_loss",
-            "beta_next must be [transitions] and values [transitions + 1]",
-            g.shape(beta_next),
-            &[b, values.len()],
-        ));
-    }
-    let coef: Vec<f32> = rollout
+/// # Panics
+/// `values` not of length `rollout.len() + 1`.
+pub fn termination_coefs(values: &[[f32; 2]], rollout: &[Transition], xi: f32) -> Vec<f32> {
+    assert_eq!(values.len(), rollout.len() + 1, "values: one per state, T + 1");
+    rollout
         .iter()
         .enumerate()
         .map(|(t, tr)| {
@@ -134,8 +116,28 @@ pub fn termination_loss(
             let v = values[t + 1];
             v[tr.option] - v[0].max(v[1]) + xi
         })
-        .collect();
-    let c = g.input(Tensor::new(&[b], coef)?);
+        .collect()
+}
+
+/// The termination loss, `mean(beta(s_{t+1}, w_t) * coef_t)` with the
+/// coefficients of [`termination_coefs`] (constants, no gradient).
+/// `beta_next` is `[B]` on the tape, evaluated at the state *after* each
+/// macro-action for the option taken. Minimising it raises beta where the
+/// option is worse than the best by more than the margin `xi`.
+///
+/// # Errors
+/// `beta_next` not `[coefs.len()]`.
+pub fn termination_loss(g: &mut Graph<'_>, beta_next: Var, coefs: &[f32]) -> Result<Var, NnError> {
+    let b = coefs.len();
+    if g.shape(beta_next) != [b] {
+        return Err(NnError::shape(
+            "termination_loss",
+            "beta_next must be [transitions]",
+            g.shape(beta_next),
+            &[b],
+        ));
+    }
+    let c = g.input(Tensor::new(&[b], coefs.to_vec())?);
     let m = g.mul(beta_next, c)?;
     Ok(g.mean(m))
 }
@@ -170,6 +172,20 @@ pub fn squashed_log_prob(g: &mut Graph<'_>, mean: Var, log_std: Var, u: &Tensor)
         .collect();
     let c = g.input(Tensor::new(&[corr.len()], corr)?);
     g.sub(s, c)
+}
+
+/// [`squashed_log_prob`] of one sample outside a graph (rollouts): `mean`,
+/// `log_std` and `u` of the same length.
+pub fn squashed_log_prob_of(mean: &[f32], log_std: &[f32], u: &[f32]) -> f32 {
+    let half_ln_tau = 0.5 * std::f32::consts::TAU.ln();
+    mean.iter()
+        .zip(log_std)
+        .zip(u)
+        .map(|((&m, &s), &x)| {
+            let z = (x - m) * (-s).exp();
+            -0.5 * z * z - s - half_ln_tau - (1.0 - x.tanh().powi(2) + 1e-6).ln()
+        })
+        .sum()
 }
 
 #[cfg(test)]
@@ -255,7 +271,8 @@ mod tests {
         let values = [[0.0, 0.0], [1.0, 3.0], [5.0, 2.0], [1.0, 9.0]];
         let rollout = [tr(0, 0.0, false), tr(0, 0.0, false), tr(0, 0.0, true)];
         let beta_next = [0.5f32, 0.5, 0.5];
-        let (l, gr) = with_grad(&beta_next, |g, v| termination_loss(g, v, &values, &rollout, 0.01).unwrap());
+        let coefs = termination_coefs(&values, &rollout, 0.01);
+        let (l, gr) = with_grad(&beta_next, |g, v| termination_loss(g, v, &coefs).unwrap());
         // s1: option 0 worth 1 vs best 3: coefficient 1 - 3 + 0.01 = -1.99;
         // s2: option 0 is the best: 0 + 0.01; s3 belongs to the next episode.
         close(l, 0.5 * (-1.99 + 0.01) / 3.0);
@@ -288,5 +305,7 @@ mod tests {
             want -= (1.0 - x.tanh().powi(2) + 1e-6).ln();
         }
         close(g.value(lp).data()[0], want as f32);
+        close(squashed_log_prob_of(&[0.1, -0.2], &[-0.5, 0.3], &[0.4, -1.0]), want as f32);
     }
 }
+

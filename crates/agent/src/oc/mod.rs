@@ -13,13 +13,16 @@
 pub mod act;
 pub mod loss;
 pub mod net;
+pub mod train;
 
 pub use act::{
     choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates, EpsilonSchedule,
     LOOK, NAVIGATE,
 };
 pub use loss::{
-    advantages, ppo_clip_loss, squashed_log_prob, termination_loss, value_loss, value_targets,
+    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs, termination_loss,
+    value_loss, value_targets,
     Transition,
 };
 pub use net::{NetConfig, NetOut, OptionCriticNet};
+pub use train::{ConfigError, Counters, Method, PolicyEnv, TrainConfig, TrainError, Trainer, UpdateMetrics};

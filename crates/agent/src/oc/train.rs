@@ -1,0 +1,890 @@
+//! PPO training of the option-critic over synchronised environments
+//! (paper section 3.2 and Algorithm 1).
+//!
+//! One update: every environment runs `macro_steps_per_update`
+//! macro-actions chosen by the current policy (option by epsilon-greedy
+//! argmax V, terminated with Bernoulli(beta) after each macro-action,
+//! intra-option actions sampled from the squashed Gaussians); then
+//! `epochs` passes over mini-batches of environments minimise the clipped
+//! surrogate, the option-value regression and the termination loss, with
+//! an entropy bonus, gradient-norm clipping and Adam.
+//!
+//! Batch norm: the network is always evaluated with its running
+//! statistics (the rollout's and the update's log-probabilities must come
+//! from the same function for the PPO ratio), so batch norm acts as a
+//! learnt per-channel affine map and its statistics are never updated.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use mapping::Pool;
+use nn::{clip_grad_norm, Adam, AdamConfig, Grads, Graph, NnError, ParamStore, Rng, Tensor, Var, Workspace};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::env::Env;
+use crate::macros::{MacroAction, MacroConfig, MacroRunner};
+use crate::oc::act::{
+    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates, EpsilonSchedule, LOOK,
+    NAVIGATE,
+};
+use crate::oc::loss::{
+    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs, termination_loss,
+    value_loss, value_targets, Transition,
+};
+use crate::oc::net::{NetConfig, OptionCriticNet};
+
+/// The learned methods of the paper's comparison that use options.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    /// Both options.
+    Full,
+    /// Look-around disabled: navigation only.
+    Disabled,
+    /// ANS-style: a goal anywhere on the map (not snapped to a frontier),
+    /// same planner, no look-around.
+    Arbitrary,
+}
+
+impl Method {
+    /// Parses a command-line name.
+    pub fn parse(s: &str) -> Option<Method> {
+        match s {
+            "full" => Some(Method::Full),
+            "disabled" => Some(Method::Disabled),
+            "arbitrary" => Some(Method::Arbitrary),
+            _ => None,
+        }
+    }
+
+    /// Its command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Full => "full",
+            Method::Disabled => "disabled",
+            Method::Arbitrary => "arbitrary",
+        }
+    }
+
+    /// Options the policy may choose.
+    pub fn allowed(self) -> [bool; 2] {
+        match self {
+            Method::Full => [true, true],
+            Method::Disabled | Method::Arbitrary => [true, false],
+        }
+    }
+}
+
+/// Every training parameter, with the reference defaults (see the
+/// project's SPEC: the public re-implementation's values).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Seed of initialisation, sampling and episode order.
+    pub seed: u64,
+    /// Training episodes (finished ones), then training stops.
+    pub episodes: u64,
+    /// Synchronised environments.
+    pub envs: usize,
+    /// Macro-actions per environment between updates.
+    pub macro_steps_per_update: usize,
+    /// Discount per macro-step.
+    pub gamma: f32,
+    /// GAE's lambda over macro-steps of one option (0 = the paper's one-step
+    /// advantage).
+    pub gae_tau: f32,
+    /// PPO clip range.
+    pub clip: f32,
+    /// Passes over each rollout.
+    pub epochs: usize,
+    /// Mini-batches per pass (environments are split among them).
+    pub minibatches: usize,
+    /// Adam learning rate.
+    pub lr: f32,
+    /// Adam epsilon.
+    pub adam_eps: f32,
+    /// Weight of the entropy bonus.
+    pub entropy_coef: f32,
+    /// Weight of the option-value regression.
+    pub value_coef: f32,
+    /// Weight of the termination loss.
+    pub termination_coef: f32,
+    /// Termination margin xi.
+    pub xi: f32,
+    /// Gradient-norm clip.
+    pub max_grad_norm: f32,
+    /// Epsilon-greedy policy over options.
+    pub epsilon: EpsilonSchedule,
+    /// Write a checkpoint every this many updates (and at the end).
+    pub checkpoint_every: usize,
+    /// The network.
+    pub net: NetConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            seed: 0,
+            episodes: 750,
+            envs: 8,
+            macro_steps_per_update: 20,
+            gamma: 0.99,
+            gae_tau: 0.95,
+            clip: 0.2,
+            epochs: 4,
+            minibatches: 4,
+            lr: 2.5e-5,
+            adam_eps: 1e-5,
+            entropy_coef: 0.001,
+            value_coef: 1.0,
+            termination_coef: 0.5,
+            xi: 0.01,
+            max_grad_norm: 0.5,
+            epsilon: EpsilonSchedule::default(),
+            checkpoint_every: 5,
+            net: NetConfig::default(),
+        }
+    }
+}
+
+/// A configuration value out of range: the dotted key and why.
+#[derive(Debug, thiserror::Error)]
+#[error("{key}: {what}")]
+pub struct ConfigError {
+    /// Dotted key, as in the TOML file.
+    pub key: String,
+    /// What is wrong.
+    pub what: String,
+}
+
+impl TrainConfig {
+    /// Checks every value's range.
+    ///
+    /// # Errors
+    /// The first value out of range, naming its key.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |key: &str, what: &str| {
+            Err(ConfigError {
+                key: key.into(),
+                what: what.into(),
+            })
+        };
+        let unit = |v: f32| (0.0..=1.0).contains(&v);
+        if self.episodes == 0 {
+            return bad("episodes", "must be at least 1");
+        }
+        if self.envs == 0 {
+            return bad("envs", "must be at least 1");
+        }
+        if self.macro_steps_per_update == 0 {
+            return bad("macro_steps_per_update", "must be at least 1");
+        }
+        if !unit(self.gamma) {
+            return bad("gamma", "must be in [0, 1]");
+        }
+        if !unit(self.gae_tau) {
+            return bad("gae_tau", "must be in [0, 1]");
+        }
+        if !(self.clip > 0.0 && self.clip < 1.0) {
+            return bad("clip", "must be in (0, 1)");
+        }
+        if self.epochs == 0 {
+            return bad("epochs", "must be at least 1");
+        }
+        if self.minibatches == 0 || self.minibatches > self.envs {
+            return bad("minibatches", "must be between 1 and envs");
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            return bad("lr", "must be positive");
+        }
+        if !(self.adam_eps > 0.0) {
+            return bad("adam_eps", "must be positive");
+        }
+        for (k, v) in [
+            ("entropy_coef", self.entropy_coef),
+            ("value_coef", self.value_coef),
+            ("termination_coef", self.termination_coef),
+            ("xi", self.xi),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(k, "must be finite and at least 0");
+            }
+        }
+        if !(self.max_grad_norm > 0.0) {
+            return bad("max_grad_norm", "must be positive");
+        }
+        let e = &self.epsilon;
+        if !unit(e.start) {
+            return bad("epsilon.start", "must be in [0, 1]");
+        }
+        if !unit(e.end) {
+            return bad("epsilon.end", "must be in [0, 1]");
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint_every", "must be at least 1");
+        }
+        let n = &self.net;
+        if n.map_input < 128 {
+            return bad("net.map_input", "must be at least 128 (seven stride-2 convolutions)");
+        }
+        if n.map_channels.contains(&0) {
+            return bad("net.map_channels", "every entry must be at least 1");
+        }
+        if n.map_hidden == 0 || n.trunk == 0 {
+            return bad("net.map_hidden / net.trunk", "must be at least 1");
+        }
+        if n.rgb && n.rgb_input < 32 {
+            return bad("net.rgb_input", "must be at least 32");
+        }
+        if n.rgb_trainable {
+            return bad("net.rgb_trainable", "training ResNet18 inside PPO is not supported; it is a fixed feature extractor (load weights with rgb_weights)");
+        }
+        if !n.init_log_std.is_finite() {
+            return bad("net.init_log_std", "must be finite");
+        }
+        Ok(())
+    }
+}
+
+/// What the policy reads from an environment besides the map.
+pub trait PolicyEnv: Env + Send {
+    /// Writes the current RGB view as `[3, side, side]` floats, ImageNet
+    /// normalised; `false` when the environment has no camera.
+    fn rgb_chw(&mut self, side: usize, out: &mut [f32]) -> bool;
+}
+
+impl PolicyEnv for crate::env::ExploreEnv {
+    fn rgb_chw(&mut self, side: usize, out: &mut [f32]) -> bool {
+        let f = self.rgb();
+        resize_rgb(&f.rgb, f.width, f.height, side, out);
+        true
+    }
+}
+
+impl PolicyEnv for crate::fake::FakeEnv {
+    fn rgb_chw(&mut self, _side: usize, _out: &mut [f32]) -> bool {
+        false
+    }
+}
+
+/// Box-averaged (or nearest, when upscaling) resize of packed RGB bytes to
+/// `[3, side, side]`, ImageNet normalised.
+fn resize_rgb(rgb: &[u8], w: usize, h: usize, side: usize, out: &mut [f32]) {
+    const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+    const STD: [f32; 3] = [0.229, 0.224, 0.225];
+    let hw = side * side;
+    for r in 0..side {
+        let (y0, y1) = (r * h / side, ((r + 1) * h / side).max(r * h / side + 1).min(h));
+        for c in 0..side {
+            let (x0, x1) = (c * w / side, ((c + 1) * w / side).max(c * w / side + 1).min(w));
+            let mut acc = [0.0f32; 3];
+            for y in y0..y1 {
+                for x in x0..x1 {
+                    for (k, a) in acc.iter_mut().enumerate() {
+                        *a += f32::from(rgb[(y * w + x) * 3 + k]);
+                    }
+                }
+            }
+            let n = ((y1 - y0) * (x1 - x0)).max(1) as f32;
+            for k in 0..3 {
+                out[k * hw + r * side + c] = (acc[k] / n / 255.0 - MEAN[k]) / STD[k];
+            }
+        }
+    }
+}
+
+/// Counters of a run (saved in checkpoints).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Finished training episodes.
+    pub episodes: u64,
+    /// Episodes started (the next episode's index).
+    pub started: u64,
+    /// Option choices made (drives epsilon).
+    pub decisions: u64,
+    /// Macro-actions run.
+    pub macro_steps: u64,
+    /// Atomic steps run.
+    pub atomic_steps: u64,
+    /// Updates done.
+    pub updates: u64,
+}
+
+/// One update's figures, for `metrics.jsonl`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateMetrics {
+    /// Counters after the update.
+    pub counters: Counters,
+    /// Final coverage of the episodes that finished during this rollout.
+    pub finished_coverage: Vec<f64>,
+    /// Mean reward per macro-step.
+    pub mean_reward: f32,
+    /// Fraction of macro-steps that looked around.
+    pub look_fraction: f32,
+    /// Mean PPO surrogate loss.
+    pub policy_loss: f32,
+    /// Mean option-value loss.
+    pub value_loss: f32,
+    /// Mean termination loss.
+    pub termination_loss: f32,
+    /// Entropy of the intra-option policies.
+    pub entropy: f32,
+    /// Gradient norm before clipping (mean).
+    pub grad_norm: f32,
+    /// Epsilon at the end of the rollout.
+    pub epsilon: f32,
+}
+
+/// Training failed.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A bad configuration value.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The network or a tensor op failed.
+    #[error(transparent)]
+    Nn(#[from] NnError),
+    /// An environment failed to reset.
+    #[error(transparent)]
+    Env(#[from] crate::env::EnvError),
+    /// A loss became NaN or infinite; nothing of this update was applied.
+    #[error("non-finite {what} at update {update}")]
+    NonFinite {
+        /// Which quantity.
+        what: &'static str,
+        /// The update it happened in.
+        update: u64,
+    },
+    /// The environments do not match the network.
+    #[error("{0}")]
+    Mismatch(String),
+}
+
+struct Slot<E> {
+    env: E,
+    runner: MacroRunner,
+    option: Option<usize>,
+}
+
+/// The network's inputs for one state.
+#[derive(Clone)]
+struct StateIn {
+    map: Vec<f32>,
+    rgb: Vec<f32>,
+}
+
+/// One stored macro-step.
+#[derive(Clone, Copy)]
+struct Step {
+    tr: Transition,
+    /// Pre-squash action, padded to 2 (look-around uses the first).
+    u: [f32; 2],
+    logp: f32,
+}
+
+/// The trainer: network, optimiser, environments and counters.
+pub struct Trainer<E: PolicyEnv> {
+    /// Settings.
+    pub config: TrainConfig,
+    /// The method.
+    pub method: Method,
+    /// The network.
+    pub net: OptionCriticNet,
+    /// Its parameters.
+    pub store: ParamStore,
+    /// Adam.
+    pub opt: Adam,
+    /// Sampling and episode order.
+    pub rng: Rng,
+    /// Progress.
+    pub counters: Counters,
+    slots: Vec<Slot<E>>,
+    macro_cfg: MacroConfig,
+    ws: Workspace,
+}
+
+impl<E: PolicyEnv> Trainer<E> {
+    /// A new run: seeded network and optimiser over `envs`
+    /// (`config.envs` of them).
+    ///
+    /// # Errors
+    /// A bad configuration, or environments that do not fit it.
+    pub fn new(config: TrainConfig, method: Method, envs: Vec<E>, macro_cfg: MacroConfig) -> Result<Trainer<E>, TrainError> {
+        config.validate()?;
+        if envs.len() != config.envs {
+            return Err(TrainError::Mismatch(format!(
+                "{} environments given, envs = {}",
+                envs.len(),
+                config.envs
+            )));
+        }
+        let mut rng = Rng::new(config.seed);
+        let mut store = ParamStore::new();
+        let net = OptionCriticNet::new(&mut store, config.net, &mut rng)?;
+        let opt = Adam::new(AdamConfig {
+            lr: config.lr,
+            eps: config.adam_eps,
+            ..AdamConfig::default()
+        });
+        let slots = envs
+            .into_iter()
+            .map(|env| Slot {
+                env,
+                runner: MacroRunner::new(macro_cfg),
+                option: None,
+            })
+            .collect();
+        Ok(Trainer {
+            config,
+            method,
+            net,
+            store,
+            opt,
+            rng,
+            counters: Counters::default(),
+            slots,
+            macro_cfg,
+            ws: Workspace::new(),
+        })
+    }
+
+    /// Starts an episode in every environment (episode indices from the
+    /// counters, so a resumed run goes on with new episodes).
+    ///
+    /// # Errors
+    /// A reset failed.
+    pub fn start(&mut self, episode: &dyn Fn(u64) -> E::Episode) -> Result<(), TrainError> {
+        for s in &mut self.slots {
+            s.env.reset(&episode(self.counters.started))?;
+            self.counters.started += 1;
+            s.option = None;
+        }
+        Ok(())
+    }
+
+    fn observe(&mut self) -> Result<Vec<StateIn>, TrainError> {
+        let nc = self.config.net;
+        let side = nc.map_input;
+        let rgb_side = nc.rgb_input;
+        let want_rgb = nc.rgb;
+        self.slots
+            .par_iter_mut()
+            .map(|s| {
+                let map = s.env.map();
+                let n = map.config().size;
+                if n % side != 0 {
+                    return Err(TrainError::Mismatch(format!(
+                        "map size {n} is not a multiple of net.map_input {side}"
+                    )));
+                }
+                let mut m = vec![0.0f32; 5 * side * side];
+                map.export_channels(n / side, Pool::Max, &mut m)
+                    .map_err(|e| TrainError::Mismatch(e.to_string()))?;
+                let mut rgb = Vec::new();
+                if want_rgb {
+                    rgb = vec![0.0f32; 3 * rgb_side * rgb_side];
+                    if !s.env.rgb_chw(rgb_side, &mut rgb) {
+                        return Err(TrainError::Mismatch(
+                            "net.rgb is on but the environment has no camera".into(),
+                        ));
+                    }
+                }
+                Ok(StateIn { map: m, rgb })
+            })
+            .collect()
+    }
+
+    /// RGB features of states, computed once (no tape).
+    fn rgb_features(&mut self, states: &[StateIn]) -> Result<Vec<Vec<f32>>, TrainError> {
+        if !self.config.net.rgb {
+            return Ok(vec![Vec::new(); states.len()]);
+        }
+        let s = self.config.net.rgb_input;
+        let b = states.len();
+        let mut x = Vec::with_capacity(b * 3 * s * s);
+        for st in states {
+            x.extend_from_slice(&st.rgb);
+        }
+        let mut g = Graph::no_grad(&self.store, std::mem::take(&mut self.ws));
+        let xv = g.input(Tensor::new(&[b, 3, s, s], x)?);
+        let f = self.net.rgb_features(&mut g, xv)?;
+        let out = g.value(f).data().chunks(512).map(<[f32]>::to_vec).collect();
+        self.ws = g.into_workspace();
+        Ok(out)
+    }
+
+    /// Heads on a batch of states without a tape: per state the option
+    /// values, terminations, navigation and look-around distributions.
+    #[allow(clippy::type_complexity)]
+    fn heads(&mut self, states: &[StateIn], feats: &[Vec<f32>]) -> Result<Vec<HeadVals>, TrainError> {
+        let mut g = Graph::no_grad(&self.store, std::mem::take(&mut self.ws));
+        let (maps, rgb) = batch_inputs(&self.config.net, states, feats)?;
+        let mv = g.input(maps);
+        let rv = rgb.map(|r| g.input(r));
+        let o = self.net.forward(&mut g, mv, rv)?;
+        let b = states.len();
+        let get = |v: Var, k: usize| g.value(v).data().chunks(k).map(<[f32]>::to_vec).collect::<Vec<_>>();
+        let (values, betas, nm, ns, lm, ls) = (
+            get(o.values, 2),
+            get(o.betas, 2),
+            get(o.nav_mean, 2),
+            get(o.nav_log_std, 2),
+            get(o.look_mean, 1),
+            get(o.look_log_std, 1),
+        );
+        let out = (0..b)
+            .map(|i| HeadVals {
+                values: [values[i][0], values[i][1]],
+                betas: [betas[i][0], betas[i][1]],
+                nav: (nm[i].clone(), ns[i].clone()),
+                look: (lm[i].clone(), ls[i].clone()),
+            })
+            .collect();
+        self.ws = g.into_workspace();
+        Ok(out)
+    }
+
+    /// Runs one rollout and one update. Returns the update's figures; stops
+    /// early (without updating) when `stop` is raised.
+    ///
+    /// # Errors
+    /// A failed reset, a network error, or a non-finite loss (nothing of
+    /// the update is applied then).
+    pub fn iterate(&mut self, episode: &dyn Fn(u64) -> E::Episode, stop: &AtomicBool) -> Result<Option<UpdateMetrics>, TrainError> {
+        let t_max = self.config.macro_steps_per_update;
+        let e_n = self.slots.len();
+        let allowed = self.method.allowed();
+        let mut states: Vec<Vec<StateIn>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut feats: Vec<Vec<Vec<f32>>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut heads: Vec<Vec<HeadVals>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut steps: Vec<Vec<Step>> = vec![Vec::with_capacity(t_max); e_n];
+        let mut finished = Vec::new();
+        for t in 0..=t_max {
+            let obs = self.observe()?;
+            let f = self.rgb_features(&obs)?;
+            let h = self.heads(&obs, &f)?;
+            for i in 0..e_n {
+                states[i].push(obs[i].clone());
+                feats[i].push(f[i].clone());
+                heads[i].push(h[i].clone());
+            }
+            if t == t_max {
+                break;
+            }
+            if stop.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            // Decisions (Algorithm 1), in environment order for determinism.
+            let mut actions = Vec::with_capacity(e_n);
+            for (i, hv) in h.iter().enumerate() {
+                let slot = &mut self.slots[i];
+                let keep = slot
+                    .option
+                    .is_some_and(|w| !terminates(hv.betas[w], &mut self.rng));
+                let w = if keep {
+                    slot.option.unwrap_or(NAVIGATE)
+                } else {
+                    let eps = self.config.epsilon.at(self.counters.decisions);
+                    self.counters.decisions += 1;
+                    choose_option(hv.values, allowed, eps, &mut self.rng)
+                };
+                slot.option = Some(w);
+                let (mean, log_std) = if w == NAVIGATE { &hv.nav } else { &hv.look };
+                let (u, a) = sample_squashed(mean, log_std, false, &mut self.rng);
+                let logp = squashed_log_prob_of(mean, log_std, &u);
+                let mut up = [0.0f32; 2];
+                up[..u.len()].copy_from_slice(&u);
+                actions.push((w, up, logp, a));
+            }
+            let method = self.method;
+            let outcomes: Vec<(f64, usize, bool, f64)> = self
+                .slots
+                .par_iter_mut()
+                .zip(&actions)
+                .map(|(s, (w, _, _, a))| {
+                    let m = if *w == LOOK {
+                        MacroAction::Rotate {
+                            angle_rad: look_angle(a[0]),
+                        }
+                    } else {
+                        let map = s.env.map();
+                        let n = map.config().size;
+                        let cell = goal_cell([a[0], a[1]], n, n);
+                        let goal = if method == Method::Arbitrary {
+                            Some(cell)
+                        } else {
+                            snap_to_frontier(map, cell)
+                        };
+                        match goal {
+                            Some(goal) => MacroAction::Navigate { goal },
+                            // No frontier left: look around instead of idling.
+                            None => MacroAction::Rotate {
+                                angle_rad: std::f32::consts::TAU,
+                            },
+                        }
+                    };
+                    let mut coverage = 0.0;
+                    let o = s.runner.run(&mut s.env, m, |_, r| coverage = r.obs.coverage.ratio);
+                    (o.reward, o.steps, s.env.done(), coverage)
+                })
+                .collect();
+            for (i, ((w, u, logp, _), (reward, n_steps, done, coverage))) in actions.iter().zip(&outcomes).enumerate() {
+                steps[i].push(Step {
+                    tr: Transition {
+                        option: *w,
+                        reward: *reward as f32,
+                        done: *done,
+                    },
+                    u: *u,
+                    logp: *logp,
+                });
+                self.counters.macro_steps += 1;
+                self.counters.atomic_steps += *n_steps as u64;
+                if *done {
+                    let env = &mut self.slots[i].env;
+                    finished.push(*coverage);
+                    self.counters.episodes += 1;
+                    env.reset(&episode(self.counters.started))?;
+                    self.counters.started += 1;
+                    self.slots[i].option = None;
+                }
+            }
+        }
+        let m = self.update(&states, &feats, &heads, &steps)?;
+        self.counters.updates += 1;
+        let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
+        let looks = steps.iter().flatten().filter(|s| s.tr.option == LOOK).count();
+        Ok(Some(UpdateMetrics {
+            counters: self.counters,
+            finished_coverage: finished,
+            mean_reward: rewards.iter().sum::<f32>() / rewards.len().max(1) as f32,
+            look_fraction: looks as f32 / rewards.len().max(1) as f32,
+            epsilon: self.config.epsilon.at(self.counters.decisions),
+            ..m
+        }))
+    }
+
+    fn update(
+        &mut self,
+        states: &[Vec<StateIn>],
+        feats: &[Vec<Vec<f32>>],
+        heads: &[Vec<HeadVals>],
+        steps: &[Vec<Step>],
+    ) -> Result<UpdateMetrics, TrainError> {
+        let cfg = self.config;
+        let e_n = states.len();
+        // Targets and advantages from the rollout's (fixed) values.
+        let mut targets = Vec::new();
+        let mut advs = Vec::new();
+        let mut coefs = Vec::new();
+        for i in 0..e_n {
+            let values: Vec<[f32; 2]> = heads[i].iter().map(|h| h.values).collect();
+            let betas: Vec<[f32; 2]> = heads[i].iter().map(|h| h.betas).collect();
+            let trs: Vec<Transition> = steps[i].iter().map(|s| s.tr).collect();
+            targets.push(value_targets(&values, &betas, &trs, cfg.gamma));
+            advs.push(advantages(&values, &betas, &trs, cfg.gamma, cfg.gae_tau));
+            coefs.push(termination_coefs(&values, &trs, cfg.xi));
+        }
+        // Normalised advantages over the whole rollout.
+        let all: Vec<f32> = advs.iter().flatten().copied().collect();
+        let mean = all.iter().sum::<f32>() / all.len().max(1) as f32;
+        let var = all.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / all.len().max(1) as f32;
+        let sd = var.sqrt().max(1e-8);
+        for a in advs.iter_mut().flatten() {
+            *a = (*a - mean) / sd;
+        }
+        let mut order: Vec<usize> = (0..e_n).collect();
+        let mut sums = [0.0f32; 5];
+        let mut count = 0usize;
+        let mut grads = Grads::new();
+        for _ in 0..cfg.epochs {
+            // A seeded shuffle of the environments into mini-batches.
+            for k in (1..order.len()).rev() {
+                order.swap(k, self.rng.below(k + 1));
+            }
+            let per = e_n.div_ceil(cfg.minibatches);
+            for group in order.chunks(per) {
+                grads.zero();
+                let parts = self.minibatch_loss(group, states, feats, steps, &targets, &advs, &coefs, &mut grads)?;
+                let norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
+                if !norm.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        what: "gradient norm",
+                        update: self.counters.updates,
+                    });
+                }
+                self.opt.step(&mut self.store, &grads);
+                for (s, v) in sums.iter_mut().zip(parts.iter().chain([norm].iter())) {
+                    *s += v;
+                }
+                count += 1;
+            }
+        }
+        let n = count.max(1) as f32;
+        Ok(UpdateMetrics {
+            policy_loss: sums[0] / n,
+            value_loss: sums[1] / n,
+            termination_loss: sums[2] / n,
+            entropy: sums[3] / n,
+            grad_norm: sums[4] / n,
+            ..Default::default()
+        })
+    }
+
+    /// Forward and backward of one mini-batch of environments; returns the
+    /// loss parts (policy, value, termination, entropy).
+    #[allow(clippy::too_many_arguments)]
+    fn minibatch_loss(
+        &mut self,
+        group: &[usize],
+        states: &[Vec<StateIn>],
+        feats: &[Vec<Vec<f32>>],
+        steps: &[Vec<Step>],
+        targets: &[Vec<f32>],
+        advs: &[Vec<f32>],
+        coefs: &[Vec<f32>],
+        grads: &mut Grads,
+    ) -> Result<[f32; 4], TrainError> {
+        let cfg = self.config;
+        let t1 = cfg.macro_steps_per_update + 1;
+        let mut st = Vec::new();
+        let mut ft = Vec::new();
+        let (mut u_nav, mut u_look) = (Vec::new(), Vec::new());
+        let (mut pick_now, mut pick_next) = (Vec::new(), Vec::new());
+        let (mut logp_old, mut adv, mut tgt, mut coef) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut looks = 0usize;
+        for (gi, &e) in group.iter().enumerate() {
+            st.extend(states[e].iter().cloned());
+            ft.extend(feats[e].iter().cloned());
+            for t in 0..t1 {
+                let s = steps[e].get(t);
+                let u = s.map_or([0.0; 2], |s| s.u);
+                let is_look = s.is_some_and(|s| s.tr.option == LOOK);
+                u_nav.extend_from_slice(if is_look { &[0.0, 0.0] } else { &u });
+                u_look.push(if is_look { u[0] } else { 0.0 });
+            }
+            for (t, s) in steps[e].iter().enumerate() {
+                let row = gi * t1 + t;
+                pick_now.push(row * 2 + s.tr.option);
+                pick_next.push((row + 1) * 2 + s.tr.option);
+                logp_old.push(s.logp);
+                looks += usize::from(s.tr.option == LOOK);
+            }
+            adv.extend_from_slice(&advs[e]);
+            tgt.extend_from_slice(&targets[e]);
+            coef.extend_from_slice(&coefs[e]);
+        }
+        let m = st.len();
+        let b = logp_old.len();
+        let (maps, rgb) = batch_inputs(&cfg.net, &st, &ft)?;
+        let mut g = Graph::new(&self.store, std::mem::take(&mut self.ws));
+        let mv = g.input(maps);
+        let rv = rgb.map(|r| g.input(r));
+        let o = self.net.forward(&mut g, mv, rv)?;
+        let un = Tensor::new(&[m, 2], u_nav)?;
+        let ul = Tensor::new(&[m, 1], u_look)?;
+        let lp_nav = squashed_log_prob(&mut g, o.nav_mean, o.nav_log_std, &un)?;
+        let lp_look = squashed_log_prob(&mut g, o.look_mean, o.look_log_std, &ul)?;
+        let a = g.reshape(lp_nav, &[m, 1])?;
+        let c = g.reshape(lp_look, &[m, 1])?;
+        let lp = g.concat(&[a, c])?;
+        let logp = select(&mut g, lp, &pick_now)?;
+        let v_now = select(&mut g, o.values, &pick_now)?;
+        let beta_next = select(&mut g, o.betas, &pick_next)?;
+        let l_pi = ppo_clip_loss(&mut g, logp, &logp_old, &adv, cfg.clip)?;
+        let l_v = value_loss(&mut g, v_now, &tgt)?;
+        let l_t = termination_loss(&mut g, beta_next, &coef)?;
+        // State-independent standard deviations: the entropy of the
+        // option taken, averaged over the transitions.
+        let f_look = looks as f32 / b.max(1) as f32;
+        let ent_nav = mean_row_entropy(&mut g, o.nav_log_std, m);
+        let ent_look = mean_row_entropy(&mut g, o.look_log_std, m);
+        let en = g.scale(ent_nav, 1.0 - f_look);
+        let el = g.scale(ent_look, f_look);
+        let ent = g.add(en, el)?;
+        let wv = g.scale(l_v, cfg.value_coef);
+        let wt = g.scale(l_t, cfg.termination_coef);
+        let we = g.scale(ent, -cfg.entropy_coef);
+        let s1 = g.add(l_pi, wv)?;
+        let s2 = g.add(s1, wt)?;
+        let total = g.add(s2, we)?;
+        let parts = [
+            g.value(l_pi).data()[0],
+            g.value(l_v).data()[0],
+            g.value(l_t).data()[0],
+            g.value(ent).data()[0],
+        ];
+        if !g.value(total).data()[0].is_finite() {
+            return Err(TrainError::NonFinite {
+                what: "loss",
+                update: self.counters.updates,
+            });
+        }
+        g.backward(total, grads)?;
+        self.ws = g.into_workspace();
+        Ok(parts)
+    }
+
+    /// The environments (for evaluation and tests).
+    pub fn envs(&self) -> impl Iterator<Item = &E> {
+        self.slots.iter().map(|s| &s.env)
+    }
+
+    /// The macro-action settings.
+    pub fn macro_config(&self) -> &MacroConfig {
+        &self.macro_cfg
+    }
+}
+
+/// Head outputs for one state.
+#[derive(Clone, Debug)]
+struct HeadVals {
+    values: [f32; 2],
+    betas: [f32; 2],
+    nav: (Vec<f32>, Vec<f32>),
+    look: (Vec<f32>, Vec<f32>),
+}
+
+/// Entropy of the Gaussian of each row of `log_std` (`[M, D]`), summed
+/// over the dimensions and averaged over the rows.
+fn mean_row_entropy(g: &mut Graph<'_>, log_std: Var, m: usize) -> Var {
+    let h = g.gaussian_entropy(log_std);
+    let s = g.sum(h);
+    g.scale(s, 1.0 / m.max(1) as f32)
+}
+
+/// Stacks per-state inputs into the network's batch tensors.
+fn batch_inputs(nc: &NetConfig, states: &[StateIn], feats: &[Vec<f32>]) -> Result<(Tensor, Option<Tensor>), NnError> {
+    let b = states.len();
+    let s = nc.map_input;
+    let mut maps = Vec::with_capacity(b * 5 * s * s);
+    for st in states {
+        maps.extend_from_slice(&st.map);
+    }
+    let maps = Tensor::new(&[b, 5, s, s], maps)?;
+    let rgb = if nc.rgb {
+        let mut f = Vec::with_capacity(b * 512);
+        for x in feats {
+            f.extend_from_slice(x);
+        }
+        Some(Tensor::new(&[b, 512], f)?)
+    } else {
+        None
+    };
+    Ok((maps, rgb))
+}
+
+/// Elements `picks[i]` of `x` (`[M, K]` flattened row-major), `[B]`: a
+/// product with a constant selection matrix, so gradients flow back.
+fn select(g: &mut Graph<'_>, x: Var, picks: &[usize]) -> Result<Var, NnError> {
+    let n: usize = g.shape(x).iter().product();
+    let b = picks.len();
+    let mut s = vec![0.0f32; b * n];
+    for (i, &p) in picks.iter().enumerate() {
+        s[i * n + p] = 1.0;
+    }
+    let sel = g.input(Tensor::new(&[b, n], s)?);
+    let flat = g.reshape(x, &[1, n])?;
+    let y = g.linear(flat, sel, None)?;
+    g.reshape(y, &[b])
+}

@@ -1,0 +1,118 @@
+//! PPO training of the option-critic on the physics-free fake environment:
+//! the loop runs, episodes finish and restart, losses are finite, the
+//! parameters move, and the same seed gives the same run bit for bit.
+
+use std::sync::atomic::AtomicBool;
+
+use agent::fake::{FakeEnv, FakeWorld};
+use agent::oc::{Method, NetConfig, TrainConfig, Trainer, UpdateMetrics};
+use agent::{Env, EnvConfig, MacroConfig};
+use sim::AgentPose;
+
+fn env() -> FakeEnv {
+    let world = FakeWorld::room(128, 60, 90, true, 20);
+    let cfg = EnvConfig {
+        max_steps: 120,
+        ..Default::default()
+    };
+    let mut e = FakeEnv::new(cfg, world).expect("fake env");
+    e.range_cells = 25.0;
+    e
+}
+
+fn config() -> TrainConfig {
+    TrainConfig {
+        seed: 11,
+        episodes: 4,
+        envs: 2,
+        macro_steps_per_update: 4,
+        epochs: 2,
+        minibatches: 2,
+        lr: 1e-3,
+        net: NetConfig {
+            map_input: 128,
+            map_channels: [4, 4, 8, 8, 8, 8, 8],
+            map_hidden: 16,
+            rgb: false,
+            trunk: 16,
+            ..NetConfig::default()
+        },
+        ..TrainConfig::default()
+    }
+}
+
+/// Start poses spread over the first room, by episode index.
+fn episode(envs: &FakeEnv) -> impl Fn(u64) -> AgentPose + '_ {
+    move |i| {
+        let (x, z) = envs.map().geometry().cell_centre(50 + (i as usize % 3) * 6, 40 + (i as usize % 5) * 4);
+        AgentPose { x, z, yaw: i as f32 * 0.7 }
+    }
+}
+
+fn run(method: Method, updates: usize) -> (Vec<UpdateMetrics>, Vec<u8>) {
+    let probe = env();
+    let ep = episode(&probe);
+    let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    t.start(&ep).expect("start");
+    let stop = AtomicBool::new(false);
+    let mut out = Vec::new();
+    for _ in 0..updates {
+        out.push(t.iterate(&ep, &stop).expect("iterate").expect("not stopped"));
+    }
+    (out, t.store.to_safetensors(None).expect("bytes"))
+}
+
+#[test]
+fn trains_on_the_fake_environment_deterministically() {
+    let before = {
+        let mut store = nn::ParamStore::new();
+        agent::oc::OptionCriticNet::new(&mut store, config().net, &mut nn::Rng::new(11)).expect("net");
+        store.to_safetensors(None).expect("bytes")
+    };
+    let (m, after) = run(Method::Full, 5);
+    assert_ne!(before, after, "the update changed nothing");
+    let last = m.last().expect("metrics");
+    assert_eq!(last.counters.updates, 5);
+    assert_eq!(last.counters.macro_steps, 5 * 4 * 2);
+    assert!(last.counters.decisions >= 2 && last.counters.decisions <= last.counters.macro_steps);
+    let finished: usize = m.iter().map(|u| u.finished_coverage.len()).sum();
+    assert_eq!(finished as u64, last.counters.episodes);
+    assert!(last.counters.episodes >= 1, "120-step episodes over 40 macro-actions must end");
+    assert_eq!(last.counters.started, last.counters.episodes + 2);
+    for u in &m {
+        for v in [u.policy_loss, u.value_loss, u.termination_loss, u.entropy, u.grad_norm] {
+            assert!(v.is_finite(), "{u:?}");
+        }
+        assert!(u.finished_coverage.iter().all(|c| (0.0..=1.0).contains(c)));
+        assert!(u.mean_reward >= 0.0);
+    }
+    // With epsilon near 1 early on, both options are taken.
+    assert!(m.iter().any(|u| u.look_fraction > 0.0) && m.iter().any(|u| u.look_fraction < 1.0));
+    // Same seed, same run, bit for bit (rayon only runs the environments,
+    // each on its own state).
+    let (m2, after2) = run(Method::Full, 5);
+    assert_eq!(after, after2);
+    assert_eq!(m, m2);
+}
+
+#[test]
+fn the_ablation_never_looks_around() {
+    let (m, _) = run(Method::Disabled, 2);
+    assert!(m.iter().all(|u| u.look_fraction == 0.0), "{m:?}");
+}
+
+#[test]
+fn bad_config_values_name_their_key() {
+    let mut c = config();
+    c.minibatches = 3;
+    let e = c.validate().expect_err("minibatches > envs");
+    assert_eq!(e.key, "minibatches");
+    let mut c = config();
+    c.epsilon.start = 1.5;
+    assert_eq!(c.validate().expect_err("epsilon").key, "epsilon.start");
+    let mut c = config();
+    c.net.map_input = 64;
+    assert_eq!(c.validate().expect_err("map").key, "net.map_input");
+    let r = Trainer::new(config(), Method::Full, vec![env()], MacroConfig::default());
+    assert!(r.is_err(), "one environment for envs = 2");
+}

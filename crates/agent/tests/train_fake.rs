@@ -116,3 +116,33 @@ fn bad_config_values_name_their_key() {
     let r = Trainer::new(config(), Method::Full, vec![env()], MacroConfig::default());
     assert!(r.is_err(), "one environment for envs = 2");
 }
+
+#[test]
+fn checkpoints_restore_the_whole_run_state() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let mut t = Trainer::new(config(), Method::Full, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    t.start(&ep).expect("start");
+    for _ in 0..2 {
+        t.iterate(&ep, &stop).expect("iterate");
+    }
+    let bytes = t.checkpoint().expect("checkpoint");
+    let meta = agent::oc::read_checkpoint_meta(&bytes).expect("meta");
+    assert_eq!(meta.counters, t.counters);
+    assert!(meta.adam_t > 0);
+    // A fresh trainer restored from it writes the same checkpoint.
+    let mut r = Trainer::new(config(), Method::Full, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    r.restore(&bytes).expect("restore");
+    assert_eq!(r.checkpoint().expect("again"), bytes);
+    // It goes on training from there.
+    r.start(&ep).expect("start");
+    let m = r.iterate(&ep, &stop).expect("iterate").expect("not stopped");
+    assert_eq!(m.counters.updates, 3);
+    // Another method, or a truncated file, is refused with a reason.
+    let mut d = Trainer::new(config(), Method::Disabled, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    let e = d.restore(&bytes).expect_err("other method");
+    assert!(e.to_string().contains("method"), "{e}");
+    let e = r.restore(&bytes[..bytes.len() / 3]).expect_err("truncated");
+    assert!(!e.to_string().is_empty());
+}

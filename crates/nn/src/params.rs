@@ -369,6 +369,15 @@ pub fn read_all(bytes: &[u8]) -> Result<HashMap<String, Tensor>, NnError> {
         .collect()
 }
 
+/// The string metadata in a safetensors header (empty when there is none).
+///
+/// # Errors
+/// Unreadable bytes.
+pub fn read_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, NnError> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| unreadable(bytes, &e))?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
 /// Gradients of the trainable entries of a store, by [`ParamId`]; reused
 /// from step to step.
 #[derive(Clone, Debug, Default)]

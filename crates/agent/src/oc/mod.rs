@@ -25,4 +25,4 @@ pub use loss::{
     Transition,
 };
 pub use net::{NetConfig, NetOut, OptionCriticNet};
-pub use train::{ConfigError, Counters, Method, PolicyEnv, TrainConfig, TrainError, Trainer, UpdateMetrics};
+pub use train::{read_checkpoint_meta, CheckpointMeta, ConfigError, Counters, Method, PolicyEnv, TrainConfig, TrainError, Trainer, UpdateMetrics};

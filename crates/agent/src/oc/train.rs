@@ -347,6 +347,9 @@ pub enum TrainError {
     /// An environment failed to reset.
     #[error(transparent)]
     Env(#[from] crate::env::EnvError),
+    /// A checkpoint could not be read or does not belong to this run.
+    #[error("checkpoint: {0}")]
+    Checkpoint(String),
     /// A loss became NaN or infinite; nothing of this update was applied.
     #[error("non-finite {what} at update {update}")]
     NonFinite {
@@ -825,6 +828,92 @@ impl<E: PolicyEnv> Trainer<E> {
         Ok(parts)
     }
 
+    /// The run's state as safetensors bytes: parameters and batch-norm
+    /// buffers under their names, Adam's moments as `adam.m.NAME` and
+    /// `adam.v.NAME`, and in the header (`lexo.run`, JSON) the method, the
+    /// configuration, the counters, Adam's step and the RNG state.
+    ///
+    /// # Errors
+    /// Serialisation failed.
+    pub fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
+        let mut all = self.store.clone();
+        let names: Vec<String> = self.store.ids().map(|id| self.store.name(id).to_string()).collect();
+        for (i, m, v) in self.opt.moments() {
+            all.add(&format!("adam.m.{}", names[i]), nn::Kind::Buffer, m.clone())?;
+            all.add(&format!("adam.v.{}", names[i]), nn::Kind::Buffer, v.clone())?;
+        }
+        let (seed, pos) = self.rng.state();
+        let meta = CheckpointMeta {
+            format: 1,
+            method: self.method,
+            config: self.config,
+            counters: self.counters,
+            adam_t: self.opt.t,
+            rng_seed: seed.iter().map(|b| format!("{b:02x}")).collect(),
+            rng_pos: pos.to_string(),
+        };
+        let json = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        let header = std::collections::HashMap::from([("lexo.run".to_string(), json)]);
+        Ok(all.to_safetensors(Some(header))?)
+    }
+
+    /// Restores a [`Trainer::checkpoint`] of the same method and
+    /// configuration; episodes that were under way when it was written
+    /// start afresh (they were not counted).
+    ///
+    /// # Errors
+    /// Unreadable bytes (naming the tensor), another method or
+    /// configuration, or missing tensors.
+    pub fn restore(&mut self, bytes: &[u8]) -> Result<(), TrainError> {
+        let meta = read_checkpoint_meta(bytes)?;
+        if meta.method != self.method {
+            return Err(TrainError::Checkpoint(format!(
+                "it belongs to method {:?}, not {:?}",
+                meta.method.name(),
+                self.method.name()
+            )));
+        }
+        if meta.config != self.config {
+            return Err(TrainError::Checkpoint(
+                "it was written with another configuration; resume with the run's own config".into(),
+            ));
+        }
+        let loaded = self.store.load_safetensors(bytes, "", false)?;
+        if loaded.len() != self.store.len() {
+            let missing: Vec<&str> = self
+                .store
+                .ids()
+                .map(|id| self.store.name(id))
+                .filter(|n| !loaded.iter().any(|l| l == n))
+                .take(3)
+                .collect();
+            return Err(TrainError::Checkpoint(format!("tensors missing: {}", missing.join(", "))));
+        }
+        let all = nn::read_all(bytes)?;
+        let mut opt = Adam::new(self.opt.config);
+        for id in self.store.ids() {
+            let name = self.store.name(id);
+            if let (Some(m), Some(v)) = (all.get(&format!("adam.m.{name}")), all.get(&format!("adam.v.{name}"))) {
+                opt.set_moments(id.index(), m.clone(), v.clone());
+            }
+        }
+        opt.t = meta.adam_t;
+        self.opt = opt;
+        let seed_bytes: Vec<u8> = (0..meta.rng_seed.len() / 2)
+            .filter_map(|i| u8::from_str_radix(meta.rng_seed.get(2 * i..2 * i + 2)?, 16).ok())
+            .collect();
+        let seed: [u8; 32] = seed_bytes
+            .try_into()
+            .map_err(|_| TrainError::Checkpoint("rng_seed is not 32 hex bytes".into()))?;
+        let pos: u128 = meta
+            .rng_pos
+            .parse()
+            .map_err(|_| TrainError::Checkpoint("rng_pos is not a number".into()))?;
+        self.rng = Rng::from_state(seed, pos);
+        self.counters = meta.counters;
+        Ok(())
+    }
+
     /// The environments (for evaluation and tests).
     pub fn envs(&self) -> impl Iterator<Item = &E> {
         self.slots.iter().map(|s| &s.env)
@@ -834,6 +923,37 @@ impl<E: PolicyEnv> Trainer<E> {
     pub fn macro_config(&self) -> &MacroConfig {
         &self.macro_cfg
     }
+}
+
+/// The run description in a checkpoint's header.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Layout version.
+    pub format: u32,
+    /// The method.
+    pub method: Method,
+    /// The configuration.
+    pub config: TrainConfig,
+    /// The counters when it was written.
+    pub counters: Counters,
+    /// Adam's step count.
+    pub adam_t: u64,
+    /// ChaCha seed, hex.
+    pub rng_seed: String,
+    /// ChaCha word position.
+    pub rng_pos: String,
+}
+
+/// Reads the run description of checkpoint bytes.
+///
+/// # Errors
+/// Unreadable bytes, or no (or a malformed) `lexo.run` entry.
+pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
+    let meta = nn::read_metadata(bytes)?;
+    let json = meta
+        .get("lexo.run")
+        .ok_or_else(|| TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into()))?;
+    serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
 }
 
 /// Head outputs for one state.

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod bench_nn;
+pub mod train_cmd;
 pub mod eval_cmd;
 pub mod fmm_cmd;
 pub mod grid;

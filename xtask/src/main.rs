@@ -24,6 +24,9 @@ enum Command {
     /// DIR/results.json (coverage and trajectory length per step, macro-actions,
     /// final maps).
     Eval(xtask::eval_cmd::EvalArgs),
+    /// Trains an option-critic method with PPO on a dataset's train split:
+    /// metrics.jsonl, atomic checkpoints, --resume, Ctrl-C saves and stops.
+    Train(xtask::train_cmd::TrainArgs),
     /// Records one episode as MCAP (Foxglove schemas, JSON): RGB, depth,
     /// map layers, pose, path, goal and decisions.
     Record(xtask::record_cmd::RecordArgs),
@@ -46,6 +49,7 @@ fn main() -> std::process::ExitCode {
         Command::Fmm(a) => xtask::fmm_cmd::run(a),
         Command::Bench(a) => xtask::bench::run(a),
         Command::Eval(a) => xtask::eval_cmd::run(a).map(|_| ()),
+        Command::Train(a) => xtask::train_cmd::run(a),
         Command::Record(a) => xtask::record_cmd::run(a),
         Command::Report(a) => xtask::report_cmd::run(a),
         Command::Render(a) => xtask::render_cmd::run(a),

@@ -1,0 +1,297 @@
+//! `cargo xtask train`: PPO training of an option-critic method on a
+//! dataset's train split, with a progress bar, `metrics.jsonl`, atomic
+//! checkpoints, `--resume`, and Ctrl-C that saves and stops.
+//!
+//! Files in `--out`: `config.toml` (the effective configuration),
+//! `metrics.jsonl` (one JSON line per update), `checkpoint.safetensors`
+//! (see [`agent::oc::Trainer::checkpoint`]), and `done` once the episode
+//! budget is reached.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use agent::oc::{read_checkpoint_meta, Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
+use agent::{EnvConfig, Episode, ExploreEnv, MacroConfig};
+use anyhow::{bail, Context, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use sim::dataset::{Dataset, Split};
+use sim::LoadOptions;
+
+use crate::eval_cmd::{bundled_agent, load_assets};
+use crate::{workspace_root, write_atomic};
+
+/// Arguments of `cargo xtask train`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Method: full (both options), disabled (look-around off), arbitrary
+    /// (goal anywhere on the map).
+    #[arg(long, default_value = "full")]
+    pub method: String,
+    /// A TOML file overriding any of the preset's values (unknown keys and
+    /// out-of-range values are errors naming the key); see
+    /// `--print-config` for every key with its value.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Starting values: `paper` (the paper's protocol: 750 episodes, 8
+    /// environments) or `quick` (a few minutes, to try the pipeline).
+    #[arg(long, default_value = "paper", value_parser = ["paper", "quick"])]
+    pub preset: String,
+    /// Dataset whose train split is used.
+    #[arg(long, default_value = "procgen-small")]
+    pub dataset: String,
+    /// Run folder.
+    #[arg(long, required_unless_present = "print_config")]
+    pub out: Option<PathBuf>,
+    /// Continue the run in --out from its checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The preset's configuration.
+pub fn preset(name: &str) -> TrainConfig {
+    match name {
+        "quick" => {
+            let mut c = TrainConfig {
+                episodes: 8,
+                envs: 4,
+                macro_steps_per_update: 10,
+                minibatches: 2,
+                epochs: 2,
+                lr: 2.5e-4,
+                checkpoint_every: 2,
+                ..TrainConfig::default()
+            };
+            c.epsilon.decay_decisions = 200;
+            c.net.rgb = false;
+            c
+        }
+        _ => TrainConfig::default(),
+    }
+}
+
+/// The effective configuration: the preset, then the file's values.
+///
+/// # Errors
+/// An unreadable file, a TOML error (unknown key, wrong type: the message
+/// names the key and line), or a value out of range (naming the key).
+pub fn resolve_config(preset_name: &str, file: Option<&Path>) -> Result<TrainConfig> {
+    let base = preset(preset_name);
+    let cfg = match file {
+        None => base,
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            // Overlay the file on the preset: serialise the preset, merge
+            // tables, deserialise (unknown keys are refused there).
+            let mut merged: toml::Table = toml::from_str(&toml::to_string(&base)?)?;
+            let over: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            merge(&mut merged, over);
+            toml::Value::Table(merged)
+                .try_into::<TrainConfig>()
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        }
+    };
+    cfg.validate().map_err(|e| match file {
+        Some(p) => anyhow::anyhow!("{}: {e}", p.display()),
+        None => anyhow::anyhow!("preset {preset_name}: {e}"),
+    })?;
+    Ok(cfg)
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct MetricsLine<'a> {
+    #[serde(flatten)]
+    m: &'a UpdateMetrics,
+    mean_finished_coverage: Option<f64>,
+    seconds: f64,
+}
+
+/// Keeps the lines of `metrics.jsonl` up to update `updates` (a run killed
+/// after writing metrics but before its checkpoint must not repeat them).
+fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get("counters")?.get("updates")?.as_u64())
+                .is_some_and(|u| u <= updates)
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    write_atomic(path, out.as_bytes())
+}
+
+/// Runs the command.
+pub fn run(a: &TrainArgs) -> Result<()> {
+    let Some(method) = Method::parse(&a.method) else {
+        bail!("unknown --method {:?} (known: full, disabled, arbitrary)", a.method);
+    };
+    let cfg = resolve_config(&a.preset, a.config.as_deref())?;
+    if a.print_config {
+        print!("{}", toml::to_string(&cfg)?);
+        return Ok(());
+    }
+    let out = a.out.clone().context("--out is required")?;
+    let ckpt = out.join("checkpoint.safetensors");
+    if ckpt.exists() && !a.resume {
+        bail!(
+            "{} holds a run already; pass --resume to continue it, or choose another --out",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    if a.resume && out.join("done").exists() {
+        println!("{}: the run is complete", out.display());
+        return Ok(());
+    }
+
+    let data = workspace_root().join("data");
+    let ds = Dataset::open(&a.dataset, &data, &LoadOptions::default())?;
+    let spec = bundled_agent()?;
+    let env_cfg = EnvConfig::default();
+    let assets = load_assets(&ds, Split::Train, &spec, env_cfg.map.cell_m)?;
+    let envs = (0..cfg.envs)
+        .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let mut t = Trainer::new(cfg, method, envs, MacroConfig::default())?;
+    if a.resume && ckpt.exists() {
+        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+        let meta = read_checkpoint_meta(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
+        if meta.config != cfg {
+            bail!(
+                "{}: written with another configuration; resume with the same --preset and --config",
+                ckpt.display()
+            );
+        }
+        t.restore(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
+        trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?;
+    } else {
+        trim_metrics(&out.join("metrics.jsonl"), 0)?;
+    }
+    write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+
+    // Episode i: scene i mod n, its (i / n)-th seeded start pose.
+    let n = assets.len() as u64;
+    let seed = cfg.seed;
+    let episode = move |i: u64| -> Episode {
+        let asset = &assets[(i % n) as usize];
+        let k = (i / n) as usize;
+        let start = asset.start_poses(seed, k + 1)[k];
+        Episode {
+            scene: Arc::clone(asset),
+            start,
+        }
+    };
+    t.start(&episode)?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let s = stop.clone();
+        let _ = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst));
+    }
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(cfg.episodes)
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    bar.set_prefix(format!("train {} on {}", method.name(), ds.name));
+    bar.set_position(t.counters.episodes.min(cfg.episodes));
+    let started = Instant::now();
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(out.join("metrics.jsonl"))
+        .with_context(|| format!("opening {}", out.join("metrics.jsonl").display()))?;
+    let save = |t: &Trainer<ExploreEnv>| -> Result<()> { write_atomic(&ckpt, &t.checkpoint()?) };
+    while t.counters.episodes < cfg.episodes {
+        let m = match t.iterate(&episode, &stop) {
+            Ok(Some(m)) => m,
+            Ok(None) => {
+                save(&t)?;
+                bar.abandon_with_message("interrupted; checkpoint saved");
+                println!(
+                    "stopped at {} episodes; `--resume` continues from {}",
+                    t.counters.episodes,
+                    ckpt.display()
+                );
+                return Ok(());
+            }
+            Err(e @ TrainError::NonFinite { .. }) => {
+                bar.abandon();
+                bail!("{e}; training stopped, the last good checkpoint in {} is kept", out.display());
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let mean = (!m.finished_coverage.is_empty())
+            .then(|| m.finished_coverage.iter().sum::<f64>() / m.finished_coverage.len() as f64);
+        let line = MetricsLine {
+            m: &m,
+            mean_finished_coverage: mean,
+            seconds: started.elapsed().as_secs_f64(),
+        };
+        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        metrics.flush()?;
+        bar.set_position(t.counters.episodes.min(cfg.episodes));
+        bar.set_message(format!(
+            "coverage {} | pi {:.3} v {:.4} beta {:.4} | look {:.0}% eps {:.2}",
+            mean.map_or("-".into(), |c| format!("{c:.3}")),
+            m.policy_loss,
+            m.value_loss,
+            m.termination_loss,
+            100.0 * m.look_fraction,
+            m.epsilon
+        ));
+        if t.counters.updates % cfg.checkpoint_every as u64 == 0 {
+            save(&t)?;
+        }
+        if stop.load(Ordering::SeqCst) {
+            save(&t)?;
+            bar.abandon_with_message("interrupted; checkpoint saved");
+            return Ok(());
+        }
+    }
+    save(&t)?;
+    write_atomic(&out.join("done"), b"")?;
+    bar.finish_with_message("done");
+    println!(
+        "trained {} for {} episodes ({} updates) in {:.0} s; checkpoint {}",
+        method.name(),
+        t.counters.episodes,
+        t.counters.updates,
+        started.elapsed().as_secs_f64(),
+        ckpt.display()
+    );
+    Ok(())
+}

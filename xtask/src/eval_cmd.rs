@@ -27,9 +27,15 @@ pub const METHODS: &[&str] = &["frontier"];
 /// Arguments of `cargo xtask eval`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EvalArgs {
-    /// Method: frontier.
+    /// Method: frontier (no learning); the learned methods come with
+    /// --checkpoint.
     #[arg(long, default_value = "frontier")]
     pub method: String,
+    /// A trained policy: a `cargo xtask train` run folder or its
+    /// checkpoint file; the method is the run's (full, disabled,
+    /// arbitrary).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// Built-in dataset (procgen-small, procgen-large, floorplans, meshes) or
     /// a manifest .json.
     #[arg(long, conflicts_with = "scenes")]
@@ -143,6 +149,7 @@ pub fn run_episode(
     job: &EpisodeJob,
     env_cfg: EnvConfig,
     spec: &AgentSpec,
+    policy: Option<&[u8]>,
 ) -> Result<EpisodeRecord> {
     let mut env = ExploreEnv::new(env_cfg, spec.clone())?;
     let ep = Episode {
@@ -151,9 +158,15 @@ pub fn run_episode(
     };
     env.reset(&ep)?;
     let mut rec = Recorder::default();
-    match method {
-        "frontier" => run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {}),
-        other => bail!("unknown method {other:?} (known: {})", METHODS.join(", ")),
+    match (method, policy) {
+        ("frontier", None) => run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {}),
+        (_, Some(bytes)) => {
+            let mut agent = agent::oc::PolicyAgent::from_checkpoint(bytes)?;
+            // A seed per episode: the same episode gives the same run.
+            let seed = job.seed ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ name_hash(job.asset.scene.name());
+            agent.run(&mut env, &MacroConfig::default(), &mut rec, seed)?;
+        }
+        (other, None) => bail!("unknown method {other:?} (known: {}; learned methods need --checkpoint)", METHODS.join(", ")),
     }
     let area =
         env.explorable().count_ones() as f64 * f64::from(env.map().geometry().cell_area_m2());
@@ -170,9 +183,28 @@ pub fn run_episode(
     ))
 }
 
+/// FNV-1a of a scene name (episode seeds).
+fn name_hash(s: &str) -> u64 {
+    s.bytes()
+        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3))
+}
+
+/// Reads a checkpoint given as a run folder or a file.
+fn read_checkpoint(p: &Path) -> Result<Vec<u8>> {
+    let file = if p.is_dir() { p.join("checkpoint.safetensors") } else { p.to_path_buf() };
+    std::fs::read(&file).with_context(|| format!("reading {}", file.display()))
+}
+
 /// Runs the command; returns the results it wrote.
 pub fn run(a: &EvalArgs) -> Result<Results> {
-    if !METHODS.contains(&a.method.as_str()) {
+    let policy = a.checkpoint.as_deref().map(read_checkpoint).transpose()?;
+    let mut a = a.clone();
+    if let (Some(bytes), Some(p)) = (&policy, &a.checkpoint) {
+        let meta = agent::oc::read_checkpoint_meta(bytes).with_context(|| format!("reading {}", p.display()))?;
+        a.method = meta.method.name().to_string();
+    }
+    let a = &a;
+    if policy.is_none() && !METHODS.contains(&a.method.as_str()) {
         bail!(
             "unknown --method {:?} (known: {})",
             a.method,
@@ -248,7 +280,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
                     return Ok(r);
                 }
             }
-            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec)
+            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_deref())
                 .with_context(|| format!("{} episode {i}", asset.scene.name()))?;
             crate::write_atomic(&path, &serde_json::to_vec(&r)?)?;
             bar.inc(1);

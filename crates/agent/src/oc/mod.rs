@@ -11,6 +11,7 @@
 //! never used for `t`'s targets.
 
 pub mod act;
+pub mod eval;
 pub mod loss;
 pub mod net;
 pub mod train;
@@ -26,3 +27,4 @@ pub use loss::{
 };
 pub use net::{NetConfig, NetOut, OptionCriticNet};
 pub use train::{read_checkpoint_meta, CheckpointMeta, ConfigError, Counters, Method, PolicyEnv, TrainConfig, TrainError, Trainer, UpdateMetrics};
+pub use eval::PolicyAgent;

@@ -371,7 +371,7 @@ struct Slot<E> {
 
 /// The network's inputs for one state.
 #[derive(Clone)]
-struct StateIn {
+pub(crate) struct StateIn {
     map: Vec<f32>,
     rgb: Vec<f32>,
 }
@@ -467,84 +467,15 @@ impl<E: PolicyEnv> Trainer<E> {
 
     fn observe(&mut self) -> Result<Vec<StateIn>, TrainError> {
         let nc = self.config.net;
-        let side = nc.map_input;
-        let rgb_side = nc.rgb_input;
-        let want_rgb = nc.rgb;
-        self.slots
-            .par_iter_mut()
-            .map(|s| {
-                let map = s.env.map();
-                let n = map.config().size;
-                if n % side != 0 {
-                    return Err(TrainError::Mismatch(format!(
-                        "map size {n} is not a multiple of net.map_input {side}"
-                    )));
-                }
-                let mut m = vec![0.0f32; 5 * side * side];
-                map.export_channels(n / side, Pool::Max, &mut m)
-                    .map_err(|e| TrainError::Mismatch(e.to_string()))?;
-                let mut rgb = Vec::new();
-                if want_rgb {
-                    rgb = vec![0.0f32; 3 * rgb_side * rgb_side];
-                    if !s.env.rgb_chw(rgb_side, &mut rgb) {
-                        return Err(TrainError::Mismatch(
-                            "net.rgb is on but the environment has no camera".into(),
-                        ));
-                    }
-                }
-                Ok(StateIn { map: m, rgb })
-            })
-            .collect()
+        self.slots.par_iter_mut().map(|s| observe_env(&mut s.env, &nc)).collect()
     }
 
-    /// RGB features of states, computed once (no tape).
     fn rgb_features(&mut self, states: &[StateIn]) -> Result<Vec<Vec<f32>>, TrainError> {
-        if !self.config.net.rgb {
-            return Ok(vec![Vec::new(); states.len()]);
-        }
-        let s = self.config.net.rgb_input;
-        let b = states.len();
-        let mut x = Vec::with_capacity(b * 3 * s * s);
-        for st in states {
-            x.extend_from_slice(&st.rgb);
-        }
-        let mut g = Graph::no_grad(&self.store, std::mem::take(&mut self.ws));
-        let xv = g.input(Tensor::new(&[b, 3, s, s], x)?);
-        let f = self.net.rgb_features(&mut g, xv)?;
-        let out = g.value(f).data().chunks(512).map(<[f32]>::to_vec).collect();
-        self.ws = g.into_workspace();
-        Ok(out)
+        rgb_features_of(&self.net, &self.store, &mut self.ws, states)
     }
 
-    /// Heads on a batch of states without a tape: per state the option
-    /// values, terminations, navigation and look-around distributions.
-    #[allow(clippy::type_complexity)]
     fn heads(&mut self, states: &[StateIn], feats: &[Vec<f32>]) -> Result<Vec<HeadVals>, TrainError> {
-        let mut g = Graph::no_grad(&self.store, std::mem::take(&mut self.ws));
-        let (maps, rgb) = batch_inputs(&self.config.net, states, feats)?;
-        let mv = g.input(maps);
-        let rv = rgb.map(|r| g.input(r));
-        let o = self.net.forward(&mut g, mv, rv)?;
-        let b = states.len();
-        let get = |v: Var, k: usize| g.value(v).data().chunks(k).map(<[f32]>::to_vec).collect::<Vec<_>>();
-        let (values, betas, nm, ns, lm, ls) = (
-            get(o.values, 2),
-            get(o.betas, 2),
-            get(o.nav_mean, 2),
-            get(o.nav_log_std, 2),
-            get(o.look_mean, 1),
-            get(o.look_log_std, 1),
-        );
-        let out = (0..b)
-            .map(|i| HeadVals {
-                values: [values[i][0], values[i][1]],
-                betas: [betas[i][0], betas[i][1]],
-                nav: (nm[i].clone(), ns[i].clone()),
-                look: (lm[i].clone(), ls[i].clone()),
-            })
-            .collect();
-        self.ws = g.into_workspace();
-        Ok(out)
+        heads_of(&self.net, &self.store, &mut self.ws, states, feats)
     }
 
     /// Runs one rollout and one update. Returns the update's figures; stops
@@ -580,24 +511,11 @@ impl<E: PolicyEnv> Trainer<E> {
             // Decisions (Algorithm 1), in environment order for determinism.
             let mut actions = Vec::with_capacity(e_n);
             for (i, hv) in h.iter().enumerate() {
-                let slot = &mut self.slots[i];
-                let keep = slot
-                    .option
-                    .is_some_and(|w| !terminates(hv.betas[w], &mut self.rng));
-                let w = if keep {
-                    slot.option.unwrap_or(NAVIGATE)
-                } else {
-                    let eps = self.config.epsilon.at(self.counters.decisions);
-                    self.counters.decisions += 1;
-                    choose_option(hv.values, allowed, eps, &mut self.rng)
-                };
-                slot.option = Some(w);
-                let (mean, log_std) = if w == NAVIGATE { &hv.nav } else { &hv.look };
-                let (u, a) = sample_squashed(mean, log_std, false, &mut self.rng);
-                let logp = squashed_log_prob_of(mean, log_std, &u);
-                let mut up = [0.0f32; 2];
-                up[..u.len()].copy_from_slice(&u);
-                actions.push((w, up, logp, a));
+                let eps = self.config.epsilon.at(self.counters.decisions);
+                let d = decide(hv, self.slots[i].option, allowed, eps, false, &mut self.rng);
+                self.counters.decisions += u64::from(d.chose);
+                self.slots[i].option = Some(d.option);
+                actions.push((d.option, d.u, d.logp, d.a));
             }
             let method = self.method;
             let outcomes: Vec<(f64, usize, bool, f64)> = self
@@ -605,27 +523,7 @@ impl<E: PolicyEnv> Trainer<E> {
                 .par_iter_mut()
                 .zip(&actions)
                 .map(|(s, (w, _, _, a))| {
-                    let m = if *w == LOOK {
-                        MacroAction::Rotate {
-                            angle_rad: look_angle(a[0]),
-                        }
-                    } else {
-                        let map = s.env.map();
-                        let n = map.config().size;
-                        let cell = goal_cell([a[0], a[1]], n, n);
-                        let goal = if method == Method::Arbitrary {
-                            Some(cell)
-                        } else {
-                            snap_to_frontier(map, cell)
-                        };
-                        match goal {
-                            Some(goal) => MacroAction::Navigate { goal },
-                            // No frontier left: look around instead of idling.
-                            None => MacroAction::Rotate {
-                                angle_rad: std::f32::consts::TAU,
-                            },
-                        }
-                    };
+                    let m = macro_for(method, s.env.map(), *w, a);
                     let mut coverage = 0.0;
                     let o = s.runner.run(&mut s.env, m, |_, r| coverage = r.obs.coverage.ratio);
                     (o.reward, o.steps, s.env.done(), coverage)
@@ -956,9 +854,161 @@ pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> 
     serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
 }
 
+/// Observes one environment: its map pooled to the network's input and,
+/// when the network reads RGB, the camera image.
+pub(crate) fn observe_env<E: PolicyEnv>(env: &mut E, nc: &NetConfig) -> Result<StateIn, TrainError> {
+    let side = nc.map_input;
+    let map = env.map();
+    let n = map.config().size;
+    if n % side != 0 {
+        return Err(TrainError::Mismatch(format!(
+            "map size {n} is not a multiple of net.map_input {side}"
+        )));
+    }
+    let mut m = vec![0.0f32; 5 * side * side];
+    map.export_channels(n / side, Pool::Max, &mut m)
+        .map_err(|e| TrainError::Mismatch(e.to_string()))?;
+    let mut rgb = Vec::new();
+    if nc.rgb {
+        rgb = vec![0.0f32; 3 * nc.rgb_input * nc.rgb_input];
+        if !env.rgb_chw(nc.rgb_input, &mut rgb) {
+            return Err(TrainError::Mismatch(
+                "net.rgb is on but the environment has no camera".into(),
+            ));
+        }
+    }
+    Ok(StateIn { map: m, rgb })
+}
+
+/// RGB features of states, computed once per state (no tape).
+pub(crate) fn rgb_features_of(
+    net: &OptionCriticNet,
+    store: &ParamStore,
+    ws: &mut Workspace,
+    states: &[StateIn],
+) -> Result<Vec<Vec<f32>>, TrainError> {
+    let nc = net.config;
+    if !nc.rgb {
+        return Ok(vec![Vec::new(); states.len()]);
+    }
+    let s = nc.rgb_input;
+    let b = states.len();
+    let mut x = Vec::with_capacity(b * 3 * s * s);
+    for st in states {
+        x.extend_from_slice(&st.rgb);
+    }
+    let mut g = Graph::no_grad(store, std::mem::take(ws));
+    let xv = g.input(Tensor::new(&[b, 3, s, s], x)?);
+    let f = net.rgb_features(&mut g, xv)?;
+    let out = g.value(f).data().chunks(512).map(<[f32]>::to_vec).collect();
+    *ws = g.into_workspace();
+    Ok(out)
+}
+
+/// The heads on a batch of states without a tape.
+pub(crate) fn heads_of(
+    net: &OptionCriticNet,
+    store: &ParamStore,
+    ws: &mut Workspace,
+    states: &[StateIn],
+    feats: &[Vec<f32>],
+) -> Result<Vec<HeadVals>, TrainError> {
+    let mut g = Graph::no_grad(store, std::mem::take(ws));
+    let (maps, rgb) = batch_inputs(&net.config, states, feats)?;
+    let mv = g.input(maps);
+    let rv = rgb.map(|r| g.input(r));
+    let o = net.forward(&mut g, mv, rv)?;
+    let get = |v: Var, k: usize| g.value(v).data().chunks(k).map(<[f32]>::to_vec).collect::<Vec<_>>();
+    let (values, betas, nm, ns, lm, ls) = (
+        get(o.values, 2),
+        get(o.betas, 2),
+        get(o.nav_mean, 2),
+        get(o.nav_log_std, 2),
+        get(o.look_mean, 1),
+        get(o.look_log_std, 1),
+    );
+    let out = (0..states.len())
+        .map(|i| HeadVals {
+            values: [values[i][0], values[i][1]],
+            betas: [betas[i][0], betas[i][1]],
+            nav: (nm[i].clone(), ns[i].clone()),
+            look: (lm[i].clone(), ls[i].clone()),
+        })
+        .collect();
+    *ws = g.into_workspace();
+    Ok(out)
+}
+
+/// One decision of Algorithm 1.
+pub(crate) struct Decision {
+    /// The option to run.
+    pub option: usize,
+    /// Whether a new option was chosen (rather than the current kept).
+    pub chose: bool,
+    /// Pre-squash action, padded to 2.
+    pub u: [f32; 2],
+    /// Its log-probability.
+    pub logp: f32,
+    /// The squashed action.
+    pub a: Vec<f32>,
+}
+
+/// Keeps the current option unless it terminates (Bernoulli(beta) at this
+/// state), else chooses one epsilon-greedily; then samples the option's
+/// action (its mean when `deterministic`).
+pub(crate) fn decide(
+    hv: &HeadVals,
+    current: Option<usize>,
+    allowed: [bool; 2],
+    epsilon: f32,
+    deterministic: bool,
+    rng: &mut Rng,
+) -> Decision {
+    let keep = current.filter(|&w| !terminates(hv.betas[w], rng));
+    let (option, chose) = match keep {
+        Some(w) => (w, false),
+        None => (choose_option(hv.values, allowed, epsilon, rng), true),
+    };
+    let (mean, log_std) = if option == NAVIGATE { &hv.nav } else { &hv.look };
+    let (u, a) = sample_squashed(mean, log_std, deterministic, rng);
+    let logp = squashed_log_prob_of(mean, log_std, &u);
+    let mut up = [0.0f32; 2];
+    up[..u.len()].copy_from_slice(&u);
+    Decision {
+        option,
+        chose,
+        u: up,
+        logp,
+        a,
+    }
+}
+
+/// The macro-action of option `w` with squashed action `a` on `map`.
+pub(crate) fn macro_for(method: Method, map: &mapping::MapState, w: usize, a: &[f32]) -> MacroAction {
+    if w == LOOK {
+        return MacroAction::Rotate {
+            angle_rad: look_angle(a[0]),
+        };
+    }
+    let n = map.config().size;
+    let cell = goal_cell([a[0], a[1]], n, n);
+    let goal = if method == Method::Arbitrary {
+        Some(cell)
+    } else {
+        snap_to_frontier(map, cell)
+    };
+    match goal {
+        Some(goal) => MacroAction::Navigate { goal },
+        // No frontier left: look around instead of idling.
+        None => MacroAction::Rotate {
+            angle_rad: std::f32::consts::TAU,
+        },
+    }
+}
+
 /// Head outputs for one state.
 #[derive(Clone, Debug)]
-struct HeadVals {
+pub(crate) struct HeadVals {
     values: [f32; 2],
     betas: [f32; 2],
     nav: (Vec<f32>, Vec<f32>),

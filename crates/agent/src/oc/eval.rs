@@ -1,0 +1,80 @@
+//! Running a trained option-critic for evaluation: the same decisions as
+//! in training (Algorithm 1) with epsilon 0, Bernoulli terminations and
+//! intra-option actions from a seeded RNG (or their means), no learning.
+
+use nn::{ParamStore, Rng, Workspace};
+
+use crate::episode::Recorder;
+use crate::macros::{MacroConfig, MacroRunner};
+use crate::oc::net::OptionCriticNet;
+use crate::oc::train::{decide, heads_of, macro_for, observe_env, read_checkpoint_meta, rgb_features_of, Method, PolicyEnv, TrainError};
+
+/// A trained policy.
+pub struct PolicyAgent {
+    /// The method it was trained as.
+    pub method: Method,
+    net: OptionCriticNet,
+    store: ParamStore,
+    ws: Workspace,
+    /// Take the intra-option policies' means instead of sampling.
+    pub deterministic: bool,
+}
+
+impl PolicyAgent {
+    /// The policy of checkpoint bytes ([`crate::oc::Trainer::checkpoint`]).
+    ///
+    /// # Errors
+    /// Unreadable bytes, or tensors that do not fit the recorded network.
+    pub fn from_checkpoint(bytes: &[u8]) -> Result<PolicyAgent, TrainError> {
+        let meta = read_checkpoint_meta(bytes)?;
+        let mut store = ParamStore::new();
+        let net = OptionCriticNet::new(&mut store, meta.config.net, &mut Rng::new(0))?;
+        let loaded = store.load_safetensors(bytes, "", false)?;
+        if loaded.len() != store.len() {
+            return Err(TrainError::Checkpoint(format!(
+                "{} of {} network tensors present",
+                loaded.len(),
+                store.len()
+            )));
+        }
+        Ok(PolicyAgent {
+            method: meta.method,
+            net,
+            store,
+            ws: Workspace::new(),
+            deterministic: false,
+        })
+    }
+
+    /// Runs `env` (already reset) to the end of its budget, recording every
+    /// step and macro-action (with the option taken: 0 navigate, 1 look
+    /// around). `seed` drives terminations and sampled actions.
+    ///
+    /// # Errors
+    /// The environment does not fit the network (map size, camera).
+    pub fn run<E: PolicyEnv>(&mut self, env: &mut E, macro_cfg: &MacroConfig, rec: &mut Recorder, seed: u64) -> Result<(), TrainError> {
+        let mut rng = Rng::new(seed);
+        let mut runner = MacroRunner::new(*macro_cfg);
+        let mut option = None;
+        let nc = self.net.config;
+        // Every macro-action takes at least one step or ends the episode,
+        // but a policy may choose one that does neither (a goal it stands
+        // on); the cap bounds such a run.
+        for _ in 0..4 * env.config().max_steps.max(1) {
+            if env.done() {
+                break;
+            }
+            let s = observe_env(env, &nc)?;
+            let states = [s];
+            let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
+            let h = heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
+            let d = decide(&h[0], option, self.method.allowed(), 0.0, self.deterministic, &mut rng);
+            option = Some(d.option);
+            let m = macro_for(self.method, env.map(), d.option, &d.a);
+            let start = env.steps();
+            let o = runner.run(env, m, |_, r| rec.step(r));
+            rec.macro_action(start, Some(d.option as u8), m, &o);
+        }
+        Ok(())
+    }
+}

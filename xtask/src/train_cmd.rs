@@ -175,7 +175,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let data = workspace_root().join("data");
     let ds = Dataset::open(&a.dataset, &data, &LoadOptions::default())?;
     let spec = bundled_agent()?;
-    let env_cfg = EnvConfig::default();
+    let env_cfg = EnvConfig {
+        max_steps: cfg.episode_steps,
+        ..EnvConfig::default()
+    };
     let assets = load_assets(&ds, Split::Train, &spec, env_cfg.map.cell_m)?;
     let envs = (0..cfg.envs)
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))

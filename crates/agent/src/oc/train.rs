@@ -84,6 +84,8 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Training episodes (finished ones), then training stops.
     pub episodes: u64,
+    /// Atomic steps per training episode (the budget).
+    pub episode_steps: usize,
     /// Synchronised environments.
     pub envs: usize,
     /// Macro-actions per environment between updates.
@@ -126,6 +128,7 @@ impl Default for TrainConfig {
         TrainConfig {
             seed: 0,
             episodes: 750,
+            episode_steps: 1000,
             envs: 8,
             macro_steps_per_update: 20,
             gamma: 0.99,
@@ -172,6 +175,9 @@ impl TrainConfig {
         let unit = |v: f32| (0.0..=1.0).contains(&v);
         if self.episodes == 0 {
             return bad("episodes", "must be at least 1");
+        }
+        if self.episode_steps == 0 {
+            return bad("episode_steps", "must be at least 1");
         }
         if self.envs == 0 {
             return bad("envs", "must be at least 1");

@@ -1,0 +1,138 @@
+//! `cargo xtask train` end to end on a tiny configuration: a run killed
+//! with SIGKILL mid-way resumes from its checkpoint and finishes with the
+//! configured episode count; bad configurations fail naming the key; a
+//! trained run evaluates with `eval --checkpoint`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn xtask() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_xtask"))
+}
+
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = xtask().args(args).output().expect("run xtask");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn tmp(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("xtask-train-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("temp dir");
+    d
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8 path")
+}
+
+const TINY: &str = r#"
+episodes = 6
+episode_steps = 60
+envs = 2
+macro_steps_per_update = 3
+epochs = 1
+minibatches = 1
+checkpoint_every = 1
+
+[net]
+map_input = 128
+map_channels = [4, 4, 8, 8, 8, 8, 8]
+map_hidden = 16
+trunk = 16
+rgb = false
+"#;
+
+fn updates_in(metrics: &Path) -> Vec<u64> {
+    std::fs::read_to_string(metrics)
+        .unwrap_or_default()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("metrics line is JSON");
+            v["counters"]["updates"].as_u64().expect("updates")
+        })
+        .collect()
+}
+
+#[test]
+fn killed_run_resumes_and_finishes() {
+    let d = tmp("resume");
+    let cfg = d.join("tiny.toml");
+    std::fs::write(&cfg, TINY).expect("config");
+    let out = d.join("run");
+    let args = ["train", "--preset", "quick", "--config", s(&cfg), "--out", s(&out), "--quiet"];
+    // Start, wait for the first checkpoint, kill without warning.
+    let mut child = xtask().args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("spawn");
+    let ckpt = out.join("checkpoint.safetensors");
+    let t0 = Instant::now();
+    while !ckpt.exists() && t0.elapsed() < Duration::from_secs(300) {
+        if child.try_wait().expect("wait").is_some() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let finished_early = child.try_wait().expect("wait").is_some();
+    child.kill().ok();
+    child.wait().ok();
+    assert!(ckpt.exists(), "no checkpoint written");
+    if !finished_early {
+        assert!(!out.join("done").exists());
+        // Without --resume, the run is protected.
+        let (ok, _, err) = run(&args);
+        assert!(!ok && err.contains("--resume"), "{err}");
+    }
+    let mut resumed = args.to_vec();
+    resumed.push("--resume");
+    let (ok, stdout, err) = run(&resumed);
+    assert!(ok, "resume failed:\n{stdout}\n{err}");
+    assert!(out.join("done").exists());
+    let bytes = std::fs::read(&ckpt).expect("checkpoint");
+    let meta = agent::oc::read_checkpoint_meta(&bytes).expect("a valid checkpoint");
+    assert!(meta.counters.episodes >= 6, "{:?}", meta.counters);
+    assert!(meta.counters.episodes <= 6 + 1, "{:?}", meta.counters);
+    // One metrics line per update, none repeated after the kill.
+    let u = updates_in(&out.join("metrics.jsonl"));
+    assert_eq!(u, (1..=meta.counters.updates).collect::<Vec<_>>());
+    // Resuming a finished run does nothing.
+    let (ok, stdout, _) = run(&resumed);
+    assert!(ok && stdout.contains("complete"), "{stdout}");
+    // The trained policy evaluates.
+    let ev = d.join("eval");
+    let (ok, _, err) = run(&[
+        "eval", "--checkpoint", s(&out), "--dataset", "procgen-small", "--split", "test",
+        "--episodes-per-scene", "1", "--steps", "40", "--out", s(&ev), "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results")).expect("json");
+    assert_eq!(r["method"], "full");
+    let eps = r["episodes"].as_array().expect("episodes");
+    assert!(!eps.is_empty());
+    assert!(eps.iter().all(|e| e["macros"].as_array().is_some_and(|m| m.iter().all(|x| !x["option"].is_null()))));
+    std::fs::remove_dir_all(&d).ok();
+}
+
+#[test]
+fn bad_configurations_name_the_key() {
+    let d = tmp("bad");
+    for (text, key) in [
+        ("episods = 5\n", "episods"),
+        ("gamma = 1.5\n", "gamma"),
+        ("[net]\nmap_input = 100\n", "net.map_input"),
+        ("[epsilon]\nstart = -1.0\n", "epsilon.start"),
+    ] {
+        let cfg = d.join("bad.toml");
+        std::fs::write(&cfg, text).expect("config");
+        let (ok, _, err) = run(&["train", "--config", s(&cfg), "--out", s(&d.join("x")), "--quiet"]);
+        assert!(!ok, "{text} accepted");
+        assert!(err.contains(key) && err.contains("bad.toml"), "{text}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    let (ok, _, err) = run(&["train", "--method", "nope", "--out", s(&d.join("x"))]);
+    assert!(!ok && err.contains("nope"), "{err}");
+    std::fs::remove_dir_all(&d).ok();
+}

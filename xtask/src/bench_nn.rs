@@ -41,7 +41,11 @@ fn torch_ms(case: &str, threads: usize, figure: &str) -> Option<f64> {
     })
 }
 
-fn time_ms(min_samples: usize, min_time: Duration, mut f: impl FnMut() -> Result<()>) -> Result<Summary> {
+fn time_ms(
+    min_samples: usize,
+    min_time: Duration,
+    mut f: impl FnMut() -> Result<()>,
+) -> Result<Summary> {
     f()?; // warm-up: the workspace fills
     let mut samples = Vec::new();
     let start = Instant::now();
@@ -81,8 +85,14 @@ fn bench_case(
     quick: bool,
     out: &mut Vec<Record>,
 ) -> Result<()> {
-    let (samples, min_time) = if quick { (2, Duration::from_millis(50)) } else { (5, Duration::from_secs(2)) };
-    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let (samples, min_time) = if quick {
+        (2, Duration::from_millis(50))
+    } else {
+        (5, Duration::from_secs(2))
+    };
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
     nn::set_threads(threads);
     let mut ws = Some(Workspace::new());
     let fwd = pool.install(|| {
@@ -153,19 +163,30 @@ pub fn bench_nn(quick: bool) -> Result<Vec<Record>> {
                     continue;
                 }
                 let n = batch * 3 * size * size;
-                let x = Tensor::new(&[batch, 3, size, size], (0..n).map(|_| rng.normal()).collect())?;
+                let x = Tensor::new(
+                    &[batch, 3, size, size],
+                    (0..n).map(|_| rng.normal()).collect(),
+                )?;
                 bench_case(&name, &net, &mut store, &x, threads, true, quick, &mut out)?;
             }
         }
         let mut store = ParamStore::new();
-        let net = Net::Map(MapEncoder::new(&mut store, "", MapEncoderConfig::default(), &mut rng)?);
+        let net = Net::Map(MapEncoder::new(
+            &mut store,
+            "",
+            MapEncoderConfig::default(),
+            &mut rng,
+        )?);
         for batch in [1usize, 8] {
             let name = format!("map_encoder_512_b{batch}");
             if !wanted(&name) {
                 continue;
             }
             let n = batch * 5 * 512 * 512;
-            let x = Tensor::new(&[batch, 5, 512, 512], (0..n).map(|_| rng.uniform()).collect())?;
+            let x = Tensor::new(
+                &[batch, 5, 512, 512],
+                (0..n).map(|_| rng.uniform()).collect(),
+            )?;
             bench_case(&name, &net, &mut store, &x, threads, false, quick, &mut out)?;
         }
     }

@@ -159,14 +159,21 @@ pub fn run_episode(
     env.reset(&ep)?;
     let mut rec = Recorder::default();
     match (method, policy) {
-        ("frontier", None) => run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {}),
+        ("frontier", None) => {
+            run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {})
+        }
         (_, Some(bytes)) => {
             let mut agent = agent::oc::PolicyAgent::from_checkpoint(bytes)?;
             // A seed per episode: the same episode gives the same run.
-            let seed = job.seed ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ name_hash(job.asset.scene.name());
+            let seed = job.seed
+                ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+                ^ name_hash(job.asset.scene.name());
             agent.run(&mut env, &MacroConfig::default(), &mut rec, seed)?;
         }
-        (other, None) => bail!("unknown method {other:?} (known: {}; learned methods need --checkpoint)", METHODS.join(", ")),
+        (other, None) => bail!(
+            "unknown method {other:?} (known: {}; learned methods need --checkpoint)",
+            METHODS.join(", ")
+        ),
     }
     let area =
         env.explorable().count_ones() as f64 * f64::from(env.map().geometry().cell_area_m2());
@@ -185,13 +192,18 @@ pub fn run_episode(
 
 /// FNV-1a of a scene name (episode seeds).
 fn name_hash(s: &str) -> u64 {
-    s.bytes()
-        .fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3))
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+    })
 }
 
 /// Reads a checkpoint given as a run folder or a file.
 fn read_checkpoint(p: &Path) -> Result<Vec<u8>> {
-    let file = if p.is_dir() { p.join("checkpoint.safetensors") } else { p.to_path_buf() };
+    let file = if p.is_dir() {
+        p.join("checkpoint.safetensors")
+    } else {
+        p.to_path_buf()
+    };
     std::fs::read(&file).with_context(|| format!("reading {}", file.display()))
 }
 
@@ -200,7 +212,8 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let policy = a.checkpoint.as_deref().map(read_checkpoint).transpose()?;
     let mut a = a.clone();
     if let (Some(bytes), Some(p)) = (&policy, &a.checkpoint) {
-        let meta = agent::oc::read_checkpoint_meta(bytes).with_context(|| format!("reading {}", p.display()))?;
+        let meta = agent::oc::read_checkpoint_meta(bytes)
+            .with_context(|| format!("reading {}", p.display()))?;
         a.method = meta.method.name().to_string();
     }
     let a = &a;

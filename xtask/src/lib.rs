@@ -4,8 +4,8 @@
 
 pub mod bench;
 pub mod bench_nn;
-pub mod train_cmd;
 pub mod eval_cmd;
+pub mod experiment_cmd;
 pub mod fmm_cmd;
 pub mod grid;
 pub mod nn_check;
@@ -14,6 +14,7 @@ pub mod record_cmd;
 pub mod render_cmd;
 pub mod report_cmd;
 pub mod scenes_cmd;
+pub mod train_cmd;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

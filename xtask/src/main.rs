@@ -27,6 +27,10 @@ enum Command {
     /// Trains an option-critic method with PPO on a dataset's train split:
     /// metrics.jsonl, atomic checkpoints, --resume, Ctrl-C saves and stops.
     Train(xtask::train_cmd::TrainArgs),
+    /// The paper's comparison: trains the learned methods, evaluates them
+    /// and the frontier baseline on the test split, writes the table and
+    /// figures.
+    Experiment(xtask::experiment_cmd::ExperimentArgs),
     /// Records one episode as MCAP (Foxglove schemas, JSON): RGB, depth,
     /// map layers, pose, path, goal and decisions.
     Record(xtask::record_cmd::RecordArgs),
@@ -50,6 +54,7 @@ fn main() -> std::process::ExitCode {
         Command::Bench(a) => xtask::bench::run(a),
         Command::Eval(a) => xtask::eval_cmd::run(a).map(|_| ()),
         Command::Train(a) => xtask::train_cmd::run(a),
+        Command::Experiment(a) => xtask::experiment_cmd::run(a),
         Command::Record(a) => xtask::record_cmd::run(a),
         Command::Report(a) => xtask::report_cmd::run(a),
         Command::Render(a) => xtask::render_cmd::run(a),

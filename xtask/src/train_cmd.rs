@@ -89,11 +89,13 @@ pub fn resolve_config(preset_name: &str, file: Option<&Path>) -> Result<TrainCon
     let cfg = match file {
         None => base,
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
             // Overlay the file on the preset: serialise the preset, merge
             // tables, deserialise (unknown keys are refused there).
             let mut merged: toml::Table = toml::from_str(&toml::to_string(&base)?)?;
-            let over: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            let over: toml::Table =
+                toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
             merge(&mut merged, over);
             toml::Value::Table(merged)
                 .try_into::<TrainConfig>()
@@ -151,7 +153,10 @@ fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
 /// Runs the command.
 pub fn run(a: &TrainArgs) -> Result<()> {
     let Some(method) = Method::parse(&a.method) else {
-        bail!("unknown --method {:?} (known: full, disabled, arbitrary)", a.method);
+        bail!(
+            "unknown --method {:?} (known: full, disabled, arbitrary)",
+            a.method
+        );
     };
     let cfg = resolve_config(&a.preset, a.config.as_deref())?;
     if a.print_config {
@@ -186,14 +191,16 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let mut t = Trainer::new(cfg, method, envs, MacroConfig::default())?;
     if a.resume && ckpt.exists() {
         let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        let meta = read_checkpoint_meta(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
+        let meta =
+            read_checkpoint_meta(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
         if meta.config != cfg {
             bail!(
                 "{}: written with another configuration; resume with the same --preset and --config",
                 ckpt.display()
             );
         }
-        t.restore(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
+        t.restore(&bytes)
+            .with_context(|| format!("reading {}", ckpt.display()))?;
         trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?;
     } else {
         trim_metrics(&out.join("metrics.jsonl"), 0)?;
@@ -225,9 +232,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         ProgressBar::new(cfg.episodes)
     };
     bar.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        ProgressStyle::with_template(
+            "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     bar.set_prefix(format!("train {} on {}", method.name(), ds.name));
     bar.set_position(t.counters.episodes.min(cfg.episodes));
@@ -253,7 +262,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             }
             Err(e @ TrainError::NonFinite { .. }) => {
                 bar.abandon();
-                bail!("{e}; training stopped, the last good checkpoint in {} is kept", out.display());
+                bail!(
+                    "{e}; training stopped, the last good checkpoint in {} is kept",
+                    out.display()
+                );
             }
             Err(e) => return Err(e.into()),
         };

@@ -49,12 +49,26 @@ fn passes_on_the_pytorch_references_when_present() {
     let (ok, out, err) = run(&["nn-check", "--weights", s(&w), "--io", s(&io)]);
     assert!(ok, "resnet18 nn-check failed:\n{out}\n{err}");
     for t in ["y_eval", "y_train", "dx", "dconv1.weight"] {
-        assert!(out.contains(&format!("| {t} |")), "{t} not compared:\n{out}");
+        assert!(
+            out.contains(&format!("| {t} |")),
+            "{t} not compared:\n{out}"
+        );
     }
     let m = d.join("map_encoder.safetensors");
-    let (ok, out, err) = run(&["nn-check", "--weights", s(&m), "--io", s(&m), "--model", "map-encoder"]);
+    let (ok, out, err) = run(&[
+        "nn-check",
+        "--weights",
+        s(&m),
+        "--io",
+        s(&m),
+        "--model",
+        "map-encoder",
+    ]);
     assert!(ok, "map encoder nn-check failed:\n{out}\n{err}");
-    assert!(out.contains("| y_eval |") && out.contains("| y_train |"), "{out}");
+    assert!(
+        out.contains("| y_eval |") && out.contains("| y_train |"),
+        "{out}"
+    );
 }
 
 /// A small map encoder with its own outputs as the reference; `y_eval`
@@ -69,7 +83,11 @@ fn write_small_case(path: &Path, off: Option<f32>) {
     let mut rng = Rng::new(7);
     let mut store = ParamStore::new();
     let net = MapEncoder::new(&mut store, "w", cfg, &mut rng).expect("map encoder");
-    let x = Tensor::new(&[2, 5, 128, 128], (0..2 * 5 * 128 * 128).map(|_| rng.uniform()).collect()).expect("x");
+    let x = Tensor::new(
+        &[2, 5, 128, 128],
+        (0..2 * 5 * 128 * 128).map(|_| rng.uniform()).collect(),
+    )
+    .expect("x");
     let mut g = Graph::no_grad(&store, Workspace::new());
     let xv = g.input_from(&x);
     let y = net.forward(&mut g, xv).expect("forward");
@@ -80,7 +98,9 @@ fn write_small_case(path: &Path, off: Option<f32>) {
     }
     store.add("x", Kind::Buffer, x).expect("x");
     store.add("y_eval", Kind::Buffer, y_eval).expect("y_eval");
-    let bytes = store.to_safetensors(Some(HashMap::new())).expect("serialise");
+    let bytes = store
+        .to_safetensors(Some(HashMap::new()))
+        .expect("serialise");
     std::fs::write(path, bytes).expect("write");
 }
 
@@ -97,7 +117,10 @@ fn fails_above_tolerance_and_on_broken_files() {
     write_small_case(&bad, Some(1.01));
     let (ok, out, err) = run(&["nn-check", "--weights", s(&bad), "--io", s(&bad)]);
     assert!(!ok, "a 1 % error passed:\n{out}");
-    assert!(err.contains("above tolerance") && err.contains("y_eval"), "{err}");
+    assert!(
+        err.contains("above tolerance") && err.contains("y_eval"),
+        "{err}"
+    );
 
     // Truncated: the error names the file, and no panic.
     let bytes = std::fs::read(&good).expect("read");
@@ -105,9 +128,18 @@ fn fails_above_tolerance_and_on_broken_files() {
     std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("write");
     let (ok, _, err) = run(&["nn-check", "--weights", s(&cut), "--io", s(&good)]);
     assert!(!ok);
-    assert!(err.contains("cut.safetensors") && !err.contains("panicked"), "{err}");
+    assert!(
+        err.contains("cut.safetensors") && !err.contains("panicked"),
+        "{err}"
+    );
 
-    let (ok, _, err) = run(&["nn-check", "--weights", s(&d.join("missing.safetensors")), "--io", s(&good)]);
+    let (ok, _, err) = run(&[
+        "nn-check",
+        "--weights",
+        s(&d.join("missing.safetensors")),
+        "--io",
+        s(&good),
+    ]);
     assert!(!ok);
     assert!(err.contains("missing.safetensors"), "{err}");
     std::fs::remove_dir_all(&d).ok();

@@ -65,9 +65,23 @@ fn killed_run_resumes_and_finishes() {
     let cfg = d.join("tiny.toml");
     std::fs::write(&cfg, TINY).expect("config");
     let out = d.join("run");
-    let args = ["train", "--preset", "quick", "--config", s(&cfg), "--out", s(&out), "--quiet"];
+    let args = [
+        "train",
+        "--preset",
+        "quick",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&out),
+        "--quiet",
+    ];
     // Start, wait for the first checkpoint, kill without warning.
-    let mut child = xtask().args(args).stdout(Stdio::null()).stderr(Stdio::null()).spawn().expect("spawn");
+    let mut child = xtask()
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn");
     let ckpt = out.join("checkpoint.safetensors");
     let t0 = Instant::now();
     while !ckpt.exists() && t0.elapsed() < Duration::from_secs(300) {
@@ -104,15 +118,31 @@ fn killed_run_resumes_and_finishes() {
     // The trained policy evaluates.
     let ev = d.join("eval");
     let (ok, _, err) = run(&[
-        "eval", "--checkpoint", s(&out), "--dataset", "procgen-small", "--split", "test",
-        "--episodes-per-scene", "1", "--steps", "40", "--out", s(&ev), "--quiet",
+        "eval",
+        "--checkpoint",
+        s(&out),
+        "--dataset",
+        "procgen-small",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "40",
+        "--out",
+        s(&ev),
+        "--quiet",
     ]);
     assert!(ok, "{err}");
-    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results")).expect("json");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results"))
+            .expect("json");
     assert_eq!(r["method"], "full");
     let eps = r["episodes"].as_array().expect("episodes");
     assert!(!eps.is_empty());
-    assert!(eps.iter().all(|e| e["macros"].as_array().is_some_and(|m| m.iter().all(|x| !x["option"].is_null()))));
+    assert!(eps.iter().all(|e| e["macros"]
+        .as_array()
+        .is_some_and(|m| m.iter().all(|x| !x["option"].is_null()))));
     std::fs::remove_dir_all(&d).ok();
 }
 
@@ -127,9 +157,19 @@ fn bad_configurations_name_the_key() {
     ] {
         let cfg = d.join("bad.toml");
         std::fs::write(&cfg, text).expect("config");
-        let (ok, _, err) = run(&["train", "--config", s(&cfg), "--out", s(&d.join("x")), "--quiet"]);
+        let (ok, _, err) = run(&[
+            "train",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(&d.join("x")),
+            "--quiet",
+        ]);
         assert!(!ok, "{text} accepted");
-        assert!(err.contains(key) && err.contains("bad.toml"), "{text}: {err}");
+        assert!(
+            err.contains(key) && err.contains("bad.toml"),
+            "{text}: {err}"
+        );
         assert!(!err.contains("panicked"), "{err}");
     }
     let (ok, _, err) = run(&["train", "--method", "nope", "--out", s(&d.join("x"))]);

@@ -44,20 +44,32 @@ fn config() -> TrainConfig {
 /// Start poses spread over the first room, by episode index.
 fn episode(envs: &FakeEnv) -> impl Fn(u64) -> AgentPose + '_ {
     move |i| {
-        let (x, z) = envs.map().geometry().cell_centre(50 + (i as usize % 3) * 6, 40 + (i as usize % 5) * 4);
-        AgentPose { x, z, yaw: i as f32 * 0.7 }
+        let (x, z) = envs
+            .map()
+            .geometry()
+            .cell_centre(50 + (i as usize % 3) * 6, 40 + (i as usize % 5) * 4);
+        AgentPose {
+            x,
+            z,
+            yaw: i as f32 * 0.7,
+        }
     }
 }
 
 fn run(method: Method, updates: usize) -> (Vec<UpdateMetrics>, Vec<u8>) {
     let probe = env();
     let ep = episode(&probe);
-    let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default())
+        .expect("trainer");
     t.start(&ep).expect("start");
     let stop = AtomicBool::new(false);
     let mut out = Vec::new();
     for _ in 0..updates {
-        out.push(t.iterate(&ep, &stop).expect("iterate").expect("not stopped"));
+        out.push(
+            t.iterate(&ep, &stop)
+                .expect("iterate")
+                .expect("not stopped"),
+        );
     }
     (out, t.store.to_safetensors(None).expect("bytes"))
 }
@@ -66,7 +78,8 @@ fn run(method: Method, updates: usize) -> (Vec<UpdateMetrics>, Vec<u8>) {
 fn trains_on_the_fake_environment_deterministically() {
     let before = {
         let mut store = nn::ParamStore::new();
-        agent::oc::OptionCriticNet::new(&mut store, config().net, &mut nn::Rng::new(11)).expect("net");
+        agent::oc::OptionCriticNet::new(&mut store, config().net, &mut nn::Rng::new(11))
+            .expect("net");
         store.to_safetensors(None).expect("bytes")
     };
     let (m, after) = run(Method::Full, 5);
@@ -77,10 +90,19 @@ fn trains_on_the_fake_environment_deterministically() {
     assert!(last.counters.decisions >= 2 && last.counters.decisions <= last.counters.macro_steps);
     let finished: usize = m.iter().map(|u| u.finished_coverage.len()).sum();
     assert_eq!(finished as u64, last.counters.episodes);
-    assert!(last.counters.episodes >= 1, "120-step episodes over 40 macro-actions must end");
+    assert!(
+        last.counters.episodes >= 1,
+        "120-step episodes over 40 macro-actions must end"
+    );
     assert_eq!(last.counters.started, last.counters.episodes + 2);
     for u in &m {
-        for v in [u.policy_loss, u.value_loss, u.termination_loss, u.entropy, u.grad_norm] {
+        for v in [
+            u.policy_loss,
+            u.value_loss,
+            u.termination_loss,
+            u.entropy,
+            u.grad_norm,
+        ] {
             assert!(v.is_finite(), "{u:?}");
         }
         assert!(u.finished_coverage.iter().all(|c| (0.0..=1.0).contains(c)));
@@ -122,7 +144,13 @@ fn checkpoints_restore_the_whole_run_state() {
     let probe = env();
     let ep = episode(&probe);
     let stop = AtomicBool::new(false);
-    let mut t = Trainer::new(config(), Method::Full, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    let mut t = Trainer::new(
+        config(),
+        Method::Full,
+        vec![env(), env()],
+        MacroConfig::default(),
+    )
+    .expect("trainer");
     t.start(&ep).expect("start");
     for _ in 0..2 {
         t.iterate(&ep, &stop).expect("iterate");
@@ -132,15 +160,30 @@ fn checkpoints_restore_the_whole_run_state() {
     assert_eq!(meta.counters, t.counters);
     assert!(meta.adam_t > 0);
     // A fresh trainer restored from it writes the same checkpoint.
-    let mut r = Trainer::new(config(), Method::Full, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    let mut r = Trainer::new(
+        config(),
+        Method::Full,
+        vec![env(), env()],
+        MacroConfig::default(),
+    )
+    .expect("trainer");
     r.restore(&bytes).expect("restore");
     assert_eq!(r.checkpoint().expect("again"), bytes);
     // It goes on training from there.
     r.start(&ep).expect("start");
-    let m = r.iterate(&ep, &stop).expect("iterate").expect("not stopped");
+    let m = r
+        .iterate(&ep, &stop)
+        .expect("iterate")
+        .expect("not stopped");
     assert_eq!(m.counters.updates, 3);
     // Another method, or a truncated file, is refused with a reason.
-    let mut d = Trainer::new(config(), Method::Disabled, vec![env(), env()], MacroConfig::default()).expect("trainer");
+    let mut d = Trainer::new(
+        config(),
+        Method::Disabled,
+        vec![env(), env()],
+        MacroConfig::default(),
+    )
+    .expect("trainer");
     let e = d.restore(&bytes).expect_err("other method");
     assert!(e.to_string().contains("method"), "{e}");
     let e = r.restore(&bytes[..bytes.len() / 3]).expect_err("truncated");

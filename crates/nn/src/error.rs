@@ -49,12 +49,7 @@ pub enum NnError {
 
 impl NnError {
     /// A [`NnError::Shape`] for `op`.
-    pub fn shape(
-        op: &'static str,
-        detail: impl Into<String>,
-        a: &[usize],
-        b: &[usize],
-    ) -> NnError {
+    pub fn shape(op: &'static str, detail: impl Into<String>, a: &[usize], b: &[usize]) -> NnError {
         NnError::Shape {
             op,
             detail: detail.into(),

@@ -2,8 +2,8 @@
 //! the op that made it; backward is one reverse loop over it.
 
 use crate::kernels::{
-    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, im2col_rows, map1, map2, max_pool, plane_sums,
-    sum_f64, Window,
+    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, im2col_rows, map1, map2,
+    max_pool, plane_sums, sum_f64, Window,
 };
 use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};
@@ -470,7 +470,17 @@ impl<'p> Graph<'p> {
             let mut cols = self.alloc_dirty(&[ckk, nl]);
             im2col(self.value(x).data(), &win, cols.data_mut());
             let mut tmp = self.alloc_dirty(&[o, nl]);
-            gemm(tmp.data_mut(), o, nl, ckk, self.value(w).data(), false, cols.data(), false, false);
+            gemm(
+                tmp.data_mut(),
+                o,
+                nl,
+                ckk,
+                self.value(w).data(),
+                false,
+                cols.data(),
+                false,
+                false,
+            );
             let (t, yd) = (tmp.data(), y.data_mut());
             for n in 0..win.n {
                 for oc in 0..o {
@@ -595,7 +605,11 @@ impl<'p> Graph<'p> {
             Tensor::default()
         };
         {
-            let (xv, wv, bv) = (self.value(x).data(), self.value(w).data(), self.value(b).data());
+            let (xv, wv, bv) = (
+                self.value(x).data(),
+                self.value(w).data(),
+                self.value(b).data(),
+            );
             let (mean, inv_std) = (&mean, &inv_std);
             let coef = |nc: usize| {
                 let ch = nc % c;
@@ -1297,7 +1311,17 @@ impl<'p> Graph<'p> {
                             }
                         }
                         if needs(*x) {
-                            gemm(cols.data_mut(), ckk, l, o, v(*w).data(), true, dy, false, false);
+                            gemm(
+                                cols.data_mut(),
+                                ckk,
+                                l,
+                                o,
+                                v(*w).data(),
+                                true,
+                                dy,
+                                false,
+                                false,
+                            );
                             if let Some(dx) = slot(nodes, params, pool, g, *x) {
                                 col2im_add(cols.data(), &one, &mut dx[n * chw..][..chw]);
                             }
@@ -1310,7 +1334,8 @@ impl<'p> Graph<'p> {
                     let td = t.data_mut();
                     for n in 0..win.n {
                         for oc in 0..o {
-                            td[oc * nl + n * l..][..l].copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
+                            td[oc * nl + n * l..][..l]
+                                .copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
                         }
                     }
                     let dy = t.data();
@@ -1322,7 +1347,17 @@ impl<'p> Graph<'p> {
                         }
                     }
                     if needs(*x) {
-                        gemm(cols.data_mut(), ckk, nl, o, v(*w).data(), true, dy, false, false);
+                        gemm(
+                            cols.data_mut(),
+                            ckk,
+                            nl,
+                            o,
+                            v(*w).data(),
+                            true,
+                            dy,
+                            false,
+                            false,
+                        );
                         if let Some(dx) = slot(nodes, params, pool, g, *x) {
                             col2im_add(cols.data(), win, dx);
                         }
@@ -1353,7 +1388,9 @@ impl<'p> Graph<'p> {
                     t
                 });
                 let per_channel = |s: &[f64]| -> Vec<f32> {
-                    (0..c).map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32).collect()
+                    (0..c)
+                        .map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32)
+                        .collect()
                 };
                 let (sg, sgx) = (per_channel(&pg), per_channel(&pgx));
                 if let Some(db) = slot(nodes, params, pool, g, *b) {

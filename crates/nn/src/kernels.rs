@@ -13,7 +13,11 @@ fn par() -> Par {
 }
 
 /// Runs `f` over `chunks` of `data`, in parallel when threads allow.
-pub(crate) fn for_chunks(data: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+pub(crate) fn for_chunks(
+    data: &mut [f32],
+    chunk: usize,
+    f: impl Fn(usize, &mut [f32]) + Sync + Send,
+) {
     if chunk == 0 {
         return;
     }
@@ -34,27 +38,45 @@ pub(crate) fn for_planes(data: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f3
 }
 
 /// `f(plane index, plane of a, plane of b)` over two tensors of planes.
-pub(crate) fn for_planes2(a: &mut [f32], b: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync + Send) {
+pub(crate) fn for_planes2(
+    a: &mut [f32],
+    b: &mut [f32],
+    hw: usize,
+    f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync + Send,
+) {
     if hw == 0 {
         return;
     }
     if crate::threads() == 1 {
-        a.chunks_mut(hw).zip(b.chunks_mut(hw)).enumerate().for_each(|(i, (p, q))| f(i, p, q));
+        a.chunks_mut(hw)
+            .zip(b.chunks_mut(hw))
+            .enumerate()
+            .for_each(|(i, (p, q))| f(i, p, q));
     } else {
-        a.par_chunks_mut(hw).zip(b.par_chunks_mut(hw)).enumerate().for_each(|(i, (p, q))| f(i, p, q));
+        a.par_chunks_mut(hw)
+            .zip(b.par_chunks_mut(hw))
+            .enumerate()
+            .for_each(|(i, (p, q))| f(i, p, q));
     }
 }
 
 /// `f(plane index, plane)` for every `hw`-sized plane of `data`, in
 /// parallel when allowed.
-pub(crate) fn plane_sums(data: &[f32], hw: usize, f: impl Fn(usize, &[f32]) -> f64 + Sync + Send) -> Vec<f64> {
+pub(crate) fn plane_sums(
+    data: &[f32],
+    hw: usize,
+    f: impl Fn(usize, &[f32]) -> f64 + Sync + Send,
+) -> Vec<f64> {
     if hw == 0 {
         return Vec::new();
     }
     if crate::threads() == 1 {
         data.chunks(hw).enumerate().map(|(i, p)| f(i, p)).collect()
     } else {
-        data.par_chunks(hw).enumerate().map(|(i, p)| f(i, p)).collect()
+        data.par_chunks(hw)
+            .enumerate()
+            .map(|(i, p)| f(i, p))
+            .collect()
     }
 }
 
@@ -167,8 +189,16 @@ pub(crate) fn im2col(x: &[f32], g: &Window, cols: &mut [f32]) {
 
 /// [`im2col`] of the output rows `rows` only: `cols` is
 /// `(C kh kw) x (N rows.len() ow)`.
-pub(crate) fn im2col_rows(x: &[f32], full: &Window, rows: std::ops::Range<usize>, cols: &mut [f32]) {
-    let g = &Window { oh: rows.len(), ..*full };
+pub(crate) fn im2col_rows(
+    x: &[f32],
+    full: &Window,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    let g = &Window {
+        oh: rows.len(),
+        ..*full
+    };
     let row0 = rows.start;
     let (l, nl) = (g.l(), g.n * g.l());
     for_chunks(cols, nl, |row, out| {
@@ -195,7 +225,10 @@ pub(crate) fn im2col_rows(x: &[f32], full: &Window, rows: std::ops::Range<usize>
                     match g.stride {
                         1 => o.copy_from_slice(&src[first..first + n]),
                         2 => gather_strided::<2>(o, &src[first..first + 2 * (n - 1) + 1]),
-                        s => o.iter_mut().zip(src[first..].iter().step_by(s)).for_each(|(o, v)| *o = *v),
+                        s => o
+                            .iter_mut()
+                            .zip(src[first..].iter().step_by(s))
+                            .for_each(|(o, v)| *o = *v),
                     }
                 }
             }
@@ -226,8 +259,16 @@ fn gather_strided<const S: usize>(o: &mut [f32], src: &[f32]) {
 /// lies in `0..w`.
 fn valid_range(ow: usize, stride: usize, k: usize, pad: usize, w: usize) -> (usize, usize) {
     // ow * stride + k >= pad  and  ow * stride + k - pad < w.
-    let lo = if k >= pad { 0 } else { (pad - k).div_ceil(stride) };
-    let hi = if w + pad > k { ((w + pad - k - 1) / stride + 1).min(ow) } else { 0 };
+    let lo = if k >= pad {
+        0
+    } else {
+        (pad - k).div_ceil(stride)
+    };
+    let hi = if w + pad > k {
+        ((w + pad - k - 1) / stride + 1).min(ow)
+    } else {
+        0
+    };
     (lo.min(hi), hi)
 }
 
@@ -256,7 +297,11 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
                             *d += v;
                         }
                     } else {
-                        for (d, v) in drow[first..].iter_mut().step_by(g.stride).zip(&srow[lo..hi]) {
+                        for (d, v) in drow[first..]
+                            .iter_mut()
+                            .step_by(g.stride)
+                            .zip(&srow[lo..hi])
+                        {
                             *d += v;
                         }
                     }
@@ -276,7 +321,9 @@ pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
     let run = |(nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
         let plane = &x[nc * hw..][..hw];
         if plane.iter().any(|v| v.is_nan()) {
-            max_pool_plane(plane, nc, g, yp, ap, |v, best| v > best || (v.is_nan() && !best.is_nan()));
+            max_pool_plane(plane, nc, g, yp, ap, |v, best| {
+                v > best || (v.is_nan() && !best.is_nan())
+            });
         } else {
             max_pool_plane(plane, nc, g, yp, ap, |v, best| v > best);
         }
@@ -290,7 +337,14 @@ pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
 }
 
 /// One plane of [`max_pool`]; `gt(v, best)`: `v` replaces `best`.
-fn max_pool_plane(plane: &[f32], nc: usize, g: &Window, yp: &mut [f32], ap: &mut [u32], gt: impl Fn(f32, f32) -> bool) {
+fn max_pool_plane(
+    plane: &[f32],
+    nc: usize,
+    g: &Window,
+    yp: &mut [f32],
+    ap: &mut [u32],
+    gt: impl Fn(f32, f32) -> bool,
+) {
     let hw = g.h * g.w;
     {
         // Row pass: per input row, the best over each output column's window.
@@ -351,28 +405,54 @@ pub(crate) fn map1(out: &mut [f32], a: &[f32], f: impl Fn(f32) -> f32 + Sync + S
 }
 
 /// `out[i] = f(a[i], b[i])`, in parallel chunks when threads allow.
-pub(crate) fn map2(out: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) {
+pub(crate) fn map2(
+    out: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    f: impl Fn(f32, f32) -> f32 + Sync + Send,
+) {
     const CHUNK: usize = 1 << 15;
     if crate::threads() == 1 || out.len() < 2 * CHUNK {
-        out.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o = f(p, q));
+        out.iter_mut()
+            .zip(a)
+            .zip(b)
+            .for_each(|((o, &p), &q)| *o = f(p, q));
     } else {
         out.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK))
             .zip(b.par_chunks(CHUNK))
-            .for_each(|((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o = f(p, q)));
+            .for_each(|((o, a), b)| {
+                o.iter_mut()
+                    .zip(a)
+                    .zip(b)
+                    .for_each(|((o, &p), &q)| *o = f(p, q))
+            });
     }
 }
 
 /// `acc[i] += f(a[i], b[i])`, in parallel chunks when threads allow.
-pub(crate) fn acc2(acc: &mut [f32], a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync + Send) {
+pub(crate) fn acc2(
+    acc: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    f: impl Fn(f32, f32) -> f32 + Sync + Send,
+) {
     const CHUNK: usize = 1 << 15;
     if crate::threads() == 1 || acc.len() < 2 * CHUNK {
-        acc.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o += f(p, q));
+        acc.iter_mut()
+            .zip(a)
+            .zip(b)
+            .for_each(|((o, &p), &q)| *o += f(p, q));
     } else {
         acc.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK))
             .zip(b.par_chunks(CHUNK))
-            .for_each(|((o, a), b)| o.iter_mut().zip(a).zip(b).for_each(|((o, &p), &q)| *o += f(p, q)));
+            .for_each(|((o, a), b)| {
+                o.iter_mut()
+                    .zip(a)
+                    .zip(b)
+                    .for_each(|((o, &p), &q)| *o += f(p, q))
+            });
     }
 }
 
@@ -395,7 +475,12 @@ mod tests {
             state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
             state >> 8
         };
-        for &(h, w, k, s, p) in &[(7, 9, 3, 2, 1), (8, 8, 2, 2, 0), (5, 6, 3, 1, 1), (9, 7, 4, 3, 2)] {
+        for &(h, w, k, s, p) in &[
+            (7, 9, 3, 2, 1),
+            (8, 8, 2, 2, 0),
+            (5, 6, 3, 1, 1),
+            (9, 7, 4, 3, 2),
+        ] {
             let (n, c) = (2, 3);
             let x: Vec<f32> = (0..n * c * h * w)
                 .map(|_| match next() % 50 {
@@ -411,8 +496,11 @@ mod tests {
                 for oh in 0..g.oh {
                     for ow in 0..g.ow {
                         let (mut best, mut at) = (f32::NEG_INFINITY, usize::MAX);
-                        for r in (oh * s) as isize - p as isize..(oh * s + k) as isize - p as isize {
-                            for q in (ow * s) as isize - p as isize..(ow * s + k) as isize - p as isize {
+                        for r in (oh * s) as isize - p as isize..(oh * s + k) as isize - p as isize
+                        {
+                            for q in
+                                (ow * s) as isize - p as isize..(ow * s + k) as isize - p as isize
+                            {
                                 if r < 0 || q < 0 || r >= h as isize || q >= w as isize {
                                     continue;
                                 }
@@ -427,7 +515,10 @@ mod tests {
                             }
                         }
                         let o = nc * g.l() + oh * g.ow + ow;
-                        assert_eq!(arg[o] as usize, at, "window {nc},{oh},{ow} of {h}x{w} k{k} s{s} p{p}");
+                        assert_eq!(
+                            arg[o] as usize, at,
+                            "window {nc},{oh},{ow} of {h}x{w} k{k} s{s} p{p}"
+                        );
                         assert!(y[o] == best || (y[o].is_nan() && best.is_nan()));
                     }
                 }

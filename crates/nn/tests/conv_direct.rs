@@ -58,8 +58,14 @@ fn direct(cs: &Case, x: &[f32], wt: &[f32], gy: &[f32]) -> (Vec<f64>, Vec<f64>, 
 fn close(name: &str, got: &[f32], want: &[f64]) {
     assert_eq!(got.len(), want.len(), "{name}: length");
     let scale = want.iter().fold(1.0f64, |m, v| m.max(v.abs()));
-    let err = got.iter().zip(want).fold(0.0f64, |m, (&g, &w)| m.max((f64::from(g) - w).abs()));
-    assert!(err <= 1e-5 * scale, "{name}: max error {err:e} (scale {scale})");
+    let err = got
+        .iter()
+        .zip(want)
+        .fold(0.0f64, |m, (&g, &w)| m.max((f64::from(g) - w).abs()));
+    assert!(
+        err <= 1e-5 * scale,
+        "{name}: max error {err:e} (scale {scale})"
+    );
 }
 
 #[test]
@@ -67,12 +73,57 @@ fn convolution_matches_the_direct_loops_on_every_path() {
     let mut rng = Rng::new(3);
     let cases = [
         // Tiled forward: 3 * 9 * 70 * 40 column values per image > one tile.
-        Case { n: 2, c: 3, h: 40, w: 70, o: 5, k: 3, stride: 1, pad: 1 },
-        Case { n: 2, c: 4, h: 81, w: 75, o: 3, k: 3, stride: 2, pad: 1 },
-        Case { n: 1, c: 5, h: 130, w: 129, o: 4, k: 3, stride: 2, pad: 1 },
+        Case {
+            n: 2,
+            c: 3,
+            h: 40,
+            w: 70,
+            o: 5,
+            k: 3,
+            stride: 1,
+            pad: 1,
+        },
+        Case {
+            n: 2,
+            c: 4,
+            h: 81,
+            w: 75,
+            o: 3,
+            k: 3,
+            stride: 2,
+            pad: 1,
+        },
+        Case {
+            n: 1,
+            c: 5,
+            h: 130,
+            w: 129,
+            o: 4,
+            k: 3,
+            stride: 2,
+            pad: 1,
+        },
         // Small outputs, batched product.
-        Case { n: 3, c: 6, h: 9, w: 8, o: 7, k: 3, stride: 2, pad: 1 },
-        Case { n: 2, c: 3, h: 30, w: 30, o: 4, k: 7, stride: 2, pad: 3 },
+        Case {
+            n: 3,
+            c: 6,
+            h: 9,
+            w: 8,
+            o: 7,
+            k: 3,
+            stride: 2,
+            pad: 1,
+        },
+        Case {
+            n: 2,
+            c: 3,
+            h: 30,
+            w: 30,
+            o: 4,
+            k: 7,
+            stride: 2,
+            pad: 3,
+        },
     ];
     for (ci, cs) in cases.iter().enumerate() {
         let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);
@@ -87,7 +138,15 @@ fn convolution_matches_the_direct_loops_on_every_path() {
         close(&format!("case {ci} y"), g.value(y).data(), &yd);
         let mut grads = Grads::new();
         g.backward_with(y, &gy, &mut grads).expect("backward");
-        close(&format!("case {ci} dx"), g.leaf_grad(xv).expect("dx").data(), &dxd);
-        close(&format!("case {ci} dw"), g.leaf_grad(wv).expect("dw").data(), &dwd);
+        close(
+            &format!("case {ci} dx"),
+            g.leaf_grad(xv).expect("dx").data(),
+            &dxd,
+        );
+        close(
+            &format!("case {ci} dw"),
+            g.leaf_grad(wv).expect("dw").data(),
+            &dwd,
+        );
     }
 }

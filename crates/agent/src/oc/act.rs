@@ -62,9 +62,10 @@ pub fn choose_option(values: [f32; 2], allowed: [bool; 2], epsilon: f32, rng: &m
     if epsilon > 0.0 && rng.uniform() < epsilon {
         return opts[rng.below(opts.len())];
     }
-    opts.iter()
-        .copied()
-        .fold(opts[0], |best, w| if values[w] > values[best] { w } else { best })
+    opts.iter().copied().fold(
+        opts[0],
+        |best, w| if values[w] > values[best] { w } else { best },
+    )
 }
 
 /// Whether the current option ends: Bernoulli(`beta`).
@@ -74,11 +75,22 @@ pub fn terminates(beta: f32, rng: &mut Rng) -> bool {
 
 /// A pre-squash sample `u = mean + exp(log_std) z`, `z ~ N(0, 1)`, and its
 /// squashed value `tanh(u)`; `deterministic` takes `z = 0` (evaluation).
-pub fn sample_squashed(mean: &[f32], log_std: &[f32], deterministic: bool, rng: &mut Rng) -> (Vec<f32>, Vec<f32>) {
+pub fn sample_squashed(
+    mean: &[f32],
+    log_std: &[f32],
+    deterministic: bool,
+    rng: &mut Rng,
+) -> (Vec<f32>, Vec<f32>) {
     let u: Vec<f32> = mean
         .iter()
         .zip(log_std)
-        .map(|(&m, &s)| if deterministic { m } else { m + s.exp() * rng.normal() })
+        .map(|(&m, &s)| {
+            if deterministic {
+                m
+            } else {
+                m + s.exp() * rng.normal()
+            }
+        })
         .collect();
     let a = u.iter().map(|v| v.tanh()).collect();
     (u, a)
@@ -130,12 +142,22 @@ mod tests {
     fn greedy_and_epsilon_choices() {
         let mut rng = Rng::new(4);
         assert_eq!(choose_option([0.1, 0.3], [true, true], 0.0, &mut rng), LOOK);
-        assert_eq!(choose_option([0.3, 0.3], [true, true], 0.0, &mut rng), NAVIGATE);
+        assert_eq!(
+            choose_option([0.3, 0.3], [true, true], 0.0, &mut rng),
+            NAVIGATE
+        );
         // The ablation never looks around, even when it is worth more.
-        assert_eq!(choose_option([0.1, 0.9], [true, false], 0.0, &mut rng), NAVIGATE);
-        assert!((0..200).all(|_| choose_option([0.1, 0.9], [true, false], 1.0, &mut rng) == NAVIGATE));
+        assert_eq!(
+            choose_option([0.1, 0.9], [true, false], 0.0, &mut rng),
+            NAVIGATE
+        );
+        assert!(
+            (0..200).all(|_| choose_option([0.1, 0.9], [true, false], 1.0, &mut rng) == NAVIGATE)
+        );
         // epsilon = 1: about half each.
-        let looks = (0..2000).filter(|_| choose_option([5.0, 0.0], [true, true], 1.0, &mut rng) == LOOK).count();
+        let looks = (0..2000)
+            .filter(|_| choose_option([5.0, 0.0], [true, true], 1.0, &mut rng) == LOOK)
+            .count();
         assert!((800..1200).contains(&looks), "{looks}");
     }
 

@@ -7,7 +7,10 @@ use nn::{ParamStore, Rng, Workspace};
 use crate::episode::Recorder;
 use crate::macros::{MacroConfig, MacroRunner};
 use crate::oc::net::OptionCriticNet;
-use crate::oc::train::{decide, heads_of, macro_for, observe_env, read_checkpoint_meta, rgb_features_of, Method, PolicyEnv, TrainError};
+use crate::oc::train::{
+    decide, heads_of, macro_for, observe_env, read_checkpoint_meta, rgb_features_of, Method,
+    PolicyEnv, TrainError,
+};
 
 /// A trained policy.
 pub struct PolicyAgent {
@@ -52,7 +55,13 @@ impl PolicyAgent {
     ///
     /// # Errors
     /// The environment does not fit the network (map size, camera).
-    pub fn run<E: PolicyEnv>(&mut self, env: &mut E, macro_cfg: &MacroConfig, rec: &mut Recorder, seed: u64) -> Result<(), TrainError> {
+    pub fn run<E: PolicyEnv>(
+        &mut self,
+        env: &mut E,
+        macro_cfg: &MacroConfig,
+        rec: &mut Recorder,
+        seed: u64,
+    ) -> Result<(), TrainError> {
         let mut rng = Rng::new(seed);
         let mut runner = MacroRunner::new(*macro_cfg);
         let mut option = None;
@@ -68,7 +77,14 @@ impl PolicyAgent {
             let states = [s];
             let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
             let h = heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
-            let d = decide(&h[0], option, self.method.allowed(), 0.0, self.deterministic, &mut rng);
+            let d = decide(
+                &h[0],
+                option,
+                self.method.allowed(),
+                0.0,
+                self.deterministic,
+                &mut rng,
+            );
             option = Some(d.option);
             let m = macro_for(self.method, env.map(), d.option, &d.a);
             let start = env.steps();

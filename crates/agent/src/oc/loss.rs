@@ -21,9 +21,20 @@ fn next(values: &[[f32; 2]], betas: &[[f32; 2]], tr: &Transition, t: usize) -> (
 }
 
 fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]) {
-    assert_eq!(values.len(), rollout.len() + 1, "values: one per state, T + 1");
-    assert_eq!(betas.len(), rollout.len() + 1, "betas: one per state, T + 1");
-    assert!(rollout.iter().all(|t| t.option < 2), "option index out of range");
+    assert_eq!(
+        values.len(),
+        rollout.len() + 1,
+        "values: one per state, T + 1"
+    );
+    assert_eq!(
+        betas.len(),
+        rollout.len() + 1,
+        "betas: one per state, T + 1"
+    );
+    assert!(
+        rollout.iter().all(|t| t.option < 2),
+        "option index out of range"
+    );
 }
 
 /// The option-value regression target of the paper:
@@ -33,7 +44,12 @@ fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]
 /// # Panics
 /// `values` or `betas` not of length `rollout.len() + 1`, or an option
 /// index above 1 (programming errors, not user input).
-pub fn value_targets(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition], gamma: f32) -> Vec<f32> {
+pub fn value_targets(
+    values: &[[f32; 2]],
+    betas: &[[f32; 2]],
+    rollout: &[Transition],
+    gamma: f32,
+) -> Vec<f32> {
     check_lengths(values, betas, rollout);
     rollout
         .iter()
@@ -56,7 +72,13 @@ pub fn value_targets(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transit
 ///
 /// # Panics
 /// As [`value_targets`].
-pub fn advantages(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition], gamma: f32, tau: f32) -> Vec<f32> {
+pub fn advantages(
+    values: &[[f32; 2]],
+    betas: &[[f32; 2]],
+    rollout: &[Transition],
+    gamma: f32,
+    tau: f32,
+) -> Vec<f32> {
     check_lengths(values, betas, rollout);
     let mut out = vec![0.0f32; rollout.len()];
     let mut carry = 0.0f32;
@@ -77,7 +99,13 @@ pub fn advantages(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition
 ///
 /// # Errors
 /// `logp` not of length `logp_old.len() == adv.len()`.
-pub fn ppo_clip_loss(g: &mut Graph<'_>, logp: Var, logp_old: &[f32], adv: &[f32], eps: f32) -> Result<Var, NnError> {
+pub fn ppo_clip_loss(
+    g: &mut Graph<'_>,
+    logp: Var,
+    logp_old: &[f32],
+    adv: &[f32],
+    eps: f32,
+) -> Result<Var, NnError> {
     let b = logp_old.len();
     if adv.len() != b || g.shape(logp) != [b] {
         return Err(NnError::shape(
@@ -105,7 +133,11 @@ pub fn ppo_clip_loss(g: &mut Graph<'_>, logp: Var, logp_old: &[f32], adv: &[f32]
 /// # Panics
 /// `values` not of length `rollout.len() + 1`.
 pub fn termination_coefs(values: &[[f32; 2]], rollout: &[Transition], xi: f32) -> Vec<f32> {
-    assert_eq!(values.len(), rollout.len() + 1, "values: one per state, T + 1");
+    assert_eq!(
+        values.len(),
+        rollout.len() + 1,
+        "values: one per state, T + 1"
+    );
     rollout
         .iter()
         .enumerate()
@@ -160,7 +192,12 @@ pub fn value_loss(g: &mut Graph<'_>, v: Var, targets: &[f32]) -> Result<Var, NnE
 ///
 /// # Errors
 /// Different shapes.
-pub fn squashed_log_prob(g: &mut Graph<'_>, mean: Var, log_std: Var, u: &Tensor) -> Result<Var, NnError> {
+pub fn squashed_log_prob(
+    g: &mut Graph<'_>,
+    mean: Var,
+    log_std: Var,
+    u: &Tensor,
+) -> Result<Var, NnError> {
     let uv = g.input(u.clone());
     let lp = g.gaussian_log_prob(mean, log_std, uv)?;
     let s = g.sum_last(lp)?;
@@ -168,7 +205,11 @@ pub fn squashed_log_prob(g: &mut Graph<'_>, mean: Var, log_std: Var, u: &Tensor)
     let corr: Vec<f32> = u
         .data()
         .chunks(d.max(1))
-        .map(|row| row.iter().map(|&x| (1.0 - x.tanh().powi(2) + 1e-6).ln()).sum())
+        .map(|row| {
+            row.iter()
+                .map(|&x| (1.0 - x.tanh().powi(2) + 1e-6).ln())
+                .sum()
+        })
         .collect();
     let c = g.input(Tensor::new(&[corr.len()], corr)?);
     g.sub(s, c)
@@ -194,7 +235,11 @@ mod tests {
     use nn::{Grads, ParamStore, Workspace};
 
     fn tr(option: usize, reward: f32, done: bool) -> Transition {
-        Transition { option, reward, done }
+        Transition {
+            option,
+            reward,
+            done,
+        }
     }
 
     fn close(a: f32, b: f32) {
@@ -298,14 +343,21 @@ mod tests {
         let u = Tensor::new(&[1, 2], vec![0.4, -1.0]).unwrap();
         let lp = squashed_log_prob(&mut g, mean, ls, &u).unwrap();
         let mut want = 0.0f64;
-        for (((&m, &s), &x), _) in [0.1f64, -0.2].iter().zip(&[-0.5f64, 0.3]).zip(&[0.4f64, -1.0]).zip(0..2) {
+        for (((&m, &s), &x), _) in [0.1f64, -0.2]
+            .iter()
+            .zip(&[-0.5f64, 0.3])
+            .zip(&[0.4f64, -1.0])
+            .zip(0..2)
+        {
             let sd = s.exp();
             let z = (x - m) / sd;
             want += -0.5 * z * z - s - 0.5 * std::f64::consts::TAU.ln();
             want -= (1.0 - x.tanh().powi(2) + 1e-6).ln();
         }
         close(g.value(lp).data()[0], want as f32);
-        close(squashed_log_prob_of(&[0.1, -0.2], &[-0.5, 0.3], &[0.4, -1.0]), want as f32);
+        close(
+            squashed_log_prob_of(&[0.1, -0.2], &[-0.5, 0.3], &[0.4, -1.0]),
+            want as f32,
+        );
     }
 }
-

@@ -91,7 +91,11 @@ impl OptionCriticNet {
     ///
     /// # Errors
     /// A name already taken or a map input too small.
-    pub fn new(store: &mut ParamStore, config: NetConfig, rng: &mut Rng) -> Result<OptionCriticNet, NnError> {
+    pub fn new(
+        store: &mut ParamStore,
+        config: NetConfig,
+        rng: &mut Rng,
+    ) -> Result<OptionCriticNet, NnError> {
         let map = MapEncoder::new(
             store,
             "map",
@@ -110,11 +114,19 @@ impl OptionCriticNet {
         };
         let feat = config.map_hidden + if config.rgb { 512 } else { 0 };
         let trunk = Linear::new(store, "trunk", feat, config.trunk, true, rng)?;
-        let head = |name: &str, out: usize, store: &mut ParamStore, rng: &mut Rng| -> Result<Linear, NnError> {
+        let head = |name: &str,
+                    out: usize,
+                    store: &mut ParamStore,
+                    rng: &mut Rng|
+         -> Result<Linear, NnError> {
             let l = Linear::new(store, &format!("head.{name}"), config.trunk, out, true, rng)?;
             // Small initial outputs (as the usual PPO heads' 0.01 gain).
             for t in [Some(l.weight), l.bias].into_iter().flatten() {
-                store.get_mut(t).data_mut().iter_mut().for_each(|v| *v *= 0.01);
+                store
+                    .get_mut(t)
+                    .data_mut()
+                    .iter_mut()
+                    .for_each(|v| *v *= 0.01);
             }
             Ok(l)
         };
@@ -122,8 +134,16 @@ impl OptionCriticNet {
         let beta = head("beta", 2, store, rng)?;
         let nav_mean = head("nav_mean", 2, store, rng)?;
         let look_mean = head("look_mean", 1, store, rng)?;
-        let nav_log_std = store.add("head.nav_log_std", Kind::Param, Tensor::full(&[2], config.init_log_std))?;
-        let look_log_std = store.add("head.look_log_std", Kind::Param, Tensor::full(&[1], config.init_log_std))?;
+        let nav_log_std = store.add(
+            "head.nav_log_std",
+            Kind::Param,
+            Tensor::full(&[2], config.init_log_std),
+        )?;
+        let look_log_std = store.add(
+            "head.look_log_std",
+            Kind::Param,
+            Tensor::full(&[1], config.init_log_std),
+        )?;
         Ok(OptionCriticNet {
             config,
             map,
@@ -154,7 +174,12 @@ impl OptionCriticNet {
     ///
     /// # Errors
     /// Shapes that do not fit, or RGB features missing or unexpected.
-    pub fn forward(&self, g: &mut Graph<'_>, maps: Var, rgb_features: Option<Var>) -> Result<NetOut, NnError> {
+    pub fn forward(
+        &self,
+        g: &mut Graph<'_>,
+        maps: Var,
+        rgb_features: Option<Var>,
+    ) -> Result<NetOut, NnError> {
         let m = self.map.forward(g, maps)?;
         let b = g.shape(m)[0];
         let feat = match (rgb_features, self.rgb.is_some()) {
@@ -216,11 +241,24 @@ mod tests {
         let mut store = ParamStore::new();
         let mut rng = Rng::new(1);
         let net = OptionCriticNet::new(&mut store, small(), &mut rng).unwrap();
-        assert!(store.id("rgb.layer4.1.bn2.running_var").is_some(), "torchvision names under rgb.");
+        assert!(
+            store.id("rgb.layer4.1.bn2.running_var").is_some(),
+            "torchvision names under rgb."
+        );
         assert!(store.id("map.0.weight").is_some() && store.id("head.value.weight").is_some());
         let b = 3;
-        let maps = Tensor::new(&[b, 5, 128, 128], (0..b * 5 * 128 * 128).map(|i| (i % 3 == 0) as u8 as f32).collect()).unwrap();
-        let rgb = Tensor::new(&[b, 3, 32, 32], (0..b * 3 * 32 * 32).map(|_| rng.uniform()).collect()).unwrap();
+        let maps = Tensor::new(
+            &[b, 5, 128, 128],
+            (0..b * 5 * 128 * 128)
+                .map(|i| (i % 3 == 0) as u8 as f32)
+                .collect(),
+        )
+        .unwrap();
+        let rgb = Tensor::new(
+            &[b, 3, 32, 32],
+            (0..b * 3 * 32 * 32).map(|_| rng.uniform()).collect(),
+        )
+        .unwrap();
         let mut g = Graph::new(&store, Workspace::new());
         let rv = g.input(rgb);
         let f = net.rgb_features(&mut g, rv).unwrap();
@@ -232,7 +270,11 @@ mod tests {
         assert_eq!(g.shape(out.nav_mean), [b, 2]);
         assert_eq!(g.shape(out.nav_log_std), [b, 2]);
         assert_eq!(g.shape(out.look_mean), [b, 1]);
-        assert!(g.value(out.betas).data().iter().all(|&v| v > 0.0 && v < 1.0));
+        assert!(g
+            .value(out.betas)
+            .data()
+            .iter()
+            .all(|&v| v > 0.0 && v < 1.0));
         assert!(g.value(out.nav_log_std).data().iter().all(|&v| v == -0.5));
         // A loss touching every head.
         let parts = [out.values, out.betas, out.nav_mean, out.nav_log_std];
@@ -245,10 +287,22 @@ mod tests {
         }
         let mut grads = Grads::new();
         g.backward(total, &mut grads).unwrap();
-        for name in ["head.value.weight", "head.beta.bias", "head.nav_log_std", "head.look_mean.weight", "trunk.weight", "map.0.weight"] {
+        for name in [
+            "head.value.weight",
+            "head.beta.bias",
+            "head.nav_log_std",
+            "head.look_mean.weight",
+            "trunk.weight",
+            "map.0.weight",
+        ] {
             let id = store.id(name).unwrap();
-            let gr = grads.get(id).unwrap_or_else(|| panic!("no gradient for {name}"));
-            assert!(gr.data().iter().any(|&v| v != 0.0), "zero gradient for {name}");
+            let gr = grads
+                .get(id)
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            assert!(
+                gr.data().iter().any(|&v| v != 0.0),
+                "zero gradient for {name}"
+            );
         }
         // Features without an RGB branch are refused, and the other way round.
         let mut g = Graph::no_grad(&store, Workspace::new());

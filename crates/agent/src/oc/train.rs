@@ -17,19 +17,22 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 
 use mapping::Pool;
-use nn::{clip_grad_norm, Adam, AdamConfig, Grads, Graph, NnError, ParamStore, Rng, Tensor, Var, Workspace};
+use nn::{
+    clip_grad_norm, Adam, AdamConfig, Grads, Graph, NnError, ParamStore, Rng, Tensor, Var,
+    Workspace,
+};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::env::Env;
 use crate::macros::{MacroAction, MacroConfig, MacroRunner};
 use crate::oc::act::{
-    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates, EpsilonSchedule, LOOK,
-    NAVIGATE,
+    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates,
+    EpsilonSchedule, LOOK, NAVIGATE,
 };
 use crate::oc::loss::{
-    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs, termination_loss,
-    value_loss, value_targets, Transition,
+    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
+    termination_loss, value_loss, value_targets, Transition,
 };
 use crate::oc::net::{NetConfig, OptionCriticNet};
 
@@ -231,7 +234,10 @@ impl TrainConfig {
         }
         let n = &self.net;
         if n.map_input < 128 {
-            return bad("net.map_input", "must be at least 128 (seven stride-2 convolutions)");
+            return bad(
+                "net.map_input",
+                "must be at least 128 (seven stride-2 convolutions)",
+            );
         }
         if n.map_channels.contains(&0) {
             return bad("net.map_channels", "every entry must be at least 1");
@@ -280,9 +286,15 @@ fn resize_rgb(rgb: &[u8], w: usize, h: usize, side: usize, out: &mut [f32]) {
     const STD: [f32; 3] = [0.229, 0.224, 0.225];
     let hw = side * side;
     for r in 0..side {
-        let (y0, y1) = (r * h / side, ((r + 1) * h / side).max(r * h / side + 1).min(h));
+        let (y0, y1) = (
+            r * h / side,
+            ((r + 1) * h / side).max(r * h / side + 1).min(h),
+        );
         for c in 0..side {
-            let (x0, x1) = (c * w / side, ((c + 1) * w / side).max(c * w / side + 1).min(w));
+            let (x0, x1) = (
+                c * w / side,
+                ((c + 1) * w / side).max(c * w / side + 1).min(w),
+            );
             let mut acc = [0.0f32; 3];
             for y in y0..y1 {
                 for x in x0..x1 {
@@ -418,7 +430,12 @@ impl<E: PolicyEnv> Trainer<E> {
     ///
     /// # Errors
     /// A bad configuration, or environments that do not fit it.
-    pub fn new(config: TrainConfig, method: Method, envs: Vec<E>, macro_cfg: MacroConfig) -> Result<Trainer<E>, TrainError> {
+    pub fn new(
+        config: TrainConfig,
+        method: Method,
+        envs: Vec<E>,
+        macro_cfg: MacroConfig,
+    ) -> Result<Trainer<E>, TrainError> {
         config.validate()?;
         if envs.len() != config.envs {
             return Err(TrainError::Mismatch(format!(
@@ -473,14 +490,21 @@ impl<E: PolicyEnv> Trainer<E> {
 
     fn observe(&mut self) -> Result<Vec<StateIn>, TrainError> {
         let nc = self.config.net;
-        self.slots.par_iter_mut().map(|s| observe_env(&mut s.env, &nc)).collect()
+        self.slots
+            .par_iter_mut()
+            .map(|s| observe_env(&mut s.env, &nc))
+            .collect()
     }
 
     fn rgb_features(&mut self, states: &[StateIn]) -> Result<Vec<Vec<f32>>, TrainError> {
         rgb_features_of(&self.net, &self.store, &mut self.ws, states)
     }
 
-    fn heads(&mut self, states: &[StateIn], feats: &[Vec<f32>]) -> Result<Vec<HeadVals>, TrainError> {
+    fn heads(
+        &mut self,
+        states: &[StateIn],
+        feats: &[Vec<f32>],
+    ) -> Result<Vec<HeadVals>, TrainError> {
         heads_of(&self.net, &self.store, &mut self.ws, states, feats)
     }
 
@@ -490,7 +514,11 @@ impl<E: PolicyEnv> Trainer<E> {
     /// # Errors
     /// A failed reset, a network error, or a non-finite loss (nothing of
     /// the update is applied then).
-    pub fn iterate(&mut self, episode: &dyn Fn(u64) -> E::Episode, stop: &AtomicBool) -> Result<Option<UpdateMetrics>, TrainError> {
+    pub fn iterate(
+        &mut self,
+        episode: &dyn Fn(u64) -> E::Episode,
+        stop: &AtomicBool,
+    ) -> Result<Option<UpdateMetrics>, TrainError> {
         let t_max = self.config.macro_steps_per_update;
         let e_n = self.slots.len();
         let allowed = self.method.allowed();
@@ -531,11 +559,15 @@ impl<E: PolicyEnv> Trainer<E> {
                 .map(|(s, (w, _, _, a))| {
                     let m = macro_for(method, s.env.map(), *w, a);
                     let mut coverage = 0.0;
-                    let o = s.runner.run(&mut s.env, m, |_, r| coverage = r.obs.coverage.ratio);
+                    let o = s
+                        .runner
+                        .run(&mut s.env, m, |_, r| coverage = r.obs.coverage.ratio);
                     (o.reward, o.steps, s.env.done(), coverage)
                 })
                 .collect();
-            for (i, ((w, u, logp, _), (reward, n_steps, done, coverage))) in actions.iter().zip(&outcomes).enumerate() {
+            for (i, ((w, u, logp, _), (reward, n_steps, done, coverage))) in
+                actions.iter().zip(&outcomes).enumerate()
+            {
                 steps[i].push(Step {
                     tr: Transition {
                         option: *w,
@@ -560,7 +592,11 @@ impl<E: PolicyEnv> Trainer<E> {
         let m = self.update(&states, &feats, &heads, &steps)?;
         self.counters.updates += 1;
         let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
-        let looks = steps.iter().flatten().filter(|s| s.tr.option == LOOK).count();
+        let looks = steps
+            .iter()
+            .flatten()
+            .filter(|s| s.tr.option == LOOK)
+            .count();
         Ok(Some(UpdateMetrics {
             counters: self.counters,
             finished_coverage: finished,
@@ -595,7 +631,8 @@ impl<E: PolicyEnv> Trainer<E> {
         // Normalised advantages over the whole rollout.
         let all: Vec<f32> = advs.iter().flatten().copied().collect();
         let mean = all.iter().sum::<f32>() / all.len().max(1) as f32;
-        let var = all.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / all.len().max(1) as f32;
+        let var =
+            all.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / all.len().max(1) as f32;
         let sd = var.sqrt().max(1e-8);
         for a in advs.iter_mut().flatten() {
             *a = (*a - mean) / sd;
@@ -612,7 +649,9 @@ impl<E: PolicyEnv> Trainer<E> {
             let per = e_n.div_ceil(cfg.minibatches);
             for group in order.chunks(per) {
                 grads.zero();
-                let parts = self.minibatch_loss(group, states, feats, steps, &targets, &advs, &coefs, &mut grads)?;
+                let parts = self.minibatch_loss(
+                    group, states, feats, steps, &targets, &advs, &coefs, &mut grads,
+                )?;
                 let norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 if !norm.is_finite() {
                     return Err(TrainError::NonFinite {
@@ -658,7 +697,8 @@ impl<E: PolicyEnv> Trainer<E> {
         let mut ft = Vec::new();
         let (mut u_nav, mut u_look) = (Vec::new(), Vec::new());
         let (mut pick_now, mut pick_next) = (Vec::new(), Vec::new());
-        let (mut logp_old, mut adv, mut tgt, mut coef) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut logp_old, mut adv, mut tgt, mut coef) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut looks = 0usize;
         for (gi, &e) in group.iter().enumerate() {
             st.extend(states[e].iter().cloned());
@@ -741,7 +781,11 @@ impl<E: PolicyEnv> Trainer<E> {
     /// Serialisation failed.
     pub fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
         let mut all = self.store.clone();
-        let names: Vec<String> = self.store.ids().map(|id| self.store.name(id).to_string()).collect();
+        let names: Vec<String> = self
+            .store
+            .ids()
+            .map(|id| self.store.name(id).to_string())
+            .collect();
         for (i, m, v) in self.opt.moments() {
             all.add(&format!("adam.m.{}", names[i]), nn::Kind::Buffer, m.clone())?;
             all.add(&format!("adam.v.{}", names[i]), nn::Kind::Buffer, v.clone())?;
@@ -756,7 +800,8 @@ impl<E: PolicyEnv> Trainer<E> {
             rng_seed: seed.iter().map(|b| format!("{b:02x}")).collect(),
             rng_pos: pos.to_string(),
         };
-        let json = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        let json =
+            serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
         let header = std::collections::HashMap::from([("lexo.run".to_string(), json)]);
         Ok(all.to_safetensors(Some(header))?)
     }
@@ -779,7 +824,8 @@ impl<E: PolicyEnv> Trainer<E> {
         }
         if meta.config != self.config {
             return Err(TrainError::Checkpoint(
-                "it was written with another configuration; resume with the run's own config".into(),
+                "it was written with another configuration; resume with the run's own config"
+                    .into(),
             ));
         }
         let loaded = self.store.load_safetensors(bytes, "", false)?;
@@ -791,13 +837,19 @@ impl<E: PolicyEnv> Trainer<E> {
                 .filter(|n| !loaded.iter().any(|l| l == n))
                 .take(3)
                 .collect();
-            return Err(TrainError::Checkpoint(format!("tensors missing: {}", missing.join(", "))));
+            return Err(TrainError::Checkpoint(format!(
+                "tensors missing: {}",
+                missing.join(", ")
+            )));
         }
         let all = nn::read_all(bytes)?;
         let mut opt = Adam::new(self.opt.config);
         for id in self.store.ids() {
             let name = self.store.name(id);
-            if let (Some(m), Some(v)) = (all.get(&format!("adam.m.{name}")), all.get(&format!("adam.v.{name}"))) {
+            if let (Some(m), Some(v)) = (
+                all.get(&format!("adam.m.{name}")),
+                all.get(&format!("adam.v.{name}")),
+            ) {
                 opt.set_moments(id.index(), m.clone(), v.clone());
             }
         }
@@ -854,15 +906,18 @@ pub struct CheckpointMeta {
 /// Unreadable bytes, or no (or a malformed) `lexo.run` entry.
 pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
     let meta = nn::read_metadata(bytes)?;
-    let json = meta
-        .get("lexo.run")
-        .ok_or_else(|| TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into()))?;
+    let json = meta.get("lexo.run").ok_or_else(|| {
+        TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into())
+    })?;
     serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
 }
 
 /// Observes one environment: its map pooled to the network's input and,
 /// when the network reads RGB, the camera image.
-pub(crate) fn observe_env<E: PolicyEnv>(env: &mut E, nc: &NetConfig) -> Result<StateIn, TrainError> {
+pub(crate) fn observe_env<E: PolicyEnv>(
+    env: &mut E,
+    nc: &NetConfig,
+) -> Result<StateIn, TrainError> {
     let side = nc.map_input;
     let map = env.map();
     let n = map.config().size;
@@ -924,7 +979,13 @@ pub(crate) fn heads_of(
     let mv = g.input(maps);
     let rv = rgb.map(|r| g.input(r));
     let o = net.forward(&mut g, mv, rv)?;
-    let get = |v: Var, k: usize| g.value(v).data().chunks(k).map(<[f32]>::to_vec).collect::<Vec<_>>();
+    let get = |v: Var, k: usize| {
+        g.value(v)
+            .data()
+            .chunks(k)
+            .map(<[f32]>::to_vec)
+            .collect::<Vec<_>>()
+    };
     let (values, betas, nm, ns, lm, ls) = (
         get(o.values, 2),
         get(o.betas, 2),
@@ -975,7 +1036,11 @@ pub(crate) fn decide(
         Some(w) => (w, false),
         None => (choose_option(hv.values, allowed, epsilon, rng), true),
     };
-    let (mean, log_std) = if option == NAVIGATE { &hv.nav } else { &hv.look };
+    let (mean, log_std) = if option == NAVIGATE {
+        &hv.nav
+    } else {
+        &hv.look
+    };
     let (u, a) = sample_squashed(mean, log_std, deterministic, rng);
     let logp = squashed_log_prob_of(mean, log_std, &u);
     let mut up = [0.0f32; 2];
@@ -990,7 +1055,12 @@ pub(crate) fn decide(
 }
 
 /// The macro-action of option `w` with squashed action `a` on `map`.
-pub(crate) fn macro_for(method: Method, map: &mapping::MapState, w: usize, a: &[f32]) -> MacroAction {
+pub(crate) fn macro_for(
+    method: Method,
+    map: &mapping::MapState,
+    w: usize,
+    a: &[f32],
+) -> MacroAction {
     if w == LOOK {
         return MacroAction::Rotate {
             angle_rad: look_angle(a[0]),
@@ -1030,7 +1100,11 @@ fn mean_row_entropy(g: &mut Graph<'_>, log_std: Var, m: usize) -> Var {
 }
 
 /// Stacks per-state inputs into the network's batch tensors.
-fn batch_inputs(nc: &NetConfig, states: &[StateIn], feats: &[Vec<f32>]) -> Result<(Tensor, Option<Tensor>), NnError> {
+fn batch_inputs(
+    nc: &NetConfig,
+    states: &[StateIn],
+    feats: &[Vec<f32>],
+) -> Result<(Tensor, Option<Tensor>), NnError> {
     let b = states.len();
     let s = nc.map_input;
     let mut maps = Vec::with_capacity(b * 5 * s * s);

@@ -651,7 +651,8 @@ impl<'p> Graph<'p> {
     }
 
     fn unary(&mut self, x: Var, f: impl Fn(f32) -> f32 + Sync + Send, op: Op) -> Var {
-        let mut y = self.alloc_dirty(&self.shape(x).to_vec());
+        let shape = self.shape(x).to_vec();
+        let mut y = self.alloc_dirty(&shape);
         map1(y.data_mut(), self.value(x).data(), f);
         let grad = self.needs(x);
         self.push(y, op, grad)
@@ -815,7 +816,8 @@ impl<'p> Graph<'p> {
         op: Op,
     ) -> Result<Var, NnError> {
         self.same_shape(op_name, a, b)?;
-        let mut y = self.alloc_dirty(&self.shape(a).to_vec());
+        let shape = self.shape(a).to_vec();
+        let mut y = self.alloc_dirty(&shape);
         map2(y.data_mut(), self.value(a).data(), self.value(b).data(), f);
         let grad = self.needs(a) || self.needs(b);
         Ok(self.push(y, op, grad))
@@ -976,7 +978,8 @@ impl<'p> Graph<'p> {
 
     fn softmax_impl(&mut self, x: Var, log: bool) -> Result<Var, NnError> {
         let k = self.last_dim(if log { "log_softmax" } else { "softmax" }, x)?;
-        let mut y = self.alloc_dirty(&self.shape(x).to_vec());
+        let shape = self.shape(x).to_vec();
+        let mut y = self.alloc_dirty(&shape);
         for (src, dst) in self
             .value(x)
             .data()
@@ -1154,7 +1157,8 @@ impl<'p> Graph<'p> {
         self.same_shape("gaussian_log_prob", mean, log_std)?;
         self.same_shape("gaussian_log_prob", mean, x)?;
         let half_ln_tau = 0.5 * std::f32::consts::TAU.ln();
-        let mut y = self.alloc_dirty(&self.shape(mean).to_vec());
+        let shape = self.shape(mean).to_vec();
+        let mut y = self.alloc_dirty(&shape);
         {
             let (m, ls, xv) = (
                 self.value(mean).data(),

@@ -488,7 +488,7 @@ mod tests {
                     v => (v % 4) as f32,
                 })
                 .collect();
-            let g = Window::new([n, c, h, w], k, k, s, p).unwrap();
+            let g = Window::new([n, c, h, w], k, k, s, p).expect("window");
             let mut y = vec![0.0; n * c * g.l()];
             let mut arg = vec![0u32; y.len()];
             max_pool(&x, &g, &mut y, &mut arg);

@@ -126,6 +126,7 @@ pub fn look_angle(a: f32) -> f32 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

@@ -230,6 +230,7 @@ pub fn squashed_log_prob_of(mean: &[f32], log_std: &[f32], u: &[f32]) -> f32 {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use nn::{Grads, ParamStore, Workspace};
@@ -331,7 +332,7 @@ mod tests {
         let (l, gr) = with_grad(&[1.0, 2.0], |g, v| value_loss(g, v, &[0.5, 3.0]).unwrap());
         close(l, (0.25 + 1.0) / 2.0);
         close(gr[0], 2.0 * 0.5 / 2.0);
-        close(gr[1], 2.0 * -1.0 / 2.0);
+        close(gr[1], -2.0 / 2.0); // 2 (v - u) / B with v - u = -1
     }
 
     #[test]

@@ -219,6 +219,7 @@ impl OptionCriticNet {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
     use nn::{Grads, Workspace};

@@ -206,7 +206,7 @@ impl TrainConfig {
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             return bad("lr", "must be positive");
         }
-        if !(self.adam_eps > 0.0) {
+        if self.adam_eps.is_nan() || self.adam_eps <= 0.0 {
             return bad("adam_eps", "must be positive");
         }
         for (k, v) in [
@@ -219,7 +219,7 @@ impl TrainConfig {
                 return bad(k, "must be finite and at least 0");
             }
         }
-        if !(self.max_grad_norm > 0.0) {
+        if self.max_grad_norm.is_nan() || self.max_grad_norm <= 0.0 {
             return bad("max_grad_norm", "must be positive");
         }
         let e = &self.epsilon;
@@ -921,7 +921,7 @@ pub(crate) fn observe_env<E: PolicyEnv>(
     let side = nc.map_input;
     let map = env.map();
     let n = map.config().size;
-    if n % side != 0 {
+    if !n.is_multiple_of(side) {
         return Err(TrainError::Mismatch(format!(
             "map size {n} is not a multiple of net.map_input {side}"
         )));

@@ -176,3 +176,10 @@ fn bad_configurations_name_the_key() {
     assert!(!ok && err.contains("nope"), "{err}");
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn the_documented_config_file_is_the_paper_preset() {
+    let file = xtask::workspace_root().join("configs/train.toml");
+    let c = xtask::train_cmd::resolve_config("quick", Some(&file)).expect("configs/train.toml parses");
+    assert_eq!(c, xtask::train_cmd::preset("paper"), "configs/train.toml drifted from the defaults");
+}

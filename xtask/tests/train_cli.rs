@@ -183,3 +183,38 @@ fn the_documented_config_file_is_the_paper_preset() {
     let c = xtask::train_cmd::resolve_config("quick", Some(&file)).expect("configs/train.toml parses");
     assert_eq!(c, xtask::train_cmd::preset("paper"), "configs/train.toml drifted from the defaults");
 }
+
+#[test]
+fn ctrl_c_saves_and_stops() {
+    let d = tmp("sigint");
+    let cfg = d.join("tiny.toml");
+    // Long enough that it is still running when interrupted.
+    std::fs::write(&cfg, TINY.replace("episodes = 6", "episodes = 500")).expect("config");
+    let out = d.join("run");
+    let mut child = xtask()
+        .args(["train", "--preset", "quick", "--config", s(&cfg), "--out", s(&out), "--quiet"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawn");
+    let metrics = out.join("metrics.jsonl");
+    let t0 = Instant::now();
+    while updates_in(&metrics).is_empty() && t0.elapsed() < Duration::from_secs(300) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill");
+    assert!(status.success());
+    let t1 = Instant::now();
+    let code = loop {
+        if let Some(c) = child.try_wait().expect("wait") {
+            break c;
+        }
+        assert!(t1.elapsed() < Duration::from_secs(120), "did not stop after Ctrl-C");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(code.success(), "{code:?}");
+    let bytes = std::fs::read(out.join("checkpoint.safetensors")).expect("checkpoint saved");
+    let meta = agent::oc::read_checkpoint_meta(&bytes).expect("valid");
+    assert!(meta.counters.episodes < 500 && !out.join("done").exists());
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -69,6 +69,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             resume,
             print_config: false,
             quiet: a.quiet,
+            threads: 0,
         })?;
         if !run_dir.join("done").exists() {
             println!("training of {m} was interrupted; rerun with --resume");

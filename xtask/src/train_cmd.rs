@@ -55,6 +55,11 @@ pub struct TrainArgs {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Threads for the network's kernels (0 = all cores; environments step
+    /// in parallel on all cores between network passes either way). 1
+    /// makes a run reproducible bit for bit.
+    #[arg(long, default_value_t = 0)]
+    pub threads: usize,
 }
 
 /// The preset's configuration.
@@ -164,6 +169,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         return Ok(());
     }
     let out = a.out.clone().context("--out is required")?;
+    nn::set_threads(a.threads);
     let ckpt = out.join("checkpoint.safetensors");
     if ckpt.exists() && !a.resume {
         bail!(

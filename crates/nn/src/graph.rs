@@ -137,6 +137,117 @@ pub struct Graph<'p> {
     leaf_grads: Vec<(Var, Tensor)>,
 }
 
+/// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`)
+/// and the weight `wv`, in tiles of `tile` output rows; `cols` holds
+/// `ckk x tile ow` values, `part` `o x tile ow` (unused when one tile
+/// covers the image).
+#[allow(clippy::too_many_arguments)]
+fn conv_image(
+    xn: &[f32],
+    wv: &[f32],
+    one: &Window,
+    o: usize,
+    tile: usize,
+    yn: &mut [f32],
+    cols: &mut [f32],
+    part: &mut [f32],
+) {
+    let (ckk, l) = (one.ckk(), one.l());
+    if tile >= one.oh {
+        im2col(xn, one, &mut cols[..ckk * l]);
+        gemm(yn, o, l, ckk, wv, false, &cols[..ckk * l], false, false);
+        return;
+    }
+    for r0 in (0..one.oh).step_by(tile) {
+        let r1 = (r0 + tile).min(one.oh);
+        let nc = (r1 - r0) * one.ow;
+        let c = &mut cols[..ckk * nc];
+        im2col_rows(xn, one, r0..r1, c);
+        let p = &mut part[..o * nc];
+        gemm(p, o, nc, ckk, wv, false, c, false, false);
+        for (oc, src) in p.chunks(nc).enumerate() {
+            yn[oc * l + r0 * one.ow..][..nc].copy_from_slice(src);
+        }
+    }
+}
+
+/// The per-image convolution backward with groups of images on parallel
+/// threads: each group has its own column buffer and partial weight
+/// gradient (summed afterwards, in group order); input gradients of
+/// different images are disjoint.
+#[allow(clippy::too_many_arguments)]
+fn conv_backward_parallel(
+    nodes: &[Node],
+    params: &ParamStore,
+    pool: &mut Vec<Vec<f32>>,
+    g: &mut [Option<Tensor>],
+    gyd: &[f32],
+    x: Var,
+    w: Var,
+    win: &Window,
+    o: usize,
+) {
+    use rayon::prelude::*;
+    let one = Window { n: 1, ..*win };
+    let (ckk, l) = (win.ckk(), win.l());
+    let xv = val(nodes, params, x);
+    let wv = val(nodes, params, w).data();
+    let chw: usize = xv.shape()[1..].iter().product();
+    let xd = xv.data();
+    let groups = crate::image_groups(win.n);
+    let per = win.n.div_ceil(groups);
+    let (nw, nx) = (nodes[w.0].grad, nodes[x.0].grad);
+    let mut cols: Vec<Tensor> = (0..groups).map(|_| alloc_dirty(pool, &[ckk, l])).collect();
+    let mut dws: Vec<Tensor> = if nw {
+        (0..groups).map(|_| alloc(pool, &[o, ckk], 0.0)).collect()
+    } else {
+        Vec::new()
+    };
+    let dx = if nx {
+        slot(nodes, params, pool, g, x)
+    } else {
+        None
+    };
+    let mut dx_parts: Vec<Option<&mut [f32]>> = match dx {
+        Some(d) => d.chunks_mut(per * chw).map(Some).collect(),
+        None => (0..groups).map(|_| None).collect(),
+    };
+    let mut dw_parts: Vec<Option<&mut Tensor>> = if nw {
+        dws.iter_mut().map(Some).collect()
+    } else {
+        (0..groups).map(|_| None).collect()
+    };
+    cols.par_iter_mut()
+        .zip(dx_parts.par_iter_mut())
+        .zip(dw_parts.par_iter_mut())
+        .enumerate()
+        .for_each(|(gi, ((c, dxp), dwp))| {
+            crate::sequential(|| {
+                let first = gi * per;
+                for n in first..(first + per).min(win.n) {
+                    let dy = &gyd[n * o * l..][..o * l];
+                    if let Some(dw) = dwp.as_deref_mut() {
+                        im2col(&xd[n * chw..][..chw], &one, c.data_mut());
+                        gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
+                    }
+                    if let Some(dxg) = dxp.as_deref_mut() {
+                        gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
+                        col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
+                    }
+                }
+            });
+        });
+    drop(dx_parts);
+    drop(dw_parts);
+    if let Some(dw) = slot(nodes, params, pool, g, w) {
+        for part in &dws {
+            dw.iter_mut().zip(part.data()).for_each(|(a, b)| *a += b);
+        }
+    }
+    pool.extend(dws.into_iter().map(Tensor::into_data));
+    pool.extend(cols.into_iter().map(Tensor::into_data));
+}
+
 /// Values of the column matrix per forward tile (256 KiB of f32): the
 /// unfolded input of a tile is multiplied while it is still in cache.
 const COL_TILE: usize = 1 << 16;
@@ -432,37 +543,62 @@ impl<'p> Graph<'p> {
             // One image at a time: the product lands in place.
             let one = Window { n: 1, ..win };
             let chw = xs[1] * xs[2] * xs[3];
-            // Output rows in tiles whose columns stay in cache.
+            // Output rows in tiles whose columns stay in cache; with
+            // threads, groups of images in parallel, each sequential.
             let tile = (COL_TILE / (ckk * win.ow).max(1)).clamp(1, win.oh);
-            let mut cols = self.alloc_dirty(&[ckk, tile * win.ow]);
-            let mut part = if tile < win.oh {
-                self.alloc_dirty(&[o, tile * win.ow])
-            } else {
-                Tensor::default()
-            };
-            for n in 0..win.n {
-                let xn = &self.value(x).data()[n * chw..][..chw];
-                let yn = &mut y.data_mut()[n * o * l..][..o * l];
-                let wv = self.value(w).data();
-                if tile == win.oh {
-                    im2col(xn, &one, cols.data_mut());
-                    gemm(yn, o, l, ckk, wv, false, cols.data(), false, false);
-                    continue;
-                }
-                for r0 in (0..win.oh).step_by(tile) {
-                    let r1 = (r0 + tile).min(win.oh);
-                    let nc = (r1 - r0) * win.ow;
-                    let c = &mut cols.data_mut()[..ckk * nc];
-                    im2col_rows(xn, &one, r0..r1, c);
-                    let p = &mut part.data_mut()[..o * nc];
-                    gemm(p, o, nc, ckk, wv, false, c, false, false);
-                    for (oc, src) in p.chunks(nc).enumerate() {
-                        yn[oc * l + r0 * win.ow..][..nc].copy_from_slice(src);
+            let tiled = tile < win.oh;
+            let groups = crate::image_groups(win.n);
+            let per = win.n.div_ceil(groups);
+            let mut bufs: Vec<(Tensor, Tensor)> = (0..groups)
+                .map(|_| {
+                    let c = self.alloc_dirty(&[ckk, tile * win.ow]);
+                    let p = if tiled {
+                        self.alloc_dirty(&[o, tile * win.ow])
+                    } else {
+                        Tensor::default()
+                    };
+                    (c, p)
+                })
+                .collect();
+            {
+                let (xd, wv) = (self.value(x).data(), self.value(w).data());
+                let run = |gi: usize, yc: &mut [f32], cols: &mut Tensor, part: &mut Tensor| {
+                    for (j, yn) in yc.chunks_mut(o * l).enumerate() {
+                        let n = gi * per + j;
+                        conv_image(
+                            &xd[n * chw..][..chw],
+                            wv,
+                            &one,
+                            o,
+                            tile,
+                            yn,
+                            cols.data_mut(),
+                            part.data_mut(),
+                        );
                     }
+                };
+                if groups > 1 {
+                    use rayon::prelude::*;
+                    y.data_mut()
+                        .par_chunks_mut(per * o * l)
+                        .zip(bufs.par_iter_mut())
+                        .enumerate()
+                        .for_each(|(gi, (yc, (c, p)))| crate::sequential(|| run(gi, yc, c, p)));
+                } else {
+                    let (c, p) = &mut bufs[0];
+                    run(0, y.data_mut(), c, p);
                 }
             }
-            if tile < win.oh {
-                self.free(part);
+            let mut bufs = bufs.into_iter();
+            let (cols, first_part) = bufs.next().unwrap_or_default();
+            if tiled {
+                self.free(first_part);
+            }
+            for (c, p) in bufs {
+                self.free(c);
+                if tiled {
+                    self.free(p);
+                }
             }
             cols
         } else {
@@ -1301,7 +1437,9 @@ impl<'p> Graph<'p> {
                         }
                     }
                 }
-                if per_image(win) {
+                if per_image(win) && crate::image_groups(win.n) > 1 {
+                    conv_backward_parallel(nodes, params, pool, g, gyd, *x, *w, win, o);
+                } else if per_image(win) {
                     let one = Window { n: 1, ..*win };
                     let xs = v(*x).shape();
                     let chw = xs[1] * xs[2] * xs[3];

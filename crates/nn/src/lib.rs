@@ -41,7 +41,38 @@ pub fn set_threads(n: usize) {
     THREADS.store(n, Ordering::Relaxed);
 }
 
-/// The thread setting of [`set_threads`].
+thread_local! {
+    static SEQUENTIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// The thread setting of [`set_threads`] (1 inside work that is already
+/// spread over the threads).
 pub fn threads() -> usize {
+    if SEQUENTIAL.with(std::cell::Cell::get) {
+        return 1;
+    }
     THREADS.load(Ordering::Relaxed)
+}
+
+/// Runs `f` with the kernels sequential on this thread (it is one of
+/// several parallel parts).
+pub(crate) fn sequential<R>(f: impl FnOnce() -> R) -> R {
+    let prev = SEQUENTIAL.with(|s| s.replace(true));
+    let r = f();
+    SEQUENTIAL.with(|s| s.set(prev));
+    r
+}
+
+/// How many groups of images to spread `n` over: one per thread when
+/// threads are allowed and there are at least two images.
+pub(crate) fn image_groups(n: usize) -> usize {
+    let t = match threads() {
+        0 => rayon::current_num_threads(),
+        t => t,
+    };
+    if t <= 1 || n < 2 {
+        1
+    } else {
+        t.min(n)
+    }
 }

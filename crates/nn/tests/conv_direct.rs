@@ -1,5 +1,6 @@
 //! Convolution on inputs large enough for every code path (one product per
-//! image, the forward in row tiles, one product over the batch) against a
+//! image, the forward in row tiles, one product over the batch; one
+//! thread and groups of images on two threads) against a
 //! direct seven-loop convolution in f64, values and gradients.
 
 use nn::{Grads, Graph, Rng, Tensor, Workspace};
@@ -125,28 +126,33 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             pad: 3,
         },
     ];
-    for (ci, cs) in cases.iter().enumerate() {
-        let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);
-        let wt = rand(&mut rng, &[cs.o, cs.c, cs.k, cs.k]);
-        let store = nn::ParamStore::new();
-        let mut g = Graph::new(&store, Workspace::new());
-        let xv = g.leaf(x.clone());
-        let wv = g.leaf(wt.clone());
-        let y = g.conv2d(xv, wv, None, cs.stride, cs.pad).expect("conv");
-        let gy = rand(&mut rng, g.shape(y));
-        let (yd, dxd, dwd) = direct(cs, x.data(), wt.data(), gy.data());
-        close(&format!("case {ci} y"), g.value(y).data(), &yd);
-        let mut grads = Grads::new();
-        g.backward_with(y, &gy, &mut grads).expect("backward");
-        close(
-            &format!("case {ci} dx"),
-            g.leaf_grad(xv).expect("dx").data(),
-            &dxd,
-        );
-        close(
-            &format!("case {ci} dw"),
-            g.leaf_grad(wv).expect("dw").data(),
-            &dwd,
-        );
+    // One thread, and two (groups of images on parallel threads).
+    for threads in [1, 2] {
+        nn::set_threads(threads);
+        for (ci, cs) in cases.iter().enumerate() {
+            let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);
+            let wt = rand(&mut rng, &[cs.o, cs.c, cs.k, cs.k]);
+            let store = nn::ParamStore::new();
+            let mut g = Graph::new(&store, Workspace::new());
+            let xv = g.leaf(x.clone());
+            let wv = g.leaf(wt.clone());
+            let y = g.conv2d(xv, wv, None, cs.stride, cs.pad).expect("conv");
+            let gy = rand(&mut rng, g.shape(y));
+            let (yd, dxd, dwd) = direct(cs, x.data(), wt.data(), gy.data());
+            close(&format!("case {ci} y"), g.value(y).data(), &yd);
+            let mut grads = Grads::new();
+            g.backward_with(y, &gy, &mut grads).expect("backward");
+            close(
+                &format!("case {ci} dx"),
+                g.leaf_grad(xv).expect("dx").data(),
+                &dxd,
+            );
+            close(
+                &format!("case {ci} dw ({threads} threads)"),
+                g.leaf_grad(wv).expect("dw").data(),
+                &dwd,
+            );
+        }
     }
+    nn::set_threads(1);
 }

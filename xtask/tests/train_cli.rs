@@ -180,8 +180,13 @@ fn bad_configurations_name_the_key() {
 #[test]
 fn the_documented_config_file_is_the_paper_preset() {
     let file = xtask::workspace_root().join("configs/train.toml");
-    let c = xtask::train_cmd::resolve_config("quick", Some(&file)).expect("configs/train.toml parses");
-    assert_eq!(c, xtask::train_cmd::preset("paper"), "configs/train.toml drifted from the defaults");
+    let c =
+        xtask::train_cmd::resolve_config("quick", Some(&file)).expect("configs/train.toml parses");
+    assert_eq!(
+        c,
+        xtask::train_cmd::preset("paper"),
+        "configs/train.toml drifted from the defaults"
+    );
 }
 
 #[test]
@@ -192,7 +197,16 @@ fn ctrl_c_saves_and_stops() {
     std::fs::write(&cfg, TINY.replace("episodes = 6", "episodes = 500")).expect("config");
     let out = d.join("run");
     let mut child = xtask()
-        .args(["train", "--preset", "quick", "--config", s(&cfg), "--out", s(&out), "--quiet"])
+        .args([
+            "train",
+            "--preset",
+            "quick",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(&out),
+            "--quiet",
+        ])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -202,14 +216,20 @@ fn ctrl_c_saves_and_stops() {
     while updates_in(&metrics).is_empty() && t0.elapsed() < Duration::from_secs(300) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    let status = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill");
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill");
     assert!(status.success());
     let t1 = Instant::now();
     let code = loop {
         if let Some(c) = child.try_wait().expect("wait") {
             break c;
         }
-        assert!(t1.elapsed() < Duration::from_secs(120), "did not stop after Ctrl-C");
+        assert!(
+            t1.elapsed() < Duration::from_secs(120),
+            "did not stop after Ctrl-C"
+        );
         std::thread::sleep(Duration::from_millis(20));
     };
     assert!(code.success(), "{code:?}");

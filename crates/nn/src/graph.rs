@@ -130,7 +130,7 @@ enum Op {
 pub struct Graph<'p> {
     params: &'p ParamStore,
     nodes: Vec<Node>,
-    pool: Vec<Vec<f32>>,
+    pool: Pool,
     record: bool,
     train: bool,
     updates: Vec<(ParamId, Tensor)>,
@@ -179,7 +179,7 @@ fn conv_image(
 fn conv_backward_parallel(
     nodes: &[Node],
     params: &ParamStore,
-    pool: &mut Vec<Vec<f32>>,
+    pool: &mut Pool,
     g: &mut [Option<Tensor>],
     gyd: &[f32],
     x: Var,
@@ -263,20 +263,26 @@ fn per_image(win: &Window) -> bool {
 /// else the smallest that is large enough but not more than twice the
 /// size (a small request must not take a large buffer that a later large
 /// request of the same step needs), else a new one.
-fn alloc(pool: &mut Vec<Vec<f32>>, shape: &[usize], fill: f32) -> Tensor {
+fn alloc(pool: &mut Pool, shape: &[usize], fill: f32) -> Tensor {
     let buf = take(pool, shape.iter().product());
     Tensor::from_buffer(shape, buf, fill)
 }
 
 /// [`alloc`] without the fill: for outputs that are written entirely.
-fn alloc_dirty(pool: &mut Vec<Vec<f32>>, shape: &[usize]) -> Tensor {
+fn alloc_dirty(pool: &mut Pool, shape: &[usize]) -> Tensor {
     let buf = take(pool, shape.iter().product());
     Tensor::from_buffer_dirty(shape, buf)
 }
 
-fn take(pool: &mut Vec<Vec<f32>>, n: usize) -> Vec<f32> {
+fn take(pool: &mut Pool, n: usize) -> Vec<f32> {
+    best_fit(&mut pool.fresh, n)
+        .or_else(|| best_fit(&mut pool.old, n))
+        .unwrap_or_else(|| Vec::with_capacity(n))
+}
+
+fn best_fit(list: &mut Vec<Vec<f32>>, n: usize) -> Option<Vec<f32>> {
     let mut best: Option<(usize, usize)> = None;
-    for (i, v) in pool.iter().enumerate() {
+    for (i, v) in list.iter().enumerate() {
         let c = v.capacity();
         if c == n {
             best = Some((i, c));
@@ -286,8 +292,30 @@ fn take(pool: &mut Vec<Vec<f32>>, n: usize) -> Vec<f32> {
             best = Some((i, c));
         }
     }
-    best.map(|(i, _)| pool.swap_remove(i))
-        .unwrap_or_else(|| Vec::with_capacity(n))
+    best.map(|(i, _)| list.swap_remove(i))
+}
+
+/// The buffers of a graph: those handed over by the previous graph
+/// (`old`) and those returned during this one (`fresh`). What the previous
+/// graph left and this one never took is dropped at the end, so the pool
+/// holds at most one graph's worth (inputs made outside the pool, or a
+/// graph of another shape, cannot make it grow without bound).
+#[derive(Debug, Default)]
+struct Pool {
+    fresh: Vec<Vec<f32>>,
+    old: Vec<Vec<f32>>,
+}
+
+impl Pool {
+    fn push(&mut self, v: Vec<f32>) {
+        self.fresh.push(v);
+    }
+}
+
+impl Extend<Vec<f32>> for Pool {
+    fn extend<I: IntoIterator<Item = Vec<f32>>>(&mut self, iter: I) {
+        self.fresh.extend(iter);
+    }
 }
 
 fn val<'a>(nodes: &'a [Node], params: &'a ParamStore, v: Var) -> &'a Tensor {
@@ -302,7 +330,7 @@ fn val<'a>(nodes: &'a [Node], params: &'a ParamStore, v: Var) -> &'a Tensor {
 fn slot<'g>(
     nodes: &[Node],
     params: &ParamStore,
-    pool: &mut Vec<Vec<f32>>,
+    pool: &mut Pool,
     g: &'g mut [Option<Tensor>],
     v: Var,
 ) -> Option<&'g mut [f32]> {
@@ -328,7 +356,10 @@ impl<'p> Graph<'p> {
         Graph {
             params,
             nodes,
-            pool,
+            pool: Pool {
+                fresh: Vec::new(),
+                old: pool,
+            },
             record: true,
             train: false,
             updates: Vec::new(),
@@ -389,7 +420,10 @@ impl<'p> Graph<'p> {
                 _ => {}
             }
         }
-        Workspace { pool, nodes }
+        // What the previous graph left and this one never took goes.
+        let mut kept = pool.fresh;
+        kept.retain(|v| v.capacity() > 0);
+        Workspace { pool: kept, nodes }
     }
 
     /// Running-statistic updates queued by batch norm in training mode,

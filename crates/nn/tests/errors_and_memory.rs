@@ -325,3 +325,25 @@ fn initialisation_follows_pytorch_schemes() {
         store.by_name("layer3.0.conv1.weight")
     );
 }
+
+#[test]
+fn the_pool_does_not_grow_with_inputs_made_outside_it() {
+    let store = ParamStore::new();
+    let mut ws = Workspace::new();
+    let mut sizes = Vec::new();
+    for step in 0..8 {
+        let mut g = Graph::new(&store, ws);
+        // A fresh input each step (as a rollout's batch), and on odd steps
+        // a graph of another shape.
+        let n = if step % 2 == 0 { 4096 } else { 1000 };
+        let a = g.input(Tensor::new(&[n], vec![1.0; n]).expect("a"));
+        let b = g.relu(a);
+        let _ = g.sum(b);
+        ws = g.into_workspace();
+        sizes.push(ws.pooled_bytes());
+    }
+    assert!(
+        sizes.iter().skip(2).all(|&s| s <= sizes[0].max(sizes[1])),
+        "{sizes:?}"
+    );
+}

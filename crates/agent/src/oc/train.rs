@@ -421,7 +421,11 @@ pub struct Trainer<E: PolicyEnv> {
     pub counters: Counters,
     slots: Vec<Slot<E>>,
     macro_cfg: MacroConfig,
+    /// Buffers of the heads' passes, the RGB passes and the updates (one
+    /// workspace per graph shape, so each reuses its own).
     ws: Workspace,
+    ws_rgb: Workspace,
+    ws_update: Workspace,
 }
 
 impl<E: PolicyEnv> Trainer<E> {
@@ -471,6 +475,8 @@ impl<E: PolicyEnv> Trainer<E> {
             slots,
             macro_cfg,
             ws: Workspace::new(),
+            ws_rgb: Workspace::new(),
+            ws_update: Workspace::new(),
         })
     }
 
@@ -497,7 +503,7 @@ impl<E: PolicyEnv> Trainer<E> {
     }
 
     fn rgb_features(&mut self, states: &[StateIn]) -> Result<Vec<Vec<f32>>, TrainError> {
-        rgb_features_of(&self.net, &self.store, &mut self.ws, states)
+        rgb_features_of(&self.net, &self.store, &mut self.ws_rgb, states)
     }
 
     fn heads(
@@ -724,7 +730,7 @@ impl<E: PolicyEnv> Trainer<E> {
         let m = st.len();
         let b = logp_old.len();
         let (maps, rgb) = batch_inputs(&cfg.net, &st, &ft)?;
-        let mut g = Graph::new(&self.store, std::mem::take(&mut self.ws));
+        let mut g = Graph::new(&self.store, std::mem::take(&mut self.ws_update));
         let mv = g.input(maps);
         let rv = rgb.map(|r| g.input(r));
         let o = self.net.forward(&mut g, mv, rv)?;
@@ -768,7 +774,7 @@ impl<E: PolicyEnv> Trainer<E> {
             });
         }
         g.backward(total, grads)?;
-        self.ws = g.into_workspace();
+        self.ws_update = g.into_workspace();
         Ok(parts)
     }
 

@@ -149,7 +149,7 @@ pub fn run_episode(
     job: &EpisodeJob,
     env_cfg: EnvConfig,
     spec: &AgentSpec,
-    policy: Option<&[u8]>,
+    policy: Option<&agent::oc::PolicyAgent>,
 ) -> Result<EpisodeRecord> {
     let mut env = ExploreEnv::new(env_cfg, spec.clone())?;
     let ep = Episode {
@@ -162,8 +162,8 @@ pub fn run_episode(
         ("frontier", None) => {
             run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {})
         }
-        (_, Some(bytes)) => {
-            let mut agent = agent::oc::PolicyAgent::from_checkpoint(bytes)?;
+        (_, Some(policy)) => {
+            let mut agent = policy.clone();
             // A seed per episode: the same episode gives the same run.
             let seed = job.seed
                 ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
@@ -209,13 +209,16 @@ fn read_checkpoint(p: &Path) -> Result<Vec<u8>> {
 
 /// Runs the command; returns the results it wrote.
 pub fn run(a: &EvalArgs) -> Result<Results> {
-    let policy = a.checkpoint.as_deref().map(read_checkpoint).transpose()?;
     let mut a = a.clone();
-    if let (Some(bytes), Some(p)) = (&policy, &a.checkpoint) {
-        let meta = agent::oc::read_checkpoint_meta(bytes)
-            .with_context(|| format!("reading {}", p.display()))?;
-        a.method = meta.method.name().to_string();
-    }
+    let policy = match &a.checkpoint {
+        Some(p) => {
+            let agent = agent::oc::PolicyAgent::from_checkpoint(&read_checkpoint(p)?)
+                .with_context(|| format!("reading {}", p.display()))?;
+            a.method = agent.method.name().to_string();
+            Some(agent)
+        }
+        None => None,
+    };
     let a = &a;
     if policy.is_none() && !METHODS.contains(&a.method.as_str()) {
         bail!(
@@ -293,7 +296,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
                     return Ok(r);
                 }
             }
-            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_deref())
+            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_ref())
                 .with_context(|| format!("{} episode {i}", asset.scene.name()))?;
             crate::write_atomic(&path, &serde_json::to_vec(&r)?)?;
             bar.inc(1);

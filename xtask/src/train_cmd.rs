@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use agent::oc::{read_checkpoint_meta, Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
+use agent::oc::{Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
 use agent::{EnvConfig, Episode, ExploreEnv, MacroConfig};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -197,14 +197,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let mut t = Trainer::new(cfg, method, envs, MacroConfig::default())?;
     if a.resume && ckpt.exists() {
         let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        let meta =
-            read_checkpoint_meta(&bytes).with_context(|| format!("reading {}", ckpt.display()))?;
-        if meta.config != cfg {
-            bail!(
-                "{}: written with another configuration; resume with the same --preset and --config",
-                ckpt.display()
-            );
-        }
+        // Refuses another method or configuration, naming why.
         t.restore(&bytes)
             .with_context(|| format!("reading {}", ckpt.display()))?;
         trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?;

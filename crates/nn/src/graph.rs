@@ -171,12 +171,13 @@ fn conv_image(
     }
 }
 
-/// The per-image convolution backward with groups of images on parallel
-/// threads: each group has its own column buffer and partial weight
-/// gradient (summed afterwards, in group order); input gradients of
-/// different images are disjoint.
+/// The per-image convolution backward, with groups of images on parallel
+/// threads when allowed (one group otherwise, whose products may then use
+/// the threads themselves): each group has its own column buffer and
+/// partial weight gradient (summed afterwards, in group order); input
+/// gradients of different images are disjoint.
 #[allow(clippy::too_many_arguments)]
-fn conv_backward_parallel(
+fn conv_backward_per_image(
     nodes: &[Node],
     params: &ParamStore,
     pool: &mut Pool,
@@ -217,26 +218,30 @@ fn conv_backward_parallel(
     } else {
         (0..groups).map(|_| None).collect()
     };
-    cols.par_iter_mut()
-        .zip(dx_parts.par_iter_mut())
-        .zip(dw_parts.par_iter_mut())
-        .enumerate()
-        .for_each(|(gi, ((c, dxp), dwp))| {
-            crate::sequential(|| {
-                let first = gi * per;
-                for n in first..(first + per).min(win.n) {
-                    let dy = &gyd[n * o * l..][..o * l];
-                    if let Some(dw) = dwp.as_deref_mut() {
-                        im2col(&xd[n * chw..][..chw], &one, c.data_mut());
-                        gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
-                    }
-                    if let Some(dxg) = dxp.as_deref_mut() {
-                        gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
-                        col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
-                    }
+    let run =
+        |gi: usize, c: &mut Tensor, dxp: &mut Option<&mut [f32]>, dwp: &mut Option<&mut Tensor>| {
+            let first = gi * per;
+            for n in first..(first + per).min(win.n) {
+                let dy = &gyd[n * o * l..][..o * l];
+                if let Some(dw) = dwp.as_deref_mut() {
+                    im2col(&xd[n * chw..][..chw], &one, c.data_mut());
+                    gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
                 }
-            });
-        });
+                if let Some(dxg) = dxp.as_deref_mut() {
+                    gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
+                    col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
+                }
+            }
+        };
+    if groups > 1 {
+        cols.par_iter_mut()
+            .zip(dx_parts.par_iter_mut())
+            .zip(dw_parts.par_iter_mut())
+            .enumerate()
+            .for_each(|(gi, ((c, dxp), dwp))| crate::sequential(|| run(gi, c, dxp, dwp)));
+    } else {
+        run(0, &mut cols[0], &mut dx_parts[0], &mut dw_parts[0]);
+    }
     drop(dx_parts);
     drop(dw_parts);
     if let Some(dw) = slot(nodes, params, pool, g, w) {
@@ -1471,39 +1476,8 @@ impl<'p> Graph<'p> {
                         }
                     }
                 }
-                if per_image(win) && crate::image_groups(win.n) > 1 {
-                    conv_backward_parallel(nodes, params, pool, g, gyd, *x, *w, win, o);
-                } else if per_image(win) {
-                    let one = Window { n: 1, ..*win };
-                    let xs = v(*x).shape();
-                    let chw = xs[1] * xs[2] * xs[3];
-                    let mut cols = alloc_dirty(pool, &[ckk, l]);
-                    for n in 0..win.n {
-                        let dy = &gyd[n * o * l..][..o * l];
-                        if needs(*w) {
-                            im2col(&v(*x).data()[n * chw..][..chw], &one, cols.data_mut());
-                            if let Some(dw) = slot(nodes, params, pool, g, *w) {
-                                gemm(dw, o, ckk, l, dy, false, cols.data(), true, true);
-                            }
-                        }
-                        if needs(*x) {
-                            gemm(
-                                cols.data_mut(),
-                                ckk,
-                                l,
-                                o,
-                                v(*w).data(),
-                                true,
-                                dy,
-                                false,
-                                false,
-                            );
-                            if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                                col2im_add(cols.data(), &one, &mut dx[n * chw..][..chw]);
-                            }
-                        }
-                    }
-                    pool.push(cols.into_data());
+                if per_image(win) {
+                    conv_backward_per_image(nodes, params, pool, g, gyd, *x, *w, win, o);
                 } else {
                     // dY as [O, N L].
                     let mut t = alloc_dirty(pool, &[o, nl]);

@@ -411,23 +411,7 @@ pub(crate) fn map2(
     b: &[f32],
     f: impl Fn(f32, f32) -> f32 + Sync + Send,
 ) {
-    const CHUNK: usize = 1 << 15;
-    if crate::threads() == 1 || out.len() < 2 * CHUNK {
-        out.iter_mut()
-            .zip(a)
-            .zip(b)
-            .for_each(|((o, &p), &q)| *o = f(p, q));
-    } else {
-        out.par_chunks_mut(CHUNK)
-            .zip(a.par_chunks(CHUNK))
-            .zip(b.par_chunks(CHUNK))
-            .for_each(|((o, a), b)| {
-                o.iter_mut()
-                    .zip(a)
-                    .zip(b)
-                    .for_each(|((o, &p), &q)| *o = f(p, q))
-            });
-    }
+    zip3(out, a, b, |o, p, q| *o = f(p, q));
 }
 
 /// `acc[i] += f(a[i], b[i])`, in parallel chunks when threads allow.
@@ -437,22 +421,26 @@ pub(crate) fn acc2(
     b: &[f32],
     f: impl Fn(f32, f32) -> f32 + Sync + Send,
 ) {
+    zip3(acc, a, b, |o, p, q| *o += f(p, q));
+}
+
+/// `g(&mut out[i], a[i], b[i])` for every `i`, in parallel chunks when
+/// threads allow and the data is large.
+fn zip3(out: &mut [f32], a: &[f32], b: &[f32], g: impl Fn(&mut f32, f32, f32) + Sync + Send) {
     const CHUNK: usize = 1 << 15;
-    if crate::threads() == 1 || acc.len() < 2 * CHUNK {
-        acc.iter_mut()
+    let run = |o: &mut [f32], a: &[f32], b: &[f32]| {
+        o.iter_mut()
             .zip(a)
             .zip(b)
-            .for_each(|((o, &p), &q)| *o += f(p, q));
+            .for_each(|((o, &p), &q)| g(o, p, q));
+    };
+    if crate::threads() == 1 || out.len() < 2 * CHUNK {
+        run(out, a, b);
     } else {
-        acc.par_chunks_mut(CHUNK)
+        out.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK))
             .zip(b.par_chunks(CHUNK))
-            .for_each(|((o, a), b)| {
-                o.iter_mut()
-                    .zip(a)
-                    .zip(b)
-                    .for_each(|((o, &p), &q)| *o += f(p, q))
-            });
+            .for_each(|((o, a), b)| run(o, a, b));
     }
 }
 

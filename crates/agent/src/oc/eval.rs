@@ -23,6 +23,19 @@ pub struct PolicyAgent {
     pub deterministic: bool,
 }
 
+impl Clone for PolicyAgent {
+    /// The same policy with buffers of its own.
+    fn clone(&self) -> Self {
+        PolicyAgent {
+            method: self.method,
+            net: self.net.clone(),
+            store: self.store.clone(),
+            ws: Workspace::new(),
+            deterministic: self.deterministic,
+        }
+    }
+}
+
 impl PolicyAgent {
     /// The policy of checkpoint bytes ([`crate::oc::Trainer::checkpoint`]).
     ///

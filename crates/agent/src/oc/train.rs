@@ -537,9 +537,9 @@ impl<E: PolicyEnv> Trainer<E> {
             let obs = self.observe()?;
             let f = self.rgb_features(&obs)?;
             let h = self.heads(&obs, &f)?;
-            for i in 0..e_n {
-                states[i].push(obs[i].clone());
-                feats[i].push(f[i].clone());
+            for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
+                states[i].push(o);
+                feats[i].push(fi);
                 heads[i].push(h[i].clone());
             }
             if t == t_max {
@@ -707,8 +707,8 @@ impl<E: PolicyEnv> Trainer<E> {
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut looks = 0usize;
         for (gi, &e) in group.iter().enumerate() {
-            st.extend(states[e].iter().cloned());
-            ft.extend(feats[e].iter().cloned());
+            st.extend(states[e].iter());
+            ft.extend(feats[e].iter());
             for t in 0..t1 {
                 let s = steps[e].get(t);
                 let u = s.map_or([0.0; 2], |s| s.u);
@@ -981,7 +981,9 @@ pub(crate) fn heads_of(
     feats: &[Vec<f32>],
 ) -> Result<Vec<HeadVals>, TrainError> {
     let mut g = Graph::no_grad(store, std::mem::take(ws));
-    let (maps, rgb) = batch_inputs(&net.config, states, feats)?;
+    let sr: Vec<&StateIn> = states.iter().collect();
+    let fr: Vec<&Vec<f32>> = feats.iter().collect();
+    let (maps, rgb) = batch_inputs(&net.config, &sr, &fr)?;
     let mv = g.input(maps);
     let rv = rgb.map(|r| g.input(r));
     let o = net.forward(&mut g, mv, rv)?;
@@ -1108,8 +1110,8 @@ fn mean_row_entropy(g: &mut Graph<'_>, log_std: Var, m: usize) -> Var {
 /// Stacks per-state inputs into the network's batch tensors.
 fn batch_inputs(
     nc: &NetConfig,
-    states: &[StateIn],
-    feats: &[Vec<f32>],
+    states: &[&StateIn],
+    feats: &[&Vec<f32>],
 ) -> Result<(Tensor, Option<Tensor>), NnError> {
     let b = states.len();
     let s = nc.map_input;

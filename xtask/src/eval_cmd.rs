@@ -33,7 +33,7 @@ pub struct EvalArgs {
     pub method: String,
     /// A trained policy: a `cargo xtask train` run folder or its
     /// checkpoint file; the method is the run's (full, disabled,
-    /// arbitrary).
+    /// arbitrary, atomic).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Built-in dataset (procgen-small, procgen-large, floorplans, meshes) or

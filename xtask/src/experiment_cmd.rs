@@ -20,7 +20,7 @@ use crate::train_cmd::TrainArgs;
 #[derive(clap::Args, Debug, Clone)]
 pub struct ExperimentArgs {
     /// Learned methods to train, comma-separated (full, disabled,
-    /// arbitrary); the frontier baseline is always evaluated.
+    /// arbitrary, atomic); the frontier baseline is always evaluated.
     #[arg(long, default_value = "full", value_delimiter = ',')]
     pub methods: Vec<String>,
     /// Training preset: paper (750 episodes, 8 environments) or quick.
@@ -53,7 +53,7 @@ pub struct ExperimentArgs {
 pub fn run(a: &ExperimentArgs) -> Result<()> {
     for m in &a.methods {
         if agent::oc::Method::parse(m).is_none() {
-            bail!("unknown method {m:?} in --methods (known: full, disabled, arbitrary)");
+            bail!("unknown method {m:?} in --methods (known: full, disabled, arbitrary, atomic)");
         }
     }
     let mut evals = Vec::new();

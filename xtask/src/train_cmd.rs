@@ -1,4 +1,4 @@
-//! `cargo xtask train`: PPO training of an option-critic method on a
+//! `cargo xtask train`: PPO training of a learned method on a
 //! dataset's train split, with a progress bar, `metrics.jsonl`, atomic
 //! checkpoints, `--resume`, and Ctrl-C that saves and stops.
 //!
@@ -28,7 +28,8 @@ use crate::{workspace_root, write_atomic};
 #[derive(clap::Args, Debug, Clone)]
 pub struct TrainArgs {
     /// Method: full (both options), disabled (look-around off), arbitrary
-    /// (goal anywhere on the map).
+    /// (goal anywhere on the map), atomic (PPO over forward / left / right
+    /// every step).
     #[arg(long, default_value = "full")]
     pub method: String,
     /// A TOML file overriding any of the preset's values (unknown keys and
@@ -159,7 +160,7 @@ fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
 pub fn run(a: &TrainArgs) -> Result<()> {
     let Some(method) = Method::parse(&a.method) else {
         bail!(
-            "unknown --method {:?} (known: full, disabled, arbitrary)",
+            "unknown --method {:?} (known: full, disabled, arbitrary, atomic)",
             a.method
         );
     };

@@ -189,3 +189,105 @@ fn checkpoints_restore_the_whole_run_state() {
     let e = r.restore(&bytes[..bytes.len() / 3]).expect_err("truncated");
     assert!(!e.to_string().is_empty());
 }
+
+#[test]
+fn the_atomic_baseline_takes_one_sampled_action_per_step_deterministically() {
+    // 120-step episodes at 4 steps per update: 31 updates end the first two.
+    let (m, after) = run(Method::Atomic, 31);
+    let last = m.last().expect("metrics");
+    assert_eq!(last.counters.macro_steps, 31 * 4 * 2);
+    assert_eq!(last.counters.atomic_steps, last.counters.macro_steps);
+    assert_eq!(last.counters.decisions, 0, "no option choices");
+    assert_eq!(last.counters.episodes, 2, "both 120-step episodes ended");
+    let finished: Vec<f64> = m.iter().flat_map(|u| u.finished_coverage.clone()).collect();
+    assert_eq!(finished.len(), 2);
+    assert!(
+        finished.iter().all(|&c| c > 0.0 && c <= 1.0),
+        "{finished:?}"
+    );
+    for u in &m {
+        assert_eq!(u.look_fraction, 0.0);
+        assert_eq!(u.termination_loss, 0.0);
+        assert!(u.policy_loss.is_finite() && u.value_loss.is_finite());
+        // Three actions: entropy between 0 and ln 3, near ln 3 at the start.
+        assert!(u.entropy > 0.0 && u.entropy <= 3f32.ln() + 1e-5, "{u:?}");
+    }
+    assert!(m[0].entropy > 3f32.ln() - 0.01, "small initial logits");
+    let before = {
+        let mut store = nn::ParamStore::new();
+        agent::oc::OptionCriticNet::new_atomic(&mut store, config().net, &mut nn::Rng::new(11))
+            .expect("net");
+        store.to_safetensors(None).expect("bytes")
+    };
+    assert_ne!(before, after, "the update changed nothing");
+    let (m2, after2) = run(Method::Atomic, 31);
+    assert_eq!(m, m2);
+    assert_eq!(after, after2);
+}
+
+#[test]
+fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let mut t = Trainer::new(
+        config(),
+        Method::Atomic,
+        vec![env(), env()],
+        MacroConfig::default(),
+    )
+    .expect("trainer");
+    t.start(&ep).expect("start");
+    t.iterate(&ep, &stop).expect("iterate");
+    let bytes = t.checkpoint().expect("checkpoint");
+    let mut policy = agent::oc::PolicyAgent::from_checkpoint(&bytes).expect("policy");
+    assert_eq!(policy.method, Method::Atomic);
+    for deterministic in [false, true] {
+        policy.deterministic = deterministic;
+        let mut e = env();
+        e.reset(&ep(0)).expect("reset");
+        let mut rec = agent::episode::Recorder::default();
+        policy
+            .run(&mut e, &MacroConfig::default(), &mut rec, 5)
+            .expect("run");
+        assert_eq!(e.steps(), 120, "runs to the budget");
+        let r = rec.finish("atomic", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+        assert_eq!(r.steps_taken, 120, "one record per atomic step");
+        assert!(r.macros.is_empty(), "no macro-actions");
+    }
+    // An option-critic checkpoint is not an atomic one.
+    let mut d = Trainer::new(
+        config(),
+        Method::Full,
+        vec![env(), env()],
+        MacroConfig::default(),
+    )
+    .expect("trainer");
+    assert!(d.restore(&bytes).is_err());
+}
+
+#[test]
+fn a_non_finite_loss_stops_the_update_with_a_typed_error() {
+    for method in [Method::Full, Method::Atomic] {
+        let probe = env();
+        let ep = episode(&probe);
+        let stop = AtomicBool::new(false);
+        let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default())
+            .expect("trainer");
+        t.start(&ep).expect("start");
+        // A diverged value head: every value (and so the loss) is NaN.
+        let id = t.store.id("head.value.bias").expect("value bias");
+        t.store.get_mut(id).data_mut()[0] = f32::NAN;
+        let before = t.store.to_safetensors(None).expect("bytes");
+        match t.iterate(&ep, &stop) {
+            Err(agent::oc::TrainError::NonFinite { update, .. }) => assert_eq!(update, 0),
+            other => panic!("{method:?}: expected a non-finite error, got {other:?}"),
+        }
+        assert_eq!(t.counters.updates, 0);
+        assert_eq!(
+            t.store.to_safetensors(None).expect("bytes"),
+            before,
+            "{method:?}: the failing mini-batch applied nothing"
+        );
+    }
+}

@@ -125,10 +125,69 @@ pub fn look_angle(a: f32) -> f32 {
     a.clamp(-1.0, 1.0) * std::f32::consts::TAU
 }
 
+/// A category drawn from the softmax of `logits` (its most probable one,
+/// the first on ties, when `deterministic`), with its log-probability.
+///
+/// # Panics
+/// Empty `logits` (a programming error).
+pub fn sample_categorical(logits: &[f32], deterministic: bool, rng: &mut Rng) -> (usize, f32) {
+    assert!(!logits.is_empty(), "no categories");
+    let top = logits.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let z: f32 = logits.iter().map(|&l| (l - top).exp()).sum();
+    let log_z = top + z.ln();
+    let k = if deterministic {
+        logits
+            .iter()
+            .enumerate()
+            .fold(0, |best, (i, &l)| if l > logits[best] { i } else { best })
+    } else {
+        let u = rng.uniform() * z;
+        let mut acc = 0.0;
+        let mut pick = logits.len() - 1;
+        for (i, &l) in logits.iter().enumerate() {
+            acc += (l - top).exp();
+            if u < acc {
+                pick = i;
+                break;
+            }
+        }
+        pick
+    };
+    (k, logits[k] - log_z)
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn categorical_samples_follow_the_softmax_and_report_its_log_probability() {
+        let logits = [0.5f32, -1.0, 2.0];
+        let z: f32 = logits.iter().map(|l| l.exp()).sum();
+        let p: Vec<f32> = logits.iter().map(|l| l.exp() / z).collect();
+        let mut rng = Rng::new(3);
+        let mut counts = [0usize; 3];
+        let n = 20_000;
+        for _ in 0..n {
+            let (k, lp) = sample_categorical(&logits, false, &mut rng);
+            assert!((lp - p[k].ln()).abs() < 1e-5, "log-probability of {k}");
+            counts[k] += 1;
+        }
+        for k in 0..3 {
+            let f = counts[k] as f32 / n as f32;
+            // Four standard deviations of a binomial frequency.
+            let sd = (p[k] * (1.0 - p[k]) / n as f32).sqrt();
+            assert!((f - p[k]).abs() < 4.0 * sd, "category {k}: {f} vs {}", p[k]);
+        }
+        let (k, lp) = sample_categorical(&logits, true, &mut rng);
+        assert_eq!(k, 2);
+        assert!((lp - p[2].ln()).abs() < 1e-5);
+        // Large logits do not overflow (f32 resolution at 1000 is 6e-5).
+        let (k, lp) = sample_categorical(&[1000.0, 0.0, 1000.0], true, &mut rng);
+        assert_eq!(k, 0);
+        assert!((lp - 0.5f32.ln()).abs() < 2e-4, "{lp}");
+    }
 
     #[test]
     fn epsilon_decays_linearly_then_stays() {

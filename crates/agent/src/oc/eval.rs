@@ -1,15 +1,18 @@
 //! Running a trained option-critic for evaluation: the same decisions as
 //! in training (Algorithm 1) with epsilon 0, Bernoulli terminations and
 //! intra-option actions from a seeded RNG (or their means), no learning.
+//! The atomic baseline samples an atomic action every step (or takes the
+//! most probable one).
 
 use nn::{ParamStore, Rng, Workspace};
 
 use crate::episode::Recorder;
 use crate::macros::{MacroConfig, MacroRunner};
+use crate::oc::act::sample_categorical;
 use crate::oc::net::OptionCriticNet;
 use crate::oc::train::{
-    decide, heads_of, macro_for, observe_env, read_checkpoint_meta, rgb_features_of, Method,
-    PolicyEnv, TrainError,
+    atomic_heads_of, decide, heads_of, macro_for, observe_env, read_checkpoint_meta,
+    rgb_features_of, Method, PolicyEnv, TrainError, ATOMIC,
 };
 
 /// A trained policy.
@@ -44,7 +47,11 @@ impl PolicyAgent {
     pub fn from_checkpoint(bytes: &[u8]) -> Result<PolicyAgent, TrainError> {
         let meta = read_checkpoint_meta(bytes)?;
         let mut store = ParamStore::new();
-        let net = OptionCriticNet::new(&mut store, meta.config.net, &mut Rng::new(0))?;
+        let net = if meta.method.is_atomic() {
+            OptionCriticNet::new_atomic(&mut store, meta.config.net, &mut Rng::new(0))?
+        } else {
+            OptionCriticNet::new(&mut store, meta.config.net, &mut Rng::new(0))?
+        };
         let loaded = store.load_safetensors(bytes, "", false)?;
         if loaded.len() != store.len() {
             return Err(TrainError::Checkpoint(format!(
@@ -76,6 +83,9 @@ impl PolicyAgent {
         seed: u64,
     ) -> Result<(), TrainError> {
         let mut rng = Rng::new(seed);
+        if self.method.is_atomic() {
+            return self.run_atomic(env, rec, &mut rng);
+        }
         let mut runner = MacroRunner::new(*macro_cfg);
         let mut option = None;
         let nc = self.net.config;
@@ -103,6 +113,25 @@ impl PolicyAgent {
             let start = env.steps();
             let o = runner.run(env, m, |_, r| rec.step(r));
             rec.macro_action(start, Some(d.option as u8), m, &o);
+        }
+        Ok(())
+    }
+
+    /// The atomic policy: one action per step until the budget is used.
+    fn run_atomic<E: PolicyEnv>(
+        &mut self,
+        env: &mut E,
+        rec: &mut Recorder,
+        rng: &mut Rng,
+    ) -> Result<(), TrainError> {
+        let nc = self.net.config;
+        while !env.done() {
+            let states = [observe_env(env, &nc)?];
+            let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
+            let h = atomic_heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
+            let (a, _) = sample_categorical(&h[0].1, self.deterministic, rng);
+            let r = env.step(ATOMIC[a]);
+            rec.step(&r);
         }
         Ok(())
     }

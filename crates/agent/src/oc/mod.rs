@@ -17,16 +17,16 @@ pub mod net;
 pub mod train;
 
 pub use act::{
-    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates,
-    EpsilonSchedule, LOOK, NAVIGATE,
+    choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
+    terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 pub use eval::PolicyAgent;
 pub use loss::{
     advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
     termination_loss, value_loss, value_targets, Transition,
 };
-pub use net::{NetConfig, NetOut, OptionCriticNet};
+pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
 pub use train::{
     read_checkpoint_meta, CheckpointMeta, ConfigError, Counters, Method, PolicyEnv, TrainConfig,
-    TrainError, Trainer, UpdateMetrics,
+    TrainError, Trainer, UpdateMetrics, ATOMIC,
 };

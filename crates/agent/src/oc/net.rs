@@ -4,6 +4,11 @@
 //! `V(s, w)`, terminations `beta(s, w)`, the frontier-navigation goal
 //! (a squashed Gaussian over the map, `[-1, 1]^2`) and the look-around
 //! angle (a squashed Gaussian, scaled to at most a full turn).
+//!
+//! The `atomic` baseline uses the same encoders and trunk with other heads:
+//! a state value `V(s)` and logits over the three atomic actions; its trunk
+//! also reads the agent's heading (`cos`, `sin`), which the allocentric map
+//! does not show and a policy over turns needs.
 
 use nn::models::{Linear, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Var};
@@ -59,12 +64,36 @@ pub struct OptionCriticNet {
     map: MapEncoder,
     rgb: Option<ResNet18>,
     trunk: Linear,
-    value: Linear,
-    beta: Linear,
-    nav_mean: Linear,
-    nav_log_std: ParamId,
-    look_mean: Linear,
-    look_log_std: ParamId,
+    heads: Heads,
+}
+
+/// The heads on top of the trunk.
+#[derive(Clone, Debug)]
+enum Heads {
+    /// The option-critic's.
+    Options {
+        value: Linear,
+        beta: Linear,
+        nav_mean: Linear,
+        nav_log_std: ParamId,
+        look_mean: Linear,
+        look_log_std: ParamId,
+    },
+    /// The atomic baseline's.
+    Atomic { value: Linear, logits: Linear },
+}
+
+/// Atomic actions the `atomic` baseline chooses from, in logit order
+/// (forward, left, right).
+pub const ATOMIC_ACTIONS: usize = 3;
+
+/// What the atomic baseline's network says about a batch of states.
+#[derive(Clone, Copy, Debug)]
+pub struct AtomicOut {
+    /// `V(s)`, `[B, 1]`.
+    pub value: Var,
+    /// Logits over forward, left, right, `[B, 3]`.
+    pub logits: Var,
 }
 
 /// What the network says about a batch of states (all on the tape).
@@ -96,44 +125,13 @@ impl OptionCriticNet {
         config: NetConfig,
         rng: &mut Rng,
     ) -> Result<OptionCriticNet, NnError> {
-        let map = MapEncoder::new(
-            store,
-            "map",
-            MapEncoderConfig {
-                in_channels: 5,
-                channels: config.map_channels,
-                input_size: config.map_input,
-                hidden: config.map_hidden,
-            },
-            rng,
-        )?;
-        let rgb = if config.rgb {
-            Some(ResNet18::new(store, "rgb", 3, None, rng)?)
-        } else {
-            None
-        };
+        let (map, rgb) = encoders(store, &config, rng)?;
         let feat = config.map_hidden + if config.rgb { 512 } else { 0 };
         let trunk = Linear::new(store, "trunk", feat, config.trunk, true, rng)?;
-        let head = |name: &str,
-                    out: usize,
-                    store: &mut ParamStore,
-                    rng: &mut Rng|
-         -> Result<Linear, NnError> {
-            let l = Linear::new(store, &format!("head.{name}"), config.trunk, out, true, rng)?;
-            // Small initial outputs (as the usual PPO heads' 0.01 gain).
-            for t in [Some(l.weight), l.bias].into_iter().flatten() {
-                store
-                    .get_mut(t)
-                    .data_mut()
-                    .iter_mut()
-                    .for_each(|v| *v *= 0.01);
-            }
-            Ok(l)
-        };
-        let value = head("value", 2, store, rng)?;
-        let beta = head("beta", 2, store, rng)?;
-        let nav_mean = head("nav_mean", 2, store, rng)?;
-        let look_mean = head("look_mean", 1, store, rng)?;
+        let value = head(store, config.trunk, "value", 2, rng)?;
+        let beta = head(store, config.trunk, "beta", 2, rng)?;
+        let nav_mean = head(store, config.trunk, "nav_mean", 2, rng)?;
+        let look_mean = head(store, config.trunk, "look_mean", 1, rng)?;
         let nav_log_std = store.add(
             "head.nav_log_std",
             Kind::Param,
@@ -149,13 +147,45 @@ impl OptionCriticNet {
             map,
             rgb,
             trunk,
-            value,
-            beta,
-            nav_mean,
-            nav_log_std,
-            look_mean,
-            look_log_std,
+            heads: Heads::Options {
+                value,
+                beta,
+                nav_mean,
+                nav_log_std,
+                look_mean,
+                look_log_std,
+            },
         })
+    }
+
+    /// The atomic baseline's network: the same encoders and trunk (which
+    /// also reads the heading), a value head and logits over the atomic
+    /// actions (`head.value`, `head.logits`).
+    ///
+    /// # Errors
+    /// A name already taken or a map input too small.
+    pub fn new_atomic(
+        store: &mut ParamStore,
+        config: NetConfig,
+        rng: &mut Rng,
+    ) -> Result<OptionCriticNet, NnError> {
+        let (map, rgb) = encoders(store, &config, rng)?;
+        let feat = config.map_hidden + if config.rgb { 512 } else { 0 } + 2;
+        let trunk = Linear::new(store, "trunk", feat, config.trunk, true, rng)?;
+        let value = head(store, config.trunk, "value", 1, rng)?;
+        let logits = head(store, config.trunk, "logits", ATOMIC_ACTIONS, rng)?;
+        Ok(OptionCriticNet {
+            config,
+            map,
+            rgb,
+            trunk,
+            heads: Heads::Atomic { value, logits },
+        })
+    }
+
+    /// Whether this is the atomic baseline's network.
+    pub fn is_atomic(&self) -> bool {
+        matches!(self.heads, Heads::Atomic { .. })
     }
 
     /// RGB features `[B, 512]` of images `[B, 3, S, S]` (values in [0, 1]).
@@ -180,27 +210,29 @@ impl OptionCriticNet {
         maps: Var,
         rgb_features: Option<Var>,
     ) -> Result<NetOut, NnError> {
-        let m = self.map.forward(g, maps)?;
-        let b = g.shape(m)[0];
-        let feat = match (rgb_features, self.rgb.is_some()) {
-            (Some(r), true) => g.concat(&[m, r])?,
-            (None, false) => m,
-            _ => {
-                return Err(NnError::Graph(
-                    "RGB features must be given exactly when the network has an RGB branch".into(),
-                ))
-            }
+        let Heads::Options {
+            value,
+            beta,
+            nav_mean,
+            nav_log_std,
+            look_mean,
+            look_log_std,
+        } = &self.heads
+        else {
+            return Err(NnError::Graph(
+                "the atomic network has no option heads".into(),
+            ));
         };
-        let t = self.trunk.forward(g, feat)?;
-        let t = g.relu(t);
-        let values = self.value.forward(g, t)?;
-        let bl = self.beta.forward(g, t)?;
+        let t = self.trunk_out(g, maps, rgb_features, None)?;
+        let b = g.shape(t)[0];
+        let values = value.forward(g, t)?;
+        let bl = beta.forward(g, t)?;
         let betas = g.sigmoid(bl);
-        let nav_mean = self.nav_mean.forward(g, t)?;
-        let look_mean = self.look_mean.forward(g, t)?;
-        let ns = g.param(self.nav_log_std);
+        let nav_mean = nav_mean.forward(g, t)?;
+        let look_mean = look_mean.forward(g, t)?;
+        let ns = g.param(*nav_log_std);
         let nav_log_std = g.broadcast_rows(ns, b)?;
-        let ls = g.param(self.look_log_std);
+        let ls = g.param(*look_log_std);
         let look_log_std = g.broadcast_rows(ls, b)?;
         Ok(NetOut {
             values,
@@ -212,10 +244,109 @@ impl OptionCriticNet {
         })
     }
 
+    /// The atomic baseline's heads over maps, RGB features (as
+    /// [`OptionCriticNet::forward`]) and headings `[B, 2]` (`cos`, `sin` of
+    /// the yaw).
+    ///
+    /// # Errors
+    /// Not the atomic network, or shapes that do not fit.
+    pub fn forward_atomic(
+        &self,
+        g: &mut Graph<'_>,
+        maps: Var,
+        rgb_features: Option<Var>,
+        heading: Var,
+    ) -> Result<AtomicOut, NnError> {
+        let Heads::Atomic { value, logits } = &self.heads else {
+            return Err(NnError::Graph(
+                "the option-critic network has no atomic heads".into(),
+            ));
+        };
+        let t = self.trunk_out(g, maps, rgb_features, Some(heading))?;
+        Ok(AtomicOut {
+            value: value.forward(g, t)?,
+            logits: logits.forward(g, t)?,
+        })
+    }
+
+    /// Encoders, concatenation and the trunk (after its ReLU).
+    fn trunk_out(
+        &self,
+        g: &mut Graph<'_>,
+        maps: Var,
+        rgb_features: Option<Var>,
+        extra: Option<Var>,
+    ) -> Result<Var, NnError> {
+        let m = self.map.forward(g, maps)?;
+        let mut parts = vec![m];
+        match (rgb_features, self.rgb.is_some()) {
+            (Some(r), true) => parts.push(r),
+            (None, false) => {}
+            _ => {
+                return Err(NnError::Graph(
+                    "RGB features must be given exactly when the network has an RGB branch".into(),
+                ))
+            }
+        }
+        parts.extend(extra);
+        let feat = if parts.len() == 1 {
+            m
+        } else {
+            g.concat(&parts)?
+        };
+        let t = self.trunk.forward(g, feat)?;
+        Ok(g.relu(t))
+    }
+
     /// Whether the RGB branch's parameters are trained.
     pub fn trains_rgb(&self) -> bool {
         self.rgb.is_some() && self.config.rgb_trainable
     }
+}
+
+/// The map encoder and, when configured, ResNet18.
+fn encoders(
+    store: &mut ParamStore,
+    config: &NetConfig,
+    rng: &mut Rng,
+) -> Result<(MapEncoder, Option<ResNet18>), NnError> {
+    let map = MapEncoder::new(
+        store,
+        "map",
+        MapEncoderConfig {
+            in_channels: 5,
+            channels: config.map_channels,
+            input_size: config.map_input,
+            hidden: config.map_hidden,
+        },
+        rng,
+    )?;
+    let rgb = if config.rgb {
+        Some(ResNet18::new(store, "rgb", 3, None, rng)?)
+    } else {
+        None
+    };
+    Ok((map, rgb))
+}
+
+/// A linear head `head.NAME` on the trunk, with small initial outputs (as
+/// the usual PPO heads' 0.01 gain), so early decisions are near uniform.
+fn head(
+    store: &mut ParamStore,
+    trunk: usize,
+    name: &str,
+    out: usize,
+    rng: &mut Rng,
+) -> Result<Linear, NnError> {
+    let l = Linear::new(store, &format!("head.{name}"), trunk, out, true, rng)?;
+    for t in [Some(l.weight), l.bias].into_iter().flatten() {
+        store
+            .get_mut(t)
+            .data_mut()
+            .iter_mut()
+            .for_each(|v| *v *= 0.01);
+    }
+    Ok(l)
 }
 
 #[cfg(test)]
@@ -309,6 +440,55 @@ mod tests {
         let mut g = Graph::no_grad(&store, Workspace::new());
         let mv = g.input(Tensor::zeros(&[1, 5, 128, 128]));
         assert!(net.forward(&mut g, mv, None).is_err());
+    }
+
+    #[test]
+    fn atomic_heads_read_the_heading_and_refuse_the_option_forward() {
+        let mut store = ParamStore::new();
+        let mut rng = Rng::new(2);
+        let mut c = small();
+        c.rgb = false;
+        let net = OptionCriticNet::new_atomic(&mut store, c, &mut rng).unwrap();
+        assert!(net.is_atomic());
+        assert!(store.id("head.logits.weight").is_some() && store.id("head.beta.weight").is_none());
+        let b = 2;
+        let maps = Tensor::new(
+            &[b, 5, 128, 128],
+            (0..b * 5 * 128 * 128)
+                .map(|i| (i % (5 * 128 * 128) % 7 == 0) as u8 as f32)
+                .collect(),
+        )
+        .unwrap();
+        let heading = Tensor::new(&[b, 2], vec![1.0, 0.0, 0.0, 1.0]).unwrap();
+        let mut g = Graph::new(&store, Workspace::new());
+        let mv = g.input(maps.clone());
+        let hv = g.input(heading);
+        let o = net.forward_atomic(&mut g, mv, None, hv).unwrap();
+        assert_eq!(g.shape(o.value), [b, 1]);
+        assert_eq!(g.shape(o.logits), [b, ATOMIC_ACTIONS]);
+        // Same map, different headings: different outputs.
+        let l = g.value(o.logits).data().to_vec();
+        assert_ne!(l[..3], l[3..]);
+        let sv = g.sum(o.value);
+        let sl = g.sum(o.logits);
+        let total = g.add(sv, sl).unwrap();
+        let mut grads = Grads::new();
+        g.backward(total, &mut grads).unwrap();
+        for name in [
+            "head.value.weight",
+            "head.logits.bias",
+            "trunk.weight",
+            "map.0.weight",
+        ] {
+            let id = store.id(name).unwrap();
+            assert!(
+                grads.get(id).unwrap().data().iter().any(|&v| v != 0.0),
+                "{name}"
+            );
+        }
+        let mut g = Graph::no_grad(&store, Workspace::new());
+        let mv = g.input(maps);
+        assert!(net.forward(&mut g, mv, None).is_err(), "no option heads");
     }
 
     #[test]

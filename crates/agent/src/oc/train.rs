@@ -27,14 +27,21 @@ use serde::{Deserialize, Serialize};
 use crate::env::Env;
 use crate::macros::{MacroAction, MacroConfig, MacroRunner};
 use crate::oc::act::{
-    choose_option, goal_cell, look_angle, sample_squashed, snap_to_frontier, terminates,
-    EpsilonSchedule, LOOK, NAVIGATE,
+    choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
+    terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 use crate::oc::loss::{
     advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
     termination_loss, value_loss, value_targets, Transition,
 };
-use crate::oc::net::{NetConfig, OptionCriticNet};
+use crate::oc::net::{NetConfig, OptionCriticNet, ATOMIC_ACTIONS};
+
+/// The atomic actions in the order of the atomic network's logits.
+pub const ATOMIC: [sim::Action; ATOMIC_ACTIONS] = [
+    sim::Action::MoveForward,
+    sim::Action::TurnLeft,
+    sim::Action::TurnRight,
+];
 
 /// The learned methods of the paper's comparison that use options.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -47,6 +54,9 @@ pub enum Method {
     /// ANS-style: a goal anywhere on the map (not snapped to a frontier),
     /// same planner, no look-around.
     Arbitrary,
+    /// No options: PPO over the atomic actions (forward, left, right),
+    /// one decision per step, same encoders.
+    Atomic,
 }
 
 impl Method {
@@ -56,6 +66,7 @@ impl Method {
             "full" => Some(Method::Full),
             "disabled" => Some(Method::Disabled),
             "arbitrary" => Some(Method::Arbitrary),
+            "atomic" => Some(Method::Atomic),
             _ => None,
         }
     }
@@ -66,6 +77,7 @@ impl Method {
             Method::Full => "full",
             Method::Disabled => "disabled",
             Method::Arbitrary => "arbitrary",
+            Method::Atomic => "atomic",
         }
     }
 
@@ -73,9 +85,22 @@ impl Method {
     pub fn allowed(self) -> [bool; 2] {
         match self {
             Method::Full => [true, true],
-            Method::Disabled | Method::Arbitrary => [true, false],
+            Method::Disabled | Method::Arbitrary | Method::Atomic => [true, false],
         }
     }
+
+    /// Whether it acts with atomic actions rather than options.
+    pub fn is_atomic(self) -> bool {
+        self == Method::Atomic
+    }
+
+    /// Every method, in the paper's order.
+    pub const ALL: [Method; 4] = [
+        Method::Full,
+        Method::Disabled,
+        Method::Arbitrary,
+        Method::Atomic,
+    ];
 }
 
 /// Every training parameter, with the reference defaults (see the
@@ -368,7 +393,9 @@ pub enum TrainError {
     /// A checkpoint could not be read or does not belong to this run.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
-    /// A loss became NaN or infinite; nothing of this update was applied.
+    /// A loss or gradient became NaN or infinite. The update stopped at
+    /// that mini-batch (earlier ones of the same update were applied), so
+    /// the run continues only from its last checkpoint.
     #[error("non-finite {what} at update {update}")]
     NonFinite {
         /// Which quantity.
@@ -392,13 +419,16 @@ struct Slot<E> {
 pub(crate) struct StateIn {
     map: Vec<f32>,
     rgb: Vec<f32>,
+    /// `cos`, `sin` of the agent's yaw (read by the atomic network only).
+    heading: [f32; 2],
 }
 
-/// One stored macro-step.
+/// One stored macro-step (or atomic step).
 #[derive(Clone, Copy)]
 struct Step {
     tr: Transition,
-    /// Pre-squash action, padded to 2 (look-around uses the first).
+    /// Pre-squash action, padded to 2 (look-around uses the first); for
+    /// the atomic method the action's index in [`ATOMIC`], as `u[0]`.
     u: [f32; 2],
     logp: f32,
 }
@@ -450,7 +480,11 @@ impl<E: PolicyEnv> Trainer<E> {
         }
         let mut rng = Rng::new(config.seed);
         let mut store = ParamStore::new();
-        let net = OptionCriticNet::new(&mut store, config.net, &mut rng)?;
+        let net = if method.is_atomic() {
+            OptionCriticNet::new_atomic(&mut store, config.net, &mut rng)?
+        } else {
+            OptionCriticNet::new(&mut store, config.net, &mut rng)?
+        };
         let opt = Adam::new(AdamConfig {
             lr: config.lr,
             eps: config.adam_eps,
@@ -525,6 +559,9 @@ impl<E: PolicyEnv> Trainer<E> {
         episode: &dyn Fn(u64) -> E::Episode,
         stop: &AtomicBool,
     ) -> Result<Option<UpdateMetrics>, TrainError> {
+        if self.method.is_atomic() {
+            return self.iterate_atomic(episode, stop);
+        }
         let t_max = self.config.macro_steps_per_update;
         let e_n = self.slots.len();
         let allowed = self.method.allowed();
@@ -595,7 +632,15 @@ impl<E: PolicyEnv> Trainer<E> {
                 }
             }
         }
-        let m = self.update(&states, &feats, &heads, &steps)?;
+        let values: Vec<Vec<[f32; 2]>> = heads
+            .iter()
+            .map(|h| h.iter().map(|h| h.values).collect())
+            .collect();
+        let betas: Vec<Vec<[f32; 2]>> = heads
+            .iter()
+            .map(|h| h.iter().map(|h| h.betas).collect())
+            .collect();
+        let m = self.update(&states, &feats, &values, &betas, &steps)?;
         self.counters.updates += 1;
         let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
         let looks = steps
@@ -613,11 +658,96 @@ impl<E: PolicyEnv> Trainer<E> {
         }))
     }
 
+    /// [`Trainer::iterate`] for the atomic method: every environment takes
+    /// `macro_steps_per_update` atomic steps sampled from the categorical
+    /// policy, each rewarded with its coverage increase; the update is the
+    /// same PPO (clipped surrogate, value regression to
+    /// `r + gamma V(s')`, GAE, entropy bonus) without options.
+    fn iterate_atomic(
+        &mut self,
+        episode: &dyn Fn(u64) -> E::Episode,
+        stop: &AtomicBool,
+    ) -> Result<Option<UpdateMetrics>, TrainError> {
+        let t_max = self.config.macro_steps_per_update;
+        let e_n = self.slots.len();
+        let mut states: Vec<Vec<StateIn>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut feats: Vec<Vec<Vec<f32>>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut values: Vec<Vec<[f32; 2]>> = vec![Vec::with_capacity(t_max + 1); e_n];
+        let mut steps: Vec<Vec<Step>> = vec![Vec::with_capacity(t_max); e_n];
+        let mut finished = Vec::new();
+        for t in 0..=t_max {
+            let obs = self.observe()?;
+            let f = self.rgb_features(&obs)?;
+            let h = atomic_heads_of(&self.net, &self.store, &mut self.ws, &obs, &f)?;
+            for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
+                states[i].push(o);
+                feats[i].push(fi);
+                values[i].push([h[i].0; 2]);
+            }
+            if t == t_max {
+                break;
+            }
+            if stop.load(Ordering::SeqCst) {
+                return Ok(None);
+            }
+            // Sampled in environment order for determinism.
+            let actions: Vec<(usize, f32)> = h
+                .iter()
+                .map(|(_, logits)| sample_categorical(logits, false, &mut self.rng))
+                .collect();
+            let outcomes: Vec<(f64, bool, f64)> = self
+                .slots
+                .par_iter_mut()
+                .zip(&actions)
+                .map(|(s, &(a, _))| {
+                    let r = s.env.step(ATOMIC[a]);
+                    (r.reward, s.env.done(), r.obs.coverage.ratio)
+                })
+                .collect();
+            for (i, (&(a, logp), &(reward, done, coverage))) in
+                actions.iter().zip(&outcomes).enumerate()
+            {
+                steps[i].push(Step {
+                    tr: Transition {
+                        option: NAVIGATE,
+                        reward: reward as f32,
+                        done,
+                    },
+                    u: [a as f32, 0.0],
+                    logp,
+                });
+                self.counters.macro_steps += 1;
+                self.counters.atomic_steps += 1;
+                if done {
+                    finished.push(coverage);
+                    self.counters.episodes += 1;
+                    self.slots[i].env.reset(&episode(self.counters.started))?;
+                    self.counters.started += 1;
+                }
+            }
+        }
+        // One option whose termination is never taken: the targets and
+        // advantages reduce to the usual one-option ones.
+        let betas: Vec<Vec<[f32; 2]>> = values.iter().map(|v| vec![[0.0; 2]; v.len()]).collect();
+        let m = self.update(&states, &feats, &values, &betas, &steps)?;
+        self.counters.updates += 1;
+        let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
+        Ok(Some(UpdateMetrics {
+            counters: self.counters,
+            finished_coverage: finished,
+            mean_reward: rewards.iter().sum::<f32>() / rewards.len().max(1) as f32,
+            look_fraction: 0.0,
+            epsilon: 0.0,
+            ..m
+        }))
+    }
+
     fn update(
         &mut self,
         states: &[Vec<StateIn>],
         feats: &[Vec<Vec<f32>>],
-        heads: &[Vec<HeadVals>],
+        values: &[Vec<[f32; 2]>],
+        betas: &[Vec<[f32; 2]>],
         steps: &[Vec<Step>],
     ) -> Result<UpdateMetrics, TrainError> {
         let cfg = self.config;
@@ -627,12 +757,16 @@ impl<E: PolicyEnv> Trainer<E> {
         let mut advs = Vec::new();
         let mut coefs = Vec::new();
         for i in 0..e_n {
-            let values: Vec<[f32; 2]> = heads[i].iter().map(|h| h.values).collect();
-            let betas: Vec<[f32; 2]> = heads[i].iter().map(|h| h.betas).collect();
             let trs: Vec<Transition> = steps[i].iter().map(|s| s.tr).collect();
-            targets.push(value_targets(&values, &betas, &trs, cfg.gamma));
-            advs.push(advantages(&values, &betas, &trs, cfg.gamma, cfg.gae_tau));
-            coefs.push(termination_coefs(&values, &trs, cfg.xi));
+            targets.push(value_targets(&values[i], &betas[i], &trs, cfg.gamma));
+            advs.push(advantages(
+                &values[i],
+                &betas[i],
+                &trs,
+                cfg.gamma,
+                cfg.gae_tau,
+            ));
+            coefs.push(termination_coefs(&values[i], &trs, cfg.xi));
         }
         // Normalised advantages over the whole rollout.
         let all: Vec<f32> = advs.iter().flatten().copied().collect();
@@ -655,9 +789,15 @@ impl<E: PolicyEnv> Trainer<E> {
             let per = e_n.div_ceil(cfg.minibatches);
             for group in order.chunks(per) {
                 grads.zero();
-                let parts = self.minibatch_loss(
-                    group, states, feats, steps, &targets, &advs, &coefs, &mut grads,
-                )?;
+                let parts = if self.method.is_atomic() {
+                    self.minibatch_loss_atomic(
+                        group, states, feats, steps, &targets, &advs, &mut grads,
+                    )?
+                } else {
+                    self.minibatch_loss(
+                        group, states, feats, steps, &targets, &advs, &coefs, &mut grads,
+                    )?
+                };
                 let norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 if !norm.is_finite() {
                     return Err(TrainError::NonFinite {
@@ -765,6 +905,71 @@ impl<E: PolicyEnv> Trainer<E> {
             g.value(l_pi).data()[0],
             g.value(l_v).data()[0],
             g.value(l_t).data()[0],
+            g.value(ent).data()[0],
+        ];
+        if !g.value(total).data()[0].is_finite() {
+            return Err(TrainError::NonFinite {
+                what: "loss",
+                update: self.counters.updates,
+            });
+        }
+        g.backward(total, grads)?;
+        self.ws_update = g.into_workspace();
+        Ok(parts)
+    }
+
+    /// [`Trainer::minibatch_loss`] for the atomic method: the clipped
+    /// surrogate on the categorical policy, the value regression and the
+    /// entropy bonus; parts (policy, value, 0, entropy).
+    #[allow(clippy::too_many_arguments)]
+    fn minibatch_loss_atomic(
+        &mut self,
+        group: &[usize],
+        states: &[Vec<StateIn>],
+        feats: &[Vec<Vec<f32>>],
+        steps: &[Vec<Step>],
+        targets: &[Vec<f32>],
+        advs: &[Vec<f32>],
+        grads: &mut Grads,
+    ) -> Result<[f32; 4], TrainError> {
+        let cfg = self.config;
+        let (mut st, mut ft) = (Vec::new(), Vec::new());
+        let (mut actions, mut logp_old, mut adv, mut tgt) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &e in group {
+            // The bootstrap state s_T only served the targets.
+            for (t, s) in steps[e].iter().enumerate() {
+                st.push(&states[e][t]);
+                ft.push(&feats[e][t]);
+                actions.push(s.u[0] as usize);
+                logp_old.push(s.logp);
+            }
+            adv.extend_from_slice(&advs[e]);
+            tgt.extend_from_slice(&targets[e]);
+        }
+        let b = st.len();
+        let (maps, rgb) = batch_inputs(&cfg.net, &st, &ft)?;
+        let heading = heading_input(&st)?;
+        let mut g = Graph::new(&self.store, std::mem::take(&mut self.ws_update));
+        let mv = g.input(maps);
+        let rv = rgb.map(|r| g.input(r));
+        let hv = g.input(heading);
+        let o = self.net.forward_atomic(&mut g, mv, rv, hv)?;
+        let logp = g.categorical_log_prob(o.logits, &actions)?;
+        let l_pi = ppo_clip_loss(&mut g, logp, &logp_old, &adv, cfg.clip)?;
+        let v = g.reshape(o.value, &[b])?;
+        let l_v = value_loss(&mut g, v, &tgt)?;
+        let h = g.categorical_entropy(o.logits)?;
+        let hs = g.sum(h);
+        let ent = g.scale(hs, 1.0 / b.max(1) as f32);
+        let wv = g.scale(l_v, cfg.value_coef);
+        let we = g.scale(ent, -cfg.entropy_coef);
+        let s1 = g.add(l_pi, wv)?;
+        let total = g.add(s1, we)?;
+        let parts = [
+            g.value(l_pi).data()[0],
+            g.value(l_v).data()[0],
+            0.0,
             g.value(ent).data()[0],
         ];
         if !g.value(total).data()[0].is_finite() {
@@ -944,7 +1149,12 @@ pub(crate) fn observe_env<E: PolicyEnv>(
             ));
         }
     }
-    Ok(StateIn { map: m, rgb })
+    let yaw = env.pose().yaw;
+    Ok(StateIn {
+        map: m,
+        rgb,
+        heading: [yaw.cos(), yaw.sin()],
+    })
 }
 
 /// RGB features of states, computed once per state (no tape).
@@ -1012,6 +1222,44 @@ pub(crate) fn heads_of(
         .collect();
     *ws = g.into_workspace();
     Ok(out)
+}
+
+/// The atomic network's value and logits on a batch of states, without a
+/// tape.
+pub(crate) fn atomic_heads_of(
+    net: &OptionCriticNet,
+    store: &ParamStore,
+    ws: &mut Workspace,
+    states: &[StateIn],
+    feats: &[Vec<f32>],
+) -> Result<Vec<(f32, [f32; ATOMIC_ACTIONS])>, TrainError> {
+    let mut g = Graph::no_grad(store, std::mem::take(ws));
+    let sr: Vec<&StateIn> = states.iter().collect();
+    let fr: Vec<&Vec<f32>> = feats.iter().collect();
+    let (maps, rgb) = batch_inputs(&net.config, &sr, &fr)?;
+    let mv = g.input(maps);
+    let rv = rgb.map(|r| g.input(r));
+    let hv = g.input(heading_input(&sr)?);
+    let o = net.forward_atomic(&mut g, mv, rv, hv)?;
+    let v = g.value(o.value).data().to_vec();
+    let l = g.value(o.logits).data();
+    let out = (0..states.len())
+        .map(|i| {
+            let mut logits = [0.0f32; ATOMIC_ACTIONS];
+            logits.copy_from_slice(&l[i * ATOMIC_ACTIONS..(i + 1) * ATOMIC_ACTIONS]);
+            (v[i], logits)
+        })
+        .collect();
+    *ws = g.into_workspace();
+    Ok(out)
+}
+
+/// The headings of states, `[B, 2]`.
+fn heading_input(states: &[&StateIn]) -> Result<Tensor, NnError> {
+    Tensor::new(
+        &[states.len(), 2],
+        states.iter().flat_map(|s| s.heading).collect(),
+    )
 }
 
 /// One decision of Algorithm 1.

@@ -171,6 +171,62 @@ fn conv_image(
     }
 }
 
+/// One image (`win.n == 1`) of a convolution on several threads: tiles of
+/// `tile` output rows are dealt round-robin to the column buffers in
+/// `cols` (one per thread), each tile's im2col and product run
+/// sequentially into its block of `tm` (`[o, rows ow]` blocks, tile after
+/// tile), then the blocks are copied to `y` (`[O, L]`) in parallel over
+/// the output channels.
+#[allow(clippy::too_many_arguments)]
+fn conv_image_rows_parallel(
+    xn: &[f32],
+    wv: &[f32],
+    win: &Window,
+    o: usize,
+    tile: usize,
+    y: &mut [f32],
+    tm: &mut [f32],
+    cols: &mut [Tensor],
+) {
+    use rayon::prelude::*;
+    let (ckk, l, ow) = (win.ckk(), win.l(), win.ow);
+    let ranges: Vec<std::ops::Range<usize>> = (0..win.oh)
+        .step_by(tile)
+        .map(|r0| r0..(r0 + tile).min(win.oh))
+        .collect();
+    let t = cols.len();
+    let mut work: Vec<Vec<(std::ops::Range<usize>, &mut [f32])>> =
+        (0..t).map(|_| Vec::new()).collect();
+    let mut rest: &mut [f32] = &mut *tm;
+    for (k, r) in ranges.iter().enumerate() {
+        let (block, tail) = rest.split_at_mut(o * r.len() * ow);
+        work[k % t].push((r.clone(), block));
+        rest = tail;
+    }
+    work.par_iter_mut()
+        .zip(cols.par_iter_mut())
+        .for_each(|(tiles, c)| {
+            crate::sequential(|| {
+                for (r, block) in tiles.iter_mut() {
+                    let nc = r.len() * ow;
+                    let c = &mut c.data_mut()[..ckk * nc];
+                    im2col_rows(xn, win, r.clone(), c);
+                    gemm(block, o, nc, ckk, wv, false, c, false, false);
+                }
+            });
+        });
+    drop(work);
+    let tm: &[f32] = tm;
+    y.par_chunks_mut(l).enumerate().for_each(|(oc, yc)| {
+        let mut off = 0;
+        for r in &ranges {
+            let nc = r.len() * ow;
+            yc[r.start * ow..][..nc].copy_from_slice(&tm[off + oc * nc..][..nc]);
+            off += o * nc;
+        }
+    });
+}
+
 /// The per-image convolution backward, with groups of images on parallel
 /// threads when allowed (one group otherwise, whose products may then use
 /// the threads themselves): each group has its own column buffer and
@@ -578,7 +634,35 @@ impl<'p> Graph<'p> {
         })?;
         let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
         let mut y = self.alloc_dirty(&[win.n, o, win.oh, win.ow]);
-        let cols = if per_image(&win) {
+        let threads = crate::kernel_threads();
+        let cols = if win.n == 1 && threads > 1 && win.oh >= 2 {
+            // One image on several threads: its output rows in tiles
+            // spread over the threads, each tile's product sequential.
+            let tile = (COL_TILE / (ckk * win.ow).max(1))
+                .clamp(1, win.oh)
+                .min(win.oh.div_ceil(threads));
+            let mut colbufs: Vec<Tensor> = (0..threads)
+                .map(|_| self.alloc_dirty(&[ckk, tile * win.ow]))
+                .collect();
+            let mut tm = self.alloc_dirty(&[o, l]);
+            conv_image_rows_parallel(
+                self.value(x).data(),
+                self.value(w).data(),
+                &win,
+                o,
+                tile,
+                y.data_mut(),
+                tm.data_mut(),
+                &mut colbufs,
+            );
+            self.free(tm);
+            let mut it = colbufs.into_iter();
+            let first = it.next().unwrap_or_default();
+            for c in it {
+                self.free(c);
+            }
+            first
+        } else if per_image(&win) {
             // One image at a time: the product lands in place.
             let one = Window { n: 1, ..win };
             let chw = xs[1] * xs[2] * xs[3];

@@ -63,13 +63,19 @@ pub(crate) fn sequential<R>(f: impl FnOnce() -> R) -> R {
     r
 }
 
+/// How many threads the kernels may use here: [`threads`] with 0 resolved
+/// to the size of rayon's pool.
+pub(crate) fn kernel_threads() -> usize {
+    match threads() {
+        0 => rayon::current_num_threads(),
+        t => t,
+    }
+}
+
 /// How many groups of images to spread `n` over: one per thread when
 /// threads are allowed and there are at least two images.
 pub(crate) fn image_groups(n: usize) -> usize {
-    let t = match threads() {
-        0 => rayon::current_num_threads(),
-        t => t,
-    };
+    let t = kernel_threads();
     if t <= 1 || n < 2 {
         1
     } else {

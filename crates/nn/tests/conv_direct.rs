@@ -125,9 +125,31 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 3,
         },
+        // One image, rows spread over threads (uneven tiles at 3 threads).
+        Case {
+            n: 1,
+            c: 8,
+            h: 7,
+            w: 9,
+            o: 6,
+            k: 3,
+            stride: 1,
+            pad: 1,
+        },
+        Case {
+            n: 1,
+            c: 3,
+            h: 5,
+            w: 4,
+            o: 2,
+            k: 3,
+            stride: 2,
+            pad: 0,
+        },
     ];
-    // One thread, and two (groups of images on parallel threads).
-    for threads in [1, 2] {
+    // One thread, and two and three (groups of images, or one image's
+    // output rows, on parallel threads).
+    for threads in [1, 2, 3] {
         nn::set_threads(threads);
         for (ci, cs) in cases.iter().enumerate() {
             let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);

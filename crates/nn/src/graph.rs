@@ -309,9 +309,12 @@ fn conv_backward_per_image(
     pool.extend(cols.into_iter().map(Tensor::into_data));
 }
 
-/// Values of the column matrix per forward tile (256 KiB of f32): the
-/// unfolded input of a tile is multiplied while it is still in cache.
-const COL_TILE: usize = 1 << 16;
+/// Values of the column matrix per forward tile (1 MiB of f32, a quarter
+/// of this machine kind's L2): the unfolded input of a tile is multiplied
+/// while it is still in cache, and the tile's product is large enough for
+/// the matrix kernel (a 256 KiB tile, one output row at ResNet18's widths,
+/// was measured slower).
+const COL_TILE: usize = 1 << 18;
 
 /// Whether a convolution runs image by image (large outputs, where one
 /// product per image is efficient and needs no reordering) or as one

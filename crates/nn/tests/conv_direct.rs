@@ -73,11 +73,12 @@ fn close(name: &str, got: &[f32], want: &[f64]) {
 fn convolution_matches_the_direct_loops_on_every_path() {
     let mut rng = Rng::new(3);
     let cases = [
-        // Tiled forward: 3 * 9 * 70 * 40 column values per image > one tile.
+        // Tiled forward: 8 * 9 * 60 * 70 column values per image > one
+        // tile (2^18).
         Case {
             n: 2,
-            c: 3,
-            h: 40,
+            c: 8,
+            h: 60,
             w: 70,
             o: 5,
             k: 3,
@@ -94,9 +95,10 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 1,
         },
+        // One image, tiled: 8 * 9 * 65 * 65 > 2^18.
         Case {
             n: 1,
-            c: 5,
+            c: 8,
             h: 130,
             w: 129,
             o: 4,

@@ -279,15 +279,22 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         metrics.flush()?;
         bar.set_position(t.counters.episodes.min(cfg.episodes));
-        bar.set_message(format!(
-            "coverage {} | pi {:.3} v {:.4} beta {:.4} | look {:.0}% eps {:.2}",
-            mean.map_or("-".into(), |c| format!("{c:.3}")),
-            m.policy_loss,
-            m.value_loss,
-            m.termination_loss,
-            100.0 * m.look_fraction,
-            m.epsilon
-        ));
+        let coverage = mean.map_or("-".into(), |c| format!("{c:.3}"));
+        bar.set_message(if method.is_atomic() {
+            format!(
+                "coverage {coverage} | pi {:.3} v {:.4} entropy {:.3}",
+                m.policy_loss, m.value_loss, m.entropy
+            )
+        } else {
+            format!(
+                "coverage {coverage} | pi {:.3} v {:.4} beta {:.4} | look {:.0}% eps {:.2}",
+                m.policy_loss,
+                m.value_loss,
+                m.termination_loss,
+                100.0 * m.look_fraction,
+                m.epsilon
+            )
+        });
         if t.counters.updates % cfg.checkpoint_every as u64 == 0 {
             save(&t)?;
         }

@@ -238,3 +238,65 @@ fn ctrl_c_saves_and_stops() {
     assert!(meta.counters.episodes < 500 && !out.join("done").exists());
     std::fs::remove_dir_all(&d).ok();
 }
+
+#[test]
+fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
+    let d = tmp("atomic");
+    let cfg = d.join("tiny.toml");
+    std::fs::write(&cfg, TINY.replace("episodes = 6", "episodes = 2")).expect("config");
+    let out = d.join("run");
+    let (ok, stdout, err) = run(&[
+        "train",
+        "--method",
+        "atomic",
+        "--preset",
+        "quick",
+        "--config",
+        s(&cfg),
+        "--out",
+        s(&out),
+        "--quiet",
+    ]);
+    assert!(ok, "{stdout}\n{err}");
+    let meta = agent::oc::read_checkpoint_meta(
+        &std::fs::read(out.join("checkpoint.safetensors")).expect("checkpoint"),
+    )
+    .expect("a valid checkpoint");
+    assert_eq!(meta.method, agent::oc::Method::Atomic);
+    // 60-step episodes on 2 environments, one action per step.
+    assert_eq!(meta.counters.episodes, 2);
+    assert_eq!(meta.counters.atomic_steps, 2 * 60);
+    assert_eq!(meta.counters.updates, 60 / 3);
+    let ev = d.join("eval");
+    let (ok, _, err) = run(&[
+        "eval",
+        "--checkpoint",
+        s(&out),
+        "--dataset",
+        "procgen-small",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "40",
+        "--out",
+        s(&ev),
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results"))
+            .expect("json");
+    assert_eq!(r["method"], "atomic");
+    let eps = r["episodes"].as_array().expect("episodes");
+    assert!(!eps.is_empty());
+    for e in eps {
+        assert_eq!(
+            e["steps_taken"], 40,
+            "one atomic action per step to the budget"
+        );
+        assert!(e["macros"].as_array().is_some_and(Vec::is_empty));
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -346,6 +346,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             dirs: vec![a.out.clone()],
             out: None,
             trajectories: 4,
+            runs: Vec::new(),
         })?;
     }
     Ok(results)

@@ -57,6 +57,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         }
     }
     let mut evals = Vec::new();
+    let mut runs = Vec::new();
     for m in &a.methods {
         let run_dir = a.out.join("train").join(m);
         let resume = a.resume || run_dir.join("done").exists();
@@ -75,6 +76,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             println!("training of {m} was interrupted; rerun with --resume");
             return Ok(());
         }
+        runs.push(run_dir.clone());
         evals.push((m.clone(), Some(run_dir)));
     }
     evals.push(("frontier".to_string(), None));
@@ -102,6 +104,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         dirs,
         out: Some(a.out.clone()),
         trajectories: 4,
+        runs,
     })?;
     Ok(())
 }

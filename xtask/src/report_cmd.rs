@@ -6,7 +6,8 @@
 //! count), and as PNG and SVG: coverage vs time steps, coverage vs
 //! trajectory length (forward actions), the trajectories drawn over the
 //! final maps, and for methods with options the option chosen per
-//! macro-step and a histogram of the choices.
+//! macro-step and a histogram of the choices. With `--runs`, also the
+//! training curves of `cargo xtask train` runs (`DIR/metrics.jsonl`).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -31,6 +32,50 @@ pub struct ReportArgs {
     /// Episodes drawn in each trajectory figure.
     #[arg(long, default_value_t = 4)]
     pub trajectories: usize,
+    /// Training runs (`cargo xtask train --out` folders) whose learning
+    /// curves to draw (`training_curves.png`), comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub runs: Vec<PathBuf>,
+}
+
+/// Episodes averaged in each point of a training curve.
+const TRAIN_WINDOW: usize = 40;
+
+/// A run's learning curve: final coverage of its training episodes in the
+/// order they finished, as a trailing mean over [`TRAIN_WINDOW`] episodes
+/// with a 95 % band, against the number of finished episodes.
+fn training_curve(run: &Path) -> Result<Series> {
+    let path = run.join("metrics.jsonl");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut finished = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
+        let cov = v["finished_coverage"].as_array().with_context(|| {
+            format!(
+                "{} line {}: no finished_coverage array",
+                path.display(),
+                i + 1
+            )
+        })?;
+        finished.extend(cov.iter().filter_map(serde_json::Value::as_f64));
+    }
+    if finished.is_empty() {
+        bail!("{}: no finished training episode", path.display());
+    }
+    let step = (finished.len() / 150).max(1);
+    let pts = (1..=finished.len())
+        .filter(|k| k % step == 0 || *k == finished.len())
+        .map(|k| {
+            let (m, ci) = mean_ci(&finished[k.saturating_sub(TRAIN_WINDOW)..k]);
+            (k as f64, m, ci)
+        })
+        .collect();
+    let name = run
+        .file_name()
+        .map_or_else(|| run.display().to_string(), |n| n.to_string_lossy().into());
+    Ok((name, pts))
 }
 
 static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSansMono.ttf");
@@ -500,6 +545,55 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             figure!(out, name, (900, 360), |root| options(&root, &title, g));
         }
     }
+    if !a.runs.is_empty() {
+        let series = a
+            .runs
+            .iter()
+            .map(|r| training_curve(r))
+            .collect::<Result<Vec<_>>>()?;
+        let title = format!("Training: final coverage, mean of the last {TRAIN_WINDOW} episodes");
+        figure!(out, "training_curves", (800, 520), |root| line_chart(
+            &root,
+            &title,
+            "training episodes",
+            &series
+        ));
+    }
     eprintln!("wrote table.md and figures (PNG, SVG) to {}", out.display());
     Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_training_curve_is_the_trailing_mean_of_finished_episodes() {
+        let d = std::env::temp_dir().join(format!("report-curve-{}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        // 100 episodes finishing 0, 1, 2 or 3 per update, coverage k / 100.
+        let mut lines = String::new();
+        let mut k = 0;
+        for u in 0.. {
+            let n = (u % 4).min(100 - k);
+            let cov: Vec<String> = (k..k + n)
+                .map(|i| format!("{}", i as f64 / 100.0))
+                .collect();
+            lines += &format!("{{\"finished_coverage\":[{}]}}\n", cov.join(","));
+            k += n;
+            if k == 100 {
+                break;
+            }
+        }
+        std::fs::write(d.join("metrics.jsonl"), lines).unwrap();
+        let (_, pts) = training_curve(&d).unwrap();
+        let last = pts.last().unwrap();
+        assert_eq!(last.0, 100.0);
+        // Mean of episodes 60..99: (0.60 + 0.99) / 2.
+        assert!((last.1 - 0.795).abs() < 1e-12, "{last:?}");
+        let first = pts.first().unwrap();
+        assert_eq!((first.0, first.1), (1.0, 0.0));
+        std::fs::remove_dir_all(&d).ok();
+    }
 }

@@ -298,5 +298,21 @@ fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
         );
         assert!(e["macros"].as_array().is_some_and(Vec::is_empty));
     }
+    // The report draws the run's training curve; a broken metrics file is
+    // named.
+    let (ok, _, err) = run(&["report", s(&ev), "--runs", s(&out)]);
+    assert!(ok, "{err}");
+    let png = image::open(ev.join("training_curves.png")).expect("training_curves.png");
+    assert!(png.width() > 100);
+    assert!(
+        !ev.join("options_atomic_procgen-small.png").exists(),
+        "no options"
+    );
+    std::fs::write(out.join("metrics.jsonl"), "{not json\n").expect("write");
+    let (ok, _, err) = run(&["report", s(&ev), "--runs", s(&out)]);
+    assert!(
+        !ok && err.contains("metrics.jsonl") && err.contains("line 1"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&d).ok();
 }

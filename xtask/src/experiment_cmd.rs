@@ -53,7 +53,10 @@ pub struct ExperimentArgs {
 pub fn run(a: &ExperimentArgs) -> Result<()> {
     for m in &a.methods {
         if agent::oc::Method::parse(m).is_none() {
-            bail!("unknown method {m:?} in --methods (known: full, disabled, arbitrary, atomic)");
+            bail!(
+                "unknown method {m:?} in --methods (known: {})",
+                agent::oc::Method::known()
+            );
         }
     }
     let mut evals = Vec::new();

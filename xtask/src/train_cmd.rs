@@ -160,8 +160,9 @@ fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
 pub fn run(a: &TrainArgs) -> Result<()> {
     let Some(method) = Method::parse(&a.method) else {
         bail!(
-            "unknown --method {:?} (known: full, disabled, arbitrary, atomic)",
-            a.method
+            "unknown --method {:?} (known: {})",
+            a.method,
+            Method::known()
         );
     };
     let cfg = resolve_config(&a.preset, a.config.as_deref())?;

@@ -101,6 +101,11 @@ impl Method {
         Method::Arbitrary,
         Method::Atomic,
     ];
+
+    /// The names of [`Method::ALL`], comma-separated (for messages).
+    pub fn known() -> String {
+        Method::ALL.map(Method::name).join(", ")
+    }
 }
 
 /// Every training parameter, with the reference defaults (see the

@@ -348,9 +348,10 @@ pub struct Counters {
     pub episodes: u64,
     /// Episodes started (the next episode's index).
     pub started: u64,
-    /// Option choices made (drives epsilon).
+    /// Option choices made (drives epsilon; 0 for the atomic method).
     pub decisions: u64,
-    /// Macro-actions run.
+    /// Macro-actions run (for the atomic method: its actions, one per
+    /// step).
     pub macro_steps: u64,
     /// Atomic steps run.
     pub atomic_steps: u64,

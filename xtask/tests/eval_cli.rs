@@ -1,36 +1,13 @@
 //! `cargo xtask eval | report | record` end to end on the bundled data.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
-
 use base64::Engine;
 
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .args(args)
-        .output()
-        .expect("run xtask");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
-
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("xtask-eval-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("tmp");
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8 path")
-}
+mod common;
+use common::{run, s, tmp};
 
 #[test]
 fn eval_and_report_on_the_bundled_floor_plans() {
-    let out = tmp("floorplans");
+    let out = tmp("eval-floorplans");
     let args = [
         "eval",
         "--method",
@@ -89,7 +66,7 @@ fn eval_and_report_on_the_bundled_floor_plans() {
         resumed.len(),
         bytes.len()
     );
-    let again = tmp("floorplans-again");
+    let again = tmp("eval-floorplans-again");
     let mut fresh = args.to_vec();
     let last = fresh.len() - 1;
     fresh[last] = s(&again);
@@ -124,7 +101,7 @@ fn eval_and_report_on_the_bundled_floor_plans() {
 
 #[test]
 fn record_writes_readable_mcap_even_when_cut_short() {
-    let out = tmp("record");
+    let out = tmp("eval-record");
     let file = out.join("ep.mcap");
     let (ok, _, err) = run(&[
         "record",

@@ -2,30 +2,12 @@
 //! bad input giving a clear message and a non-zero exit, never a panic.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-fn xtask() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_xtask"))
-}
+mod common;
+use common::{run, tmp};
 
 fn fixture(name: &str) -> PathBuf {
     xtask::workspace_root().join("data/peers/fmm").join(name)
-}
-
-fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("xtask-fmm-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
-}
-
-/// Runs the command and returns (exit success, stdout, stderr).
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = xtask().args(args).output().expect("run xtask");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
 }
 
 fn assert_clean_failure(args: &[&str], needle: &str) {
@@ -40,7 +22,7 @@ fn assert_clean_failure(args: &[&str], needle: &str) {
 
 #[test]
 fn writes_the_scikit_fmm_field_and_times_it() {
-    let dir = tmpdir("ok");
+    let dir = tmp("fmm-ok");
     let out = dir.join("d.npy");
     let grid = fixture("grid_house_512.pgm");
     let (ok, stdout, err) = run(&[
@@ -74,7 +56,7 @@ fn writes_the_scikit_fmm_field_and_times_it() {
 
 #[test]
 fn bad_input_fails_cleanly() {
-    let dir = tmpdir("bad");
+    let dir = tmp("fmm-bad");
     let grid = fixture("grid_house_512.pgm");
     let g = grid.to_str().expect("utf8");
     let missing = dir.join("missing.pgm");

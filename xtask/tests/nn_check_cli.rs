@@ -5,32 +5,12 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use nn::models::{MapEncoder, MapEncoderConfig};
 use nn::{Graph, Kind, ParamStore, Rng, Tensor, Workspace};
 
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .args(args)
-        .output()
-        .expect("run xtask");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
-
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("xtask-nn-check-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
+mod common;
+use common::{run, s, tmp};
 
 /// The peer references, when the shared data sits beside the project.
 fn references() -> Option<PathBuf> {
@@ -106,7 +86,7 @@ fn write_small_case(path: &Path, off: Option<f32>) {
 
 #[test]
 fn fails_above_tolerance_and_on_broken_files() {
-    let d = tmp("small");
+    let d = tmp("nn-check-small");
     let good = d.join("good.safetensors");
     write_small_case(&good, None);
     let (ok, out, err) = run(&["nn-check", "--weights", s(&good), "--io", s(&good)]);

@@ -3,19 +3,9 @@
 //! frame and yaw convention, and clean failures on bad input.
 
 use std::path::PathBuf;
-use std::process::Command;
 
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_xtask"))
-        .args(args)
-        .output()
-        .expect("run xtask");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
+mod common;
+use common::run;
 
 fn ray(name: &str) -> PathBuf {
     xtask::workspace_root().join("data/peers/ray").join(name)

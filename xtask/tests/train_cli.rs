@@ -3,33 +3,12 @@
 //! configured episode count; bad configurations fail naming the key; a
 //! trained run evaluates with `eval --checkpoint`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn xtask() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_xtask"))
-}
-
-fn run(args: &[&str]) -> (bool, String, String) {
-    let out = xtask().args(args).output().expect("run xtask");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
-}
-
-fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("xtask-train-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
+mod common;
+use common::{run, s, tmp, xtask};
 
 const TINY: &str = r#"
 episodes = 6
@@ -61,7 +40,7 @@ fn updates_in(metrics: &Path) -> Vec<u64> {
 
 #[test]
 fn killed_run_resumes_and_finishes() {
-    let d = tmp("resume");
+    let d = tmp("train-resume");
     let cfg = d.join("tiny.toml");
     std::fs::write(&cfg, TINY).expect("config");
     let out = d.join("run");
@@ -148,7 +127,7 @@ fn killed_run_resumes_and_finishes() {
 
 #[test]
 fn bad_configurations_name_the_key() {
-    let d = tmp("bad");
+    let d = tmp("train-bad");
     for (text, key) in [
         ("episods = 5\n", "episods"),
         ("gamma = 1.5\n", "gamma"),
@@ -191,7 +170,7 @@ fn the_documented_config_file_is_the_paper_preset() {
 
 #[test]
 fn ctrl_c_saves_and_stops() {
-    let d = tmp("sigint");
+    let d = tmp("train-sigint");
     let cfg = d.join("tiny.toml");
     // Long enough that it is still running when interrupted.
     std::fs::write(&cfg, TINY.replace("episodes = 6", "episodes = 500")).expect("config");
@@ -241,7 +220,7 @@ fn ctrl_c_saves_and_stops() {
 
 #[test]
 fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
-    let d = tmp("atomic");
+    let d = tmp("train-atomic");
     let cfg = d.join("tiny.toml");
     std::fs::write(&cfg, TINY.replace("episodes = 6", "episodes = 2")).expect("config");
     let out = d.join("run");

@@ -70,6 +70,11 @@ pub struct EvalArgs {
     /// instead of running them again.
     #[arg(long)]
     pub resume: bool,
+    /// Epsilon of a learned option policy's choice of options (0 = greedy,
+    /// the paper's protocol); a value above 0 labels the method
+    /// `NAME-epsE` in the results.
+    #[arg(long, default_value_t = 0.0)]
+    pub epsilon: f32,
     /// Also write the table and figures (`cargo xtask report DIR`) when done.
     #[arg(long)]
     pub report: bool,
@@ -212,12 +217,28 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let mut a = a.clone();
     let policy = match &a.checkpoint {
         Some(p) => {
-            let agent = agent::oc::PolicyAgent::from_checkpoint(&read_checkpoint(p)?)
+            let mut agent = agent::oc::PolicyAgent::from_checkpoint(&read_checkpoint(p)?)
                 .with_context(|| format!("reading {}", p.display()))?;
-            a.method = agent.method.name().to_string();
+            if !(0.0..=1.0).contains(&a.epsilon) {
+                bail!("--epsilon must be in [0, 1], got {}", a.epsilon);
+            }
+            if a.epsilon > 0.0 && agent.method.is_atomic() {
+                bail!("--epsilon applies to option policies; the atomic baseline has no options");
+            }
+            agent.epsilon = a.epsilon;
+            a.method = if a.epsilon > 0.0 {
+                format!("{}-eps{}", agent.method.name(), a.epsilon)
+            } else {
+                agent.method.name().to_string()
+            };
             Some(agent)
         }
-        None => None,
+        None => {
+            if a.epsilon != 0.0 {
+                bail!("--epsilon applies to learned option policies (--checkpoint)");
+            }
+            None
+        }
     };
     let a = &a;
     if policy.is_none() && !METHODS.contains(&a.method.as_str()) {

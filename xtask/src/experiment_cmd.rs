@@ -100,6 +100,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             quiet: a.quiet,
             resume: a.resume,
             report: false,
+            epsilon: 0.0,
         })?;
         dirs.push(out);
     }

@@ -24,6 +24,10 @@ pub struct PolicyAgent {
     ws: Workspace,
     /// Take the intra-option policies' means instead of sampling.
     pub deterministic: bool,
+    /// Epsilon of the policy over options (0, the default, is the paper's
+    /// greedy argmax; a small value is a diagnostic for policies whose
+    /// option values are too close to choose by).
+    pub epsilon: f32,
 }
 
 impl Clone for PolicyAgent {
@@ -35,6 +39,7 @@ impl Clone for PolicyAgent {
             store: self.store.clone(),
             ws: Workspace::new(),
             deterministic: self.deterministic,
+            epsilon: self.epsilon,
         }
     }
 }
@@ -66,6 +71,7 @@ impl PolicyAgent {
             store,
             ws: Workspace::new(),
             deterministic: false,
+            epsilon: 0.0,
         })
     }
 
@@ -104,7 +110,7 @@ impl PolicyAgent {
                 &h[0],
                 option,
                 self.method.allowed(),
-                0.0,
+                self.epsilon,
                 self.deterministic,
                 &mut rng,
             );

@@ -1400,3 +1400,69 @@ fn select(g: &mut Graph<'_>, x: Var, picks: &[usize]) -> Result<Var, NnError> {
     let y = g.linear(flat, sel, None)?;
     g.reshape(y, &[b])
 }
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// The evaluation path (one state at a time, RGB and heads sharing one
+    /// workspace) gives the heads the trainer's batched path gives.
+    #[test]
+    fn heads_of_one_state_equal_the_batched_heads() {
+        let nc = NetConfig {
+            map_channels: [8, 8, 16, 16, 16, 16, 16],
+            map_hidden: 32,
+            rgb_input: 32,
+            trunk: 32,
+            ..NetConfig::default()
+        };
+        let mut store = ParamStore::new();
+        let mut rng = Rng::new(4);
+        let net = OptionCriticNet::new(&mut store, nc, &mut rng).unwrap();
+        // Larger heads than the 0.01-scaled initial ones, so differences show.
+        for name in ["head.value.weight", "head.beta.weight"] {
+            let id = store.id(name).unwrap();
+            store
+                .get_mut(id)
+                .data_mut()
+                .iter_mut()
+                .for_each(|v| *v *= 100.0);
+        }
+        let states: Vec<StateIn> = (0..8)
+            .map(|_| StateIn {
+                map: (0..5 * 128 * 128)
+                    .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
+                    .collect(),
+                rgb: (0..3 * 32 * 32).map(|_| rng.normal()).collect(),
+                heading: [1.0, 0.0],
+            })
+            .collect();
+        let (mut ws_rgb, mut ws) = (Workspace::new(), Workspace::new());
+        let f = rgb_features_of(&net, &store, &mut ws_rgb, &states).unwrap();
+        let batched = heads_of(&net, &store, &mut ws, &states, &f).unwrap();
+        let mut shared = Workspace::new();
+        for _ in 0..2 {
+            for (i, s) in states.iter().enumerate() {
+                let one = [s.clone()];
+                let f1 = rgb_features_of(&net, &store, &mut shared, &one).unwrap();
+                let h1 = heads_of(&net, &store, &mut shared, &one, &f1).unwrap();
+                for (a, b) in f1[0].iter().zip(&f[i]) {
+                    assert!(
+                        (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                        "rgb {i}: {a} vs {b}"
+                    );
+                }
+                for k in 0..2 {
+                    let (a, b) = (h1[0].values[k], batched[i].values[k]);
+                    assert!(
+                        (a - b).abs() <= 1e-4 * (1.0 + b.abs()),
+                        "value {i} {k}: {a} vs {b}"
+                    );
+                    let (a, b) = (h1[0].betas[k], batched[i].betas[k]);
+                    assert!((a - b).abs() <= 1e-4, "beta {i} {k}: {a} vs {b}");
+                }
+            }
+        }
+    }
+}

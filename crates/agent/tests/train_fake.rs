@@ -108,6 +108,12 @@ fn trains_on_the_fake_environment_deterministically() {
         assert!(u.finished_coverage.iter().all(|c| (0.0..=1.0).contains(c)));
         assert!(u.mean_reward >= 0.0);
     }
+    // Epsilon decays with the decision points (macro-steps), not with the
+    // (fewer) option choices.
+    for u in &m {
+        assert_eq!(u.epsilon, config().epsilon.at(u.counters.macro_steps));
+    }
+    assert!(last.counters.decisions < last.counters.macro_steps);
     // With epsilon near 1 early on, both options are taken.
     assert!(m.iter().any(|u| u.look_fraction > 0.0) && m.iter().any(|u| u.look_fraction < 1.0));
     // Same seed, same run, bit for bit (rayon only runs the environments,

@@ -15,7 +15,14 @@ pub const NAVIGATE: usize = 0;
 pub const LOOK: usize = 1;
 
 /// Epsilon of the epsilon-greedy policy over options, decayed linearly
-/// with the number of option choices made in training.
+/// with the number of decision points of training: the macro-steps, at
+/// the end of each of which Algorithm 1 evaluates the termination (and,
+/// when it terminates, chooses). Counting only the choices starves the
+/// decay once the policy learns long options: with beta(navigate) near
+/// 0.01, 750 training episodes made about 7 600 choices, so epsilon stayed
+/// near 0.7 and the option values learnt were those of an almost random
+/// policy over options, whose greedy version then looked around forever
+/// (`docs/results.md`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EpsilonSchedule {
@@ -23,13 +30,15 @@ pub struct EpsilonSchedule {
     pub start: f32,
     /// Epsilon after `decay_decisions` and from then on.
     pub end: f32,
-    /// Decisions over which it decays.
+    /// Decision points (macro-steps, summed over the environments) over
+    /// which it decays.
     pub decay_decisions: u64,
 }
 
 impl Default for EpsilonSchedule {
-    /// 1.0 to 0.1 over 20 000 decisions (the public re-implementation's
-    /// schedule).
+    /// 1.0 to 0.1 over 20 000 decision points (the public
+    /// re-implementation's schedule; about 200 of the 750 training
+    /// episodes here).
     fn default() -> Self {
         EpsilonSchedule {
             start: 1.0,
@@ -40,7 +49,7 @@ impl Default for EpsilonSchedule {
 }
 
 impl EpsilonSchedule {
-    /// Epsilon after `n` decisions.
+    /// Epsilon after `n` decision points.
     pub fn at(&self, n: u64) -> f32 {
         if self.decay_decisions == 0 || n >= self.decay_decisions {
             return self.end;

@@ -348,10 +348,10 @@ pub struct Counters {
     pub episodes: u64,
     /// Episodes started (the next episode's index).
     pub started: u64,
-    /// Option choices made (drives epsilon; 0 for the atomic method).
+    /// Option choices made (0 for the atomic method).
     pub decisions: u64,
-    /// Macro-actions run (for the atomic method: its actions, one per
-    /// step).
+    /// Macro-actions run, the decision points that drive epsilon (for the
+    /// atomic method: its actions, one per step).
     pub macro_steps: u64,
     /// Atomic steps run.
     pub atomic_steps: u64,
@@ -594,7 +594,7 @@ impl<E: PolicyEnv> Trainer<E> {
             // Decisions (Algorithm 1), in environment order for determinism.
             let mut actions = Vec::with_capacity(e_n);
             for (i, hv) in h.iter().enumerate() {
-                let eps = self.config.epsilon.at(self.counters.decisions);
+                let eps = self.config.epsilon.at(self.counters.macro_steps);
                 let d = decide(hv, self.slots[i].option, allowed, eps, false, &mut self.rng);
                 self.counters.decisions += u64::from(d.chose);
                 self.slots[i].option = Some(d.option);
@@ -659,7 +659,7 @@ impl<E: PolicyEnv> Trainer<E> {
             finished_coverage: finished,
             mean_reward: rewards.iter().sum::<f32>() / rewards.len().max(1) as f32,
             look_fraction: looks as f32 / rewards.len().max(1) as f32,
-            epsilon: self.config.epsilon.at(self.counters.decisions),
+            epsilon: self.config.epsilon.at(self.counters.macro_steps),
             ..m
         }))
     }

@@ -27,6 +27,29 @@ trunk = 16
 rgb = false
 "#;
 
+/// `eval --checkpoint RUN` on one start per test house, 40 steps, into
+/// `ev`; its results.json.
+fn eval_40_steps(run_dir: &Path, ev: &Path) -> serde_json::Value {
+    let (ok, _, err) = run(&[
+        "eval",
+        "--checkpoint",
+        s(run_dir),
+        "--dataset",
+        "procgen-small",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "40",
+        "--out",
+        s(ev),
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results")).expect("json")
+}
+
 fn updates_in(metrics: &Path) -> Vec<u64> {
     std::fs::read_to_string(metrics)
         .unwrap_or_default()
@@ -96,26 +119,7 @@ fn killed_run_resumes_and_finishes() {
     assert!(ok && stdout.contains("complete"), "{stdout}");
     // The trained policy evaluates.
     let ev = d.join("eval");
-    let (ok, _, err) = run(&[
-        "eval",
-        "--checkpoint",
-        s(&out),
-        "--dataset",
-        "procgen-small",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "40",
-        "--out",
-        s(&ev),
-        "--quiet",
-    ]);
-    assert!(ok, "{err}");
-    let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results"))
-            .expect("json");
+    let r = eval_40_steps(&out, &ev);
     assert_eq!(r["method"], "full");
     let eps = r["episodes"].as_array().expect("episodes");
     assert!(!eps.is_empty());
@@ -247,26 +251,7 @@ fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
     assert_eq!(meta.counters.atomic_steps, 2 * 60);
     assert_eq!(meta.counters.updates, 60 / 3);
     let ev = d.join("eval");
-    let (ok, _, err) = run(&[
-        "eval",
-        "--checkpoint",
-        s(&out),
-        "--dataset",
-        "procgen-small",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "40",
-        "--out",
-        s(&ev),
-        "--quiet",
-    ]);
-    assert!(ok, "{err}");
-    let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results"))
-            .expect("json");
+    let r = eval_40_steps(&out, &ev);
     assert_eq!(r["method"], "atomic");
     let eps = r["episodes"].as_array().expect("episodes");
     assert!(!eps.is_empty());

@@ -56,11 +56,15 @@ fn episode(envs: &FakeEnv) -> impl Fn(u64) -> AgentPose + '_ {
     }
 }
 
+/// A trainer of `method` over two fake environments.
+fn trainer(method: Method) -> Trainer<FakeEnv> {
+    Trainer::new(config(), method, vec![env(), env()], MacroConfig::default()).expect("trainer")
+}
+
 fn run(method: Method, updates: usize) -> (Vec<UpdateMetrics>, Vec<u8>) {
     let probe = env();
     let ep = episode(&probe);
-    let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default())
-        .expect("trainer");
+    let mut t = trainer(method);
     t.start(&ep).expect("start");
     let stop = AtomicBool::new(false);
     let mut out = Vec::new();
@@ -150,13 +154,7 @@ fn checkpoints_restore_the_whole_run_state() {
     let probe = env();
     let ep = episode(&probe);
     let stop = AtomicBool::new(false);
-    let mut t = Trainer::new(
-        config(),
-        Method::Full,
-        vec![env(), env()],
-        MacroConfig::default(),
-    )
-    .expect("trainer");
+    let mut t = trainer(Method::Full);
     t.start(&ep).expect("start");
     for _ in 0..2 {
         t.iterate(&ep, &stop).expect("iterate");
@@ -166,13 +164,7 @@ fn checkpoints_restore_the_whole_run_state() {
     assert_eq!(meta.counters, t.counters);
     assert!(meta.adam_t > 0);
     // A fresh trainer restored from it writes the same checkpoint.
-    let mut r = Trainer::new(
-        config(),
-        Method::Full,
-        vec![env(), env()],
-        MacroConfig::default(),
-    )
-    .expect("trainer");
+    let mut r = trainer(Method::Full);
     r.restore(&bytes).expect("restore");
     assert_eq!(r.checkpoint().expect("again"), bytes);
     // It goes on training from there.
@@ -183,13 +175,7 @@ fn checkpoints_restore_the_whole_run_state() {
         .expect("not stopped");
     assert_eq!(m.counters.updates, 3);
     // Another method, or a truncated file, is refused with a reason.
-    let mut d = Trainer::new(
-        config(),
-        Method::Disabled,
-        vec![env(), env()],
-        MacroConfig::default(),
-    )
-    .expect("trainer");
+    let mut d = trainer(Method::Disabled);
     let e = d.restore(&bytes).expect_err("other method");
     assert!(e.to_string().contains("method"), "{e}");
     let e = r.restore(&bytes[..bytes.len() / 3]).expect_err("truncated");
@@ -236,13 +222,7 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
     let probe = env();
     let ep = episode(&probe);
     let stop = AtomicBool::new(false);
-    let mut t = Trainer::new(
-        config(),
-        Method::Atomic,
-        vec![env(), env()],
-        MacroConfig::default(),
-    )
-    .expect("trainer");
+    let mut t = trainer(Method::Atomic);
     t.start(&ep).expect("start");
     t.iterate(&ep, &stop).expect("iterate");
     let bytes = t.checkpoint().expect("checkpoint");
@@ -262,13 +242,7 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
         assert!(r.macros.is_empty(), "no macro-actions");
     }
     // An option-critic checkpoint is not an atomic one.
-    let mut d = Trainer::new(
-        config(),
-        Method::Full,
-        vec![env(), env()],
-        MacroConfig::default(),
-    )
-    .expect("trainer");
+    let mut d = trainer(Method::Full);
     assert!(d.restore(&bytes).is_err());
 }
 
@@ -278,8 +252,7 @@ fn a_non_finite_loss_stops_the_update_with_a_typed_error() {
         let probe = env();
         let ep = episode(&probe);
         let stop = AtomicBool::new(false);
-        let mut t = Trainer::new(config(), method, vec![env(), env()], MacroConfig::default())
-            .expect("trainer");
+        let mut t = trainer(method);
         t.start(&ep).expect("start");
         // A diverged value head: every value (and so the loss) is NaN.
         let id = t.store.id("head.value.bias").expect("value bias");

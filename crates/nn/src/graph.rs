@@ -161,14 +161,29 @@ fn conv_image(
     for r0 in (0..one.oh).step_by(tile) {
         let r1 = (r0 + tile).min(one.oh);
         let nc = (r1 - r0) * one.ow;
-        let c = &mut cols[..ckk * nc];
-        im2col_rows(xn, one, r0..r1, c);
         let p = &mut part[..o * nc];
-        gemm(p, o, nc, ckk, wv, false, c, false, false);
+        conv_tile(xn, wv, one, o, r0..r1, cols, p);
         for (oc, src) in p.chunks(nc).enumerate() {
             yn[oc * l + r0 * one.ow..][..nc].copy_from_slice(src);
         }
     }
+}
+
+/// Output rows `rows` of one image's convolution into `out`
+/// (`[o, rows.len() ow]`), through the column buffer `cols`.
+fn conv_tile(
+    xn: &[f32],
+    wv: &[f32],
+    one: &Window,
+    o: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+    out: &mut [f32],
+) {
+    let (ckk, nc) = (one.ckk(), rows.len() * one.ow);
+    let c = &mut cols[..ckk * nc];
+    im2col_rows(xn, one, rows, c);
+    gemm(out, o, nc, ckk, wv, false, c, false, false);
 }
 
 /// One image (`win.n == 1`) of a convolution on several threads: tiles of
@@ -189,7 +204,7 @@ fn conv_image_rows_parallel(
     cols: &mut [Tensor],
 ) {
     use rayon::prelude::*;
-    let (ckk, l, ow) = (win.ckk(), win.l(), win.ow);
+    let (l, ow) = (win.l(), win.ow);
     let ranges: Vec<std::ops::Range<usize>> = (0..win.oh)
         .step_by(tile)
         .map(|r0| r0..(r0 + tile).min(win.oh))
@@ -208,10 +223,7 @@ fn conv_image_rows_parallel(
         .for_each(|(tiles, c)| {
             crate::sequential(|| {
                 for (r, block) in tiles.iter_mut() {
-                    let nc = r.len() * ow;
-                    let c = &mut c.data_mut()[..ckk * nc];
-                    im2col_rows(xn, win, r.clone(), c);
-                    gemm(block, o, nc, ckk, wv, false, c, false, false);
+                    conv_tile(xn, wv, win, o, r.clone(), c.data_mut(), block);
                 }
             });
         });
@@ -309,8 +321,8 @@ fn conv_backward_per_image(
     pool.extend(cols.into_iter().map(Tensor::into_data));
 }
 
-/// Values of the column matrix per forward tile (1 MiB of f32, a quarter
-/// of this machine kind's L2): the unfolded input of a tile is multiplied
+/// Values of the column matrix per forward tile (1 MiB of f32, half of
+/// one core's 2 MiB L2 on this machine kind): the unfolded input of a tile is multiplied
 /// while it is still in cache, and the tile's product is large enough for
 /// the matrix kernel (a 256 KiB tile, one output row at ResNet18's widths,
 /// was measured slower).

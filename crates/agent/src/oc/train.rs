@@ -648,17 +648,12 @@ impl<E: PolicyEnv> Trainer<E> {
             .collect();
         let m = self.update(&states, &feats, &values, &betas, &steps)?;
         self.counters.updates += 1;
-        let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
-        let looks = steps
-            .iter()
-            .flatten()
-            .filter(|s| s.tr.option == LOOK)
-            .count();
+        let (mean_reward, look_fraction) = rollout_figures(&steps);
         Ok(Some(UpdateMetrics {
             counters: self.counters,
             finished_coverage: finished,
-            mean_reward: rewards.iter().sum::<f32>() / rewards.len().max(1) as f32,
-            look_fraction: looks as f32 / rewards.len().max(1) as f32,
+            mean_reward,
+            look_fraction,
             epsilon: self.config.epsilon.at(self.counters.macro_steps),
             ..m
         }))
@@ -737,12 +732,12 @@ impl<E: PolicyEnv> Trainer<E> {
         let betas: Vec<Vec<[f32; 2]>> = values.iter().map(|v| vec![[0.0; 2]; v.len()]).collect();
         let m = self.update(&states, &feats, &values, &betas, &steps)?;
         self.counters.updates += 1;
-        let rewards: Vec<f32> = steps.iter().flatten().map(|s| s.tr.reward).collect();
+        let (mean_reward, look_fraction) = rollout_figures(&steps);
         Ok(Some(UpdateMetrics {
             counters: self.counters,
             finished_coverage: finished,
-            mean_reward: rewards.iter().sum::<f32>() / rewards.len().max(1) as f32,
-            look_fraction: 0.0,
+            mean_reward,
+            look_fraction,
             epsilon: 0.0,
             ..m
         }))
@@ -913,14 +908,7 @@ impl<E: PolicyEnv> Trainer<E> {
             g.value(l_t).data()[0],
             g.value(ent).data()[0],
         ];
-        if !g.value(total).data()[0].is_finite() {
-            return Err(TrainError::NonFinite {
-                what: "loss",
-                update: self.counters.updates,
-            });
-        }
-        g.backward(total, grads)?;
-        self.ws_update = g.into_workspace();
+        self.ws_update = backward_finite(g, total, grads, self.counters.updates)?;
         Ok(parts)
     }
 
@@ -978,14 +966,7 @@ impl<E: PolicyEnv> Trainer<E> {
             0.0,
             g.value(ent).data()[0],
         ];
-        if !g.value(total).data()[0].is_finite() {
-            return Err(TrainError::NonFinite {
-                what: "loss",
-                update: self.counters.updates,
-            });
-        }
-        g.backward(total, grads)?;
-        self.ws_update = g.into_workspace();
+        self.ws_update = backward_finite(g, total, grads, self.counters.updates)?;
         Ok(parts)
     }
 
@@ -1351,6 +1332,35 @@ pub(crate) struct HeadVals {
     betas: [f32; 2],
     nav: (Vec<f32>, Vec<f32>),
     look: (Vec<f32>, Vec<f32>),
+}
+
+/// Mean reward per step of a rollout and the fraction of its steps that
+/// looked around (0 for the atomic method, whose steps are all recorded
+/// under option 0).
+fn rollout_figures(steps: &[Vec<Step>]) -> (f32, f32) {
+    let n = steps.iter().map(Vec::len).sum::<usize>().max(1) as f32;
+    let all = || steps.iter().flatten();
+    let reward: f32 = all().map(|s| s.tr.reward).sum();
+    let looks = all().filter(|s| s.tr.option == LOOK).count();
+    (reward / n, looks as f32 / n)
+}
+
+/// Backward from the scalar loss `total` into `grads`, unless the loss is
+/// not finite; returns the graph's workspace.
+fn backward_finite(
+    mut g: Graph<'_>,
+    total: Var,
+    grads: &mut Grads,
+    update: u64,
+) -> Result<Workspace, TrainError> {
+    if !g.value(total).data()[0].is_finite() {
+        return Err(TrainError::NonFinite {
+            what: "loss",
+            update,
+        });
+    }
+    g.backward(total, grads)?;
+    Ok(g.into_workspace())
 }
 
 /// Entropy of the Gaussian of each row of `log_std` (`[M, D]`), summed

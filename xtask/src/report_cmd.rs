@@ -6,7 +6,9 @@
 //! count), and as PNG and SVG: coverage vs time steps, coverage vs
 //! trajectory length (forward actions), the trajectories drawn over the
 //! final maps, and for methods with options the option chosen per
-//! macro-step and a histogram of the choices. With `--runs`, also the
+//! macro-step and a histogram of the choices; for learned option policies
+//! `table.md` also gets the option values they chose on (how often
+//! V(look) > V(navigate), the gap's distribution). With `--runs`, also the
 //! training curves of `cargo xtask train` runs (`DIR/metrics.jsonl`).
 
 use std::collections::BTreeMap;
@@ -176,6 +178,59 @@ fn table(groups: &[Group]) -> String {
 }
 
 /// Mean and band (95 % CI) of a per-episode curve sampled at `xs`.
+/// The option values the learned option policies chose on, per method and
+/// dataset: at how many decisions `V(s, look) > V(s, navigate)`, and the
+/// distribution of that gap (at every decision, and at each episode's
+/// first). Empty when no record carries values.
+fn value_gaps(groups: &[Group]) -> String {
+    let mut s = String::new();
+    for g in groups {
+        let mut gaps = Vec::new();
+        let mut first = Vec::new();
+        let mut looks = 0usize;
+        for e in &g.episodes {
+            for (k, m) in e.macros.iter().enumerate() {
+                if let Some(v) = m.values {
+                    let gap = f64::from(v[1]) - f64::from(v[0]);
+                    gaps.push(gap);
+                    if k == 0 {
+                        first.push(gap);
+                    }
+                    looks += usize::from(m.option == Some(1));
+                }
+            }
+        }
+        if gaps.is_empty() {
+            continue;
+        }
+        if s.is_empty() {
+            s += "\n| Method | Dataset | Decisions | Look-around taken | V(look) > V(nav) | gap median | gap 5 % / 95 % | gap at the first decision |\n|---|---|---|---|---|---|---|---|\n";
+        }
+        let above = gaps.iter().filter(|&&x| x > 0.0).count();
+        gaps.sort_by(f64::total_cmp);
+        let q = |p: f64| gaps[((gaps.len() - 1) as f64 * p).round() as usize];
+        let (fm, fci) = mean_ci(&first);
+        s += &format!(
+            "| {} | {} | {} | {} | {} ({:.1} %) | {:+.4} | {:+.4} / {:+.4} | {:+.4} ± {:.4} |\n",
+            g.method,
+            g.dataset,
+            gaps.len(),
+            looks,
+            above,
+            100.0 * above as f64 / gaps.len() as f64,
+            q(0.5),
+            q(0.05),
+            q(0.95),
+            fm,
+            fci
+        );
+    }
+    if !s.is_empty() {
+        s += "\nGap = V(s, look around) - V(s, navigate) at each decision (every macro-step: keep or choose), in the values' unit (discounted coverage fraction); the greedy policy over options chooses look-around only where it is positive.\n";
+    }
+    s
+}
+
 fn curve(
     groups: &Group,
     xs: &[usize],
@@ -476,7 +531,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     let groups = load(&a.dirs)?;
     let out = a.out.clone().unwrap_or_else(|| a.dirs[0].clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let t = table(&groups);
+    let t = table(&groups) + &value_gaps(&groups);
     crate::write_atomic(&out.join("table.md"), t.as_bytes())?;
     print!("{t}");
     let steps = groups
@@ -567,6 +622,61 @@ pub fn run(a: &ReportArgs) -> Result<()> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    /// An episode record whose macro-actions carry `values` (None = no
+    /// values recorded), each taking option `options[k]`.
+    fn episode_with(values: &[Option<[f32; 2]>], options: &[u8]) -> EpisodeRecord {
+        let macros: Vec<String> = values
+            .iter()
+            .zip(options)
+            .enumerate()
+            .map(|(k, (v, o))| {
+                let v = v.map_or(String::new(), |v| format!(",\"values\":[{},{}]", v[0], v[1]));
+                format!("{{\"step\":{k},\"option\":{o},\"action\":{{\"Rotate\":{{\"angle_rad\":1.0}}}},\"status\":\"Done\",\"steps\":1,\"reward\":0.0{v}}}")
+            })
+            .collect();
+        let json = format!(
+            "{{\"method\":\"full\",\"dataset\":\"d\",\"scene\":\"s\",\"index\":0,\"seed\":0,\"start\":{{\"x\":0,\"z\":0,\"yaw\":0}},\"explorable_m2\":1,\"coverage\":[0.5],\"coverage_m2\":[0.5],\"forward_actions\":[0],\"path_m\":[0],\"trajectory\":[[0,0]],\"macros\":[{}],\"ended\":\"budget\",\"steps_taken\":1,\"final_map\":{{\"rows\":1,\"cols\":1,\"cell_m\":0.05,\"origin_x\":0,\"origin_z\":0,\"rle\":[]}}}}",
+            macros.join(",")
+        );
+        serde_json::from_str(&json).unwrap()
+    }
+
+    #[test]
+    fn value_gaps_count_and_order_the_recorded_option_values() {
+        // Gaps (look - nav): +0.25, -0.5, -0.25 in one episode, -0.75 in
+        // a second, whose other macro-step has no values.
+        let e1 = episode_with(
+            &[Some([0.0, 0.25]), Some([1.0, 0.5]), Some([0.5, 0.25])],
+            &[1, 0, 0],
+        );
+        let e2 = episode_with(&[Some([1.0, 0.25]), None], &[0, 1]);
+        let g = Group {
+            method: "full".into(),
+            dataset: "d".into(),
+            episodes: vec![e1, e2],
+        };
+        let t = value_gaps(std::slice::from_ref(&g));
+        let row = t.lines().find(|l| l.starts_with("| full")).unwrap();
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        // Decisions, look-arounds taken among them, gaps above zero.
+        assert_eq!(cells[3], "4");
+        assert_eq!(cells[4], "1");
+        assert_eq!(cells[5], "1 (25.0 %)");
+        // Sorted gaps -0.75, -0.5, -0.25, +0.25: the median index rounds
+        // (3 * 0.5 = 1.5 -> 2), 5 % -> index 0, 95 % -> index 3.
+        assert_eq!(cells[6], "-0.2500");
+        assert_eq!(cells[7], "-0.7500 / +0.2500");
+        // First decisions: +0.25 and -0.75, mean -0.25.
+        assert!(cells[8].starts_with("-0.2500 ± "), "{}", cells[8]);
+        // Records without values give no table.
+        let plain = Group {
+            method: "frontier".into(),
+            dataset: "d".into(),
+            episodes: vec![episode_with(&[None], &[0])],
+        };
+        assert_eq!(value_gaps(&[plain]), "");
+    }
 
     #[test]
     fn a_training_curve_is_the_trailing_mean_of_finished_episodes() {

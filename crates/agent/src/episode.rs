@@ -27,6 +27,11 @@ pub struct MacroRecord {
     pub steps: usize,
     /// Coverage gained, fraction of the explorable area.
     pub reward: f64,
+    /// For learned option policies, the option values `V(s, w)` at the
+    /// decision that started it (navigate, look around): what the greedy
+    /// choice was made on. Absent for other methods and older records.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub values: Option<[f32; 2]>,
 }
 
 /// The final map as a class per cell, run-length encoded row-major.
@@ -191,7 +196,24 @@ impl Recorder {
             status: o.status,
             steps: o.steps,
             reward: o.reward,
+            values: None,
         });
+    }
+
+    /// Records a macro-action of a learned option policy with the option
+    /// values it was chosen on.
+    pub fn macro_action_valued(
+        &mut self,
+        step: usize,
+        option: u8,
+        action: MacroAction,
+        o: &MacroOutcome,
+        values: [f32; 2],
+    ) {
+        self.macro_action(step, Some(option), action, o);
+        if let Some(m) = self.macros.last_mut() {
+            m.values = Some(values);
+        }
     }
 
     /// Finishes the record, padding the curves to `budget` steps.

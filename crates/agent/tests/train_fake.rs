@@ -247,6 +247,34 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
 }
 
 #[test]
+fn a_greedy_option_policy_records_the_values_it_chose_on() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let mut t = trainer(Method::Full);
+    t.start(&ep).expect("start");
+    t.iterate(&ep, &stop).expect("iterate");
+    let mut policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
+        .expect("policy");
+    let mut e = env();
+    e.reset(&ep(0)).expect("reset");
+    let mut rec = agent::episode::Recorder::default();
+    policy
+        .run(&mut e, &MacroConfig::default(), &mut rec, 5)
+        .expect("run");
+    let r = rec.finish("full", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+    assert!(!r.macros.is_empty());
+    for m in &r.macros {
+        let v = m.values.expect("every decision records its option values");
+        assert!(v.iter().all(|x| x.is_finite()), "{v:?}");
+    }
+    // The first option is the greedy argmax of the values recorded with it
+    // (epsilon 0; later ones may be kept rather than chosen).
+    let (first, v) = (&r.macros[0], r.macros[0].values.unwrap_or_default());
+    assert_eq!(first.option, Some(u8::from(v[1] > v[0])), "{v:?}");
+}
+
+#[test]
 fn a_non_finite_loss_stops_the_update_with_a_typed_error() {
     for method in [Method::Full, Method::Atomic] {
         let probe = env();

@@ -118,7 +118,7 @@ impl PolicyAgent {
             let m = macro_for(self.method, env.map(), d.option, &d.a);
             let start = env.steps();
             let o = runner.run(env, m, |_, r| rec.step(r));
-            rec.macro_action(start, Some(d.option as u8), m, &o);
+            rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values());
         }
         Ok(())
     }

@@ -1334,6 +1334,13 @@ pub(crate) struct HeadVals {
     look: (Vec<f32>, Vec<f32>),
 }
 
+impl HeadVals {
+    /// The option values `V(s, w)` (navigate, look around).
+    pub(crate) fn values(&self) -> [f32; 2] {
+        self.values
+    }
+}
+
 /// Mean reward per step of a rollout and the fraction of its steps that
 /// looked around (0 for the atomic method, whose steps are all recorded
 /// under option 0).

@@ -419,23 +419,18 @@ mod tests {
         }
         let mut grads = Grads::new();
         g.backward(total, &mut grads).unwrap();
-        for name in [
-            "head.value.weight",
-            "head.beta.bias",
-            "head.nav_log_std",
-            "head.look_mean.weight",
-            "trunk.weight",
-            "map.0.weight",
-        ] {
-            let id = store.id(name).unwrap();
-            let gr = grads
-                .get(id)
-                .unwrap_or_else(|| panic!("no gradient for {name}"));
-            assert!(
-                gr.data().iter().any(|&v| v != 0.0),
-                "zero gradient for {name}"
-            );
-        }
+        assert_gradients(
+            &store,
+            &grads,
+            &[
+                "head.value.weight",
+                "head.beta.bias",
+                "head.nav_log_std",
+                "head.look_mean.weight",
+                "trunk.weight",
+                "map.0.weight",
+            ],
+        );
         // Features without an RGB branch are refused, and the other way round.
         let mut g = Graph::no_grad(&store, Workspace::new());
         let mv = g.input(Tensor::zeros(&[1, 5, 128, 128]));
@@ -474,21 +469,33 @@ mod tests {
         let total = g.add(sv, sl).unwrap();
         let mut grads = Grads::new();
         g.backward(total, &mut grads).unwrap();
-        for name in [
-            "head.value.weight",
-            "head.logits.bias",
-            "trunk.weight",
-            "map.0.weight",
-        ] {
-            let id = store.id(name).unwrap();
-            assert!(
-                grads.get(id).unwrap().data().iter().any(|&v| v != 0.0),
-                "{name}"
-            );
-        }
+        assert_gradients(
+            &store,
+            &grads,
+            &[
+                "head.value.weight",
+                "head.logits.bias",
+                "trunk.weight",
+                "map.0.weight",
+            ],
+        );
         let mut g = Graph::no_grad(&store, Workspace::new());
         let mv = g.input(maps);
         assert!(net.forward(&mut g, mv, None).is_err(), "no option heads");
+    }
+
+    /// Every parameter named has a gradient with a non-zero entry.
+    fn assert_gradients(store: &ParamStore, grads: &Grads, names: &[&str]) {
+        for name in names {
+            let id = store.id(name).unwrap();
+            let gr = grads
+                .get(id)
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            assert!(
+                gr.data().iter().any(|&v| v != 0.0),
+                "zero gradient for {name}"
+            );
+        }
     }
 
     #[test]

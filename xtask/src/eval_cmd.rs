@@ -78,6 +78,12 @@ pub struct EvalArgs {
     /// Also write the table and figures (`cargo xtask report DIR`) when done.
     #[arg(long)]
     pub report: bool,
+    /// Name of the method in the results, table and figure names (default:
+    /// the method's, or `NAME-epsE`): to tell apart runs of one method,
+    /// e.g. `full-150` and `full-750`, in one report. Letters, digits,
+    /// `.`, `_` and `-`.
+    #[arg(long)]
+    pub label: Option<String>,
 }
 
 /// `results.json`.
@@ -240,6 +246,17 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             None
         }
     };
+    if let Some(l) = &a.label {
+        if l.is_empty()
+            || !l
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))
+        {
+            bail!("--label must be letters, digits, '.', '_' or '-', got {l:?}");
+        }
+    }
+    // The name the results carry; `a.method` still says what runs.
+    let name = a.label.clone().unwrap_or_else(|| a.method.clone());
     let a = &a;
     if policy.is_none() && !METHODS.contains(&a.method.as_str()) {
         bail!(
@@ -296,7 +313,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
-    bar.set_prefix(format!("{} on {}/{:?}", a.method, ds.name, a.split));
+    bar.set_prefix(format!("{name} on {}/{:?}", ds.name, a.split));
     let records: Vec<Result<EpisodeRecord>> = jobs
         .par_iter()
         .map(|job| {
@@ -308,7 +325,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
                 .filter(|_| a.resume)
                 .and_then(|b| serde_json::from_slice::<EpisodeRecord>(&b).ok())
             {
-                if r.method == a.method
+                if r.method == name
                     && r.seed == a.seed
                     && r.coverage.len() == a.steps
                     && r.start == *start
@@ -317,8 +334,9 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
                     return Ok(r);
                 }
             }
-            let r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_ref())
+            let mut r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_ref())
                 .with_context(|| format!("{} episode {i}", asset.scene.name()))?;
+            r.method.clone_from(&name);
             crate::write_atomic(&path, &serde_json::to_vec(&r)?)?;
             bar.inc(1);
             bar.set_message(format!(
@@ -333,7 +351,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let mut episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
     episodes.sort_by(|x, y| (&x.scene, x.index).cmp(&(&y.scene, y.index)));
     let results = Results {
-        method: a.method.clone(),
+        method: name.clone(),
         dataset: ds.name.clone(),
         split: format!("{:?}", a.split).to_lowercase(),
         steps: a.steps,
@@ -353,7 +371,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     eprintln!(
         "{} episodes of {} on {}/{}: mean coverage {:.3} at {} steps, {:.3} at {} steps; wrote {}",
         results.episodes.len(),
-        a.method,
+        results.method,
         results.dataset,
         results.split,
         mean(a.steps.min(500) - 1),

@@ -101,6 +101,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             resume: a.resume,
             report: false,
             epsilon: 0.0,
+            label: None,
         })?;
         dirs.push(out);
     }

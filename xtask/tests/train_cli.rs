@@ -28,9 +28,9 @@ rgb = false
 "#;
 
 /// `eval --checkpoint RUN` on one start per test house, 40 steps, into
-/// `ev`; its results.json.
-fn eval_40_steps(run_dir: &Path, ev: &Path) -> serde_json::Value {
-    let (ok, _, err) = run(&[
+/// `ev`, with `extra` arguments; its results.json.
+fn eval_40_steps(run_dir: &Path, ev: &Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
         "eval",
         "--checkpoint",
         s(run_dir),
@@ -45,7 +45,9 @@ fn eval_40_steps(run_dir: &Path, ev: &Path) -> serde_json::Value {
         "--out",
         s(ev),
         "--quiet",
-    ]);
+    ];
+    args.extend_from_slice(extra);
+    let (ok, _, err) = run(&args);
     assert!(ok, "{err}");
     serde_json::from_slice(&std::fs::read(ev.join("results.json")).expect("results")).expect("json")
 }
@@ -119,13 +121,25 @@ fn killed_run_resumes_and_finishes() {
     assert!(ok && stdout.contains("complete"), "{stdout}");
     // The trained policy evaluates.
     let ev = d.join("eval");
-    let r = eval_40_steps(&out, &ev);
+    let r = eval_40_steps(&out, &ev, &[]);
     assert_eq!(r["method"], "full");
     let eps = r["episodes"].as_array().expect("episodes");
     assert!(!eps.is_empty());
-    assert!(eps.iter().all(|e| e["macros"]
-        .as_array()
-        .is_some_and(|m| m.iter().all(|x| !x["option"].is_null()))));
+    // Every macro-step has its option and the option values it was chosen on.
+    assert!(eps.iter().all(|e| e["macros"].as_array().is_some_and(|m| m
+        .iter()
+        .all(|x| !x["option"].is_null() && x["values"].as_array().is_some_and(|v| v.len() == 2)))));
+    // A label names the same policy's results, on the same episodes.
+    let labelled = eval_40_steps(&out, &d.join("eval-labelled"), &["--label", "full-6"]);
+    assert_eq!(labelled["method"], "full-6");
+    let le = labelled["episodes"].as_array().expect("episodes");
+    assert!(le.iter().all(|e| e["method"] == "full-6"));
+    assert_eq!(le.len(), eps.len());
+    for (x, y) in le.iter().zip(eps) {
+        assert_eq!((&x["scene"], &x["start"]), (&y["scene"], &y["start"]));
+    }
+    let (ok, _, err) = run(&["eval", "--label", "a/b", "--out", s(&d.join("bad"))]);
+    assert!(!ok && err.contains("--label"), "{err}");
     std::fs::remove_dir_all(&d).ok();
 }
 
@@ -251,7 +265,7 @@ fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
     assert_eq!(meta.counters.atomic_steps, 2 * 60);
     assert_eq!(meta.counters.updates, 60 / 3);
     let ev = d.join("eval");
-    let r = eval_40_steps(&out, &ev);
+    let r = eval_40_steps(&out, &ev, &[]);
     assert_eq!(r["method"], "atomic");
     let eps = r["episodes"].as_array().expect("episodes");
     assert!(!eps.is_empty());

@@ -103,6 +103,30 @@ fn navigation_reaches_a_goal_through_the_door() {
 }
 
 #[test]
+fn arbitrary_goals_are_navigated_to_the_end_frontier_goals_stop_when_seen() {
+    let goal = (64, 98); // behind the inner wall, far from any frontier at the start
+    let base = MacroConfig {
+        max_steps: 400,
+        ..MacroConfig::default()
+    };
+    let run = |cfg: MacroConfig| {
+        let mut env = two_rooms(1000);
+        env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
+        MacroRunner::new(cfg).run(&mut env, MacroAction::Navigate { goal }, |_, _| {})
+    };
+    let arbitrary = run(agent::oc::Method::Arbitrary.macro_config(&base));
+    assert_eq!(arbitrary.status, MacroStatus::Done, "{arbitrary:?}");
+    // A frontier method's navigation to the same cell ends as soon as no
+    // frontier is left near it, long before arriving.
+    let full = run(agent::oc::Method::Full.macro_config(&base));
+    assert_eq!(full.status, MacroStatus::Explored, "{full:?}");
+    assert!(
+        full.steps < arbitrary.steps / 4,
+        "{full:?} vs {arbitrary:?}"
+    );
+}
+
+#[test]
 fn unreachable_goals_are_blacklisted() {
     let mut env = two_rooms(1000);
     env.reset(&at(&env, 64, 30, 0.0)).expect("reset");

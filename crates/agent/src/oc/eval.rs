@@ -92,7 +92,7 @@ impl PolicyAgent {
         if self.method.is_atomic() {
             return self.run_atomic(env, rec, &mut rng);
         }
-        let mut runner = MacroRunner::new(*macro_cfg);
+        let mut runner = MacroRunner::new(self.method.macro_config(macro_cfg));
         let mut option = None;
         let nc = self.net.config;
         // Every macro-action takes at least one step or ends the episode,

@@ -89,6 +89,18 @@ impl Method {
         }
     }
 
+    /// The macro-action settings it runs with, from `base`: the
+    /// arbitrary-goal baseline navigates to its goal until it arrives,
+    /// stalls, finds it unreachable or uses the step cap, since its goals
+    /// are not frontier cells and "the frontier near the goal was seen"
+    /// would end nearly every one of its navigations after one step.
+    pub fn macro_config(self, base: &MacroConfig) -> MacroConfig {
+        MacroConfig {
+            stop_when_explored: base.stop_when_explored && self != Method::Arbitrary,
+            ..*base
+        }
+    }
+
     /// Whether it acts with atomic actions rather than options.
     pub fn is_atomic(self) -> bool {
         self == Method::Atomic
@@ -477,6 +489,7 @@ impl<E: PolicyEnv> Trainer<E> {
         macro_cfg: MacroConfig,
     ) -> Result<Trainer<E>, TrainError> {
         config.validate()?;
+        let macro_cfg = method.macro_config(&macro_cfg);
         if envs.len() != config.envs {
             return Err(TrainError::Mismatch(format!(
                 "{} environments given, envs = {}",

@@ -272,6 +272,19 @@ fn a_greedy_option_policy_records_the_values_it_chose_on() {
     // (epsilon 0; later ones may be kept rather than chosen).
     let (first, v) = (&r.macros[0], r.macros[0].values.unwrap_or_default());
     assert_eq!(first.option, Some(u8::from(v[1] > v[0])), "{v:?}");
+    // With one option allowed the values decide nothing: none recorded.
+    let mut t = trainer(Method::Disabled);
+    t.start(&ep).expect("start");
+    let mut policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
+        .expect("policy");
+    let mut e = env();
+    e.reset(&ep(0)).expect("reset");
+    let mut rec = agent::episode::Recorder::default();
+    policy
+        .run(&mut e, &MacroConfig::default(), &mut rec, 5)
+        .expect("run");
+    let r = rec.finish("disabled", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+    assert!(!r.macros.is_empty() && r.macros.iter().all(|m| m.values.is_none()));
 }
 
 #[test]

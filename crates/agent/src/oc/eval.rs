@@ -8,7 +8,7 @@ use nn::{ParamStore, Rng, Workspace};
 
 use crate::episode::Recorder;
 use crate::macros::{MacroConfig, MacroRunner};
-use crate::oc::act::sample_categorical;
+use crate::oc::act::{sample_categorical, LOOK};
 use crate::oc::net::OptionCriticNet;
 use crate::oc::train::{
     atomic_heads_of, decide, heads_of, macro_for, observe_env, read_checkpoint_meta,
@@ -118,7 +118,12 @@ impl PolicyAgent {
             let m = macro_for(self.method, env.map(), d.option, &d.a);
             let start = env.steps();
             let o = runner.run(env, m, |_, r| rec.step(r));
-            rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values());
+            if self.method.allowed()[LOOK] {
+                rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values());
+            } else {
+                // One option only: its values decide nothing.
+                rec.macro_action(start, Some(d.option as u8), m, &o);
+            }
         }
         Ok(())
     }

@@ -27,7 +27,7 @@ pub struct MacroRecord {
     pub steps: usize,
     /// Coverage gained, fraction of the explorable area.
     pub reward: f64,
-    /// For learned option policies, the option values `V(s, w)` at the
+    /// For learned policies with both options, the option values `V(s, w)` at the
     /// decision that started it (navigate, look around): what the greedy
     /// choice was made on. Absent for other methods and older records.
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -246,14 +246,12 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
     assert!(d.restore(&bytes).is_err());
 }
 
-#[test]
-fn a_greedy_option_policy_records_the_values_it_chose_on() {
-    let probe = env();
-    let ep = episode(&probe);
-    let stop = AtomicBool::new(false);
-    let mut t = trainer(Method::Full);
-    t.start(&ep).expect("start");
-    t.iterate(&ep, &stop).expect("iterate");
+/// One 120-step fake episode of `t`'s checkpoint as a policy (seed 5).
+fn greedy_episode(
+    t: &Trainer<FakeEnv>,
+    ep: &impl Fn(u64) -> AgentPose,
+    name: &str,
+) -> agent::EpisodeRecord {
     let mut policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
         .expect("policy");
     let mut e = env();
@@ -262,7 +260,18 @@ fn a_greedy_option_policy_records_the_values_it_chose_on() {
     policy
         .run(&mut e, &MacroConfig::default(), &mut rec, 5)
         .expect("run");
-    let r = rec.finish("full", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+    rec.finish(name, "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120)
+}
+
+#[test]
+fn a_greedy_option_policy_records_the_values_it_chose_on() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let mut t = trainer(Method::Full);
+    t.start(&ep).expect("start");
+    t.iterate(&ep, &stop).expect("iterate");
+    let r = greedy_episode(&t, &ep, "full");
     assert!(!r.macros.is_empty());
     for m in &r.macros {
         let v = m.values.expect("every decision records its option values");
@@ -275,15 +284,7 @@ fn a_greedy_option_policy_records_the_values_it_chose_on() {
     // With one option allowed the values decide nothing: none recorded.
     let mut t = trainer(Method::Disabled);
     t.start(&ep).expect("start");
-    let mut policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
-        .expect("policy");
-    let mut e = env();
-    e.reset(&ep(0)).expect("reset");
-    let mut rec = agent::episode::Recorder::default();
-    policy
-        .run(&mut e, &MacroConfig::default(), &mut rec, 5)
-        .expect("run");
-    let r = rec.finish("disabled", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+    let r = greedy_episode(&t, &ep, "disabled");
     assert!(!r.macros.is_empty() && r.macros.iter().all(|m| m.values.is_none()));
 }
 

@@ -179,7 +179,7 @@ pub fn run_episode(
             let seed = job.seed
                 ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
                 ^ name_hash(job.asset.scene.name());
-            agent.run(&mut env, &MacroConfig::default(), &mut rec, seed)?;
+            agent.run(&mut env, &mut rec, seed)?;
         }
         (other, None) => bail!(
             "unknown method {other:?} (known: {}; learned methods need --checkpoint)",

@@ -14,7 +14,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use agent::oc::{Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
-use agent::{EnvConfig, Episode, ExploreEnv, MacroConfig};
+use agent::{EnvConfig, Episode, ExploreEnv};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
@@ -196,7 +196,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let envs = (0..cfg.envs)
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
         .collect::<std::result::Result<Vec<_>, _>>()?;
-    let mut t = Trainer::new(cfg, method, envs, MacroConfig::default())?;
+    let mut t = Trainer::new(cfg, method, envs)?;
     if a.resume && ckpt.exists() {
         let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
         // Refuses another method or configuration, naming why.

@@ -151,6 +151,8 @@ fn bad_configurations_name_the_key() {
         ("gamma = 1.5\n", "gamma"),
         ("[net]\nmap_input = 100\n", "net.map_input"),
         ("[epsilon]\nstart = -1.0\n", "epsilon.start"),
+        ("[macros]\nmax_steps = 0\n", "macros.max_steps"),
+        ("[macros]\nstop_when_seen = false\n", "stop_when_seen"),
     ] {
         let cfg = d.join("bad.toml");
         std::fs::write(&cfg, text).expect("config");

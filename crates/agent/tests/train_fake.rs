@@ -6,7 +6,7 @@ use std::sync::atomic::AtomicBool;
 
 use agent::fake::{FakeEnv, FakeWorld};
 use agent::oc::{Method, NetConfig, TrainConfig, Trainer, UpdateMetrics};
-use agent::{Env, EnvConfig, MacroConfig};
+use agent::{Env, EnvConfig};
 use sim::AgentPose;
 
 fn env() -> FakeEnv {
@@ -58,7 +58,7 @@ fn episode(envs: &FakeEnv) -> impl Fn(u64) -> AgentPose + '_ {
 
 /// A trainer of `method` over two fake environments.
 fn trainer(method: Method) -> Trainer<FakeEnv> {
-    Trainer::new(config(), method, vec![env(), env()], MacroConfig::default()).expect("trainer")
+    Trainer::new(config(), method, vec![env(), env()]).expect("trainer")
 }
 
 fn run(method: Method, updates: usize) -> (Vec<UpdateMetrics>, Vec<u8>) {
@@ -145,7 +145,7 @@ fn bad_config_values_name_their_key() {
     let mut c = config();
     c.net.map_input = 64;
     assert_eq!(c.validate().expect_err("map").key, "net.map_input");
-    let r = Trainer::new(config(), Method::Full, vec![env()], MacroConfig::default());
+    let r = Trainer::new(config(), Method::Full, vec![env()]);
     assert!(r.is_err(), "one environment for envs = 2");
 }
 
@@ -233,9 +233,7 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
         let mut e = env();
         e.reset(&ep(0)).expect("reset");
         let mut rec = agent::episode::Recorder::default();
-        policy
-            .run(&mut e, &MacroConfig::default(), &mut rec, 5)
-            .expect("run");
+        policy.run(&mut e, &mut rec, 5).expect("run");
         assert_eq!(e.steps(), 120, "runs to the budget");
         let r = rec.finish("atomic", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
         assert_eq!(r.steps_taken, 120, "one record per atomic step");
@@ -257,9 +255,7 @@ fn greedy_episode(
     let mut e = env();
     e.reset(&ep(0)).expect("reset");
     let mut rec = agent::episode::Recorder::default();
-    policy
-        .run(&mut e, &MacroConfig::default(), &mut rec, 5)
-        .expect("run");
+    policy.run(&mut e, &mut rec, 5).expect("run");
     rec.finish(name, "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120)
 }
 
@@ -311,4 +307,33 @@ fn a_non_finite_loss_stops_the_update_with_a_typed_error() {
             "{method:?}: the failing mini-batch applied nothing"
         );
     }
+}
+
+#[test]
+fn a_checkpoint_evaluates_with_the_macro_settings_it_was_trained_with() {
+    let probe = env();
+    let ep = episode(&probe);
+    let longest = |t: &Trainer<FakeEnv>| {
+        let r = greedy_episode(t, &ep, "disabled");
+        r.macros
+            .iter()
+            .map(|m| m.steps)
+            .max()
+            .expect("macro-actions")
+    };
+    let mut t = trainer(Method::Disabled);
+    t.start(&ep).expect("start");
+    assert!(
+        longest(&t) > 3,
+        "the default cap (50) lets navigations run longer"
+    );
+    let mut cfg = config();
+    cfg.macros.max_steps = 3;
+    let mut t = Trainer::new(cfg, Method::Disabled, vec![env(), env()]).expect("trainer");
+    assert_eq!(t.macro_config().max_steps, 3);
+    t.start(&ep).expect("start");
+    let policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
+        .expect("policy");
+    assert_eq!(policy.macros, cfg.macros);
+    assert!(longest(&t) <= 3);
 }

@@ -19,6 +19,8 @@ use crate::oc::train::{
 pub struct PolicyAgent {
     /// The method it was trained as.
     pub method: Method,
+    /// The macro-action settings it was trained with.
+    pub macros: MacroConfig,
     net: OptionCriticNet,
     store: ParamStore,
     ws: Workspace,
@@ -35,6 +37,7 @@ impl Clone for PolicyAgent {
     fn clone(&self) -> Self {
         PolicyAgent {
             method: self.method,
+            macros: self.macros,
             net: self.net.clone(),
             store: self.store.clone(),
             ws: Workspace::new(),
@@ -67,6 +70,7 @@ impl PolicyAgent {
         }
         Ok(PolicyAgent {
             method: meta.method,
+            macros: meta.config.macros,
             net,
             store,
             ws: Workspace::new(),
@@ -77,14 +81,15 @@ impl PolicyAgent {
 
     /// Runs `env` (already reset) to the end of its budget, recording every
     /// step and macro-action (with the option taken: 0 navigate, 1 look
-    /// around). `seed` drives terminations and sampled actions.
+    /// around), with the macro-action settings of its training
+    /// ([`PolicyAgent::macros`]). `seed` drives terminations and sampled
+    /// actions.
     ///
     /// # Errors
     /// The environment does not fit the network (map size, camera).
     pub fn run<E: PolicyEnv>(
         &mut self,
         env: &mut E,
-        macro_cfg: &MacroConfig,
         rec: &mut Recorder,
         seed: u64,
     ) -> Result<(), TrainError> {
@@ -92,7 +97,7 @@ impl PolicyAgent {
         if self.method.is_atomic() {
             return self.run_atomic(env, rec, &mut rng);
         }
-        let mut runner = MacroRunner::new(self.method.macro_config(macro_cfg));
+        let mut runner = MacroRunner::new(self.method.macro_config(&self.macros));
         let mut option = None;
         let nc = self.net.config;
         // Every macro-action takes at least one step or ends the episode,

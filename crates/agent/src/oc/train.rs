@@ -166,6 +166,10 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// The network.
     pub net: NetConfig,
+    /// The macro-actions (navigation step cap, arrival, stall and
+    /// "frontier seen" stops); evaluation of the trained policy uses the
+    /// same.
+    pub macros: MacroConfig,
 }
 
 impl Default for TrainConfig {
@@ -191,6 +195,7 @@ impl Default for TrainConfig {
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
+            macros: MacroConfig::default(),
         }
     }
 }
@@ -295,6 +300,16 @@ impl TrainConfig {
         }
         if !n.init_log_std.is_finite() {
             return bad("net.init_log_std", "must be finite");
+        }
+        let m = &self.macros;
+        if m.max_steps == 0 {
+            return bad("macros.max_steps", "must be at least 1");
+        }
+        if !(m.reach_radius_cells > 0.0 && m.reach_radius_cells.is_finite()) {
+            return bad("macros.reach_radius_cells", "must be positive");
+        }
+        if m.stall_steps == 0 {
+            return bad("macros.stall_steps", "must be at least 1");
         }
         Ok(())
     }
@@ -486,10 +501,9 @@ impl<E: PolicyEnv> Trainer<E> {
         config: TrainConfig,
         method: Method,
         envs: Vec<E>,
-        macro_cfg: MacroConfig,
     ) -> Result<Trainer<E>, TrainError> {
         config.validate()?;
-        let macro_cfg = method.macro_config(&macro_cfg);
+        let macro_cfg = method.macro_config(&config.macros);
         if envs.len() != config.envs {
             return Err(TrainError::Mismatch(format!(
                 "{} environments given, envs = {}",

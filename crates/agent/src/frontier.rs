@@ -22,6 +22,9 @@ pub struct FrontierChooser {
     region: Vec<u32>,
     sizes: Vec<u32>,
     stack: Vec<(usize, usize)>,
+    hops: Vec<u32>,
+    queue: Vec<usize>,
+    candidates: Vec<(i64, usize, usize)>,
 }
 
 /// A chosen goal.
@@ -72,36 +75,7 @@ impl FrontierChooser {
     ) -> Option<FrontierGoal> {
         let g = *map.geometry();
         let (rows, cols) = (g.rows, g.cols);
-        self.blocked.clear();
-        self.blocked
-            .extend((0..rows * cols).map(|i| map.is_blocked(i / cols, i % cols)));
-        self.traversable.resize(rows * cols, false);
-        dilate_disk(
-            &self.blocked,
-            rows,
-            cols,
-            cfg.radius_cells,
-            &mut self.scratch,
-            &mut self.traversable,
-        );
-        for d in &mut self.traversable {
-            *d = !*d;
-        }
-        // The agent stands where it stands, whatever the dilation says: the
-        // cells around its centre that are not obstacles are free.
-        let k = 2i64;
-        for dr in -k..=k {
-            for dc in -k..=k {
-                let (r, c) = (agent.0 as i64 + dr, agent.1 as i64 + dc);
-                if dr * dr + dc * dc <= k * k
-                    && g.contains(r, c)
-                    && !self.blocked[r as usize * cols + c as usize]
-                {
-                    self.traversable[r as usize * cols + c as usize] = true;
-                }
-            }
-        }
-        self.label_regions(map);
+        self.prepare(map, agent, cfg);
         let mask = Mask::new(rows, cols, &self.traversable).ok()?;
         let frontier = map.layer(Layer::Frontier);
         let a = i64::from(cfg.approach_cells);
@@ -151,6 +125,128 @@ impl FrontierChooser {
         }
     }
 
+    /// The frontier cell of a region of at least `min_region_cells` that is
+    /// nearest to `target` (Euclidean) among those with a traversable cell
+    /// within `approach_cells` that the agent can reach (obstacles grown by
+    /// the radius, unknown cells free), with the reachable such cell nearest
+    /// to the agent: how a goal sampled anywhere on the map becomes a
+    /// frontier goal the agent can drive to. `distance` is the length of a
+    /// shortest 4-connected path to the approach cell, cells. `None` when no
+    /// frontier region is reachable.
+    pub fn nearest_to(
+        &mut self,
+        map: &MapState,
+        agent: (usize, usize),
+        target: (usize, usize),
+        cfg: &ChooserConfig,
+    ) -> Option<FrontierGoal> {
+        let g = *map.geometry();
+        let (rows, cols) = (g.rows, g.cols);
+        if agent.0 >= rows || agent.1 >= cols {
+            return None;
+        }
+        self.prepare(map, agent, cfg);
+        // Breadth-first path lengths from the agent over traversable cells.
+        self.hops.clear();
+        self.hops.resize(rows * cols, u32::MAX);
+        self.queue.clear();
+        let start = agent.0 * cols + agent.1;
+        if !self.traversable[start] {
+            return None;
+        }
+        self.hops[start] = 0;
+        self.queue.push(start);
+        let mut head = 0;
+        while let Some(&i) = self.queue.get(head) {
+            head += 1;
+            let (r, c) = (i / cols, i % cols);
+            let next = self.hops[i] + 1;
+            for (ok, j) in [
+                (r > 0, i.wrapping_sub(cols)),
+                (r + 1 < rows, i + cols),
+                (c > 0, i.wrapping_sub(1)),
+                (c + 1 < cols, i + 1),
+            ] {
+                if ok && self.traversable[j] && self.hops[j] == u32::MAX {
+                    self.hops[j] = next;
+                    self.queue.push(j);
+                }
+            }
+        }
+        let frontier = map.layer(Layer::Frontier);
+        self.candidates.clear();
+        for (fr, fc) in frontier.iter_ones() {
+            if self.sizes[self.region[fr * cols + fc] as usize] < cfg.min_region_cells {
+                continue;
+            }
+            let (dr, dc) = (fr as i64 - target.0 as i64, fc as i64 - target.1 as i64);
+            self.candidates.push((dr * dr + dc * dc, fr, fc));
+        }
+        self.candidates.sort_unstable();
+        let a = i64::from(cfg.approach_cells);
+        for &(_, fr, fc) in &self.candidates {
+            let mut best: Option<FrontierGoal> = None;
+            for dr in -a..=a {
+                for dc in -a..=a {
+                    let (r, c) = (fr as i64 + dr, fc as i64 + dc);
+                    if dr * dr + dc * dc > a * a || !g.contains(r, c) {
+                        continue;
+                    }
+                    let (r, c) = (r as usize, c as usize);
+                    let h = self.hops[r * cols + c];
+                    if h != u32::MAX && best.is_none_or(|b| f64::from(h) < b.distance) {
+                        best = Some(FrontierGoal {
+                            frontier: (fr, fc),
+                            approach: (r, c),
+                            distance: f64::from(h),
+                        });
+                    }
+                }
+            }
+            if best.is_some() {
+                return best;
+            }
+        }
+        None
+    }
+
+    /// Obstacles, traversable cells (obstacles grown by the radius, the
+    /// agent's own surroundings free) and frontier regions of `map`.
+    fn prepare(&mut self, map: &MapState, agent: (usize, usize), cfg: &ChooserConfig) {
+        let g = *map.geometry();
+        let (rows, cols) = (g.rows, g.cols);
+        self.blocked.clear();
+        self.blocked
+            .extend((0..rows * cols).map(|i| map.is_blocked(i / cols, i % cols)));
+        self.traversable.resize(rows * cols, false);
+        dilate_disk(
+            &self.blocked,
+            rows,
+            cols,
+            cfg.radius_cells,
+            &mut self.scratch,
+            &mut self.traversable,
+        );
+        for d in &mut self.traversable {
+            *d = !*d;
+        }
+        // The agent stands where it stands, whatever the dilation says: the
+        // cells around its centre that are not obstacles are free.
+        let k = 2i64;
+        for dr in -k..=k {
+            for dc in -k..=k {
+                let (r, c) = (agent.0 as i64 + dr, agent.1 as i64 + dc);
+                if dr * dr + dc * dc <= k * k
+                    && g.contains(r, c)
+                    && !self.blocked[r as usize * cols + c as usize]
+                {
+                    self.traversable[r as usize * cols + c as usize] = true;
+                }
+            }
+        }
+        self.label_regions(map);
+    }
+
     /// Labels 8-connected frontier regions; `sizes[label]` is the cell count
     /// (label 0 = not a frontier).
     fn label_regions(&mut self, map: &MapState) {
@@ -185,5 +281,82 @@ impl FrontierChooser {
             }
             self.sizes.push(n);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn map64() -> MapState {
+        let cfg = mapping::MapConfig {
+            size: 64,
+            ..mapping::MapConfig::default()
+        };
+        MapState::new(cfg, 0.0, 0.0).expect("map")
+    }
+
+    #[test]
+    fn goals_near_a_point_are_reachable_frontier_regions() {
+        let mut map = map64();
+        let cfg = ChooserConfig {
+            radius_cells: 1.0,
+            approach_cells: 3,
+            min_region_cells: 6,
+        };
+        let agent = (45, 45);
+        assert_eq!(map64().layer(Layer::Frontier).iter_ones().count(), 0);
+        // A closed box (rows and columns 6..=24) around a frontier region.
+        for i in 6..=24 {
+            for (r, c) in [(6, i), (24, i), (i, 6), (i, 24)] {
+                map.layer_mut(Layer::Occupancy).set(r, c);
+            }
+        }
+        let f = map.layer_mut(Layer::Frontier);
+        for c in 12..20 {
+            f.set(15, c); // inside the box: nearest to the target, unreachable
+            f.set(55, c); // outside: reachable, farther
+        }
+        for c in 28..30 {
+            f.set(15, c); // outside, near the target, but a 2-cell sliver
+        }
+        let mut chooser = FrontierChooser::default();
+        let g = chooser
+            .nearest_to(&map, agent, (15, 15), &cfg)
+            .expect("a reachable frontier");
+        assert_eq!(g.frontier, (55, 15), "{g:?}");
+        // Its approach cell is a cell within 3 of it whose path length from
+        // the agent (Manhattan on this open floor) is the smallest there.
+        let manhattan = |(r, c): (usize, usize)| (r.abs_diff(45) + c.abs_diff(45)) as f64;
+        let within = |(r, c): (usize, usize)| (r as i64 - 55).pow(2) + (c as i64 - 15).pow(2) <= 9;
+        let best = (50..60)
+            .flat_map(|r| (10..20).map(move |c| (r, c)))
+            .filter(|&p| within(p))
+            .map(manhattan)
+            .fold(f64::INFINITY, f64::min);
+        assert!(within(g.approach), "{g:?}");
+        assert_eq!(g.distance, manhattan(g.approach));
+        assert_eq!(g.distance, best, "{g:?}");
+        // The nearest frontier by plain distance is the unreachable one.
+        assert_eq!(
+            crate::oc::snap_to_frontier(&map, (15, 15)).map(|p| p.0),
+            Some(15)
+        );
+        // Open the box: now the inside region is the answer.
+        map.layer_mut(Layer::Occupancy).clear(24, 15);
+        map.layer_mut(Layer::Occupancy).clear(24, 16);
+        map.layer_mut(Layer::Occupancy).clear(24, 17);
+        let g = chooser
+            .nearest_to(&map, agent, (15, 15), &cfg)
+            .expect("goal");
+        assert_eq!(g.frontier, (15, 15), "{g:?}");
+        // Nothing reachable: none.
+        let mut shut = map.clone();
+        for i in 41..=49 {
+            for (r, c) in [(41, i), (49, i), (i, 41), (i, 49)] {
+                shut.layer_mut(Layer::Occupancy).set(r, c);
+            }
+        }
+        assert_eq!(chooser.nearest_to(&shut, agent, (15, 15), &cfg), None);
     }
 }

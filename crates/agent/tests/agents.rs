@@ -256,3 +256,44 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     );
     assert_eq!(r, r2);
 }
+
+#[test]
+fn reachable_snapping_wastes_few_navigations_on_unreachable_frontier_cells() {
+    use agent::oc::{Method, OptionRunner, Snap, NAVIGATE};
+    // The same sampled points, one navigation each, until 400 steps.
+    let points: Vec<[f32; 2]> = (0..200)
+        .map(|i| {
+            let t = i as f32 * 2.399_963; // golden angle: spread over the map
+            let r = ((i % 17) as f32 + 0.5) / 17.0;
+            [r * t.cos(), r * t.sin()]
+        })
+        .collect();
+    let run = |snap: Snap| {
+        let mut env = two_rooms(400);
+        env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
+        let mut runner = OptionRunner::new(Method::Full, &MacroConfig::default(), snap);
+        let (mut navs, mut failed) = (0, 0);
+        for a in &points {
+            if env.done() {
+                break;
+            }
+            let (m, o) = runner.run(&mut env, NAVIGATE, a, |_, _| {});
+            if matches!(m, MacroAction::Navigate { .. }) {
+                navs += 1;
+                failed += usize::from(o.status == MacroStatus::Unreachable);
+            }
+        }
+        (navs, failed)
+    };
+    let (navs_r, failed_r) = run(Snap::Reachable);
+    let (navs_c, failed_c) = run(Snap::Cell);
+    assert!(navs_r > 0 && navs_c > 0);
+    assert!(
+        failed_r * 10 <= navs_r,
+        "reachable: {failed_r} of {navs_r} navigations unreachable"
+    );
+    assert!(
+        failed_r * 3 < failed_c,
+        "reachable {failed_r}/{navs_r} vs cell {failed_c}/{navs_c}"
+    );
+}

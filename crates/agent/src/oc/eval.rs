@@ -7,12 +7,13 @@
 use nn::{ParamStore, Rng, Workspace};
 
 use crate::episode::Recorder;
-use crate::macros::{MacroConfig, MacroRunner};
+use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK};
 use crate::oc::net::OptionCriticNet;
+use crate::oc::options::{OptionRunner, Snap};
 use crate::oc::train::{
-    atomic_heads_of, decide, heads_of, macro_for, observe_env, read_checkpoint_meta,
-    rgb_features_of, Method, PolicyEnv, TrainError, ATOMIC,
+    atomic_heads_of, decide, heads_of, observe_env, read_checkpoint_meta, rgb_features_of, Method,
+    PolicyEnv, TrainError, ATOMIC,
 };
 
 /// A trained policy.
@@ -21,6 +22,8 @@ pub struct PolicyAgent {
     pub method: Method,
     /// The macro-action settings it was trained with.
     pub macros: MacroConfig,
+    /// The goal snapping it was trained with.
+    pub snap: Snap,
     net: OptionCriticNet,
     store: ParamStore,
     ws: Workspace,
@@ -38,6 +41,7 @@ impl Clone for PolicyAgent {
         PolicyAgent {
             method: self.method,
             macros: self.macros,
+            snap: self.snap,
             net: self.net.clone(),
             store: self.store.clone(),
             ws: Workspace::new(),
@@ -71,6 +75,7 @@ impl PolicyAgent {
         Ok(PolicyAgent {
             method: meta.method,
             macros: meta.config.macros,
+            snap: meta.config.snap,
             net,
             store,
             ws: Workspace::new(),
@@ -97,7 +102,7 @@ impl PolicyAgent {
         if self.method.is_atomic() {
             return self.run_atomic(env, rec, &mut rng);
         }
-        let mut runner = MacroRunner::new(self.method.macro_config(&self.macros));
+        let mut runner = OptionRunner::new(self.method, &self.macros, self.snap);
         let mut option = None;
         let nc = self.net.config;
         // Every macro-action takes at least one step or ends the episode,
@@ -120,9 +125,8 @@ impl PolicyAgent {
                 &mut rng,
             );
             option = Some(d.option);
-            let m = macro_for(self.method, env.map(), d.option, &d.a);
             let start = env.steps();
-            let o = runner.run(env, m, |_, r| rec.step(r));
+            let (m, o) = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
             if self.method.allowed()[LOOK] {
                 rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values());
             } else {

@@ -14,6 +14,7 @@ pub mod act;
 pub mod eval;
 pub mod loss;
 pub mod net;
+pub mod options;
 pub mod train;
 
 pub use act::{
@@ -26,6 +27,7 @@ pub use loss::{
     termination_loss, value_loss, value_targets, Transition,
 };
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
+pub use options::{OptionRunner, Snap};
 pub use train::{
     read_checkpoint_meta, CheckpointMeta, ConfigError, Counters, Method, PolicyEnv, TrainConfig,
     TrainError, Trainer, UpdateMetrics, ATOMIC,

@@ -25,16 +25,16 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::env::Env;
-use crate::macros::{MacroAction, MacroConfig, MacroRunner};
+use crate::macros::MacroConfig;
 use crate::oc::act::{
-    choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
-    terminates, EpsilonSchedule, LOOK, NAVIGATE,
+    choose_option, sample_categorical, sample_squashed, terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 use crate::oc::loss::{
     advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
     termination_loss, value_loss, value_targets, Transition,
 };
 use crate::oc::net::{NetConfig, OptionCriticNet, ATOMIC_ACTIONS};
+use crate::oc::options::{OptionRunner, Snap};
 
 /// The atomic actions in the order of the atomic network's logits.
 pub const ATOMIC: [sim::Action; ATOMIC_ACTIONS] = [
@@ -166,6 +166,11 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// The network.
     pub net: NetConfig,
+    /// How a navigation goal is snapped to the frontier (`reachable` or
+    /// `cell`); absent in checkpoints written before it existed, which
+    /// used `cell`.
+    #[serde(default = "Snap::legacy")]
+    pub snap: Snap,
     /// The macro-actions (navigation step cap, arrival, stall and
     /// "frontier seen" stops); evaluation of the trained policy uses the
     /// same.
@@ -195,6 +200,7 @@ impl Default for TrainConfig {
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
+            snap: Snap::Reachable,
             macros: MacroConfig::default(),
         }
     }
@@ -443,7 +449,7 @@ pub enum TrainError {
 
 struct Slot<E> {
     env: E,
-    runner: MacroRunner,
+    runner: OptionRunner,
     option: Option<usize>,
 }
 
@@ -527,7 +533,7 @@ impl<E: PolicyEnv> Trainer<E> {
             .into_iter()
             .map(|env| Slot {
                 env,
-                runner: MacroRunner::new(macro_cfg),
+                runner: OptionRunner::new(method, &config.macros, config.snap),
                 option: None,
             })
             .collect();
@@ -627,17 +633,15 @@ impl<E: PolicyEnv> Trainer<E> {
                 self.slots[i].option = Some(d.option);
                 actions.push((d.option, d.u, d.logp, d.a));
             }
-            let method = self.method;
             let outcomes: Vec<(f64, usize, bool, f64)> = self
                 .slots
                 .par_iter_mut()
                 .zip(&actions)
                 .map(|(s, (w, _, _, a))| {
-                    let m = macro_for(method, s.env.map(), *w, a);
                     let mut coverage = 0.0;
-                    let o = s
+                    let (_, o) = s
                         .runner
-                        .run(&mut s.env, m, |_, r| coverage = r.obs.coverage.ratio);
+                        .run(&mut s.env, *w, a, |_, r| coverage = r.obs.coverage.ratio);
                     (o.reward, o.steps, s.env.done(), coverage)
                 })
                 .collect();
@@ -1321,34 +1325,6 @@ pub(crate) fn decide(
         u: up,
         logp,
         a,
-    }
-}
-
-/// The macro-action of option `w` with squashed action `a` on `map`.
-pub(crate) fn macro_for(
-    method: Method,
-    map: &mapping::MapState,
-    w: usize,
-    a: &[f32],
-) -> MacroAction {
-    if w == LOOK {
-        return MacroAction::Rotate {
-            angle_rad: look_angle(a[0]),
-        };
-    }
-    let n = map.config().size;
-    let cell = goal_cell([a[0], a[1]], n, n);
-    let goal = if method == Method::Arbitrary {
-        Some(cell)
-    } else {
-        snap_to_frontier(map, cell)
-    };
-    match goal {
-        Some(goal) => MacroAction::Navigate { goal },
-        // No frontier left: look around instead of idling.
-        None => MacroAction::Rotate {
-            angle_rad: std::f32::consts::TAU,
-        },
     }
 }
 

@@ -129,10 +129,11 @@ impl FrontierChooser {
     /// nearest to `target` (Euclidean) among those with a traversable cell
     /// within `approach_cells` that the agent can reach (obstacles grown by
     /// the radius, unknown cells free), with the reachable such cell nearest
-    /// to the agent: how a goal sampled anywhere on the map becomes a
-    /// frontier goal the agent can drive to. `distance` is the length of a
-    /// shortest 4-connected path to the approach cell, cells. `None` when no
-    /// frontier region is reachable.
+    /// to the frontier cell (the frontier cell itself when it is reachable;
+    /// on ties, the one the agent reaches first): how a goal sampled
+    /// anywhere on the map becomes a frontier goal the agent can drive to.
+    /// `distance` is the length of a shortest 4-connected path to the
+    /// approach cell, cells. `None` when no frontier region is reachable.
     pub fn nearest_to(
         &mut self,
         map: &MapState,
@@ -185,26 +186,28 @@ impl FrontierChooser {
         self.candidates.sort_unstable();
         let a = i64::from(cfg.approach_cells);
         for &(_, fr, fc) in &self.candidates {
-            let mut best: Option<FrontierGoal> = None;
+            // (squared distance to the frontier cell, hops, cell)
+            let mut best: Option<(i64, u32, (usize, usize))> = None;
             for dr in -a..=a {
                 for dc in -a..=a {
                     let (r, c) = (fr as i64 + dr, fc as i64 + dc);
-                    if dr * dr + dc * dc > a * a || !g.contains(r, c) {
+                    let d2 = dr * dr + dc * dc;
+                    if d2 > a * a || !g.contains(r, c) {
                         continue;
                     }
                     let (r, c) = (r as usize, c as usize);
                     let h = self.hops[r * cols + c];
-                    if h != u32::MAX && best.is_none_or(|b| f64::from(h) < b.distance) {
-                        best = Some(FrontierGoal {
-                            frontier: (fr, fc),
-                            approach: (r, c),
-                            distance: f64::from(h),
-                        });
+                    if h != u32::MAX && best.is_none_or(|b| (d2, h) < (b.0, b.1)) {
+                        best = Some((d2, h, (r, c)));
                     }
                 }
             }
-            if best.is_some() {
-                return best;
+            if let Some((_, h, approach)) = best {
+                return Some(FrontierGoal {
+                    frontier: (fr, fc),
+                    approach,
+                    distance: f64::from(h),
+                });
             }
         }
         None
@@ -325,23 +328,25 @@ mod tests {
             .nearest_to(&map, agent, (15, 15), &cfg)
             .expect("a reachable frontier");
         assert_eq!(g.frontier, (55, 15), "{g:?}");
-        // Its approach cell is a cell within 3 of it whose path length from
-        // the agent (Manhattan on this open floor) is the smallest there.
-        let manhattan = |(r, c): (usize, usize)| (r.abs_diff(45) + c.abs_diff(45)) as f64;
-        let within = |(r, c): (usize, usize)| (r as i64 - 55).pow(2) + (c as i64 - 15).pow(2) <= 9;
-        let best = (50..60)
-            .flat_map(|r| (10..20).map(move |c| (r, c)))
-            .filter(|&p| within(p))
-            .map(manhattan)
-            .fold(f64::INFINITY, f64::min);
-        assert!(within(g.approach), "{g:?}");
-        assert_eq!(g.distance, manhattan(g.approach));
-        assert_eq!(g.distance, best, "{g:?}");
+        // Reachable itself: it is its own approach cell, at the path length
+        // from the agent (Manhattan on this open floor).
+        assert_eq!(g.approach, g.frontier, "{g:?}");
+        assert_eq!(g.distance, (10 + 30) as f64);
         // The nearest frontier by plain distance is the unreachable one.
         assert_eq!(
             crate::oc::snap_to_frontier(&map, (15, 15)).map(|p| p.0),
             Some(15)
         );
+        // Beside an obstacle: the grown obstacle covers the frontier cell;
+        // of the reachable cells one away, (54, 15) and (55, 16) are 39
+        // hops from the agent, (55, 14) 41: the first of the two.
+        map.layer_mut(Layer::Occupancy).set(56, 15);
+        let g = chooser
+            .nearest_to(&map, agent, (15, 15), &cfg)
+            .expect("goal");
+        assert_eq!((g.frontier, g.approach), ((55, 15), (54, 15)), "{g:?}");
+        assert_eq!(g.distance, 39.0);
+        map.layer_mut(Layer::Occupancy).clear(56, 15);
         // Open the box: now the inside region is the answer.
         map.layer_mut(Layer::Occupancy).clear(24, 15);
         map.layer_mut(Layer::Occupancy).clear(24, 16);

@@ -258,7 +258,7 @@ fn frontier_agent_finishes_a_small_simulated_house() {
 }
 
 #[test]
-fn reachable_snapping_wastes_few_navigations_on_unreachable_frontier_cells() {
+fn reachable_snapping_wastes_few_navigations_on_frontier_cells_it_cannot_drive_to() {
     use agent::oc::{Method, OptionRunner, Snap, NAVIGATE};
     // The same sampled points, one navigation each, until 400 steps.
     let points: Vec<[f32; 2]> = (0..200)
@@ -280,7 +280,8 @@ fn reachable_snapping_wastes_few_navigations_on_unreachable_frontier_cells() {
             let (m, o) = runner.run(&mut env, NAVIGATE, a, |_, _| {});
             if matches!(m, MacroAction::Navigate { .. }) {
                 navs += 1;
-                failed += usize::from(o.status == MacroStatus::Unreachable);
+                // A goal given up before a single step: a wasted decision.
+                failed += usize::from(o.steps == 0);
             }
         }
         (navs, failed)
@@ -290,7 +291,7 @@ fn reachable_snapping_wastes_few_navigations_on_unreachable_frontier_cells() {
     assert!(navs_r > 0 && navs_c > 0);
     assert!(
         failed_r * 10 <= navs_r,
-        "reachable: {failed_r} of {navs_r} navigations unreachable"
+        "reachable: {failed_r} of {navs_r} navigations took no step"
     );
     assert!(
         failed_r * 3 < failed_c,

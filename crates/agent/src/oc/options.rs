@@ -19,8 +19,8 @@ pub enum Snap {
     /// The frontier cell nearest to the point among those the agent can
     /// reach, in frontier regions of at least 6 cells (the frontier
     /// agent's rules, [`FrontierChooser::nearest_to`]); the agent drives to
-    /// the reachable free cell beside it that is nearest to itself, and a
-    /// frontier it fails to reach is blacklisted.
+    /// it, or to the reachable cell nearest to it, and a frontier it fails
+    /// to reach, or already stands at, is blacklisted.
     Reachable,
     /// The frontier cell nearest to the point, whatever it is
     /// ([`snap_to_frontier`]), driven to itself. Many such cells cannot be
@@ -144,9 +144,12 @@ impl OptionRunner {
             &mut self.runner
         };
         let o = driver.run(env, m, on_step);
-        if matches!(o.status, MacroStatus::Unreachable | MacroStatus::Stalled) {
-            // The macro layer blacklisted the approach cell; the frontier
-            // itself goes too, or it would be chosen again.
+        let failed = matches!(o.status, MacroStatus::Unreachable | MacroStatus::Stalled);
+        // Standing at it already: navigating there clears nothing.
+        let idle = o.status == MacroStatus::Done && o.steps == 0;
+        if failed || idle {
+            // (On failure the macro layer blacklisted the approach cell.)
+            // The frontier goes, or the same point would choose it again.
             let radius = self.runner.config.blacklist_radius_cells;
             env.map_mut()
                 .blacklist_disk(goal.frontier.0, goal.frontier.1, radius);

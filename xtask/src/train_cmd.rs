@@ -135,10 +135,12 @@ struct MetricsLine<'a> {
 }
 
 /// Keeps the lines of `metrics.jsonl` up to update `updates` (a run killed
-/// after writing metrics but before its checkpoint must not repeat them).
-fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
+/// after writing metrics but before its checkpoint must not repeat them);
+/// returns the training seconds of the last line kept (0 without one), from
+/// which a resumed run's `seconds` go on.
+fn trim_metrics(path: &Path, updates: u64) -> Result<f64> {
     let Ok(text) = std::fs::read_to_string(path) else {
-        return Ok(());
+        return Ok(0.0);
     };
     let kept: Vec<&str> = text
         .lines()
@@ -149,11 +151,17 @@ fn trim_metrics(path: &Path, updates: u64) -> Result<()> {
                 .is_some_and(|u| u <= updates)
         })
         .collect();
+    let seconds = kept
+        .last()
+        .and_then(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .and_then(|v| v.get("seconds")?.as_f64())
+        .unwrap_or(0.0);
     let mut out = kept.join("\n");
     if !out.is_empty() {
         out.push('\n');
     }
-    write_atomic(path, out.as_bytes())
+    write_atomic(path, out.as_bytes())?;
+    Ok(seconds)
 }
 
 /// Runs the command.
@@ -197,15 +205,15 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut t = Trainer::new(cfg, method, envs)?;
-    if a.resume && ckpt.exists() {
+    let seconds_before = if a.resume && ckpt.exists() {
         let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
         // Refuses another method or configuration, naming why.
         t.restore(&bytes)
             .with_context(|| format!("reading {}", ckpt.display()))?;
-        trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?;
+        trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?
     } else {
-        trim_metrics(&out.join("metrics.jsonl"), 0)?;
-    }
+        trim_metrics(&out.join("metrics.jsonl"), 0)?
+    };
     write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
 
     // Episode i: scene i mod n, its (i / n)-th seeded start pose.
@@ -275,7 +283,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let line = MetricsLine {
             m: &m,
             mean_finished_coverage: mean,
-            seconds: started.elapsed().as_secs_f64(),
+            seconds: seconds_before + started.elapsed().as_secs_f64(),
         };
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         metrics.flush()?;

@@ -116,6 +116,17 @@ fn killed_run_resumes_and_finishes() {
     // One metrics line per update, none repeated after the kill.
     let u = updates_in(&out.join("metrics.jsonl"));
     assert_eq!(u, (1..=meta.counters.updates).collect::<Vec<_>>());
+    // Training seconds go on across the resume (they do not restart at 0).
+    let seconds: Vec<f64> = std::fs::read_to_string(out.join("metrics.jsonl"))
+        .expect("metrics")
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).expect("JSON")["seconds"]
+                .as_f64()
+                .expect("seconds")
+        })
+        .collect();
+    assert!(seconds.windows(2).all(|w| w[0] <= w[1]), "{seconds:?}");
     // Resuming a finished run does nothing.
     let (ok, stdout, _) = run(&resumed);
     assert!(ok && stdout.contains("complete"), "{stdout}");

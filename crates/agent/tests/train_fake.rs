@@ -337,3 +337,26 @@ fn a_checkpoint_evaluates_with_the_macro_settings_it_was_trained_with() {
     assert_eq!(policy.macros, cfg.macros);
     assert!(longest(&t) <= 3);
 }
+
+#[test]
+fn configurations_from_before_the_macro_table_keep_the_frontier_seen_stop() {
+    let new = TrainConfig::default();
+    assert!(!new.macros.stop_when_explored);
+    assert_eq!(new.snap, agent::oc::Snap::Cell);
+    // A checkpoint header written before `macros` and `snap` existed.
+    let mut v = serde_json::to_value(new).expect("json");
+    let o = v.as_object_mut().expect("object");
+    o.remove("macros");
+    o.remove("snap");
+    let old: TrainConfig = serde_json::from_value(v).expect("old config");
+    assert_eq!(old.macros, agent::MacroConfig::default());
+    assert!(old.macros.stop_when_explored);
+    assert_eq!(old.snap, agent::oc::Snap::Cell);
+    assert_eq!(
+        TrainConfig {
+            macros: new.macros,
+            ..old
+        },
+        new
+    );
+}

@@ -16,25 +16,21 @@ use planning::PlannerConfig;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Snap {
+    /// The frontier cell nearest to the point, whatever it is
+    /// ([`snap_to_frontier`]), driven to itself. Many such cells cannot be
+    /// reached (at the foot of walls, inside the grown obstacles) or are
+    /// where the agent stands: those navigations end without a step and
+    /// the policy chooses again, which in practice works as re-sampling
+    /// until a near, reachable frontier comes up (the default: it covered
+    /// more than `reachable` in every configuration measured,
+    /// `docs/results.md`).
+    Cell,
     /// The frontier cell nearest to the point among those the agent can
     /// reach, in frontier regions of at least 6 cells (the frontier
     /// agent's rules, [`FrontierChooser::nearest_to`]); the agent drives to
     /// it, or to the reachable cell nearest to it, and a frontier it fails
     /// to reach, or already stands at, is blacklisted.
     Reachable,
-    /// The frontier cell nearest to the point, whatever it is
-    /// ([`snap_to_frontier`]), driven to itself. Many such cells cannot be
-    /// reached (at the foot of walls, inside the grown obstacles); runs
-    /// made before `reachable` existed used this, and their checkpoints
-    /// still do.
-    Cell,
-}
-
-impl Snap {
-    /// The rule of checkpoints whose configuration does not name one.
-    pub(crate) fn legacy() -> Snap {
-        Snap::Cell
-    }
 }
 
 /// Runs the options' macro-actions on one environment; keeps the planner's

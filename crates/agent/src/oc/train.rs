@@ -166,14 +166,16 @@ pub struct TrainConfig {
     pub checkpoint_every: usize,
     /// The network.
     pub net: NetConfig,
-    /// How a navigation goal is snapped to the frontier (`reachable` or
-    /// `cell`); absent in checkpoints written before it existed, which
-    /// used `cell`.
-    #[serde(default = "Snap::legacy")]
+    /// How a navigation goal is snapped to the frontier (`cell`, the
+    /// default, or `reachable`).
     pub snap: Snap,
     /// The macro-actions (navigation step cap, arrival, stall and
     /// "frontier seen" stops); evaluation of the trained policy uses the
-    /// same.
+    /// same. By default navigations do not stop when the frontier near
+    /// their goal has been seen (`docs/results.md`: 150-episode runs with
+    /// the stop covered less); checkpoints written before this table
+    /// existed were trained with the stop and keep it.
+    #[serde(default = "MacroConfig::default")]
     pub macros: MacroConfig,
 }
 
@@ -200,8 +202,11 @@ impl Default for TrainConfig {
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
-            snap: Snap::Reachable,
-            macros: MacroConfig::default(),
+            snap: Snap::Cell,
+            macros: MacroConfig {
+                stop_when_explored: false,
+                ..MacroConfig::default()
+            },
         }
     }
 }

@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use agent::episode::class;
-use agent::EpisodeRecord;
+use agent::{EpisodeRecord, MacroAction};
 use anyhow::{bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -227,6 +227,54 @@ fn value_gaps(groups: &[Group]) -> String {
     }
     if !s.is_empty() {
         s += "\nGap = V(s, look around) - V(s, navigate) at each decision (every macro-step: keep or choose), in the values' unit (discounted coverage fraction); the greedy policy over options chooses look-around only where it is positive.\n";
+    }
+    s
+}
+
+/// How each method's macro-actions went: navigations, their mean length
+/// in atomic steps and the share that ended without a step (a goal given
+/// up or reached at once), look-arounds chosen by a policy, and the other
+/// rotations (the frontier agent's sweeps, or a learned policy's full turn
+/// when no frontier is left). Empty when no record has macro-actions.
+fn navigation_stats(groups: &[Group]) -> String {
+    let mut s = String::new();
+    for g in groups {
+        let (mut all, mut navs, mut steps, mut idle, mut looks, mut turns) = (0, 0, 0, 0, 0, 0);
+        for m in g.episodes.iter().flat_map(|e| &e.macros) {
+            all += 1;
+            match m.action {
+                MacroAction::Navigate { .. } => {
+                    navs += 1;
+                    steps += m.steps;
+                    idle += usize::from(m.steps == 0);
+                }
+                MacroAction::Rotate { .. } if m.option == Some(1) => looks += 1,
+                MacroAction::Rotate { .. } => turns += 1,
+            }
+        }
+        if all == 0 {
+            continue;
+        }
+        if s.is_empty() {
+            s += "\n| Method | Dataset | Macro-actions | Navigations | Steps per navigation | Navigations without a step | Look-arounds chosen | Other rotations |\n|---|---|---|---|---|---|---|---|\n";
+        }
+        let per = |a: usize| {
+            if navs == 0 {
+                0.0
+            } else {
+                a as f64 / navs as f64
+            }
+        };
+        s += &format!(
+            "| {} | {} | {all} | {navs} | {:.1} | {:.1} % | {looks} | {turns} |\n",
+            g.method,
+            g.dataset,
+            per(steps),
+            100.0 * per(idle),
+        );
+    }
+    if !s.is_empty() {
+        s += "\nOther rotations: the frontier agent's sweeps, or a learned policy's full turn when no frontier is left.\n";
     }
     s
 }
@@ -531,7 +579,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     let groups = load(&a.dirs)?;
     let out = a.out.clone().unwrap_or_else(|| a.dirs[0].clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let t = table(&groups) + &value_gaps(&groups);
+    let t = table(&groups) + &navigation_stats(&groups) + &value_gaps(&groups);
     crate::write_atomic(&out.join("table.md"), t.as_bytes())?;
     print!("{t}");
     let steps = groups
@@ -640,6 +688,33 @@ mod tests {
             macros.join(",")
         );
         serde_json::from_str(&json).unwrap()
+    }
+
+    #[test]
+    fn navigation_stats_count_steps_idle_navigations_and_rotations() {
+        // Five macro-actions: navigations of 0, 4 and 0 steps, a rotation
+        // chosen as look-around (option 1), and one that was not (option 0:
+        // no frontier left).
+        let mut e = episode_with(&[None; 5], &[0, 0, 0, 1, 0]);
+        for (m, steps) in e.macros.iter_mut().zip([0, 4, 0]) {
+            m.action = MacroAction::Navigate { goal: (1, 2) };
+            m.steps = steps;
+        }
+        let g = Group {
+            method: "full".into(),
+            dataset: "d".into(),
+            episodes: vec![e],
+        };
+        let t = navigation_stats(std::slice::from_ref(&g));
+        let row = t.lines().find(|l| l.starts_with("| full")).unwrap();
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        // 4 steps over 3 navigations; 2 of 3 without a step.
+        assert_eq!(&cells[3..9], &["5", "3", "1.3", "66.7 %", "1", "1"]);
+        let none = Group {
+            episodes: vec![],
+            ..g
+        };
+        assert_eq!(navigation_stats(&[none]), "");
     }
 
     #[test]

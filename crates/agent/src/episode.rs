@@ -6,10 +6,9 @@ use serde::{Deserialize, Serialize};
 use sim::AgentPose;
 
 use crate::env::{Env, StepResult};
-use crate::frontier::{ChooserConfig, FrontierChooser};
+use crate::frontier::{ChooserConfig, FrontierDriver};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
 use mapping::{Layer, MapState};
-use planning::PlannerConfig;
 
 /// One macro-action of an episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -316,27 +315,11 @@ pub fn run_frontier_with<E: Env>(
     rec: &mut Recorder,
     mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction),
 ) {
-    let mut runner = MacroRunner::new(*cfg);
-    // In a tight spot (pressed against furniture) the full dilation can close
-    // every way out; goals found only with half of it are driven to with a
-    // planner that dilates as little.
-    let thin_cfg = MacroConfig {
-        planner: PlannerConfig {
-            agent_radius_cells: 0.5 * cfg.planner.agent_radius_cells,
-            ..cfg.planner
-        },
-        ..*cfg
-    };
-    let mut thin_runner = MacroRunner::new(thin_cfg);
+    let mut driver = FrontierDriver::new(*cfg, fcfg.chooser);
     let mut rotator = MacroRunner::new(MacroConfig {
         max_steps: cfg.max_steps.max(36),
         ..*cfg
     });
-    let mut chooser = FrontierChooser::default();
-    let chooser_cfg = ChooserConfig {
-        radius_cells: cfg.planner.agent_radius_cells,
-        ..fcfg.chooser
-    };
     let mut last_sweep: Option<(f32, f32)> = None;
     let mut stuck_on: Option<(usize, usize)> = None;
     // Every decision either takes a step or blacklists frontier cells, so
@@ -352,22 +335,15 @@ pub fn run_frontier_with<E: Env>(
             return;
         }
         let agent = (r as usize, c as usize);
-        let thin = ChooserConfig {
-            radius_cells: 0.5 * chooser_cfg.radius_cells,
-            ..chooser_cfg
-        };
-        let (goal, driver) = match chooser.nearest(env.map(), agent, &chooser_cfg) {
-            Some(goal) => (goal, &mut runner),
-            None => match chooser.nearest(env.map(), agent, &thin) {
-                Some(goal) => (goal, &mut thin_runner),
-                None => return,
-            },
+        let Some((goal, runner)) = driver.choose(env.map(), |ch, map, c| ch.nearest(map, agent, c))
+        else {
+            return;
         };
         let nav = MacroAction::Navigate {
             goal: goal.approach,
         };
         let start = env.steps();
-        let o = driver.run(env, nav, |e, s| {
+        let o = runner.run(env, nav, |e, s| {
             rec.step(s);
             on_step(e, s, &nav);
         });

@@ -8,7 +8,9 @@
 //! (single cells at the foot of walls and behind furniture legs are not
 //! worth a trip).
 
+use crate::macros::{MacroConfig, MacroRunner};
 use mapping::{Layer, MapState};
+use planning::PlannerConfig;
 use planning::{dilate_disk, DilateScratch, DistanceField, Fmm, Mask, Order, SolveOptions, Stop};
 
 /// Chooses frontier goals; keeps its buffers between calls.
@@ -56,6 +58,60 @@ impl Default for ChooserConfig {
             approach_cells: 6,
             min_region_cells: 6,
         }
+    }
+}
+
+/// A frontier chooser with the two planners that drive to its goals: goals
+/// are looked for with obstacles grown by the agent's radius, and, when
+/// none is found (the agent in a tight spot, pressed against furniture,
+/// where the full growth can close every way out), with half of it, and
+/// then driven to with a planner that grows obstacles as little.
+pub struct FrontierDriver {
+    /// Drives to goals found with the full growth.
+    pub runner: MacroRunner,
+    /// Drives to goals found only with half of it.
+    pub thin_runner: MacroRunner,
+    chooser: FrontierChooser,
+    chooser_cfg: ChooserConfig,
+}
+
+impl FrontierDriver {
+    /// Planners with `cfg` (and half its agent radius), and a chooser with
+    /// `chooser`'s region and approach rules at the planner's radius.
+    pub fn new(cfg: MacroConfig, chooser: ChooserConfig) -> FrontierDriver {
+        let thin = MacroConfig {
+            planner: PlannerConfig {
+                agent_radius_cells: 0.5 * cfg.planner.agent_radius_cells,
+                ..cfg.planner
+            },
+            ..cfg
+        };
+        FrontierDriver {
+            runner: MacroRunner::new(cfg),
+            thin_runner: MacroRunner::new(thin),
+            chooser: FrontierChooser::default(),
+            chooser_cfg: ChooserConfig {
+                radius_cells: cfg.planner.agent_radius_cells,
+                ..chooser
+            },
+        }
+    }
+
+    /// The goal `pick` finds with the full growth, else with half of it,
+    /// and the runner to drive there; `None` when neither finds one.
+    pub fn choose(
+        &mut self,
+        map: &MapState,
+        pick: impl Fn(&mut FrontierChooser, &MapState, &ChooserConfig) -> Option<FrontierGoal>,
+    ) -> Option<(FrontierGoal, &mut MacroRunner)> {
+        if let Some(goal) = pick(&mut self.chooser, map, &self.chooser_cfg) {
+            return Some((goal, &mut self.runner));
+        }
+        let thin = ChooserConfig {
+            radius_cells: 0.5 * self.chooser_cfg.radius_cells,
+            ..self.chooser_cfg
+        };
+        pick(&mut self.chooser, map, &thin).map(|goal| (goal, &mut self.thin_runner))
     }
 }
 

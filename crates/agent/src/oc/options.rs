@@ -5,11 +5,10 @@
 use serde::{Deserialize, Serialize};
 
 use crate::env::{Env, StepResult};
-use crate::frontier::{ChooserConfig, FrontierChooser};
-use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
+use crate::frontier::{ChooserConfig, FrontierDriver};
+use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroStatus};
 use crate::oc::act::{goal_cell, look_angle, snap_to_frontier, LOOK};
 use crate::oc::train::Method;
-use planning::PlannerConfig;
 
 /// How the navigation option turns its sampled point on the map into a
 /// goal.
@@ -27,7 +26,7 @@ pub enum Snap {
     Cell,
     /// The frontier cell nearest to the point among those the agent can
     /// reach, in frontier regions of at least 6 cells (the frontier
-    /// agent's rules, [`FrontierChooser::nearest_to`]); the agent drives to
+    /// agent's rules, [`crate::frontier::FrontierChooser::nearest_to`]); the agent drives to
     /// it, or to the reachable cell nearest to it, and a frontier it fails
     /// to reach, or already stands at, is blacklisted.
     Reachable,
@@ -38,42 +37,23 @@ pub enum Snap {
 pub struct OptionRunner {
     method: Method,
     snap: Snap,
-    runner: MacroRunner,
-    /// For goals only found with half the obstacle growth (the agent in a
-    /// tight spot): a planner that grows obstacles as little.
-    thin_runner: MacroRunner,
-    chooser: FrontierChooser,
-    chooser_cfg: ChooserConfig,
+    driver: FrontierDriver,
 }
 
 impl OptionRunner {
     /// The runner of `method` with the macro-action settings `macros`
     /// (adjusted for the method, [`Method::macro_config`]) and `snap`.
     pub fn new(method: Method, macros: &MacroConfig, snap: Snap) -> OptionRunner {
-        let cfg = method.macro_config(macros);
-        let thin = MacroConfig {
-            planner: PlannerConfig {
-                agent_radius_cells: 0.5 * cfg.planner.agent_radius_cells,
-                ..cfg.planner
-            },
-            ..cfg
-        };
         OptionRunner {
             method,
             snap,
-            runner: MacroRunner::new(cfg),
-            thin_runner: MacroRunner::new(thin),
-            chooser: FrontierChooser::default(),
-            chooser_cfg: ChooserConfig {
-                radius_cells: cfg.planner.agent_radius_cells,
-                ..ChooserConfig::default()
-            },
+            driver: FrontierDriver::new(method.macro_config(macros), ChooserConfig::default()),
         }
     }
 
     /// The macro-action settings it runs with.
     pub fn macro_config(&self) -> &MacroConfig {
-        &self.runner.config
+        &self.driver.runner.config
     }
 
     /// Runs option `w` with squashed action `a` on `env`, calling `on_step`
@@ -92,61 +72,43 @@ impl OptionRunner {
             let m = MacroAction::Rotate {
                 angle_rad: look_angle(a[0]),
             };
-            return (m, self.runner.run(env, m, on_step));
+            return (m, self.driver.runner.run(env, m, on_step));
         }
         let n = env.map().config().size;
         let target = goal_cell([a[0], a[1]], n, n);
         if self.method == Method::Arbitrary {
             let m = MacroAction::Navigate { goal: target };
-            return (m, self.runner.run(env, m, on_step));
+            return (m, self.driver.runner.run(env, m, on_step));
         }
         if self.snap == Snap::Cell {
             // No frontier left: look around instead of idling.
             let m = snap_to_frontier(env.map(), target)
                 .map_or(full_turn, |goal| MacroAction::Navigate { goal });
-            return (m, self.runner.run(env, m, on_step));
+            return (m, self.driver.runner.run(env, m, on_step));
         }
         let g = *env.map().geometry();
         let pose = env.pose();
         let (r, c) = g.cell_of(pose.x, pose.z);
         let agent = g.contains(r, c).then_some((r as usize, c as usize));
-        let thin = ChooserConfig {
-            radius_cells: 0.5 * self.chooser_cfg.radius_cells,
-            ..self.chooser_cfg
-        };
         let found = agent.and_then(|agent| {
-            let map = env.map();
-            match self
-                .chooser
-                .nearest_to(map, agent, target, &self.chooser_cfg)
-            {
-                Some(goal) => Some((goal, false)),
-                None => self
-                    .chooser
-                    .nearest_to(map, agent, target, &thin)
-                    .map(|goal| (goal, true)),
-            }
+            self.driver
+                .choose(env.map(), |ch, map, c| ch.nearest_to(map, agent, target, c))
         });
-        let Some((goal, thin)) = found else {
+        let Some((goal, runner)) = found else {
             // No reachable frontier left: look around instead of idling.
-            return (full_turn, self.runner.run(env, full_turn, on_step));
+            return (full_turn, self.driver.runner.run(env, full_turn, on_step));
         };
         let m = MacroAction::Navigate {
             goal: goal.approach,
         };
-        let driver = if thin {
-            &mut self.thin_runner
-        } else {
-            &mut self.runner
-        };
-        let o = driver.run(env, m, on_step);
+        let o = runner.run(env, m, on_step);
         let failed = matches!(o.status, MacroStatus::Unreachable | MacroStatus::Stalled);
         // Standing at it already: navigating there clears nothing.
         let idle = o.status == MacroStatus::Done && o.steps == 0;
         if failed || idle {
             // (On failure the macro layer blacklisted the approach cell.)
             // The frontier goes, or the same point would choose it again.
-            let radius = self.runner.config.blacklist_radius_cells;
+            let radius = self.driver.runner.config.blacklist_radius_cells;
             env.map_mut()
                 .blacklist_disk(goal.frontier.0, goal.frontier.1, radius);
         }

@@ -494,7 +494,6 @@ pub struct Trainer<E: PolicyEnv> {
     /// Progress.
     pub counters: Counters,
     slots: Vec<Slot<E>>,
-    macro_cfg: MacroConfig,
     /// Buffers of the heads' passes, the RGB passes and the updates (one
     /// workspace per graph shape, so each reuses its own).
     ws: Workspace,
@@ -514,7 +513,6 @@ impl<E: PolicyEnv> Trainer<E> {
         envs: Vec<E>,
     ) -> Result<Trainer<E>, TrainError> {
         config.validate()?;
-        let macro_cfg = method.macro_config(&config.macros);
         if envs.len() != config.envs {
             return Err(TrainError::Mismatch(format!(
                 "{} environments given, envs = {}",
@@ -551,7 +549,6 @@ impl<E: PolicyEnv> Trainer<E> {
             rng,
             counters: Counters::default(),
             slots,
-            macro_cfg,
             ws: Workspace::new(),
             ws_rgb: Workspace::new(),
             ws_update: Workspace::new(),
@@ -1111,7 +1108,8 @@ impl<E: PolicyEnv> Trainer<E> {
 
     /// The macro-action settings.
     pub fn macro_config(&self) -> &MacroConfig {
-        &self.macro_cfg
+        // `validate` and `new` guarantee at least one environment.
+        self.slots[0].runner.macro_config()
     }
 }
 

@@ -24,6 +24,11 @@ pub struct BenchArgs {
     /// Fewer repetitions (for a smoke run).
     #[arg(long)]
     pub quick: bool,
+    /// PyTorch figures measured on this machine in the same session (JSON
+    /// lines from `xtask/peers/torch_nn.py`), used by the nn group in place
+    /// of the built-in medians of `data/peers/RESULTS.md`.
+    #[arg(long, value_name = "FILE")]
+    pub peer_nn: Option<std::path::PathBuf>,
 }
 
 /// Median, min and max of samples.
@@ -147,7 +152,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "mapping" => bench_mapping(&timer)?,
             "render" => bench_render(&timer)?,
             "env" => bench_env(args.quick)?,
-            "nn" => crate::bench_nn::bench_nn(args.quick)?,
+            "nn" => crate::bench_nn::bench_nn(args.quick, args.peer_nn.as_deref())?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
         print_table(g, &records);

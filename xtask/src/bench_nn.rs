@@ -1,10 +1,12 @@
 //! `cargo xtask bench nn`: ResNet18 and the map encoder, forward and
 //! training step, beside PyTorch's CPU figures on this kind of machine.
 
+use std::collections::HashMap;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
-use anyhow::Result;
-use nn::models::{MapEncoder, MapEncoderConfig, ResNet18};
+use anyhow::{Context, Result};
+use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
 
 use crate::bench::{Peer, Record, Summary};
@@ -41,6 +43,47 @@ fn torch_ms(case: &str, threads: usize, figure: &str) -> Option<f64> {
     })
 }
 
+/// Peer medians, ms, by (case, threads, figure).
+type PeerTable = HashMap<(String, usize, String), f64>;
+
+/// One line of `xtask/peers/torch_nn.py`'s output.
+#[derive(serde::Deserialize)]
+struct PeerLine {
+    case: String,
+    threads: usize,
+    figure: String,
+    median: f64,
+}
+
+/// Reads the side-by-side peer figures: one JSON object per line with
+/// `case`, `threads`, `figure` and `median` (ms).
+///
+/// # Errors
+/// An unreadable file, or a line that is not such an object (the error
+/// names the file and line).
+pub fn read_peer_file(path: &Path) -> Result<PeerTable> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut table = PeerTable::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let p: PeerLine = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not a peer figure", path.display(), i + 1))?;
+        if !(p.median.is_finite() && p.median > 0.0) {
+            anyhow::bail!(
+                "{} line {}: field median must be a positive number of ms, got {}",
+                path.display(),
+                i + 1,
+                p.median
+            );
+        }
+        table.insert((p.case, p.threads, p.figure), p.median);
+    }
+    Ok(table)
+}
+
 fn time_ms(
     min_samples: usize,
     min_time: Duration,
@@ -60,6 +103,7 @@ fn time_ms(
 enum Net {
     Resnet(ResNet18),
     Map(MapEncoder),
+    Conv(Conv2d),
 }
 
 impl Net {
@@ -67,6 +111,7 @@ impl Net {
         Ok(match self {
             Net::Resnet(m) => m.forward(g, x)?,
             Net::Map(m) => m.forward(g, x)?,
+            Net::Conv(m) => m.forward(g, x)?,
         })
     }
 }
@@ -83,6 +128,7 @@ fn bench_case(
     threads: usize,
     adam: bool,
     quick: bool,
+    peers: Option<&PeerTable>,
     out: &mut Vec<Record>,
 ) -> Result<()> {
     let (samples, min_time) = if quick {
@@ -129,8 +175,16 @@ fn bench_case(
     })?;
     let train_fig = if adam { "train" } else { "fwd_bwd" };
     for (figure, s) in [("fwd", fwd), (train_fig, train)] {
-        let peer = torch_ms(name, threads, figure).map(|m| Peer {
-            tool: "PyTorch 2.15 CPU",
+        let (tool, median) = match peers {
+            Some(t) => (
+                "PyTorch, side by side",
+                t.get(&(name.to_string(), threads, figure.to_string()))
+                    .copied(),
+            ),
+            None => ("PyTorch 2.15 CPU", torch_ms(name, threads, figure)),
+        };
+        let peer = median.map(|m| Peer {
+            tool,
             median: m,
             speedup: m / s.median,
         });
@@ -148,7 +202,12 @@ fn bench_case(
 }
 
 /// Runs the group.
-pub fn bench_nn(quick: bool) -> Result<Vec<Record>> {
+///
+/// # Errors
+/// An unreadable `peer_file`, or a model that fails to build or run.
+pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
+    let peers = peer_file.map(read_peer_file).transpose()?;
+    let peers = peers.as_ref();
     let mut out = Vec::new();
     let mut rng = Rng::new(0);
     let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();
@@ -167,7 +226,9 @@ pub fn bench_nn(quick: bool) -> Result<Vec<Record>> {
                     &[batch, 3, size, size],
                     (0..n).map(|_| rng.normal()).collect(),
                 )?;
-                bench_case(&name, &net, &mut store, &x, threads, true, quick, &mut out)?;
+                bench_case(
+                    &name, &net, &mut store, &x, threads, true, quick, peers, &mut out,
+                )?;
             }
         }
         let mut store = ParamStore::new();
@@ -187,9 +248,89 @@ pub fn bench_nn(quick: bool) -> Result<Vec<Record>> {
                 &[batch, 5, 512, 512],
                 (0..n).map(|_| rng.uniform()).collect(),
             )?;
-            bench_case(&name, &net, &mut store, &x, threads, false, quick, &mut out)?;
+            bench_case(
+                &name, &net, &mut store, &x, threads, false, quick, peers, &mut out,
+            )?;
+        }
+        // The map encoder's convolutions one by one (batch 1), to see
+        // which layers the gap to the peer comes from.
+        let cfg = MapEncoderConfig::default();
+        let (mut cin, mut side) = (cfg.in_channels, cfg.input_size);
+        for (k, &cout) in cfg.channels.iter().enumerate() {
+            let name = format!("map_conv{k}_{cin}x{cout}_{side}");
+            if wanted(&name) {
+                let mut store = ParamStore::new();
+                let conv = Conv2d::new(
+                    &mut store,
+                    "c",
+                    cin,
+                    cout,
+                    3,
+                    2,
+                    1,
+                    true,
+                    Init::Default,
+                    &mut rng,
+                )?;
+                let n = cin * side * side;
+                let x = Tensor::new(
+                    &[1, cin, side, side],
+                    (0..n).map(|_| rng.uniform()).collect(),
+                )?;
+                let net = Net::Conv(conv);
+                bench_case(
+                    &name, &net, &mut store, &x, threads, false, quick, peers, &mut out,
+                )?;
+            }
+            cin = cout;
+            side = side.div_ceil(2);
         }
     }
     nn::set_threads(1);
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(name: &str, text: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("lexo-peer-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("peer.jsonl");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn peer_file_lines_are_read_by_case_threads_and_figure() {
+        let p = write(
+            "ok",
+            "{\"case\":\"map_encoder_512_b1\",\"threads\":2,\"figure\":\"fwd\",\"median\":12.5,\"min\":12.0,\"max\":13.0}\n\n\
+             {\"case\":\"resnet18_128_b8\",\"threads\":1,\"figure\":\"train\",\"median\":300.0}\n",
+        );
+        let t = read_peer_file(&p).unwrap();
+        assert_eq!(t.len(), 2);
+        assert_eq!(
+            t[&("map_encoder_512_b1".to_string(), 2, "fwd".to_string())],
+            12.5
+        );
+        assert!(!t.contains_key(&("map_encoder_512_b1".to_string(), 1, "fwd".to_string())));
+    }
+
+    #[test]
+    fn bad_peer_lines_name_the_file_and_line() {
+        let p = write(
+            "bad",
+            "{\"case\":\"a\",\"threads\":1,\"figure\":\"fwd\",\"median\":1}\n{\"case\":\"a\"}\n",
+        );
+        let e = format!("{:#}", read_peer_file(&p).unwrap_err());
+        assert!(e.contains("peer.jsonl line 2"), "{e}");
+        let p = write(
+            "neg",
+            "{\"case\":\"a\",\"threads\":1,\"figure\":\"fwd\",\"median\":-3}\n",
+        );
+        let e = format!("{:#}", read_peer_file(&p).unwrap_err());
+        assert!(e.contains("line 1") && e.contains("median"), "{e}");
+    }
 }

@@ -155,7 +155,7 @@ fn conv_image(
     let (ckk, l) = (one.ckk(), one.l());
     if tile >= one.oh {
         im2col(xn, one, &mut cols[..ckk * l]);
-        gemm(yn, o, l, ckk, wv, false, &cols[..ckk * l], false, false);
+        conv_gemm(yn, o, l, ckk, wv, &cols[..ckk * l]);
         return;
     }
     for r0 in (0..one.oh).step_by(tile) {
@@ -183,7 +183,17 @@ fn conv_tile(
     let (ckk, nc) = (one.ckk(), rows.len() * one.ow);
     let c = &mut cols[..ckk * nc];
     im2col_rows(xn, one, rows, c);
-    gemm(out, o, nc, ckk, wv, false, c, false, false);
+    conv_gemm(out, o, nc, ckk, wv, c);
+}
+
+/// `dst (o x n) = w (o x k) * cols (k x n)` for a convolution's forward
+/// product: short reductions on one thread take the unpacked kernel of
+/// `small_k`, the rest faer.
+fn conv_gemm(dst: &mut [f32], o: usize, n: usize, k: usize, w: &[f32], cols: &[f32]) {
+    if crate::kernel_threads() == 1 && crate::small_k::gemm(dst, o, n, k, w, cols) {
+        return;
+    }
+    gemm(dst, o, n, k, w, false, cols, false, false);
 }
 
 /// One image (`win.n == 1`) of a convolution on several threads: tiles of
@@ -267,6 +277,18 @@ fn conv_backward_per_image(
     let per = win.n.div_ceil(groups);
     let (nw, nx) = (nodes[w.0].grad, nodes[x.0].grad);
     let mut cols: Vec<Tensor> = (0..groups).map(|_| alloc_dirty(pool, &[ckk, l])).collect();
+    // The weight transposed (`ckk x o`) for the short-reduction kernel of
+    // the input gradient's product, when it applies.
+    let wt = (nx && o <= crate::small_k::MAX_K).then(|| {
+        let mut t = alloc_dirty(pool, &[ckk, o]);
+        let td = t.data_mut();
+        for (oc, row) in wv.chunks(ckk).enumerate() {
+            for (q, &v) in row.iter().enumerate() {
+                td[q * o + oc] = v;
+            }
+        }
+        t
+    });
     let mut dws: Vec<Tensor> = if nw {
         (0..groups).map(|_| alloc(pool, &[o, ckk], 0.0)).collect()
     } else {
@@ -296,7 +318,13 @@ fn conv_backward_per_image(
                     gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
                 }
                 if let Some(dxg) = dxp.as_deref_mut() {
-                    gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
+                    let short = crate::kernel_threads() == 1
+                        && wt.as_ref().is_some_and(|t| {
+                            crate::small_k::gemm(c.data_mut(), ckk, l, o, t.data(), dy)
+                        });
+                    if !short {
+                        gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
+                    }
                     col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
                 }
             }
@@ -319,6 +347,7 @@ fn conv_backward_per_image(
     }
     pool.extend(dws.into_iter().map(Tensor::into_data));
     pool.extend(cols.into_iter().map(Tensor::into_data));
+    pool.extend(wt.map(Tensor::into_data));
 }
 
 /// Values of the column matrix per forward tile (1 MiB of f32, half of

@@ -21,6 +21,7 @@ pub mod models;
 mod optim;
 mod params;
 mod rng;
+mod small_k;
 mod tensor;
 
 pub use error::NnError;

@@ -106,6 +106,18 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 1,
         },
+        // Short reduction (5 x 9) with full and partial blocks of 8
+        // output channels, as the map encoder's first layer.
+        Case {
+            n: 2,
+            c: 5,
+            h: 64,
+            w: 62,
+            o: 20,
+            k: 3,
+            stride: 2,
+            pad: 1,
+        },
         // Small outputs, batched product.
         Case {
             n: 3,

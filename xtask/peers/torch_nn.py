@@ -1,0 +1,96 @@
+"""PyTorch side of `cargo xtask bench nn`, for a side-by-side comparison.
+
+Runs the same cases with the same protocol as `xtask/src/bench_nn.rs`
+(one warm-up, then at least 5 samples and 2 s; `--quick`: 2 samples,
+50 ms) and prints one JSON line per figure, which
+`cargo xtask bench nn --peer-nn FILE` reads in place of the built-in
+medians. Optional: the project itself never needs Python.
+
+    pip install torch torchvision
+    MALLOC_MMAP_THRESHOLD_=33554432 python xtask/peers/torch_nn.py > target/bench/torch_nn.jsonl
+
+ResNet18 = torchvision resnet18(weights=None); "fwd" = eval mode under
+no_grad; "train" = train-mode forward, backward of the mean output and an
+Adam step. Map encoder = 7 x (conv 3x3 s2 p1, batch norm, ReLU), channels
+5-32-64-128-128-256-256-256, Linear(4096, 256), ReLU, Linear(256, 256);
+"fwd_bwd" = train-mode forward and backward of the mean output; the
+map encoder's convolutions are also timed one by one (batch 1).
+"""
+
+import json
+import sys
+import time
+
+import torch
+import torchvision
+
+
+def map_encoder():
+    layers, cin = [], 5
+    for cout in [32, 64, 128, 128, 256, 256, 256]:
+        layers += [torch.nn.Conv2d(cin, cout, 3, 2, 1), torch.nn.BatchNorm2d(cout), torch.nn.ReLU()]
+        cin = cout
+    layers += [torch.nn.Flatten(), torch.nn.Linear(4096, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256)]
+    return torch.nn.Sequential(*layers)
+
+
+def time_ms(f, quick):
+    samples, min_time = (2, 0.05) if quick else (5, 2.0)
+    f()
+    out, start = [], time.perf_counter()
+    while len(out) < samples or time.perf_counter() - start < min_time:
+        t = time.perf_counter()
+        f()
+        out.append((time.perf_counter() - t) * 1e3)
+    out.sort()
+    n = len(out)
+    median = out[n // 2] if n % 2 else 0.5 * (out[n // 2 - 1] + out[n // 2])
+    return {"median": median, "min": out[0], "max": out[-1]}
+
+
+def case(name, model, x, threads, adam, quick):
+    model.eval()
+
+    def fwd():
+        with torch.no_grad():
+            model(x)
+
+    opt = torch.optim.Adam(model.parameters()) if adam else None
+
+    def train():
+        model.train()
+        for p in model.parameters():
+            p.grad = None
+        model(x).mean().backward()
+        if opt is not None:
+            opt.step()
+
+    for figure, f in [("fwd", fwd), ("train" if adam else "fwd_bwd", train)]:
+        s = time_ms(f, quick)
+        print(json.dumps({"case": name, "threads": threads, "figure": figure, **s}), flush=True)
+
+
+def main():
+    quick = "--quick" in sys.argv
+    torch.manual_seed(0)
+    for threads in [1, 2]:
+        torch.set_num_threads(threads)
+        net = torchvision.models.resnet18(weights=None)
+        for size in [128, 256]:
+            for batch in [1, 8]:
+                x = torch.randn(batch, 3, size, size)
+                case(f"resnet18_{size}_b{batch}", net, x, threads, True, quick)
+        net = map_encoder()
+        for batch in [1, 8]:
+            x = torch.rand(batch, 5, 512, 512)
+            case(f"map_encoder_512_b{batch}", net, x, threads, False, quick)
+        cin, side = 5, 512
+        for k, cout in enumerate([32, 64, 128, 128, 256, 256, 256]):
+            conv = torch.nn.Conv2d(cin, cout, 3, 2, 1)
+            x = torch.rand(1, cin, side, side)
+            case(f"map_conv{k}_{cin}x{cout}_{side}", conv, x, threads, False, quick)
+            cin, side = cout, (side + 1) // 2
+
+
+if __name__ == "__main__":
+    main()

@@ -291,6 +291,7 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
 

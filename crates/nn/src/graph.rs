@@ -278,8 +278,10 @@ fn conv_backward_per_image(
     let (nw, nx) = (nodes[w.0].grad, nodes[x.0].grad);
     let mut cols: Vec<Tensor> = (0..groups).map(|_| alloc_dirty(pool, &[ckk, l])).collect();
     // The weight transposed (`ckk x o`) for the short-reduction kernel of
-    // the input gradient's product, when it applies.
-    let wt = (nx && o <= crate::small_k::MAX_K).then(|| {
+    // the input gradient's product, when it applies (sequential products:
+    // one thread, or groups of images each on its own).
+    let sequential_products = groups > 1 || crate::kernel_threads() == 1;
+    let wt = (nx && o <= crate::small_k::MAX_K && sequential_products).then(|| {
         let mut t = alloc_dirty(pool, &[ckk, o]);
         let td = t.data_mut();
         for (oc, row) in wv.chunks(ckk).enumerate() {

@@ -157,6 +157,42 @@ mod tests {
         }
     }
 
+    /// The AVX2 path (4 rows of accumulators), which a CPU with AVX-512
+    /// never takes through `gemm`, against faer.
+    #[test]
+    #[cfg(target_arch = "x86_64")]
+    fn the_avx2_path_matches_faer() {
+        let Some(v3) = pulp::x86::V3::try_new() else {
+            return;
+        };
+        let mut rng = Rng::new(4);
+        for &(m, n, k) in &[(13, 101, 45), (4, 24, 7), (9, 50, 288)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.normal()).collect();
+            let b: Vec<f32> = (0..k * n).map(|_| rng.normal()).collect();
+            let mut d = vec![0.0; m * n];
+            let applied = pulp::Simd::vectorize(
+                v3,
+                Product {
+                    dst: &mut d,
+                    m,
+                    n,
+                    k,
+                    a: &a,
+                    b: &b,
+                },
+            );
+            assert!(applied);
+            let mut want = vec![0.0; m * n];
+            crate::kernels::gemm(&mut want, m, n, k, &a, false, &b, false, false);
+            for (g, w) in d.iter().zip(&want) {
+                assert!(
+                    (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                    "{m}x{n}x{k}: {g} vs {w}"
+                );
+            }
+        }
+    }
+
     fn has_vector_unit() -> bool {
         #[cfg(target_arch = "x86_64")]
         {

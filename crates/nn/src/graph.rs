@@ -186,14 +186,14 @@ fn conv_tile(
     conv_gemm(out, o, nc, ckk, wv, c);
 }
 
-/// `dst (o x n) = w (o x k) * cols (k x n)` for a convolution's forward
-/// product: short reductions on one thread take the unpacked kernel of
-/// `small_k`, the rest faer.
-fn conv_gemm(dst: &mut [f32], o: usize, n: usize, k: usize, w: &[f32], cols: &[f32]) {
-    if crate::kernel_threads() == 1 && crate::small_k::gemm(dst, o, n, k, w, cols) {
+/// `dst (m x n) = a (m x k) * b (k x n)`, all row-major, for a
+/// convolution's products: short reductions on one thread take the
+/// unpacked kernel of `small_k`, the rest faer.
+fn conv_gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) {
+    if crate::kernel_threads() == 1 && crate::small_k::gemm(dst, m, n, k, a, b) {
         return;
     }
-    gemm(dst, o, n, k, w, false, cols, false, false);
+    gemm(dst, m, n, k, a, false, b, false, false);
 }
 
 /// One image (`win.n == 1`) of a convolution on several threads: tiles of
@@ -320,12 +320,9 @@ fn conv_backward_per_image(
                     gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
                 }
                 if let Some(dxg) = dxp.as_deref_mut() {
-                    let short = crate::kernel_threads() == 1
-                        && wt.as_ref().is_some_and(|t| {
-                            crate::small_k::gemm(c.data_mut(), ckk, l, o, t.data(), dy)
-                        });
-                    if !short {
-                        gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false);
+                    match &wt {
+                        Some(t) => conv_gemm(c.data_mut(), ckk, l, o, t.data(), dy),
+                        None => gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false),
                     }
                     col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
                 }

@@ -10,7 +10,8 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use agent::{
-    run_frontier, Env, EnvConfig, Episode, EpisodeRecord, ExploreEnv, MacroConfig, Recorder,
+    run_frontier, run_frontier_with, Env, EnvConfig, Episode, EpisodeRecord, ExploreEnv,
+    FrontierConfig, MacroConfig, Recorder,
 };
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -22,12 +23,15 @@ use sim::{AgentSpec, Footprint, LoadOptions, UpAxis};
 use crate::workspace_root;
 
 /// Methods `eval` can run.
-pub const METHODS: &[&str] = &["frontier"];
+/// `frontier-nosweep` is the frontier agent without its full turns on
+/// arrival (a diagnostic: what looking around is worth on a dataset).
+pub const METHODS: &[&str] = &["frontier", "frontier-nosweep"];
 
 /// Arguments of `cargo xtask eval`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct EvalArgs {
-    /// Method: frontier (no learning); the learned methods come with
+    /// Method: frontier (no learning), or frontier-nosweep (the same
+    /// without its full turn on arrival); the learned methods come with
     /// --checkpoint.
     #[arg(long, default_value = "frontier")]
     pub method: String,
@@ -172,6 +176,19 @@ pub fn run_episode(
     match (method, policy) {
         ("frontier", None) => {
             run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {})
+        }
+        ("frontier-nosweep", None) => {
+            let fcfg = FrontierConfig {
+                sweeps: false,
+                ..FrontierConfig::default()
+            };
+            run_frontier_with(
+                &mut env,
+                &MacroConfig::default(),
+                &fcfg,
+                &mut rec,
+                |_, _, _| {},
+            )
         }
         (_, Some(policy)) => {
             let mut agent = policy.clone();

@@ -276,6 +276,11 @@ impl Recorder {
 pub struct FrontierConfig {
     /// Goal choice.
     pub chooser: ChooserConfig,
+    /// Rotate a full turn on arrival at all (Yamauchi's agent: yes). Off,
+    /// the agent only turns to face a frontier it arrived at without a
+    /// step: the same agent without its look-around, to measure what the
+    /// sweeps are worth in a dataset.
+    pub sweeps: bool,
     /// Rotate a full turn on arrival only when the last turn was made at
     /// least this far away, metres (a second sweep from nearly the same spot
     /// sees nothing new).
@@ -290,6 +295,7 @@ impl Default for FrontierConfig {
     fn default() -> Self {
         FrontierConfig {
             chooser: ChooserConfig::default(),
+            sweeps: true,
             min_sweep_spacing_m: 1.0,
             clear_radius_m: 1.0,
         }
@@ -361,8 +367,8 @@ pub fn run_frontier_with<E: Env>(
             continue;
         }
         let p = env.pose();
-        let far =
-            last_sweep.is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
+        let far = fcfg.sweeps
+            && last_sweep.is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
         let turn = if far {
             last_sweep = Some((p.x, p.z));
             std::f32::consts::TAU

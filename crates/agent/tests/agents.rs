@@ -7,8 +7,8 @@ use std::sync::Arc;
 
 use agent::fake::{FakeEnv, FakeWorld};
 use agent::{
-    run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroAction, MacroConfig, MacroRunner,
-    MacroStatus, Recorder,
+    run_frontier, run_frontier_with, Env, EnvConfig, Episode, ExploreEnv, FrontierConfig,
+    MacroAction, MacroConfig, MacroRunner, MacroStatus, Recorder,
 };
 use mapping::Layer;
 use sim::dataset::SceneAsset;
@@ -173,6 +173,57 @@ fn frontier_agent_explores_the_fake_house_completely() {
     assert_eq!(r.coverage.len(), 3000);
     let decoded = r.final_map.decode();
     assert_eq!(decoded.len(), 128 * 128);
+}
+
+#[test]
+fn frontier_agent_without_sweeps_turns_only_to_face_goals_and_still_finishes() {
+    let run = |sweeps: bool| {
+        let mut env = two_rooms(3000);
+        let start = at(&env, 64, 30, 1.0);
+        env.reset(&start).expect("reset");
+        let mut rec = Recorder::default();
+        let fcfg = FrontierConfig {
+            sweeps,
+            ..FrontierConfig::default()
+        };
+        run_frontier_with(
+            &mut env,
+            &MacroConfig::default(),
+            &fcfg,
+            &mut rec,
+            |_, _, _| {},
+        );
+        rec.finish(
+            "frontier",
+            "fake",
+            "two-rooms",
+            0,
+            0,
+            start,
+            0.0,
+            env.map(),
+            3000,
+        )
+    };
+    let full_turns = |r: &agent::EpisodeRecord| {
+        r.macros
+            .iter()
+            .filter(|m| matches!(m.action, MacroAction::Rotate { angle_rad } if angle_rad >= TAU))
+            .count()
+    };
+    let with = run(true);
+    let without = run(false);
+    assert!(full_turns(&with) > 0, "the default agent sweeps");
+    assert_eq!(full_turns(&without), 0);
+    // Any turn left is a partial one, towards a goal it arrived at.
+    assert!(without.macros.iter().all(|m| match m.action {
+        MacroAction::Rotate { angle_rad } => angle_rad.abs() <= std::f32::consts::PI + 1e-4,
+        MacroAction::Navigate { .. } => true,
+    }));
+    let last = *without.coverage.last().expect("steps");
+    assert!(last > 0.97, "coverage {last}");
+    assert_eq!(without.ended, "explored", "{} steps", without.steps_taken);
+    assert_ne!(with.trajectory, without.trajectory);
 }
 
 fn box_house() -> Arc<SceneAsset> {

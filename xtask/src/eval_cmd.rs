@@ -403,6 +403,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             out: None,
             trajectories: 4,
             runs: Vec::new(),
+            baseline: Vec::new(),
         })?;
     }
     Ok(results)

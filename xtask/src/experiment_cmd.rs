@@ -110,6 +110,9 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         out: Some(a.out.clone()),
         trajectories: 4,
         runs,
+        // Every learned method against the frontier agent on the same
+        // episodes.
+        baseline: vec!["frontier".to_string()],
     })?;
     Ok(())
 }

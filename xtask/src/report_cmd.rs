@@ -38,6 +38,12 @@ pub struct ReportArgs {
     /// curves to draw (`training_curves.png`), comma-separated.
     #[arg(long, value_delimiter = ',')]
     pub runs: Vec<PathBuf>,
+    /// Also compare every other method with these (comma-separated), episode
+    /// by episode (same scene, start pose and seed), per dataset: the mean
+    /// paired difference with its 95 % half-width, and how many episodes
+    /// each side won. Tighter than comparing the two means' intervals.
+    #[arg(long, value_delimiter = ',')]
+    pub baseline: Vec<String>,
 }
 
 /// Episodes averaged in each point of a training curve.
@@ -175,6 +181,67 @@ fn table(groups: &[Group]) -> String {
     }
     s += "\nCoverage = explored part of the explorable area (navigable floor reachable from the start); mean ± 95 % confidence half-width over episodes.\n";
     s
+}
+
+/// Coverage differences `method - baseline` at 500 and 1000 steps over
+/// the episodes both ran (same dataset, scene, start index, seed and start
+/// pose), for every other method on a dataset the baseline has. Empty when
+/// `baseline` names no group.
+fn paired(groups: &[Group], baseline: &str) -> String {
+    let mut rows = String::new();
+    for b in groups.iter().filter(|g| g.method == baseline) {
+        let key = |e: &EpisodeRecord| {
+            (
+                e.scene.clone(),
+                e.index,
+                e.seed,
+                e.start.x.to_bits(),
+                e.start.z.to_bits(),
+                e.start.yaw.to_bits(),
+            )
+        };
+        let base: BTreeMap<_, &EpisodeRecord> = b.episodes.iter().map(|e| (key(e), e)).collect();
+        for g in groups
+            .iter()
+            .filter(|g| g.dataset == b.dataset && g.method != baseline)
+        {
+            let pairs: Vec<(&EpisodeRecord, &EpisodeRecord)> = g
+                .episodes
+                .iter()
+                .filter_map(|e| base.get(&key(e)).map(|&be| (e, be)))
+                .collect();
+            let cell = |k: usize| {
+                let d: Vec<f64> = pairs
+                    .iter()
+                    .filter_map(|(e, be)| Some(at(e, k)? - at(be, k)?))
+                    .collect();
+                if d.is_empty() {
+                    return "- | -".to_string();
+                }
+                let (m, ci) = mean_ci(&d);
+                let won = d.iter().filter(|&&x| x > 0.0).count();
+                let lost = d.iter().filter(|&&x| x < 0.0).count();
+                format!(
+                    "{m:+.3} ± {ci:.3} | {won} / {} / {lost}",
+                    d.len() - won - lost
+                )
+            };
+            rows += &format!(
+                "| {} | {} | {} | {} | {} |\n",
+                g.method,
+                g.dataset,
+                pairs.len(),
+                cell(500),
+                cell(1000)
+            );
+        }
+    }
+    if rows.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\nPaired with `{baseline}` (the same episodes): coverage difference, method - {baseline}, mean ± 95 % half-width; episodes better / equal / worse.\n\n| Method | Dataset | Paired episodes | Difference @ 500 | Better / equal / worse @ 500 | Difference @ 1000 | Better / equal / worse @ 1000 |\n|---|---|---|---|---|---|---|\n{rows}"
+    )
 }
 
 /// Mean and band (95 % CI) of a per-episode curve sampled at `xs`.
@@ -579,7 +646,20 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     let groups = load(&a.dirs)?;
     let out = a.out.clone().unwrap_or_else(|| a.dirs[0].clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let t = table(&groups) + &navigation_stats(&groups) + &value_gaps(&groups);
+    let mut t = table(&groups) + &navigation_stats(&groups) + &value_gaps(&groups);
+    for b in &a.baseline {
+        if !groups.iter().any(|g| &g.method == b) {
+            bail!(
+                "--baseline {b}: no such method in the results (methods: {})",
+                groups
+                    .iter()
+                    .map(|g| g.method.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+        }
+        t += &paired(&groups, b);
+    }
     crate::write_atomic(&out.join("table.md"), t.as_bytes())?;
     print!("{t}");
     let steps = groups
@@ -751,6 +831,58 @@ mod tests {
             episodes: vec![episode_with(&[None], &[0])],
         };
         assert_eq!(value_gaps(&[plain]), "");
+    }
+
+    #[test]
+    fn paired_differences_match_episodes_by_start_and_count_wins() {
+        // Coverage after 500 and 1000 steps per episode (the curve is
+        // constant after step 500).
+        let ep = |method: &str, index: usize, c500: f32, c1000: f32| {
+            let mut e = episode_with(&[None], &[0]);
+            e.method = method.into();
+            e.index = index;
+            e.coverage = vec![c500; 500];
+            e.coverage.extend(vec![c1000; 500]);
+            e
+        };
+        let group = |method: &str, eps: Vec<EpisodeRecord>| Group {
+            method: method.into(),
+            dataset: "d".into(),
+            episodes: eps,
+        };
+        let base = group(
+            "frontier",
+            vec![
+                ep("frontier", 0, 0.5, 0.75),
+                ep("frontier", 1, 0.25, 0.5),
+                ep("frontier", 2, 0.5, 1.0),
+            ],
+        );
+        // Index 3 has no partner and is left out; index 2 differs by 0 at 500.
+        let other = group(
+            "full",
+            vec![
+                ep("full", 0, 0.75, 1.0),
+                ep("full", 2, 0.5, 0.75),
+                ep("full", 3, 1.0, 1.0),
+            ],
+        );
+        let t = paired(&[base, other], "frontier");
+        let row = t.lines().find(|l| l.starts_with("| full")).unwrap();
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        assert_eq!(cells[3], "2");
+        // Differences at 500: +0.25, 0 -> mean 0.125, sd 0.1768,
+        // half-width 1.96 * 0.1768 / sqrt 2 = 0.245.
+        assert_eq!(cells[4], "+0.125 ± 0.245");
+        assert_eq!(cells[5], "1 / 1 / 0");
+        // At 1000: +0.25, -0.25 -> mean 0, half-width 1.96 * 0.3536 / sqrt 2.
+        assert_eq!(cells[6], "+0.000 ± 0.490");
+        assert_eq!(cells[7], "1 / 0 / 1");
+        assert!(
+            !t.contains("| frontier |"),
+            "no row for the baseline itself"
+        );
+        assert_eq!(paired(&[], "frontier"), "");
     }
 
     #[test]

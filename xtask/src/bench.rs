@@ -443,7 +443,7 @@ fn bench_env(quick: bool) -> Result<Vec<Record>> {
     use std::sync::Arc;
     let spec = crate::eval_cmd::bundled_agent()?;
     let ds = sim::Dataset::builtin("procgen-small", &workspace_root().join("data"))?;
-    let assets = crate::eval_cmd::load_assets(&ds, sim::Split::Test, &spec, 0.05)?;
+    let assets = crate::eval_cmd::load_assets(&ds, sim::Split::Test, &spec, &EnvConfig::default())?;
     let steps = if quick { 200 } else { 1000 };
     let mut records = Vec::new();
     for (label, sensor) in [

@@ -82,6 +82,13 @@ pub struct EvalArgs {
     /// Also write the table and figures (`cargo xtask report DIR`) when done.
     #[arg(long)]
     pub report: bool,
+    /// A TOML file whose `[env]` table (as in a training config; see
+    /// `cargo xtask train --print-config`) sets the environment: map,
+    /// sensors, action sizes. Overrides a checkpoint's own environment;
+    /// the file's other tables are ignored, so a training config will do
+    /// (one without `[env]` means the defaults).
+    #[arg(long)]
+    pub env_config: Option<PathBuf>,
     /// Name of the method in the results, table and figure names (default:
     /// the method's, or `NAME-epsE`): to tell apart runs of one method,
     /// e.g. `full-150` and `full-750`, in one report. Letters, digits,
@@ -103,8 +110,32 @@ pub struct Results {
     pub steps: usize,
     /// Start-pose seed.
     pub seed: u64,
+    /// The environment (map, sensors, action sizes); results written
+    /// before it was recorded ran with the defaults.
+    #[serde(default)]
+    pub env: EnvConfig,
     /// Episodes, sorted by scene and index.
     pub episodes: Vec<EpisodeRecord>,
+}
+
+/// The `[env]` table of a TOML file (other tables ignored; no table: the
+/// defaults).
+#[derive(Deserialize)]
+struct EnvFile {
+    #[serde(default)]
+    env: EnvConfig,
+}
+
+/// Reads the `[env]` table of `path`; errors name the file and the key.
+pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let f: EnvFile =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    f.env
+        .validate()
+        .map_err(|e| anyhow::anyhow!("{}: [env] {e}", path.display()))?;
+    Ok(f.env)
 }
 
 /// The agent description bundled in `data/agents/`.
@@ -114,18 +145,20 @@ pub fn bundled_agent() -> Result<AgentSpec> {
     )?)
 }
 
-/// Loads the scenes of a split with their ground truth, in parallel.
+/// Loads the scenes of a split with their ground truth (at the map cell
+/// and step height of `env`), in parallel.
 pub fn load_assets(
     ds: &Dataset,
     split: Split,
     spec: &AgentSpec,
-    cell_m: f32,
+    env: &EnvConfig,
 ) -> Result<Vec<Arc<SceneAsset>>> {
     let fp = Footprint {
         radius_m: spec.radius_m,
         height_m: spec.height_m,
-        step_m: EnvConfig::default().step_m,
+        step_m: env.step_m,
     };
+    let cell_m = env.map.cell_m;
     let entries = ds.split(split);
     if entries.is_empty() {
         bail!("dataset {} has no scenes in split {split:?}", ds.name);
@@ -296,11 +329,16 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         _ => bail!("give --dataset NAME or --scenes DIR"),
     };
     let spec = bundled_agent()?;
+    let env_base = match (&a.env_config, &policy) {
+        (Some(p), _) => read_env_config(p)?,
+        (None, Some(policy)) => policy.env,
+        (None, None) => EnvConfig::default(),
+    };
     let env_cfg = EnvConfig {
         max_steps: a.steps,
-        ..Default::default()
+        ..env_base
     };
-    let assets = load_assets(&ds, a.split, &spec, env_cfg.map.cell_m)?;
+    let assets = load_assets(&ds, a.split, &spec, &env_cfg)?;
     let mut jobs = Vec::new();
     for asset in &assets {
         for (index, start) in asset
@@ -373,6 +411,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         split: format!("{:?}", a.split).to_lowercase(),
         steps: a.steps,
         seed: a.seed,
+        env: env_cfg,
         episodes,
     };
     let path = a.out.join("results.json");

@@ -102,6 +102,8 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             report: false,
             epsilon: 0.0,
             label: None,
+            // The frontier agent runs in the environment trained in.
+            env_config: a.config.clone(),
         })?;
         dirs.push(out);
     }

@@ -15,7 +15,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use agent::episode::class;
-use agent::{EpisodeRecord, MacroAction};
+use agent::{EnvConfig, EpisodeRecord, MacroAction};
 use anyhow::{bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -111,11 +111,13 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
 struct Group {
     method: String,
     dataset: String,
+    /// The environment of its first results file.
+    env: EnvConfig,
     episodes: Vec<EpisodeRecord>,
 }
 
 fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
-    let mut groups: BTreeMap<(String, String), Vec<EpisodeRecord>> = BTreeMap::new();
+    let mut groups: BTreeMap<(String, String), (EnvConfig, Vec<EpisodeRecord>)> = BTreeMap::new();
     for d in dirs {
         let path = d.join("results.json");
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -124,19 +126,62 @@ fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
         if r.episodes.is_empty() {
             bail!("{}: no episodes", path.display());
         }
-        groups
+        let g = groups
             .entry((r.method.clone(), r.dataset.clone()))
-            .or_default()
-            .extend(r.episodes);
+            .or_insert_with(|| (r.env, Vec::new()));
+        if g.0 != r.env {
+            bail!(
+                "{}: {} on {} ran in another environment than the results of the same name before it ({} against {}); give one run its own --label",
+                path.display(),
+                r.method,
+                r.dataset,
+                describe_env(&r.env),
+                describe_env(&g.0)
+            );
+        }
+        g.1.extend(r.episodes);
     }
     Ok(groups
         .into_iter()
-        .map(|((method, dataset), episodes)| Group {
+        .map(|((method, dataset), (env, episodes))| Group {
             method,
             dataset,
+            env,
             episodes,
         })
         .collect())
+}
+
+/// The settings that set what a step can see, in words.
+fn describe_env(e: &EnvConfig) -> String {
+    format!(
+        "{:.0} degree field of view, depth to {} m mapped to {} m, map {} x {} cells of {} m, steps of {} m and {:.1} degrees",
+        e.sensor.hfov_deg,
+        e.sensor.max_depth_m,
+        e.map.max_range_m,
+        e.map.size,
+        e.map.size,
+        e.map.cell_m,
+        e.actions.forward_m,
+        e.actions.turn_rad.to_degrees()
+    )
+}
+
+/// A note listing each group's environment when they are not all the same.
+fn env_note(groups: &[Group]) -> String {
+    if groups.windows(2).all(|w| w[0].env == w[1].env) {
+        return String::new();
+    }
+    let mut s = String::from("\nThese results ran in different environments:\n\n");
+    for g in groups {
+        s += &format!(
+            "- {} on {}: {}\n",
+            g.method,
+            g.dataset,
+            describe_env(&g.env)
+        );
+    }
+    s
 }
 
 fn at(e: &EpisodeRecord, step: usize) -> Option<f64> {
@@ -646,7 +691,8 @@ pub fn run(a: &ReportArgs) -> Result<()> {
     let groups = load(&a.dirs)?;
     let out = a.out.clone().unwrap_or_else(|| a.dirs[0].clone());
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let mut t = table(&groups) + &navigation_stats(&groups) + &value_gaps(&groups);
+    let mut t =
+        table(&groups) + &env_note(&groups) + &navigation_stats(&groups) + &value_gaps(&groups);
     for b in &a.baseline {
         if !groups.iter().any(|g| &g.method == b) {
             bail!(
@@ -781,6 +827,7 @@ mod tests {
             m.steps = steps;
         }
         let g = Group {
+            env: EnvConfig::default(),
             method: "full".into(),
             dataset: "d".into(),
             episodes: vec![e],
@@ -791,6 +838,7 @@ mod tests {
         // 4 steps over 3 navigations; 2 of 3 without a step.
         assert_eq!(&cells[3..9], &["5", "3", "1.3", "66.7 %", "1", "1"]);
         let none = Group {
+            env: EnvConfig::default(),
             episodes: vec![],
             ..g
         };
@@ -807,6 +855,7 @@ mod tests {
         );
         let e2 = episode_with(&[Some([1.0, 0.25]), None], &[0, 1]);
         let g = Group {
+            env: EnvConfig::default(),
             method: "full".into(),
             dataset: "d".into(),
             episodes: vec![e1, e2],
@@ -826,6 +875,7 @@ mod tests {
         assert!(cells[8].starts_with("-0.2500 ± "), "{}", cells[8]);
         // Records without values give no table.
         let plain = Group {
+            env: EnvConfig::default(),
             method: "frontier".into(),
             dataset: "d".into(),
             episodes: vec![episode_with(&[None], &[0])],
@@ -846,6 +896,7 @@ mod tests {
             e
         };
         let group = |method: &str, eps: Vec<EpisodeRecord>| Group {
+            env: EnvConfig::default(),
             method: method.into(),
             dataset: "d".into(),
             episodes: eps,

@@ -198,9 +198,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let spec = bundled_agent()?;
     let env_cfg = EnvConfig {
         max_steps: cfg.episode_steps,
-        ..EnvConfig::default()
+        ..cfg.env
     };
-    let assets = load_assets(&ds, Split::Train, &spec, env_cfg.map.cell_m)?;
+    let assets = load_assets(&ds, Split::Train, &spec, &env_cfg)?;
     let envs = (0..cfg.envs)
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
         .collect::<std::result::Result<Vec<_>, _>>()?;

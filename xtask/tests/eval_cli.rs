@@ -215,3 +215,89 @@ fn bad_arguments_fail_cleanly() {
         );
     }
 }
+
+/// Coverage after each episode's first step, and the recorded field of view.
+fn first_step_coverage(dir: &std::path::Path) -> (Vec<f64>, f64) {
+    let bytes = std::fs::read(dir.join("results.json")).expect("results.json");
+    let r: serde_json::Value = serde_json::from_slice(&bytes).expect("JSON");
+    let first = r["episodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .map(|e| e["coverage"][0].as_f64().expect("coverage"))
+        .collect();
+    (first, r["env"]["sensor"]["hfov_deg"].as_f64().expect("env"))
+}
+
+#[test]
+fn env_config_sets_the_camera_and_names_bad_keys() {
+    let d = tmp("eval-env");
+    let narrow = d.join("narrow.toml");
+    // A training config's other tables are ignored.
+    std::fs::write(&narrow, "episodes = 3\n[env.sensor]\nhfov_deg = 45.0\n").expect("toml");
+    let eval = |out: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--method",
+            "frontier",
+            "--dataset",
+            "floorplans",
+            "--episodes-per-scene",
+            "1",
+            "--steps",
+            "20",
+            "--quiet",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let (ok, _, err) = eval(&d.join("wide"), &[]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = eval(
+        &d.join("narrow"),
+        &["--env-config", s(&narrow), "--label", "frontier-45"],
+    );
+    assert!(ok, "{err}");
+    let (wide, wide_fov) = first_step_coverage(&d.join("wide"));
+    let (thin, thin_fov) = first_step_coverage(&d.join("narrow"));
+    assert_eq!((wide_fov, thin_fov), (90.0, 45.0));
+    // From the same start poses, one step of a 45 degree camera maps no
+    // more than one of a 90 degree camera, and less over all episodes.
+    assert_eq!(wide.len(), thin.len());
+    for (w, t) in wide.iter().zip(&thin) {
+        assert!(t <= w, "45 degrees saw more ({t}) than 90 ({w})");
+    }
+    assert!(thin.iter().sum::<f64>() < 0.8 * wide.iter().sum::<f64>());
+    // The report says the environments differ, and will not pool two
+    // environments under one name.
+    let report = |dirs: [&str; 2]| run(&["report", dirs[0], dirs[1], "--out", s(&d.join("r"))]);
+    let (ok, stdout, err) = report([s(&d.join("wide")), s(&d.join("narrow"))]);
+    assert!(ok, "{err}");
+    assert!(
+        stdout.contains("different environments") && stdout.contains("45 degree field of view"),
+        "{stdout}"
+    );
+    let (ok, _, err) = eval(&d.join("unlabelled"), &["--env-config", s(&narrow)]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = report([s(&d.join("wide")), s(&d.join("unlabelled"))]);
+    assert!(!ok && err.contains("--label"), "{err}");
+
+    for (text, key) in [
+        ("[env.sensor]\nhfov = 45.0\n", "hfov"),
+        ("[env.sensor]\nhfov_deg = 0.0\n", "sensor.hfov_deg"),
+        ("[env.map]\nmax_range_m = -1.0\n", "max_range_m"),
+    ] {
+        let bad = d.join("bad.toml");
+        std::fs::write(&bad, text).expect("toml");
+        let (ok, _, err) = eval(&d.join("bad"), &["--env-config", s(&bad)]);
+        assert!(!ok, "{text} accepted");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            err.contains(key) && err.contains("bad.toml"),
+            "{text}: {err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}

@@ -164,6 +164,10 @@ fn bad_configurations_name_the_key() {
         ("[epsilon]\nstart = -1.0\n", "epsilon.start"),
         ("[macros]\nmax_steps = 0\n", "macros.max_steps"),
         ("[macros]\nstop_when_seen = false\n", "stop_when_seen"),
+        ("[env.sensor]\nhfov_deg = 200.0\n", "env.sensor.hfov_deg"),
+        ("[env.sensor]\nhfov = 60.0\n", "hfov"),
+        ("[env.map]\nsize = 500\n", "env.map.size"),
+        ("[env.actions]\nforward_m = 0.0\n", "env.actions.forward_m"),
     ] {
         let cfg = d.join("bad.toml");
         std::fs::write(&cfg, text).expect("config");

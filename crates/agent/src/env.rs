@@ -72,18 +72,20 @@ impl SensorConfig {
     }
 }
 
-/// Environment settings.
+/// Environment settings (the `[env]` table of a training config: every
+/// field but the episode budget, which is the run's `episode_steps` or
+/// the evaluation's `--steps`).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnvConfig {
-    /// Map size and cell.
-    #[serde(skip)]
+    /// The map: size, cell, obstacle band, mapping range.
     pub map: MapConfig,
     /// Sensors.
     pub sensor: SensorConfig,
     /// Atomic action sizes.
     pub actions: ActionConfig,
     /// Episode budget, atomic steps.
+    #[serde(skip)]
     pub max_steps: usize,
     /// A forward move shorter than this counts as a collision and marks the
     /// cells ahead as blocked, metres (Active Neural SLAM's 0.20).
@@ -102,6 +104,81 @@ impl Default for EnvConfig {
             collision_threshold_m: 0.2,
             step_m: 0.1,
         }
+    }
+}
+
+impl EnvConfig {
+    /// Checks every field; the error names it as in the `[env]` table
+    /// (`map.size`, `sensor.hfov_deg`, ...).
+    ///
+    /// # Errors
+    /// The first field out of range.
+    pub fn validate(&self) -> Result<(), EnvError> {
+        self.map.validate()?;
+        let s = &self.sensor;
+        for (field, v) in [
+            ("sensor.depth_width", s.depth_width),
+            ("sensor.depth_height", s.depth_height),
+            ("sensor.rgb_width", s.rgb_width),
+            ("sensor.rgb_height", s.rgb_height),
+        ] {
+            if v == 0 || v > 4096 {
+                return Err(EnvError::Config {
+                    field,
+                    value: v.to_string(),
+                    why: "pixels, expected 1..=4096",
+                });
+            }
+        }
+        if !(s.hfov_deg > 0.0 && s.hfov_deg < 180.0) {
+            return Err(EnvError::Config {
+                field: "sensor.hfov_deg",
+                value: s.hfov_deg.to_string(),
+                why: "degrees, expected (0, 180)",
+            });
+        }
+        if s.max_depth_m.is_nan() || s.max_depth_m <= 0.0 {
+            return Err(EnvError::Config {
+                field: "sensor.max_depth_m",
+                value: s.max_depth_m.to_string(),
+                why: "metres, expected > 0",
+            });
+        }
+        if self.max_steps == 0 {
+            return Err(EnvError::Config {
+                field: "max_steps",
+                value: "0".into(),
+                why: "expected at least 1",
+            });
+        }
+        let a = &self.actions;
+        if !(a.forward_m.is_finite() && a.forward_m > 0.0 && a.forward_m <= 2.0) {
+            return Err(EnvError::Config {
+                field: "actions.forward_m",
+                value: a.forward_m.to_string(),
+                why: "metres, expected (0, 2]",
+            });
+        }
+        if !(a.turn_rad.is_finite() && a.turn_rad > 0.0 && a.turn_rad <= std::f32::consts::PI) {
+            return Err(EnvError::Config {
+                field: "actions.turn_rad",
+                value: a.turn_rad.to_string(),
+                why: "radians, expected (0, pi]",
+            });
+        }
+        for (field, v) in [
+            ("collision_threshold_m", self.collision_threshold_m),
+            ("step_m", self.step_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(EnvError::Config {
+                    field,
+                    value: v.to_string(),
+                    why: "metres, expected at least 0",
+                });
+            }
+        }
+        Ok(())
     }
 }
 
@@ -236,43 +313,8 @@ pub struct ExploreEnv {
 impl ExploreEnv {
     /// An environment for an agent described by `spec`.
     pub fn new(cfg: EnvConfig, spec: sim::AgentSpec) -> Result<ExploreEnv, EnvError> {
-        cfg.map.validate()?;
+        cfg.validate()?;
         let s = &cfg.sensor;
-        for (field, v) in [
-            ("sensor.depth_width", s.depth_width),
-            ("sensor.depth_height", s.depth_height),
-            ("sensor.rgb_width", s.rgb_width),
-            ("sensor.rgb_height", s.rgb_height),
-        ] {
-            if v == 0 || v > 4096 {
-                return Err(EnvError::Config {
-                    field,
-                    value: v.to_string(),
-                    why: "pixels, expected 1..=4096",
-                });
-            }
-        }
-        if !(s.hfov_deg > 0.0 && s.hfov_deg < 180.0) {
-            return Err(EnvError::Config {
-                field: "sensor.hfov_deg",
-                value: s.hfov_deg.to_string(),
-                why: "degrees, expected (0, 180)",
-            });
-        }
-        if s.max_depth_m.is_nan() || s.max_depth_m <= 0.0 {
-            return Err(EnvError::Config {
-                field: "sensor.max_depth_m",
-                value: s.max_depth_m.to_string(),
-                why: "metres, expected > 0",
-            });
-        }
-        if cfg.max_steps == 0 {
-            return Err(EnvError::Config {
-                field: "max_steps",
-                value: "0".into(),
-                why: "expected at least 1",
-            });
-        }
         let cam = |w, h| Camera {
             width: w,
             height: h,

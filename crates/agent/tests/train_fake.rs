@@ -145,6 +145,27 @@ fn bad_config_values_name_their_key() {
     let mut c = config();
     c.net.map_input = 64;
     assert_eq!(c.validate().expect_err("map").key, "net.map_input");
+    // The [env] table: sensors, map and actions, named as in the file.
+    let mut c = config();
+    c.env.sensor.hfov_deg = 0.0;
+    assert_eq!(c.validate().expect_err("hfov").key, "env.sensor.hfov_deg");
+    let mut c = config();
+    c.env.map.cell_m = -0.05;
+    assert_eq!(c.validate().expect_err("cell").key, "env.map.cell_m");
+    let mut c = config();
+    c.env.map.size = 320;
+    let e = c
+        .validate()
+        .expect_err("map size not a multiple of map_input");
+    assert_eq!(e.key, "env.map.size");
+    let mut c = config();
+    c.env.actions.turn_rad = 0.0;
+    assert_eq!(c.validate().expect_err("turn").key, "env.actions.turn_rad");
+    let mut c = config();
+    c.env.map.size = 256;
+    c.env.sensor.hfov_deg = 60.0;
+    c.validate()
+        .expect("a smaller map and a narrower camera are fine");
     let r = Trainer::new(config(), Method::Full, vec![env()]);
     assert!(r.is_err(), "one environment for envs = 2");
 }

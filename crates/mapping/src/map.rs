@@ -9,7 +9,8 @@ use crate::MapError;
 
 /// Map parameters. Defaults: 512 x 512 cells of 5 cm (25.6 m square), obstacles
 /// between 0.2 m above the floor and 1.5 m, depth used up to 3.2 m.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct MapConfig {
     /// Cells per side (the map is square).
     pub size: usize,

@@ -25,6 +25,7 @@ pub enum Action {
 
 /// Sizes of the atomic actions.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct ActionConfig {
     /// Forward step, metres.
     pub forward_m: f32,

@@ -6,6 +6,7 @@
 
 use nn::{ParamStore, Rng, Workspace};
 
+use crate::env::EnvConfig;
 use crate::episode::Recorder;
 use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK};
@@ -24,6 +25,9 @@ pub struct PolicyAgent {
     pub macros: MacroConfig,
     /// The goal snapping it was trained with.
     pub snap: Snap,
+    /// The environment it was trained in (its `max_steps` is the default:
+    /// the evaluation sets the budget).
+    pub env: EnvConfig,
     net: OptionCriticNet,
     store: ParamStore,
     ws: Workspace,
@@ -42,6 +46,7 @@ impl Clone for PolicyAgent {
             method: self.method,
             macros: self.macros,
             snap: self.snap,
+            env: self.env,
             net: self.net.clone(),
             store: self.store.clone(),
             ws: Workspace::new(),
@@ -76,6 +81,7 @@ impl PolicyAgent {
             method: meta.method,
             macros: meta.config.macros,
             snap: meta.config.snap,
+            env: meta.config.env,
             net,
             store,
             ws: Workspace::new(),

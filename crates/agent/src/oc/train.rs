@@ -24,7 +24,7 @@ use nn::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::env::Env;
+use crate::env::{Env, EnvConfig, EnvError};
 use crate::macros::MacroConfig;
 use crate::oc::act::{
     choose_option, sample_categorical, sample_squashed, terminates, EpsilonSchedule, LOOK, NAVIGATE,
@@ -177,6 +177,12 @@ pub struct TrainConfig {
     /// existed were trained with the stop and keep it.
     #[serde(default = "MacroConfig::default")]
     pub macros: MacroConfig,
+    /// The environment trained in (map, sensors, action sizes; the
+    /// episode budget is `episode_steps`); evaluation of the trained
+    /// policy uses the same unless told otherwise. Checkpoints written
+    /// before this table existed were trained with its defaults.
+    #[serde(default = "EnvConfig::default")]
+    pub env: EnvConfig,
 }
 
 impl Default for TrainConfig {
@@ -207,6 +213,7 @@ impl Default for TrainConfig {
                 stop_when_explored: false,
                 ..MacroConfig::default()
             },
+            env: EnvConfig::default(),
         }
     }
 }
@@ -321,6 +328,28 @@ impl TrainConfig {
         }
         if m.stall_steps == 0 {
             return bad("macros.stall_steps", "must be at least 1");
+        }
+        let env = EnvConfig {
+            max_steps: self.episode_steps,
+            ..self.env
+        };
+        if let Err(e) = env.validate() {
+            let (key, what) = match &e {
+                EnvError::Config { field, value, why } => {
+                    (format!("env.{field}"), format!("{value}: {why}"))
+                }
+                EnvError::Map(mapping::MapError::Config { field, why }) => {
+                    (format!("env.map.{field}"), why.clone())
+                }
+                _ => ("env".into(), e.to_string()),
+            };
+            return Err(ConfigError { key, what });
+        }
+        if !env.map.size.is_multiple_of(n.map_input) {
+            return bad(
+                "env.map.size",
+                "must be a multiple of net.map_input (the map is max-pooled to it)",
+            );
         }
         Ok(())
     }

@@ -31,7 +31,7 @@ pub struct ReportArgs {
     /// Output folder (default: the first input folder).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Episodes drawn in each trajectory figure.
+    /// Episodes drawn in each trajectory figure (0: no trajectory figures).
     #[arg(long, default_value_t = 4)]
     pub trajectories: usize,
     /// Training runs (`cargo xtask train --out` folders) whose learning
@@ -759,12 +759,14 @@ pub fn run(a: &ReportArgs) -> Result<()> {
         &by_len
     ));
     for g in &groups {
-        let eps: Vec<&EpisodeRecord> = g.episodes.iter().take(a.trajectories.max(1)).collect();
-        let name = format!("trajectories_{}_{}", g.method, g.dataset);
-        let title = format!("{} on {}: final maps and trajectories", g.method, g.dataset);
-        figure!(out, name, (300 * eps.len() as u32, 340), |root| {
-            trajectories(&root, &title, &eps)
-        });
+        let eps: Vec<&EpisodeRecord> = g.episodes.iter().take(a.trajectories).collect();
+        if !eps.is_empty() {
+            let name = format!("trajectories_{}_{}", g.method, g.dataset);
+            let title = format!("{} on {}: final maps and trajectories", g.method, g.dataset);
+            figure!(out, name, (300 * eps.len() as u32, 340), |root| {
+                trajectories(&root, &title, &eps)
+            });
+        }
         if g.episodes
             .iter()
             .any(|e| e.macros.iter().any(|m| m.option.is_some()))

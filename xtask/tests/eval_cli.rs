@@ -272,12 +272,27 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
     assert!(thin.iter().sum::<f64>() < 0.8 * wide.iter().sum::<f64>());
     // The report says the environments differ, and will not pool two
     // environments under one name.
-    let report = |dirs: [&str; 2]| run(&["report", dirs[0], dirs[1], "--out", s(&d.join("r"))]);
+    let report = |dirs: [&str; 2]| {
+        run(&[
+            "report",
+            dirs[0],
+            dirs[1],
+            "--trajectories",
+            "0",
+            "--out",
+            s(&d.join("r")),
+        ])
+    };
     let (ok, stdout, err) = report([s(&d.join("wide")), s(&d.join("narrow"))]);
     assert!(ok, "{err}");
     assert!(
         stdout.contains("different environments") && stdout.contains("45 degree field of view"),
         "{stdout}"
+    );
+    assert!(d.join("r/coverage_vs_steps.png").exists());
+    assert!(
+        !d.join("r/trajectories_frontier_floorplans.png").exists(),
+        "--trajectories 0 draws none"
     );
     let (ok, _, err) = eval(&d.join("unlabelled"), &["--env-config", s(&narrow)]);
     assert!(ok, "{err}");

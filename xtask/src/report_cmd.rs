@@ -416,14 +416,19 @@ fn coverage_at_length(e: &EpisodeRecord, k: usize) -> f64 {
     }
 }
 
+/// Series colour: the ten of the tab10 palette, repeating after ten series.
 fn colour(i: usize) -> RGBColor {
-    const P: [RGBColor; 6] = [
+    const P: [RGBColor; 10] = [
         RGBColor(31, 119, 180),
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
         RGBColor(214, 39, 40),
         RGBColor(148, 103, 189),
         RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
     ];
     P[i % P.len()]
 }

@@ -111,7 +111,8 @@ pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
 struct Group {
     method: String,
     dataset: String,
-    /// The environment of its first results file.
+    /// The environment its results ran in (`load` refuses a group
+    /// whose files differ).
     env: EnvConfig,
     episodes: Vec<EpisodeRecord>,
 }

@@ -132,9 +132,10 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let f: EnvFile =
         toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    f.env
-        .validate()
-        .map_err(|e| anyhow::anyhow!("{}: [env] {e}", path.display()))?;
+    f.env.validate().map_err(|e| match e.config_key() {
+        Some((key, what)) => anyhow::anyhow!("{}: env.{key}: {what}", path.display()),
+        None => anyhow::anyhow!("{}: [env] {e}", path.display()),
+    })?;
     Ok(f.env)
 }
 

@@ -301,8 +301,9 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
 
     for (text, key) in [
         ("[env.sensor]\nhfov = 45.0\n", "hfov"),
-        ("[env.sensor]\nhfov_deg = 0.0\n", "sensor.hfov_deg"),
-        ("[env.map]\nmax_range_m = -1.0\n", "max_range_m"),
+        ("[env.sensor]\nhfov_deg = 0.0\n", "env.sensor.hfov_deg"),
+        ("[env.map]\nmax_range_m = -1.0\n", "env.map.max_range_m"),
+        ("[env.actions]\nturn_rad = 0.0\n", "env.actions.turn_rad"),
     ] {
         let bad = d.join("bad.toml");
         std::fs::write(&bad, text).expect("toml");

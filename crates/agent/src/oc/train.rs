@@ -24,7 +24,7 @@ use nn::{
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::env::{Env, EnvConfig, EnvError};
+use crate::env::{Env, EnvConfig};
 use crate::macros::MacroConfig;
 use crate::oc::act::{
     choose_option, sample_categorical, sample_squashed, terminates, EpsilonSchedule, LOOK, NAVIGATE,
@@ -334,14 +334,9 @@ impl TrainConfig {
             ..self.env
         };
         if let Err(e) = env.validate() {
-            let (key, what) = match &e {
-                EnvError::Config { field, value, why } => {
-                    (format!("env.{field}"), format!("{value}: {why}"))
-                }
-                EnvError::Map(mapping::MapError::Config { field, why }) => {
-                    (format!("env.map.{field}"), why.clone())
-                }
-                _ => ("env".into(), e.to_string()),
+            let (key, what) = match e.config_key() {
+                Some((key, what)) => (format!("env.{key}"), what),
+                None => ("env".into(), e.to_string()),
             };
             return Err(ConfigError { key, what });
         }

@@ -256,19 +256,23 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .open(out.join("metrics.jsonl"))
         .with_context(|| format!("opening {}", out.join("metrics.jsonl").display()))?;
     let save = |t: &Trainer<ExploreEnv>| -> Result<()> { write_atomic(&ckpt, &t.checkpoint()?) };
+    // Ctrl-C, seen inside an update or between two: save, and say so also
+    // where the progress bar is hidden (output not a terminal).
+    let interrupted = |t: &Trainer<ExploreEnv>| -> Result<()> {
+        save(t)?;
+        bar.abandon_with_message("interrupted; checkpoint saved");
+        println!(
+            "stopped at {} episodes ({} updates); `--resume` continues from {}",
+            t.counters.episodes,
+            t.counters.updates,
+            ckpt.display()
+        );
+        Ok(())
+    };
     while t.counters.episodes < cfg.episodes {
         let m = match t.iterate(&episode, &stop) {
             Ok(Some(m)) => m,
-            Ok(None) => {
-                save(&t)?;
-                bar.abandon_with_message("interrupted; checkpoint saved");
-                println!(
-                    "stopped at {} episodes; `--resume` continues from {}",
-                    t.counters.episodes,
-                    ckpt.display()
-                );
-                return Ok(());
-            }
+            Ok(None) => return interrupted(&t),
             Err(e @ TrainError::NonFinite { .. }) => {
                 bar.abandon();
                 bail!(
@@ -308,9 +312,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             save(&t)?;
         }
         if stop.load(Ordering::SeqCst) {
-            save(&t)?;
-            bar.abandon_with_message("interrupted; checkpoint saved");
-            return Ok(());
+            return interrupted(&t);
         }
     }
     save(&t)?;

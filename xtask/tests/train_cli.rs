@@ -250,6 +250,15 @@ fn ctrl_c_saves_and_stops() {
     let bytes = std::fs::read(out.join("checkpoint.safetensors")).expect("checkpoint saved");
     let meta = agent::oc::read_checkpoint_meta(&bytes).expect("valid");
     assert!(meta.counters.episodes < 500 && !out.join("done").exists());
+    // It says where it stopped and how to go on, also without a terminal.
+    let mut said = String::new();
+    std::io::Read::read_to_string(&mut child.stdout.take().expect("stdout"), &mut said)
+        .expect("stdout");
+    assert!(
+        said.contains(&format!("stopped at {} episodes", meta.counters.episodes))
+            && said.contains("--resume"),
+        "{said}"
+    );
     std::fs::remove_dir_all(&d).ok();
 }
 

@@ -133,7 +133,7 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
     let f: EnvFile =
         toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     f.env.validate().map_err(|e| match e.config_key() {
-        Some((key, what)) => anyhow::anyhow!("{}: env.{key}: {what}", path.display()),
+        Some((key, what)) => anyhow::anyhow!("{}: {key}: {what}", path.display()),
         None => anyhow::anyhow!("{}: [env] {e}", path.display()),
     })?;
     Ok(f.env)

@@ -308,11 +308,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 m.epsilon
             )
         });
-        if t.counters.updates % cfg.checkpoint_every as u64 == 0 {
-            save(&t)?;
-        }
         if stop.load(Ordering::SeqCst) {
             return interrupted(&t);
+        }
+        if t.counters.updates % cfg.checkpoint_every as u64 == 0 {
+            save(&t)?;
         }
     }
     save(&t)?;

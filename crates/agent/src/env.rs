@@ -268,17 +268,17 @@ pub enum EnvError {
 }
 
 impl EnvError {
-    /// For a configuration error, the field's dotted key inside the
-    /// `[env]` table (`sensor.hfov_deg`, `map.max_range_m`) and what is
+    /// For a configuration error, the field's dotted key as in a config
+    /// file (`env.sensor.hfov_deg`, `env.map.max_range_m`) and what is
     /// wrong with its value; `None` for other errors. Training and
-    /// evaluation both name bad fields with it, as `env.<key>`.
+    /// evaluation both name bad fields with it.
     pub fn config_key(&self) -> Option<(String, String)> {
         match self {
             EnvError::Config { field, value, why } => {
-                Some(((*field).to_string(), format!("{value}: {why}")))
+                Some((format!("env.{field}"), format!("{value}: {why}")))
             }
             EnvError::Map(MapError::Config { field, why }) => {
-                Some((format!("map.{field}"), why.clone()))
+                Some((format!("env.map.{field}"), why.clone()))
             }
             _ => None,
         }

@@ -334,10 +334,9 @@ impl TrainConfig {
             ..self.env
         };
         if let Err(e) = env.validate() {
-            let (key, what) = match e.config_key() {
-                Some((key, what)) => (format!("env.{key}"), what),
-                None => ("env".into(), e.to_string()),
-            };
+            let (key, what) = e
+                .config_key()
+                .unwrap_or_else(|| ("env".into(), e.to_string()));
             return Err(ConfigError { key, what });
         }
         if !env.map.size.is_multiple_of(n.map_input) {

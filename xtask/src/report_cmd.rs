@@ -19,6 +19,7 @@ use agent::{EnvConfig, EpisodeRecord, MacroAction};
 use anyhow::{bail, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::eval_cmd::Results;
 
@@ -616,8 +617,18 @@ where
         .map_err(err)?;
     chart
         .configure_mesh()
+        .disable_y_mesh()
         .x_desc("macro-step")
-        .y_desc("episode")
+        .y_desc(format!("episode (first {})", seqs.len()))
+        .y_labels(seqs.len().max(2))
+        // Episodes are whole numbers: blank the axis' in-between ticks.
+        .y_label_formatter(&|v| {
+            if (v - v.round()).abs() < 1e-6 && *v >= 0.0 {
+                format!("{}", v.round() as i64)
+            } else {
+                String::new()
+            }
+        })
         .label_style(("sans-serif", 12))
         .draw()
         .map_err(err)?;
@@ -631,36 +642,61 @@ where
             }))
             .map_err(err)?;
     }
-    let mut counts = [0usize; 2];
-    for e in &g.episodes {
-        for m in &e.macros {
-            if let Some(o) = m.option {
-                counts[(o as usize).min(1)] += 1;
-            }
-        }
-    }
+    let counts = option_counts(g);
+    let total = counts.iter().sum::<usize>().max(1);
     let max = counts.iter().copied().max().unwrap_or(1).max(1);
     let mut hist = ChartBuilder::on(&right)
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(55)
-        .build_cartesian_2d(0..2usize, 0..max + max / 10 + 1)
+        .build_cartesian_2d((0..1usize).into_segmented(), 0..max + max / 8 + 1)
         .map_err(err)?;
     hist.configure_mesh()
-        .x_desc("option (0 navigate, 1 look around)")
+        .disable_x_mesh()
+        .x_desc(format!("option, all {} episodes", g.episodes.len()))
         .y_desc("macro-steps")
+        .x_label_formatter(&|v| match v {
+            SegmentValue::CenterOf(0) => "navigate".into(),
+            SegmentValue::CenterOf(1) => "look around".into(),
+            _ => String::new(),
+        })
         .label_style(("sans-serif", 12))
         .draw()
         .map_err(err)?;
-    hist.draw_series(
-        counts
-            .iter()
-            .enumerate()
-            .map(|(o, &c)| Rectangle::new([(o, 0), (o + 1, c)], colour(o).filled())),
-    )
+    hist.draw_series(counts.iter().enumerate().map(|(o, &c)| {
+        let mut bar = Rectangle::new(
+            [(SegmentValue::Exact(o), 0), (SegmentValue::Exact(o + 1), c)],
+            colour(o).filled(),
+        );
+        bar.set_margin(0, 0, 12, 12);
+        bar
+    }))
+    .map_err(err)?;
+    hist.draw_series(counts.iter().enumerate().map(|(o, &c)| {
+        Text::new(
+            format!("{c} ({:.1} %)", 100.0 * c as f64 / total as f64),
+            (SegmentValue::CenterOf(o), c + max / 60),
+            ("sans-serif", 12)
+                .into_font()
+                .color(&BLACK)
+                .pos(Pos::new(HPos::Center, VPos::Bottom)),
+        )
+    }))
     .map_err(err)?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// Macro-steps per option (0 navigate, 1 look around) over all of a
+/// group's episodes.
+fn option_counts(g: &Group) -> [usize; 2] {
+    let mut counts = [0usize; 2];
+    for m in g.episodes.iter().flat_map(|e| &e.macros) {
+        if let Some(o) = m.option {
+            counts[(o as usize).min(1)] += 1;
+        }
+    }
+    counts
 }
 
 fn save_png(path: &Path, w: u32, h: u32, buf: Vec<u8>) -> Result<()> {
@@ -851,6 +887,29 @@ mod tests {
             ..g
         };
         assert_eq!(navigation_stats(&[none]), "");
+    }
+
+    #[test]
+    fn option_counts_add_up_every_episode_and_skip_unrecorded_options() {
+        let a = episode_with(&[None; 4], &[0, 1, 1, 0]);
+        let mut b = episode_with(&[None; 3], &[1, 0, 0]);
+        // A macro-step without an option (a scripted method's) counts for none.
+        b.macros[2].option = None;
+        let g = Group {
+            env: EnvConfig::default(),
+            method: "full".into(),
+            dataset: "d".into(),
+            episodes: vec![a, b],
+        };
+        assert_eq!(option_counts(&g), [3, 3]);
+        // The histogram is drawn from them: render it and the episode strip.
+        register_font();
+        let mut svg = String::new();
+        {
+            let root = SVGBackend::with_string(&mut svg, (900, 360)).into_drawing_area();
+            options(&root, "t", &g).unwrap();
+        }
+        assert!(svg.contains("look around") && svg.contains("3 (50.0 %)"));
     }
 
     #[test]

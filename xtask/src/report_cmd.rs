@@ -437,6 +437,15 @@ fn colour(i: usize) -> RGBColor {
 
 type Series = (String, Vec<(f64, f64, f64)>);
 
+/// An axis label for a count: whole numbers without a decimal point.
+fn count_label(v: f64) -> String {
+    if v.fract() == 0.0 && v.abs() < 1e15 {
+        format!("{}", v as i64)
+    } else {
+        format!("{v}")
+    }
+}
+
 fn line_chart<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,
@@ -462,6 +471,8 @@ where
         .configure_mesh()
         .x_desc(xlabel)
         .y_desc("coverage")
+        // Every x axis here counts (steps, actions, episodes).
+        .x_label_formatter(&|v| count_label(*v))
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
@@ -902,6 +913,8 @@ mod tests {
             episodes: vec![a, b],
         };
         assert_eq!(option_counts(&g), [3, 3]);
+        assert_eq!(count_label(20.0), "20");
+        assert_eq!(count_label(2.5), "2.5");
         // The histogram is drawn from them: render it and the episode strip.
         register_font();
         let mut svg = String::new();

@@ -99,11 +99,11 @@ impl FrontierDriver {
 
     /// The goal `pick` finds with the full growth, else with half of it,
     /// and the runner to drive there; `None` when neither finds one.
-    pub fn choose(
+    pub fn choose<T>(
         &mut self,
         map: &MapState,
-        pick: impl Fn(&mut FrontierChooser, &MapState, &ChooserConfig) -> Option<FrontierGoal>,
-    ) -> Option<(FrontierGoal, &mut MacroRunner)> {
+        pick: impl Fn(&mut FrontierChooser, &MapState, &ChooserConfig) -> Option<T>,
+    ) -> Option<(T, &mut MacroRunner)> {
         if let Some(goal) = pick(&mut self.chooser, map, &self.chooser_cfg) {
             return Some((goal, &mut self.runner));
         }
@@ -203,32 +203,8 @@ impl FrontierChooser {
             return None;
         }
         self.prepare(map, agent, cfg);
-        // Breadth-first path lengths from the agent over traversable cells.
-        self.hops.clear();
-        self.hops.resize(rows * cols, u32::MAX);
-        self.queue.clear();
-        let start = agent.0 * cols + agent.1;
-        if !self.traversable[start] {
+        if !self.hops_from(agent, rows, cols) {
             return None;
-        }
-        self.hops[start] = 0;
-        self.queue.push(start);
-        let mut head = 0;
-        while let Some(&i) = self.queue.get(head) {
-            head += 1;
-            let (r, c) = (i / cols, i % cols);
-            let next = self.hops[i] + 1;
-            for (ok, j) in [
-                (r > 0, i.wrapping_sub(cols)),
-                (r + 1 < rows, i + cols),
-                (c > 0, i.wrapping_sub(1)),
-                (c + 1 < cols, i + 1),
-            ] {
-                if ok && self.traversable[j] && self.hops[j] == u32::MAX {
-                    self.hops[j] = next;
-                    self.queue.push(j);
-                }
-            }
         }
         let frontier = map.layer(Layer::Frontier);
         self.candidates.clear();
@@ -269,9 +245,83 @@ impl FrontierChooser {
         None
     }
 
+    /// The cell the agent can reach (obstacles grown by the radius, unknown
+    /// cells free) that is nearest to `target` (Euclidean; on ties, the one
+    /// the agent reaches first, then the first in row-major order): `target`
+    /// itself when it is reachable. How a point sampled anywhere on the map,
+    /// outside the house included, becomes a goal the agent can drive to.
+    /// `None` when the agent stands on no traversable cell.
+    pub fn reachable_nearest_to(
+        &mut self,
+        map: &MapState,
+        agent: (usize, usize),
+        target: (usize, usize),
+        cfg: &ChooserConfig,
+    ) -> Option<(usize, usize)> {
+        let g = *map.geometry();
+        let (rows, cols) = (g.rows, g.cols);
+        if agent.0 >= rows || agent.1 >= cols || target.0 >= rows || target.1 >= cols {
+            return None;
+        }
+        self.grow(map, agent, cfg);
+        if !self.hops_from(agent, rows, cols) {
+            return None;
+        }
+        let (tr, tc) = (target.0 as i64, target.1 as i64);
+        self.queue
+            .iter()
+            .map(|&i| {
+                let (r, c) = (i / cols, i % cols);
+                let (dr, dc) = (r as i64 - tr, c as i64 - tc);
+                (dr * dr + dc * dc, self.hops[i], i)
+            })
+            .min()
+            .map(|(_, _, i)| (i / cols, i % cols))
+    }
+
+    /// Breadth-first path lengths (`hops`) from `agent` over the
+    /// traversable cells; `queue` holds the cells reached, in the order
+    /// reached. False when the agent's own cell is not traversable.
+    fn hops_from(&mut self, agent: (usize, usize), rows: usize, cols: usize) -> bool {
+        self.hops.clear();
+        self.hops.resize(rows * cols, u32::MAX);
+        self.queue.clear();
+        let start = agent.0 * cols + agent.1;
+        if !self.traversable[start] {
+            return false;
+        }
+        self.hops[start] = 0;
+        self.queue.push(start);
+        let mut head = 0;
+        while let Some(&i) = self.queue.get(head) {
+            head += 1;
+            let (r, c) = (i / cols, i % cols);
+            let next = self.hops[i] + 1;
+            for (ok, j) in [
+                (r > 0, i.wrapping_sub(cols)),
+                (r + 1 < rows, i + cols),
+                (c > 0, i.wrapping_sub(1)),
+                (c + 1 < cols, i + 1),
+            ] {
+                if ok && self.traversable[j] && self.hops[j] == u32::MAX {
+                    self.hops[j] = next;
+                    self.queue.push(j);
+                }
+            }
+        }
+        true
+    }
+
     /// Obstacles, traversable cells (obstacles grown by the radius, the
     /// agent's own surroundings free) and frontier regions of `map`.
     fn prepare(&mut self, map: &MapState, agent: (usize, usize), cfg: &ChooserConfig) {
+        self.grow(map, agent, cfg);
+        self.label_regions(map);
+    }
+
+    /// Obstacles and traversable cells (obstacles grown by the radius, the
+    /// agent's own surroundings free) of `map`.
+    fn grow(&mut self, map: &MapState, agent: (usize, usize), cfg: &ChooserConfig) {
         let g = *map.geometry();
         let (rows, cols) = (g.rows, g.cols);
         self.blocked.clear();
@@ -303,7 +353,6 @@ impl FrontierChooser {
                 }
             }
         }
-        self.label_regions(map);
     }
 
     /// Labels 8-connected frontier regions; `sizes[label]` is the cell count
@@ -419,5 +468,57 @@ mod tests {
             }
         }
         assert_eq!(chooser.nearest_to(&shut, agent, (15, 15), &cfg), None);
+    }
+
+    #[test]
+    fn an_unreachable_target_becomes_the_reachable_cell_nearest_to_it() {
+        let mut map = map64();
+        let cfg = ChooserConfig {
+            radius_cells: 1.0,
+            approach_cells: 3,
+            min_region_cells: 6,
+        };
+        // A closed box (rows and columns 6..=24) with the agent inside; the
+        // grown walls leave rows and columns 8..=22 traversable.
+        for i in 6..=24 {
+            for (r, c) in [(6, i), (24, i), (i, 6), (i, 24)] {
+                map.layer_mut(Layer::Occupancy).set(r, c);
+            }
+        }
+        let agent = (15, 15);
+        let mut ch = FrontierChooser::default();
+        let mut near = |map: &MapState, t| ch.reachable_nearest_to(map, agent, t, &cfg);
+        assert_eq!(near(&map, (10, 12)), Some((10, 12)), "inside: itself");
+        assert_eq!(near(&map, (15, 60)), Some((15, 22)), "east: the east wall");
+        assert_eq!(
+            near(&map, (40, 40)),
+            Some((22, 22)),
+            "south-east: the corner"
+        );
+        assert_eq!(near(&map, (7, 15)), Some((8, 15)), "on the grown wall");
+        // Reference: every reachable cell by flood fill, the nearest by brute force.
+        let free = |r: usize, c: usize| (8..=22).contains(&r) && (8..=22).contains(&c);
+        for t in [(0, 0), (63, 5), (30, 14), (2, 40)] {
+            let best = (0..64 * 64)
+                .map(|i| (i / 64, i % 64))
+                .filter(|&(r, c)| free(r, c))
+                .map(|(r, c)| {
+                    let (dr, dc) = (r as i64 - t.0 as i64, c as i64 - t.1 as i64);
+                    dr * dr + dc * dc
+                })
+                .min();
+            let got = near(&map, t).expect("reachable");
+            let (dr, dc) = (got.0 as i64 - t.0 as i64, got.1 as i64 - t.1 as i64);
+            assert!(free(got.0, got.1), "{t:?} -> {got:?}");
+            assert_eq!(Some(dr * dr + dc * dc), best, "{t:?} -> {got:?}");
+        }
+        // A door in the south wall: the outside is reachable, so the
+        // target itself.
+        for c in 14..=16 {
+            map.layer_mut(Layer::Occupancy).clear(24, c);
+        }
+        assert_eq!(near(&map, (40, 40)), Some((40, 40)));
+        // Standing in a wall: nothing.
+        assert_eq!(ch.reachable_nearest_to(&map, (6, 10), (40, 40), &cfg), None);
     }
 }

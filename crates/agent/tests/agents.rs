@@ -308,35 +308,48 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     assert_eq!(r, r2);
 }
 
+/// Navigations to `points` (one each, until 400 steps) by `method` with
+/// `snap`: how many there were, and how many ended before a single step
+/// (wasted decisions).
+fn wasted_navigations(
+    method: agent::oc::Method,
+    snap: agent::oc::Snap,
+    points: &[[f32; 2]],
+) -> (usize, usize) {
+    use agent::oc::{OptionRunner, NAVIGATE};
+    let mut env = two_rooms(400);
+    env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
+    let mut runner = OptionRunner::new(method, &MacroConfig::default(), snap);
+    let (mut navs, mut failed) = (0, 0);
+    for a in points {
+        if env.done() {
+            break;
+        }
+        let (m, o) = runner.run(&mut env, NAVIGATE, a, |_, _| {});
+        if matches!(m, MacroAction::Navigate { .. }) {
+            navs += 1;
+            failed += usize::from(o.steps == 0);
+        }
+    }
+    (navs, failed)
+}
+
+/// `n` points spread over `[-r, r]^2` (golden angle, radii cycling).
+fn spread_points(n: usize, r: f32) -> Vec<[f32; 2]> {
+    (0..n)
+        .map(|i| {
+            let t = i as f32 * 2.399_963;
+            let k = r * ((i % 17) as f32 + 0.5) / 17.0;
+            [k * t.cos(), k * t.sin()]
+        })
+        .collect()
+}
+
 #[test]
 fn reachable_snapping_wastes_few_navigations_on_frontier_cells_it_cannot_drive_to() {
-    use agent::oc::{Method, OptionRunner, Snap, NAVIGATE};
-    // The same sampled points, one navigation each, until 400 steps.
-    let points: Vec<[f32; 2]> = (0..200)
-        .map(|i| {
-            let t = i as f32 * 2.399_963; // golden angle: spread over the map
-            let r = ((i % 17) as f32 + 0.5) / 17.0;
-            [r * t.cos(), r * t.sin()]
-        })
-        .collect();
-    let run = |snap: Snap| {
-        let mut env = two_rooms(400);
-        env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
-        let mut runner = OptionRunner::new(Method::Full, &MacroConfig::default(), snap);
-        let (mut navs, mut failed) = (0, 0);
-        for a in &points {
-            if env.done() {
-                break;
-            }
-            let (m, o) = runner.run(&mut env, NAVIGATE, a, |_, _| {});
-            if matches!(m, MacroAction::Navigate { .. }) {
-                navs += 1;
-                // A goal given up before a single step: a wasted decision.
-                failed += usize::from(o.steps == 0);
-            }
-        }
-        (navs, failed)
-    };
+    use agent::oc::{Method, Snap};
+    let points = spread_points(200, 1.0);
+    let run = |snap| wasted_navigations(Method::Full, snap, &points);
     let (navs_r, failed_r) = run(Snap::Reachable);
     let (navs_c, failed_c) = run(Snap::Cell);
     assert!(navs_r > 0 && navs_c > 0);
@@ -347,5 +360,26 @@ fn reachable_snapping_wastes_few_navigations_on_frontier_cells_it_cannot_drive_t
     assert!(
         failed_r * 3 < failed_c,
         "reachable {failed_r}/{navs_r} vs cell {failed_c}/{navs_c}"
+    );
+}
+
+#[test]
+fn arbitrary_goals_outside_the_house_lead_to_the_nearest_reachable_cell_with_reachable_snapping() {
+    use agent::oc::{Method, Snap};
+    // Points over the whole map: the 128-cell house sits in its middle, so
+    // most of them are outside it.
+    let points = spread_points(400, 1.0);
+    let (navs_r, failed_r) = wasted_navigations(Method::Arbitrary, Snap::Reachable, &points);
+    let (navs_c, failed_c) = wasted_navigations(Method::Arbitrary, Snap::Cell, &points);
+    assert!(navs_r > 0 && navs_c > 0);
+    // As sampled: once the outer walls are seen, goals outside are
+    // unreachable and end without a step.
+    assert!(
+        failed_c * 3 > navs_c,
+        "cell: {failed_c} of {navs_c} navigations took no step"
+    );
+    assert!(
+        failed_r * 5 <= navs_r,
+        "reachable: {failed_r} of {navs_r} navigations took no step"
     );
 }

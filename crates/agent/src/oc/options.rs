@@ -22,13 +22,19 @@ pub enum Snap {
     /// the policy chooses again, which in practice works as re-sampling
     /// until a near, reachable frontier comes up (the default: it covered
     /// more than `reachable` in every configuration measured,
-    /// `docs/results.md`).
+    /// `docs/results.md`). For [`Method::Arbitrary`]: the sampled cell
+    /// itself, reachable or not (outside a mapped house it is not, and the
+    /// navigation ends without a step).
     Cell,
     /// The frontier cell nearest to the point among those the agent can
     /// reach, in frontier regions of at least 6 cells (the frontier
     /// agent's rules, [`crate::frontier::FrontierChooser::nearest_to`]); the agent drives to
     /// it, or to the reachable cell nearest to it, and a frontier it fails
-    /// to reach, or already stands at, is blacklisted.
+    /// to reach, or already stands at, is blacklisted. For
+    /// [`Method::Arbitrary`]: the sampled cell if the agent can reach it,
+    /// else the reachable cell nearest to it
+    /// ([`crate::frontier::FrontierChooser::reachable_nearest_to`]), as a
+    /// planner through unknown space heads for a goal it cannot reach.
     Reachable,
 }
 
@@ -76,7 +82,7 @@ impl OptionRunner {
         }
         let n = env.map().config().size;
         let target = goal_cell([a[0], a[1]], n, n);
-        if self.method == Method::Arbitrary {
+        if self.method == Method::Arbitrary && self.snap == Snap::Cell {
             let m = MacroAction::Navigate { goal: target };
             return (m, self.driver.runner.run(env, m, on_step));
         }
@@ -90,6 +96,19 @@ impl OptionRunner {
         let pose = env.pose();
         let (r, c) = g.cell_of(pose.x, pose.z);
         let agent = g.contains(r, c).then_some((r as usize, c as usize));
+        if self.method == Method::Arbitrary {
+            let found = agent.and_then(|agent| {
+                self.driver.choose(env.map(), |ch, map, c| {
+                    ch.reachable_nearest_to(map, agent, target, c)
+                })
+            });
+            let Some((goal, runner)) = found else {
+                // Standing on no traversable cell: turn, and look again.
+                return (full_turn, self.driver.runner.run(env, full_turn, on_step));
+            };
+            let m = MacroAction::Navigate { goal };
+            return (m, runner.run(env, m, on_step));
+        }
         let found = agent.and_then(|agent| {
             self.driver
                 .choose(env.map(), |ch, map, c| ch.nearest_to(map, agent, target, c))

@@ -63,8 +63,15 @@ pub struct TrainArgs {
     pub threads: usize,
 }
 
-/// The preset's configuration.
-pub fn preset(name: &str) -> TrainConfig {
+/// The preset's configuration for `method` (its goal snapping is the
+/// method's, [`Method::default_snap`]).
+pub fn preset(name: &str, method: Method) -> TrainConfig {
+    let mut c = preset_values(name);
+    c.snap = method.default_snap();
+    c
+}
+
+fn preset_values(name: &str) -> TrainConfig {
     match name {
         "quick" => {
             let mut c = TrainConfig {
@@ -85,13 +92,18 @@ pub fn preset(name: &str) -> TrainConfig {
     }
 }
 
-/// The effective configuration: the preset, then the file's values.
+/// The effective configuration of `method`: the preset, then the file's
+/// values.
 ///
 /// # Errors
 /// An unreadable file, a TOML error (unknown key, wrong type: the message
 /// names the key and line), or a value out of range (naming the key).
-pub fn resolve_config(preset_name: &str, file: Option<&Path>) -> Result<TrainConfig> {
-    let base = preset(preset_name);
+pub fn resolve_config(
+    preset_name: &str,
+    method: Method,
+    file: Option<&Path>,
+) -> Result<TrainConfig> {
+    let base = preset(preset_name, method);
     let cfg = match file {
         None => base,
         Some(p) => {
@@ -173,7 +185,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             Method::known()
         );
     };
-    let cfg = resolve_config(&a.preset, a.config.as_deref())?;
+    let cfg = resolve_config(&a.preset, method, a.config.as_deref())?;
     if a.print_config {
         print!("{}", toml::to_string(&cfg)?);
         return Ok(());

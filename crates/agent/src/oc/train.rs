@@ -101,6 +101,20 @@ impl Method {
         }
     }
 
+    /// The goal snapping its runs default to: `reachable` for the
+    /// arbitrary-goal baseline, whose goals sampled outside the house
+    /// would otherwise end without a step (free to re-sample, and after
+    /// about 350 training episodes nearly all of its decisions,
+    /// `docs/results.md`); `cell` for the others. [`TrainConfig::default`]
+    /// keeps `cell`, what checkpoints written before the key existed were
+    /// trained with.
+    pub fn default_snap(self) -> Snap {
+        match self {
+            Method::Arbitrary => Snap::Reachable,
+            _ => Snap::Cell,
+        }
+    }
+
     /// Whether it acts with atomic actions rather than options.
     pub fn is_atomic(self) -> bool {
         self == Method::Atomic
@@ -167,7 +181,7 @@ pub struct TrainConfig {
     /// The network.
     pub net: NetConfig,
     /// How a navigation goal is snapped to the frontier (`cell`, the
-    /// default, or `reachable`).
+    /// default, or `reachable`; the presets use [`Method::default_snap`]).
     pub snap: Snap,
     /// The macro-actions (navigation step cap, arrival, stall and
     /// "frontier seen" stops); evaluation of the trained policy uses the

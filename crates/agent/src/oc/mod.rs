@@ -23,8 +23,8 @@ pub use act::{
 };
 pub use eval::PolicyAgent;
 pub use loss::{
-    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
-    termination_loss, value_loss, value_targets, Transition,
+    advantages, normalise_advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of,
+    termination_coefs, termination_loss, value_loss, value_targets, Transition,
 };
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
 pub use options::{OptionRunner, Snap};

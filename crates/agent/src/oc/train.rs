@@ -30,8 +30,8 @@ use crate::oc::act::{
     choose_option, sample_categorical, sample_squashed, terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 use crate::oc::loss::{
-    advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of, termination_coefs,
-    termination_loss, value_loss, value_targets, Transition,
+    advantages, normalise_advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of,
+    termination_coefs, termination_loss, value_loss, value_targets, Transition,
 };
 use crate::oc::net::{NetConfig, OptionCriticNet, ATOMIC_ACTIONS};
 use crate::oc::options::{OptionRunner, Snap};
@@ -174,6 +174,10 @@ pub struct TrainConfig {
     pub xi: f32,
     /// Gradient-norm clip.
     pub max_grad_norm: f32,
+    /// Advantages are normalised over each rollout, divided by their
+    /// standard deviation or by this where it is larger (value units:
+    /// coverage fraction); 0 (the default) is plain normalisation.
+    pub adv_min_sd: f32,
     /// Epsilon-greedy policy over options.
     pub epsilon: EpsilonSchedule,
     /// Write a checkpoint every this many updates (and at the end).
@@ -219,6 +223,7 @@ impl Default for TrainConfig {
             termination_coef: 0.5,
             xi: 0.01,
             max_grad_norm: 0.5,
+            adv_min_sd: 0.0,
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
@@ -293,6 +298,7 @@ impl TrainConfig {
             ("value_coef", self.value_coef),
             ("termination_coef", self.termination_coef),
             ("xi", self.xi),
+            ("adv_min_sd", self.adv_min_sd),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(k, "must be finite and at least 0");
@@ -839,15 +845,7 @@ impl<E: PolicyEnv> Trainer<E> {
             ));
             coefs.push(termination_coefs(&values[i], &trs, cfg.xi));
         }
-        // Normalised advantages over the whole rollout.
-        let all: Vec<f32> = advs.iter().flatten().copied().collect();
-        let mean = all.iter().sum::<f32>() / all.len().max(1) as f32;
-        let var =
-            all.iter().map(|a| (a - mean) * (a - mean)).sum::<f32>() / all.len().max(1) as f32;
-        let sd = var.sqrt().max(1e-8);
-        for a in advs.iter_mut().flatten() {
-            *a = (*a - mean) / sd;
-        }
+        normalise_advantages(&mut advs, cfg.adv_min_sd);
         let mut order: Vec<usize> = (0..e_n).collect();
         let mut sums = [0.0f32; 5];
         let mut count = 0usize;

@@ -404,22 +404,32 @@ mod tests {
         MapState::new(cfg, 0.0, 0.0).expect("map")
     }
 
-    #[test]
-    fn goals_near_a_point_are_reachable_frontier_regions() {
-        let mut map = map64();
-        let cfg = ChooserConfig {
+    /// Obstacles grown by one cell, approach within 3, regions of 6.
+    fn cfg_r1() -> ChooserConfig {
+        ChooserConfig {
             radius_cells: 1.0,
             approach_cells: 3,
             min_region_cells: 6,
-        };
-        let agent = (45, 45);
-        assert_eq!(map64().layer(Layer::Frontier).iter_ones().count(), 0);
-        // A closed box (rows and columns 6..=24) around a frontier region.
-        for i in 6..=24 {
-            for (r, c) in [(6, i), (24, i), (i, 6), (i, 24)] {
+        }
+    }
+
+    /// Walls the square with corners (lo, lo) and (hi, hi) on `map`.
+    fn wall_square(map: &mut MapState, lo: usize, hi: usize) {
+        for i in lo..=hi {
+            for (r, c) in [(lo, i), (hi, i), (i, lo), (i, hi)] {
                 map.layer_mut(Layer::Occupancy).set(r, c);
             }
         }
+    }
+
+    #[test]
+    fn goals_near_a_point_are_reachable_frontier_regions() {
+        let mut map = map64();
+        let cfg = cfg_r1();
+        let agent = (45, 45);
+        assert_eq!(map64().layer(Layer::Frontier).iter_ones().count(), 0);
+        // A closed box (rows and columns 6..=24) around a frontier region.
+        wall_square(&mut map, 6, 24);
         let f = map.layer_mut(Layer::Frontier);
         for c in 12..20 {
             f.set(15, c); // inside the box: nearest to the target, unreachable
@@ -462,29 +472,17 @@ mod tests {
         assert_eq!(g.frontier, (15, 15), "{g:?}");
         // Nothing reachable: none.
         let mut shut = map.clone();
-        for i in 41..=49 {
-            for (r, c) in [(41, i), (49, i), (i, 41), (i, 49)] {
-                shut.layer_mut(Layer::Occupancy).set(r, c);
-            }
-        }
+        wall_square(&mut shut, 41, 49);
         assert_eq!(chooser.nearest_to(&shut, agent, (15, 15), &cfg), None);
     }
 
     #[test]
     fn an_unreachable_target_becomes_the_reachable_cell_nearest_to_it() {
         let mut map = map64();
-        let cfg = ChooserConfig {
-            radius_cells: 1.0,
-            approach_cells: 3,
-            min_region_cells: 6,
-        };
+        let cfg = cfg_r1();
         // A closed box (rows and columns 6..=24) with the agent inside; the
         // grown walls leave rows and columns 8..=22 traversable.
-        for i in 6..=24 {
-            for (r, c) in [(6, i), (24, i), (i, 6), (i, 24)] {
-                map.layer_mut(Layer::Occupancy).set(r, c);
-            }
-        }
+        wall_square(&mut map, 6, 24);
         let agent = (15, 15);
         let mut ch = FrontierChooser::default();
         let mut near = |map: &MapState, t| ch.reachable_nearest_to(map, agent, t, &cfg);

@@ -334,13 +334,14 @@ fn wasted_navigations(
     (navs, failed)
 }
 
-/// `n` points spread over `[-r, r]^2` (golden angle, radii cycling).
-fn spread_points(n: usize, r: f32) -> Vec<[f32; 2]> {
+/// `n` points spread over the map, `[-1, 1]^2` (golden angle, radii
+/// cycling).
+fn spread_points(n: usize) -> Vec<[f32; 2]> {
     (0..n)
         .map(|i| {
             let t = i as f32 * 2.399_963;
-            let k = r * ((i % 17) as f32 + 0.5) / 17.0;
-            [k * t.cos(), k * t.sin()]
+            let r = ((i % 17) as f32 + 0.5) / 17.0;
+            [r * t.cos(), r * t.sin()]
         })
         .collect()
 }
@@ -348,7 +349,7 @@ fn spread_points(n: usize, r: f32) -> Vec<[f32; 2]> {
 #[test]
 fn reachable_snapping_wastes_few_navigations_on_frontier_cells_it_cannot_drive_to() {
     use agent::oc::{Method, Snap};
-    let points = spread_points(200, 1.0);
+    let points = spread_points(200);
     let run = |snap| wasted_navigations(Method::Full, snap, &points);
     let (navs_r, failed_r) = run(Snap::Reachable);
     let (navs_c, failed_c) = run(Snap::Cell);
@@ -368,7 +369,7 @@ fn arbitrary_goals_outside_the_house_lead_to_the_nearest_reachable_cell_with_rea
     use agent::oc::{Method, Snap};
     // Points over the whole map: the 128-cell house sits in its middle, so
     // most of them are outside it.
-    let points = spread_points(400, 1.0);
+    let points = spread_points(400);
     let (navs_r, failed_r) = wasted_navigations(Method::Arbitrary, Snap::Reachable, &points);
     let (navs_c, failed_c) = wasted_navigations(Method::Arbitrary, Snap::Cell, &points);
     assert!(navs_r > 0 && navs_c > 0);

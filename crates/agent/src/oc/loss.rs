@@ -97,8 +97,9 @@ pub fn advantages(
 /// subtracts their mean and divides by their standard deviation, or by
 /// `min_sd` where that is larger (and never by less than `1e-8`). A floor
 /// keeps a rollout without reward from scaling its critic's noise up to
-/// unit-size advantages; `0` is plain normalisation.
-pub fn normalise_advantages(advs: &mut [Vec<f32>], min_sd: f32) {
+/// unit-size advantages; `0` is plain normalisation. Returns the
+/// deviation before the floor, so a run can log whether it binds.
+pub fn normalise_advantages(advs: &mut [Vec<f32>], min_sd: f32) -> f32 {
     let n = advs.iter().map(Vec::len).sum::<usize>().max(1) as f32;
     let mean = advs.iter().flatten().sum::<f32>() / n;
     let var = advs
@@ -107,10 +108,12 @@ pub fn normalise_advantages(advs: &mut [Vec<f32>], min_sd: f32) {
         .map(|a| (a - mean) * (a - mean))
         .sum::<f32>()
         / n;
-    let sd = var.sqrt().max(min_sd).max(1e-8);
+    let raw = var.sqrt();
+    let sd = raw.max(min_sd).max(1e-8);
     for a in advs.iter_mut().flatten() {
         *a = (*a - mean) / sd;
     }
+    raw
 }
 
 /// PPO's clipped surrogate, as a loss to minimise:
@@ -386,19 +389,20 @@ mod tests {
     fn advantages_are_normalised_over_the_rollout_with_a_floor_on_the_deviation() {
         // Two environments, [1, 2] and [3]: mean 2, deviation sqrt(2/3).
         let mut a = vec![vec![1.0, 2.0], vec![3.0]];
-        normalise_advantages(&mut a, 0.0);
+        close(normalise_advantages(&mut a, 0.0), (2.0f32 / 3.0).sqrt());
         let k = 1.0 / (2.0f32 / 3.0).sqrt();
         close(a[0][0], -k);
         close(a[0][1], 0.0);
         close(a[1][0], k);
         // A floor above the deviation divides by the floor instead.
         let mut a = vec![vec![1.0, 2.0], vec![3.0]];
-        normalise_advantages(&mut a, 10.0);
+        // The deviation returned is the one before the floor.
+        close(normalise_advantages(&mut a, 10.0), (2.0f32 / 3.0).sqrt());
         close(a[0][0], -0.1);
         close(a[1][0], 0.1);
         // Equal advantages: all zero, not NaN.
         let mut a = vec![vec![0.5; 3]];
-        normalise_advantages(&mut a, 0.0);
+        assert_eq!(normalise_advantages(&mut a, 0.0), 0.0);
         assert!(a[0].iter().all(|&x| x == 0.0));
     }
 }

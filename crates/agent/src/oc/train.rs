@@ -461,6 +461,11 @@ pub struct UpdateMetrics {
     pub entropy: f32,
     /// Gradient norm before clipping (mean).
     pub grad_norm: f32,
+    /// Standard deviation of the rollout's advantages before they were
+    /// normalised (the `adv_min_sd` floor binds where it is smaller;
+    /// absent, read as 0, in metrics written before it was logged).
+    #[serde(default)]
+    pub adv_sd: f32,
     /// Epsilon at the end of the rollout.
     pub epsilon: f32,
 }
@@ -845,7 +850,7 @@ impl<E: PolicyEnv> Trainer<E> {
             ));
             coefs.push(termination_coefs(&values[i], &trs, cfg.xi));
         }
-        normalise_advantages(&mut advs, cfg.adv_min_sd);
+        let adv_sd = normalise_advantages(&mut advs, cfg.adv_min_sd);
         let mut order: Vec<usize> = (0..e_n).collect();
         let mut sums = [0.0f32; 5];
         let mut count = 0usize;
@@ -888,6 +893,7 @@ impl<E: PolicyEnv> Trainer<E> {
             termination_loss: sums[2] / n,
             entropy: sums[3] / n,
             grad_norm: sums[4] / n,
+            adv_sd,
             ..Default::default()
         })
     }

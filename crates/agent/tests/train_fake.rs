@@ -381,3 +381,46 @@ fn configurations_from_before_the_macro_table_keep_the_frontier_seen_stop() {
         new
     );
 }
+
+/// `goal_mean_reg` pulls a goal whose pre-squash mean sits out at 2.5
+/// (where `tanh` is 0.99: the map's edge whatever the sample) back toward
+/// the centre, and `goal_mean_abs` reports the pre-squash mean the
+/// rollout's navigations were sampled around.
+#[test]
+fn the_goal_mean_penalty_pulls_an_edge_goal_back_and_is_logged() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let run = |reg: f32| -> Vec<f32> {
+        let c = TrainConfig {
+            lr: 0.01,
+            goal_mean_reg: reg,
+            ..config()
+        };
+        let mut t = Trainer::new(c, Method::Arbitrary, vec![env(), env()]).expect("trainer");
+        let id = t.store.id("head.nav_mean.bias").expect("goal mean bias");
+        t.store.get_mut(id).data_mut().fill(2.5);
+        t.start(&ep).expect("start");
+        (0..5)
+            .map(|_| {
+                t.iterate(&ep, &stop)
+                    .expect("iterate")
+                    .expect("not stopped")
+                    .goal_mean_abs
+            })
+            .collect()
+    };
+    let free = run(0.0);
+    let held = run(10.0);
+    // The first rollout runs on the parameters as set: the bias plus the
+    // heads' small initial weights.
+    for m in [&free, &held] {
+        assert!((m[0] - 2.5).abs() < 0.1, "{m:?}");
+    }
+    // Without the penalty nothing pulls the mean in (the fake room's
+    // rewards do not, in 5 updates); with it, it is further in at every
+    // later update, and well inside at the end (Adam's momentum may
+    // carry it past its minimum and back).
+    assert!((1..5).all(|k| held[k] < free[k]), "{held:?} vs {free:?}");
+    assert!(held[4] < free[4] - 0.5, "{held:?} vs {free:?}");
+}

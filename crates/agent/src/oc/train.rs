@@ -178,6 +178,13 @@ pub struct TrainConfig {
     /// standard deviation or by this where it is larger (value units:
     /// coverage fraction); 0 (the default) is plain normalisation.
     pub adv_min_sd: f32,
+    /// Weight of a penalty on the navigation goal's pre-squash mean,
+    /// `mean(mean_goal^2)` over the mini-batch's states (0, the default,
+    /// is none): a pull toward the map's centre that the squashed
+    /// Gaussian otherwise lacks once `tanh` saturates, where samples
+    /// around the mean all give nearly the same goal and the policy
+    /// gradient on the mean is noise.
+    pub goal_mean_reg: f32,
     /// Epsilon-greedy policy over options.
     pub epsilon: EpsilonSchedule,
     /// Write a checkpoint every this many updates (and at the end).
@@ -224,6 +231,7 @@ impl Default for TrainConfig {
             xi: 0.01,
             max_grad_norm: 0.5,
             adv_min_sd: 0.0,
+            goal_mean_reg: 0.0,
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
@@ -299,6 +307,7 @@ impl TrainConfig {
             ("termination_coef", self.termination_coef),
             ("xi", self.xi),
             ("adv_min_sd", self.adv_min_sd),
+            ("goal_mean_reg", self.goal_mean_reg),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(k, "must be finite and at least 0");
@@ -466,6 +475,12 @@ pub struct UpdateMetrics {
     /// absent, read as 0, in metrics written before it was logged).
     #[serde(default)]
     pub adv_sd: f32,
+    /// Mean absolute pre-squash goal mean over the rollout's navigation
+    /// decisions, per coordinate (`tanh` of 2 is 0.96: beyond about 2
+    /// the goal sits at the map's edge whatever the sample; absent, read
+    /// as 0, in metrics written before it was logged).
+    #[serde(default)]
+    pub goal_mean_abs: f32,
     /// Epsilon at the end of the rollout.
     pub epsilon: f32,
 }
@@ -735,6 +750,7 @@ impl<E: PolicyEnv> Trainer<E> {
             finished_coverage: finished,
             mean_reward,
             look_fraction,
+            goal_mean_abs: goal_mean_abs(&heads, &steps),
             epsilon: self.config.epsilon.at(self.counters.macro_steps),
             ..m
         }))
@@ -975,7 +991,13 @@ impl<E: PolicyEnv> Trainer<E> {
         let we = g.scale(ent, -cfg.entropy_coef);
         let s1 = g.add(l_pi, wv)?;
         let s2 = g.add(s1, wt)?;
-        let total = g.add(s2, we)?;
+        let mut total = g.add(s2, we)?;
+        if cfg.goal_mean_reg > 0.0 {
+            let sq = g.mul(o.nav_mean, o.nav_mean)?;
+            let l_m = g.mean(sq);
+            let wm = g.scale(l_m, cfg.goal_mean_reg);
+            total = g.add(total, wm)?;
+        }
         let parts = [
             g.value(l_pi).data()[0],
             g.value(l_v).data()[0],
@@ -1397,6 +1419,26 @@ fn rollout_figures(steps: &[Vec<Step>]) -> (f32, f32) {
     let reward: f32 = all().map(|s| s.tr.reward).sum();
     let looks = all().filter(|s| s.tr.option == LOOK).count();
     (reward / n, looks as f32 / n)
+}
+
+/// Mean absolute pre-squash goal mean (per coordinate) over the
+/// navigation decisions of a rollout; `heads[e][t]` is the state that
+/// `steps[e][t]` was decided at. 0 without navigation decisions.
+fn goal_mean_abs(heads: &[Vec<HeadVals>], steps: &[Vec<Step>]) -> f32 {
+    let (mut sum, mut n) = (0.0f32, 0usize);
+    for (h, s) in heads.iter().zip(steps) {
+        for (hv, st) in h.iter().zip(s) {
+            if st.tr.option == NAVIGATE {
+                sum += hv.nav.0.iter().map(|v| v.abs()).sum::<f32>();
+                n += hv.nav.0.len();
+            }
+        }
+    }
+    if n == 0 {
+        0.0
+    } else {
+        sum / n as f32
+    }
 }
 
 /// Backward from the scalar loss `total` into `grads`, unless the loss is

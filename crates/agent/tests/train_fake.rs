@@ -391,7 +391,7 @@ fn the_goal_mean_penalty_pulls_an_edge_goal_back_and_is_logged() {
     let probe = env();
     let ep = episode(&probe);
     let stop = AtomicBool::new(false);
-    let run = |reg: f32| -> Vec<f32> {
+    let goal_means = |reg: f32| -> Vec<f32> {
         let c = TrainConfig {
             lr: 0.01,
             goal_mean_reg: reg,
@@ -410,8 +410,8 @@ fn the_goal_mean_penalty_pulls_an_edge_goal_back_and_is_logged() {
             })
             .collect()
     };
-    let free = run(0.0);
-    let held = run(10.0);
+    let free = goal_means(0.0);
+    let held = goal_means(10.0);
     // The first rollout runs on the parameters as set: the bias plus the
     // heads' small initial weights.
     for m in [&free, &held] {

@@ -1,6 +1,10 @@
 //! `cargo xtask nn-check`: runs ResNet18 or the map encoder on a reference
 //! input, in evaluation and training mode and backward, and compares every
-//! reference tensor present.
+//! reference tensor present. The reference should be a float64 run: near a
+//! ReLU input at 0 or a max-pool near-tie a float32 run (PyTorch's or ours)
+//! may take the other branch, so a float32 reference is no ground truth
+//! there. With `--peer` (PyTorch's float32 run of the same case) a tensor
+//! passes within max(tolerance, 3 x the peer's error).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -27,6 +31,12 @@ pub struct NnCheckArgs {
     /// `num_batches_tracked` is 1).
     #[arg(long, default_value = "auto", value_parser = ["auto", "before", "after"])]
     pub bn_stats: String,
+    /// PyTorch's float32 outputs for the same case (e.g. `resnet18_io.safetensors`
+    /// beside the float64 `resnet18_io64.safetensors`): its error against the
+    /// reference is shown, and a tensor passes within 3 x that error when
+    /// it is above the tolerance.
+    #[arg(long)]
+    pub peer: Option<PathBuf>,
     /// Threads for the kernels (0 = all).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
@@ -41,8 +51,22 @@ pub struct Compared {
     pub max_abs: f32,
     /// Max abs error over the reference's max magnitude.
     pub rel: f32,
-    /// Tolerance on `rel`.
+    /// Tolerance on `rel`: the command's, or 3 x the peer's error when that
+    /// is larger.
     pub tol: f32,
+    /// Share of elements whose error exceeds `tol` x the reference's max
+    /// magnitude.
+    pub beyond: f64,
+    /// The peer's `rel`, when a peer was given and holds the tensor.
+    pub peer_rel: Option<f32>,
+    /// The reference's stored precision (`F64`, `F32`, ...).
+    pub dtype: String,
+}
+
+/// The tensors of a reference file, with their stored precision.
+struct Reference {
+    tensors: HashMap<String, Tensor>,
+    dtypes: HashMap<String, String>,
 }
 
 enum Model {
@@ -59,9 +83,13 @@ impl Model {
     }
 }
 
-fn read(path: &Path) -> Result<HashMap<String, Tensor>> {
+fn read(path: &Path) -> Result<Reference> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    read_all(&bytes).with_context(|| format!("reading {}", path.display()))
+    let what = || format!("reading {}", path.display());
+    Ok(Reference {
+        tensors: read_all(&bytes).with_context(what)?,
+        dtypes: nn::read_dtypes(&bytes).with_context(what)?,
+    })
 }
 
 /// Builds the model and loads the weights; returns it with its store.
@@ -114,34 +142,65 @@ fn build(weights: &Path, model: Option<&str>, x_shape: &[usize]) -> Result<(Mode
     Ok((m, store))
 }
 
-fn compare(
-    name: &str,
-    got: &Tensor,
-    want: &Tensor,
-    tol: f32,
-    out: &mut Vec<Compared>,
-) -> Result<()> {
-    if got.shape() != want.shape() {
-        bail!(
-            "{name}: shape {:?}, reference {:?}",
-            got.shape(),
-            want.shape()
-        );
+/// What one comparison is made against.
+struct Against<'a> {
+    io: &'a Reference,
+    peer: Option<&'a Reference>,
+}
+
+impl Against<'_> {
+    fn compare(&self, name: &str, got: &Tensor, tol: f32, out: &mut Vec<Compared>) -> Result<()> {
+        let want = &self.io.tensors[name];
+        let shape_ok = |t: &Tensor, what: &str| -> Result<()> {
+            if t.shape() != want.shape() {
+                bail!(
+                    "{name}: {what} has shape {:?}, the reference {:?}",
+                    t.shape(),
+                    want.shape()
+                );
+            }
+            Ok(())
+        };
+        shape_ok(got, "ours")?;
+        let scale = want.max_abs().max(f32::MIN_POSITIVE);
+        let peer_rel = match self.peer.and_then(|p| p.tensors.get(name)) {
+            Some(p) => {
+                shape_ok(p, "the peer's")?;
+                Some(p.max_abs_diff(want)? / scale)
+            }
+            None => None,
+        };
+        let tol = tol.max(3.0 * peer_rel.unwrap_or(0.0));
+        let max_abs = got.max_abs_diff(want)?;
+        let over = got
+            .data()
+            .iter()
+            .zip(want.data())
+            .filter(|(g, w)| (*g - *w).abs() > tol * scale)
+            .count();
+        out.push(Compared {
+            name: name.into(),
+            max_abs,
+            rel: max_abs / scale,
+            tol,
+            beyond: over as f64 / want.numel().max(1) as f64,
+            peer_rel,
+            dtype: self.io.dtypes.get(name).cloned().unwrap_or_default(),
+        });
+        Ok(())
     }
-    let max_abs = got.max_abs_diff(want)?;
-    out.push(Compared {
-        name: name.into(),
-        max_abs,
-        rel: max_abs / want.max_abs().max(f32::MIN_POSITIVE),
-        tol,
-    });
-    Ok(())
 }
 
 /// Runs the check; returns every comparison (the caller decides on failure).
 pub fn check(a: &NnCheckArgs) -> Result<Vec<Compared>> {
     nn::set_threads(a.threads);
-    let io = read(&a.io)?;
+    let reference = read(&a.io)?;
+    let peer = a.peer.as_deref().map(read).transpose()?;
+    let against = Against {
+        io: &reference,
+        peer: peer.as_ref(),
+    };
+    let io = &reference.tensors;
     let x = io
         .get("x")
         .with_context(|| format!("{}: tensor \"x\" (the input) missing", a.io.display()))?;
@@ -168,26 +227,26 @@ pub fn check(a: &NnCheckArgs) -> Result<Vec<Compared>> {
     if after {
         println!("batch-norm statistics in the weights include the reference's training pass (num_batches_tracked = 1); evaluating with the statistics before it");
     }
-    if let Some(want) = io.get("y_eval") {
+    if io.contains_key("y_eval") {
         let mut g = Graph::no_grad(&eval_store, ws);
         let xv = g.input_from(x);
         let y = model.forward(&mut g, xv)?;
-        compare("y_eval", g.value(y), want, 1e-4, &mut out)?;
+        against.compare("y_eval", g.value(y), 1e-4, &mut out)?;
         ws = g.into_workspace();
     }
-    if let Some(want) = io.get("y_train") {
+    if io.contains_key("y_train") {
         let mut grads = Grads::new();
         let mut g = Graph::new(&store, ws);
         g.set_train(true);
         let xv = g.leaf(x.clone());
         let y = model.forward(&mut g, xv)?;
-        compare("y_train", g.value(y), want, 1e-3, &mut out)?;
+        against.compare("y_train", g.value(y), 1e-3, &mut out)?;
         if let Some(seed) = io.get("g") {
             g.backward_with(y, seed, &mut grads)?;
-            for (name, want) in &io {
+            for name in io.keys() {
                 if name == "dx" {
                     let got = g.leaf_grad(xv).context("no gradient for the input")?;
-                    compare(name, got, want, 1e-3, &mut out)?;
+                    against.compare(name, got, 1e-3, &mut out)?;
                     continue;
                 }
                 let Some(pname) = name.strip_prefix('d') else {
@@ -202,7 +261,7 @@ pub fn check(a: &NnCheckArgs) -> Result<Vec<Compared>> {
                 let got = grads
                     .get(id)
                     .with_context(|| format!("no gradient computed for {pname}"))?;
-                compare(name, got, want, 1e-3, &mut out)?;
+                against.compare(name, got, 1e-3, &mut out)?;
             }
         }
     }
@@ -258,17 +317,27 @@ fn stats_before_training(model: &Model, store: &ParamStore, x: &Tensor) -> Resul
 /// Runs the command: prints one line per tensor, fails above tolerance.
 pub fn run(a: &NnCheckArgs) -> Result<()> {
     let rows = check(a)?;
-    println!("| tensor | max abs error | relative | tolerance | |");
-    println!("|---|---|---|---|---|");
+    if rows.iter().any(|r| r.dtype != "F64") {
+        println!(
+            "note: some references are not float64; near a ReLU input at 0 or a max-pool \
+             near-tie a float32 reference is no ground truth (make them with \
+             make_nn_golden.py --float64, and pass PyTorch's float32 run as --peer)"
+        );
+    }
+    println!("| tensor | reference | max abs error | relative | PyTorch float32 | tolerance | beyond tolerance | |");
+    println!("|---|---|---|---|---|---|---|---|");
     let mut bad = Vec::new();
     for r in &rows {
         let ok = r.rel <= r.tol;
+        let peer = r.peer_rel.map_or("-".to_string(), |p| format!("{p:.3e}"));
         println!(
-            "| {} | {:.3e} | {:.3e} | {:.0e} | {} |",
+            "| {} | {} | {:.3e} | {:.3e} | {peer} | {:.1e} | {:.4} % | {} |",
             r.name,
+            r.dtype,
             r.max_abs,
             r.rel,
             r.tol,
+            100.0 * r.beyond,
             if ok { "ok" } else { "FAIL" }
         );
         if !ok {

@@ -1,7 +1,8 @@
 //! `cargo xtask nn-check` end to end: the PyTorch references pass when they
 //! are present beside the project (they are too large to bundle), and on a
 //! small map encoder written here the command fails, naming the tensor,
-//! once a reference output is off, and fails cleanly on a broken file.
+//! once a reference output is off (unless a peer run is as far off), and
+//! fails cleanly on a broken file.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -101,6 +102,28 @@ fn fails_above_tolerance_and_on_broken_files() {
         err.contains("above tolerance") && err.contains("y_eval"),
         "{err}"
     );
+
+    // The same 1 % error passes beside a peer that is 0.5 % off (within 3 x
+    // the peer's error), and the table says why.
+    let peer = d.join("peer.safetensors");
+    write_small_case(&peer, Some(1.005));
+    let (ok, out, err) = run(&[
+        "nn-check",
+        "--weights",
+        s(&good),
+        "--io",
+        s(&bad),
+        "--peer",
+        s(&peer),
+    ]);
+    assert!(ok, "a 1 % error beside a 0.5 % peer failed:\n{out}\n{err}");
+    let row = out.lines().find(|l| l.starts_with("| y_eval |")).unwrap_or("");
+    assert!(row.contains("| F32 |") && row.contains("| 1.5e-2 |"), "{out}");
+    assert!(out.contains("note: some references are not float64"), "{out}");
+    let (ok, out, _) = run(&["nn-check", "--weights", s(&good), "--io", s(&bad)]);
+    assert!(!ok);
+    let row = out.lines().find(|l| l.starts_with("| y_eval |")).unwrap_or("");
+    assert!(row.contains("FAIL") && !row.contains("| 0.0000 % |"), "{out}");
 
     // Truncated: the error names the file, and no panic.
     let bytes = std::fs::read(&good).expect("read");

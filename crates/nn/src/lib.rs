@@ -27,7 +27,9 @@ mod tensor;
 pub use error::NnError;
 pub use graph::{Graph, Var, Workspace};
 pub use optim::{clip_grad_norm, Adam, AdamConfig, Sgd, SgdConfig};
-pub use params::{read_all, read_metadata, read_view, Grads, Kind, ParamId, ParamStore};
+pub use params::{
+    read_all, read_dtypes, read_metadata, read_view, Grads, Kind, ParamId, ParamStore,
+};
 pub use rng::Rng;
 pub use tensor::Tensor;
 

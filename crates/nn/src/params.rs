@@ -369,6 +369,20 @@ pub fn read_all(bytes: &[u8]) -> Result<HashMap<String, Tensor>, NnError> {
         .collect()
 }
 
+/// The stored precision of every tensor of safetensors bytes, by name
+/// (`"F32"`, `"F64"`, ...; [`read_all`] converts them all to `f32`).
+///
+/// # Errors
+/// Unreadable bytes.
+pub fn read_dtypes(bytes: &[u8]) -> Result<HashMap<String, String>, NnError> {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| unreadable(bytes, &e))?;
+    Ok(st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, format!("{:?}", v.dtype())))
+        .collect())
+}
+
 /// The string metadata in a safetensors header (empty when there is none).
 ///
 /// # Errors

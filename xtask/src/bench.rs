@@ -12,8 +12,8 @@ use anyhow::{bail, Result};
 use glam::Vec3;
 use mapping::{synthetic::BoxRoom, CameraPose, Intrinsics, MapConfig, MapState, Pool};
 use planning::{DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions};
-use serde::Serialize;
 
+use crate::bench_record::{Peer, Record, Summary};
 use crate::{grid, workspace_root};
 
 /// Arguments of `cargo xtask bench`.
@@ -29,65 +29,6 @@ pub struct BenchArgs {
     /// of the built-in medians of `data/peers/RESULTS.md`.
     #[arg(long, value_name = "FILE")]
     pub peer_nn: Option<std::path::PathBuf>,
-}
-
-/// Median, min and max of samples.
-#[derive(Clone, Copy, Debug, Serialize)]
-pub struct Summary {
-    /// Median.
-    pub median: f64,
-    /// Minimum.
-    pub min: f64,
-    /// Maximum.
-    pub max: f64,
-}
-
-impl Summary {
-    /// Summary of a non-empty sample.
-    pub fn of(samples: &[f64]) -> Self {
-        let mut s = samples.to_vec();
-        s.sort_by(f64::total_cmp);
-        let n = s.len();
-        let median = if n % 2 == 1 {
-            s[n / 2]
-        } else {
-            0.5 * (s[n / 2 - 1] + s[n / 2])
-        };
-        Self {
-            median,
-            min: s[0],
-            max: s[n - 1],
-        }
-    }
-}
-
-/// One line of the bench output.
-#[derive(Clone, Debug, Serialize)]
-pub struct Record {
-    /// Group.
-    pub bench: String,
-    /// Case.
-    pub case: String,
-    /// Threads used.
-    pub threads: usize,
-    /// Unit of the figures.
-    pub figure: String,
-    /// Our figures.
-    #[serde(flatten)]
-    pub summary: Summary,
-    /// The peer's median on the same case and machine kind, if known.
-    pub peer: Option<Peer>,
-}
-
-/// A peer figure.
-#[derive(Clone, Debug, Serialize)]
-pub struct Peer {
-    /// Tool.
-    pub tool: &'static str,
-    /// Its median, same unit.
-    pub median: f64,
-    /// How many times faster we are (peer time / our time, or our rate / peer rate).
-    pub speedup: f64,
 }
 
 /// Peer medians from `data/peers/RESULTS.md` (scikit-fmm 2025.6.23, 1 thread).
@@ -441,9 +382,9 @@ fn bench_env(quick: bool) -> Result<Vec<Record>> {
     };
     use rayon::prelude::*;
     use std::sync::Arc;
-    let spec = crate::eval_cmd::bundled_agent()?;
+    let spec = crate::bundled_agent()?;
     let ds = sim::Dataset::builtin("procgen-small", &workspace_root().join("data"))?;
-    let assets = crate::eval_cmd::load_assets(&ds, sim::Split::Test, &spec, &EnvConfig::default())?;
+    let assets = crate::load_assets(&ds, sim::Split::Test, &spec, &EnvConfig::default())?;
     let steps = if quick { 200 } else { 1000 };
     let mut records = Vec::new();
     for (label, sensor) in [

@@ -9,7 +9,7 @@ use anyhow::{Context, Result};
 use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
 
-use crate::bench::{Peer, Record, Summary};
+use crate::bench_record::{Peer, Record, Summary};
 
 /// PyTorch 2.15 CPU medians, ms (`data/peers/RESULTS.md`): (case, threads,
 /// figure) -> ms.

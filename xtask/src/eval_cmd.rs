@@ -7,25 +7,17 @@
 //! `--resume` picks those episodes up instead of running them again.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 
-use agent::{
-    run_frontier, run_frontier_with, Env, EnvConfig, Episode, EpisodeRecord, ExploreEnv,
-    FrontierConfig, MacroConfig, Recorder,
-};
+use agent::protocol::{self, run_episode, EvalAgent, Results};
+use agent::{EnvConfig, EpisodeRecord};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-use sim::dataset::{Dataset, SceneAsset, Split};
-use sim::{AgentSpec, Footprint, LoadOptions, UpAxis};
+use serde::Deserialize;
+use sim::dataset::{Dataset, Split};
+use sim::{LoadOptions, UpAxis};
 
-use crate::workspace_root;
-
-/// Methods `eval` can run.
-/// `frontier-nosweep` is the frontier agent without its full turns on
-/// arrival (a diagnostic: what looking around is worth on a dataset).
-pub const METHODS: &[&str] = &["frontier", "frontier-nosweep"];
+use crate::{bundled_agent, load_assets, workspace_root};
 
 /// Arguments of `cargo xtask eval`.
 #[derive(clap::Args, Debug, Clone)]
@@ -97,27 +89,6 @@ pub struct EvalArgs {
     pub label: Option<String>,
 }
 
-/// `results.json`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Results {
-    /// Method.
-    pub method: String,
-    /// Dataset name.
-    pub dataset: String,
-    /// Split.
-    pub split: String,
-    /// Steps per episode.
-    pub steps: usize,
-    /// Start-pose seed.
-    pub seed: u64,
-    /// The environment (map, sensors, action sizes); results written
-    /// before it was recorded ran with the defaults.
-    #[serde(default)]
-    pub env: EnvConfig,
-    /// Episodes, sorted by scene and index.
-    pub episodes: Vec<EpisodeRecord>,
-}
-
 /// The `[env]` table of a TOML file (other tables ignored; no table: the
 /// defaults).
 #[derive(Deserialize)]
@@ -139,124 +110,9 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
     Ok(f.env)
 }
 
-/// The agent description bundled in `data/agents/`.
-pub fn bundled_agent() -> Result<AgentSpec> {
-    Ok(AgentSpec::from_file(
-        &workspace_root().join("data/agents/agent.urdf"),
-    )?)
-}
-
-/// Loads the scenes of a split with their ground truth (at the map cell
-/// and step height of `env`), in parallel.
-pub fn load_assets(
-    ds: &Dataset,
-    split: Split,
-    spec: &AgentSpec,
-    env: &EnvConfig,
-) -> Result<Vec<Arc<SceneAsset>>> {
-    let fp = Footprint {
-        radius_m: spec.radius_m,
-        height_m: spec.height_m,
-        step_m: env.step_m,
-    };
-    let cell_m = env.map.cell_m;
-    let entries = ds.split(split);
-    if entries.is_empty() {
-        bail!("dataset {} has no scenes in split {split:?}", ds.name);
-    }
-    entries
-        .par_iter()
-        .map(|e| {
-            let scene = ds.load(e)?;
-            Ok(Arc::new(SceneAsset::new(scene, &fp, cell_m)?))
-        })
-        .collect()
-}
-
 fn episode_path(out: &Path, scene: &str, index: usize) -> PathBuf {
     out.join("episodes")
         .join(format!("{scene}-{index:03}.json"))
-}
-
-/// One episode to run: a scene, the index and seed of its start pose.
-#[derive(Clone)]
-pub struct EpisodeJob {
-    /// The scene.
-    pub asset: Arc<SceneAsset>,
-    /// Index of the start pose within the scene.
-    pub index: usize,
-    /// Seed of the start poses.
-    pub seed: u64,
-    /// The start pose.
-    pub start: sim::AgentPose,
-}
-
-/// Runs one episode of `method`.
-pub fn run_episode(
-    method: &str,
-    dataset: &str,
-    job: &EpisodeJob,
-    env_cfg: EnvConfig,
-    spec: &AgentSpec,
-    policy: Option<&agent::oc::PolicyAgent>,
-) -> Result<EpisodeRecord> {
-    let mut env = ExploreEnv::new(env_cfg, spec.clone())?;
-    let ep = Episode {
-        scene: job.asset.clone(),
-        start: job.start,
-    };
-    env.reset(&ep)?;
-    let mut rec = Recorder::default();
-    match (method, policy) {
-        ("frontier", None) => {
-            run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {})
-        }
-        ("frontier-nosweep", None) => {
-            let fcfg = FrontierConfig {
-                sweeps: false,
-                ..FrontierConfig::default()
-            };
-            run_frontier_with(
-                &mut env,
-                &MacroConfig::default(),
-                &fcfg,
-                &mut rec,
-                |_, _, _| {},
-            )
-        }
-        (_, Some(policy)) => {
-            let mut agent = policy.clone();
-            // A seed per episode: the same episode gives the same run.
-            let seed = job.seed
-                ^ (job.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                ^ name_hash(job.asset.scene.name());
-            agent.run(&mut env, &mut rec, seed)?;
-        }
-        (other, None) => bail!(
-            "unknown method {other:?} (known: {}; learned methods need --checkpoint)",
-            METHODS.join(", ")
-        ),
-    }
-    let area =
-        env.explorable().count_ones() as f64 * f64::from(env.map().geometry().cell_area_m2());
-    Ok(rec.finish(
-        method,
-        dataset,
-        job.asset.scene.name(),
-        job.index,
-        job.seed,
-        job.start,
-        area,
-        env.map(),
-        env_cfg.max_steps,
-    ))
-}
-
-/// FNV-1a of a scene name (episode seeds).
-fn name_hash(s: &str) -> u64 {
-    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-    })
 }
 
 /// Reads a checkpoint given as a run folder or a file.
@@ -271,30 +127,14 @@ fn read_checkpoint(p: &Path) -> Result<Vec<u8>> {
 
 /// Runs the command; returns the results it wrote.
 pub fn run(a: &EvalArgs) -> Result<Results> {
-    let mut a = a.clone();
-    let policy = match &a.checkpoint {
-        Some(p) => {
-            let mut agent = agent::oc::PolicyAgent::from_checkpoint(&read_checkpoint(p)?)
-                .with_context(|| format!("reading {}", p.display()))?;
-            if !(0.0..=1.0).contains(&a.epsilon) {
-                bail!("--epsilon must be in [0, 1], got {}", a.epsilon);
-            }
-            if a.epsilon > 0.0 && agent.method.is_atomic() {
-                bail!("--epsilon applies to option policies; the atomic baseline has no options");
-            }
-            agent.epsilon = a.epsilon;
-            a.method = if a.epsilon > 0.0 {
-                format!("{}-eps{}", agent.method.name(), a.epsilon)
-            } else {
-                agent.method.name().to_string()
-            };
-            Some(agent)
-        }
+    let agent = match &a.checkpoint {
+        Some(p) => EvalAgent::learned(&read_checkpoint(p)?, a.epsilon)
+            .with_context(|| format!("reading {}", p.display()))?,
         None => {
             if a.epsilon != 0.0 {
                 bail!("--epsilon applies to learned option policies (--checkpoint)");
             }
-            None
+            EvalAgent::scripted(&a.method)?
         }
     };
     if let Some(l) = &a.label {
@@ -306,16 +146,8 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             bail!("--label must be letters, digits, '.', '_' or '-', got {l:?}");
         }
     }
-    // The name the results carry; `a.method` still says what runs.
-    let name = a.label.clone().unwrap_or_else(|| a.method.clone());
-    let a = &a;
-    if policy.is_none() && !METHODS.contains(&a.method.as_str()) {
-        bail!(
-            "unknown --method {:?} (known: {})",
-            a.method,
-            METHODS.join(", ")
-        );
-    }
+    // The name the results carry.
+    let name = a.label.clone().unwrap_or_else(|| agent.name());
     if a.steps == 0 || a.episodes_per_scene == 0 {
         bail!("--steps and --episodes-per-scene must be at least 1");
     }
@@ -330,31 +162,16 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         _ => bail!("give --dataset NAME or --scenes DIR"),
     };
     let spec = bundled_agent()?;
-    let env_base = match (&a.env_config, &policy) {
-        (Some(p), _) => read_env_config(p)?,
-        (None, Some(policy)) => policy.env,
-        (None, None) => EnvConfig::default(),
+    let env_base = match &a.env_config {
+        Some(p) => read_env_config(p)?,
+        None => agent.env(),
     };
     let env_cfg = EnvConfig {
         max_steps: a.steps,
         ..env_base
     };
     let assets = load_assets(&ds, a.split, &spec, &env_cfg)?;
-    let mut jobs = Vec::new();
-    for asset in &assets {
-        for (index, start) in asset
-            .start_poses(a.seed, a.episodes_per_scene)
-            .into_iter()
-            .enumerate()
-        {
-            jobs.push(EpisodeJob {
-                asset: asset.clone(),
-                index,
-                seed: a.seed,
-                start,
-            });
-        }
-    }
+    let jobs = protocol::jobs(&assets, a.seed, a.episodes_per_scene);
     std::fs::create_dir_all(a.out.join("episodes"))
         .with_context(|| format!("creating {}", a.out.display()))?;
     let bar = if a.quiet {
@@ -369,7 +186,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         .unwrap_or_else(|_| ProgressStyle::default_bar())
         .progress_chars("=> "),
     );
-    bar.set_prefix(format!("{name} on {}/{:?}", ds.name, a.split));
+    bar.set_prefix(format!("{name} on {}/{}", ds.name, a.split.name()));
     let records: Vec<Result<EpisodeRecord>> = jobs
         .par_iter()
         .map(|job| {
@@ -390,7 +207,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
                     return Ok(r);
                 }
             }
-            let mut r = run_episode(&a.method, &ds.name, job, env_cfg, &spec, policy.as_ref())
+            let mut r = run_episode(&agent, &ds.name, job, env_cfg, &spec)
                 .with_context(|| format!("{} episode {i}", asset.scene.name()))?;
             r.method.clone_from(&name);
             crate::write_atomic(&path, &serde_json::to_vec(&r)?)?;
@@ -404,36 +221,20 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         })
         .collect();
     bar.finish_and_clear();
-    let mut episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
-    episodes.sort_by(|x, y| (&x.scene, x.index).cmp(&(&y.scene, y.index)));
-    let results = Results {
-        method: name.clone(),
-        dataset: ds.name.clone(),
-        split: format!("{:?}", a.split).to_lowercase(),
-        steps: a.steps,
-        seed: a.seed,
-        env: env_cfg,
-        episodes,
-    };
+    let episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
+    let results = Results::new(name.clone(), &ds.name, a.split, env_cfg, a.seed, episodes);
     let path = a.out.join("results.json");
     crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;
-    let mean = |k: usize| {
-        results
-            .episodes
-            .iter()
-            .map(|e| f64::from(e.coverage[k.min(e.coverage.len() - 1)]))
-            .sum::<f64>()
-            / results.episodes.len() as f64
-    };
+
     eprintln!(
         "{} episodes of {} on {}/{}: mean coverage {:.3} at {} steps, {:.3} at {} steps; wrote {}",
         results.episodes.len(),
         results.method,
         results.dataset,
         results.split,
-        mean(a.steps.min(500) - 1),
+        results.mean_coverage(a.steps.min(500)),
         a.steps.min(500),
-        mean(a.steps - 1),
+        results.mean_coverage(a.steps),
         a.steps,
         path.display()
     );

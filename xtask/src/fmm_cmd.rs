@@ -106,7 +106,7 @@ pub fn run(args: &FmmArgs) -> Result<()> {
             solve(&mut field)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
-        let s = crate::bench::Summary::of(&times);
+        let s = crate::bench_record::Summary::of(&times);
         println!(
             "{}",
             serde_json::json!({

@@ -4,6 +4,7 @@
 
 pub mod bench;
 pub mod bench_nn;
+pub mod bench_record;
 pub mod eval_cmd;
 pub mod experiment_cmd;
 pub mod fmm_cmd;
@@ -19,7 +20,12 @@ pub mod train_cmd;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use std::sync::Arc;
+
+use agent::EnvConfig;
 use anyhow::{Context, Result};
+use sim::dataset::{Dataset, SceneAsset, Split};
+use sim::{AgentSpec, Footprint};
 
 /// The workspace root (the folder holding `Cargo.toml`, `data/`, `target/`).
 pub fn workspace_root() -> PathBuf {
@@ -55,4 +61,27 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path)
         .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))?;
     Ok(())
+}
+
+/// The agent description bundled in `data/agents/`.
+pub fn bundled_agent() -> Result<AgentSpec> {
+    Ok(AgentSpec::from_file(
+        &workspace_root().join("data/agents/agent.urdf"),
+    )?)
+}
+
+/// Loads the scenes of a split with their ground truth (at the map cell
+/// and step height of `env`), in parallel.
+pub fn load_assets(
+    ds: &Dataset,
+    split: Split,
+    spec: &AgentSpec,
+    env: &EnvConfig,
+) -> Result<Vec<Arc<SceneAsset>>> {
+    let fp = Footprint {
+        radius_m: spec.radius_m,
+        height_m: spec.height_m,
+        step_m: env.step_m,
+    };
+    Ok(ds.load_assets(split, &fp, env.map.cell_m)?)
 }

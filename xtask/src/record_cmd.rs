@@ -25,7 +25,7 @@ use serde_json::{json, Value};
 use sim::dataset::{Dataset, SceneAsset};
 use sim::{Footprint, LoadOptions, UpAxis};
 
-use crate::eval_cmd::bundled_agent;
+use crate::bundled_agent;
 use crate::workspace_root;
 
 /// Arguments of `cargo xtask record`.

@@ -21,7 +21,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
 
-use crate::eval_cmd::Results;
+use agent::protocol::{coverage_at as at, mean_ci, paired as paired_at, pairs, Results};
 
 /// Arguments of `cargo xtask report`.
 #[derive(clap::Args, Debug, Clone)]
@@ -92,20 +92,6 @@ static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSansMono.ttf");
 fn register_font() {
     // Registering twice is harmless; a bad font only loses the labels.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
-}
-
-/// Mean and 95 % confidence half-width (normal approximation).
-pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = xs.iter().sum::<f64>() / n;
-    if xs.len() < 2 {
-        return (m, 0.0);
-    }
-    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
-    (m, 1.96 * (var / n).sqrt())
 }
 
 /// A (method, dataset) group of episodes.
@@ -186,10 +172,6 @@ fn env_note(groups: &[Group]) -> String {
     s
 }
 
-fn at(e: &EpisodeRecord, step: usize) -> Option<f64> {
-    (step >= 1 && step <= e.coverage.len()).then(|| f64::from(e.coverage[step - 1]))
-}
-
 fn table(groups: &[Group]) -> String {
     let mut s = String::from(
         "| Method | Dataset | Episodes | Coverage @ 500 | Coverage @ 1000 | Covered m2 @ 500 | Covered m2 @ 1000 |\n|---|---|---|---|---|---|---|\n",
@@ -237,41 +219,17 @@ fn table(groups: &[Group]) -> String {
 fn paired(groups: &[Group], baseline: &str) -> String {
     let mut rows = String::new();
     for b in groups.iter().filter(|g| g.method == baseline) {
-        let key = |e: &EpisodeRecord| {
-            (
-                e.scene.clone(),
-                e.index,
-                e.seed,
-                e.start.x.to_bits(),
-                e.start.z.to_bits(),
-                e.start.yaw.to_bits(),
-            )
-        };
-        let base: BTreeMap<_, &EpisodeRecord> = b.episodes.iter().map(|e| (key(e), e)).collect();
         for g in groups
             .iter()
             .filter(|g| g.dataset == b.dataset && g.method != baseline)
         {
-            let pairs: Vec<(&EpisodeRecord, &EpisodeRecord)> = g
-                .episodes
-                .iter()
-                .filter_map(|e| base.get(&key(e)).map(|&be| (e, be)))
-                .collect();
-            let cell = |k: usize| {
-                let d: Vec<f64> = pairs
-                    .iter()
-                    .filter_map(|(e, be)| Some(at(e, k)? - at(be, k)?))
-                    .collect();
-                if d.is_empty() {
-                    return "- | -".to_string();
-                }
-                let (m, ci) = mean_ci(&d);
-                let won = d.iter().filter(|&&x| x > 0.0).count();
-                let lost = d.iter().filter(|&&x| x < 0.0).count();
-                format!(
-                    "{m:+.3} ± {ci:.3} | {won} / {} / {lost}",
-                    d.len() - won - lost
-                )
+            let pairs = pairs(&g.episodes, &b.episodes);
+            let cell = |k: usize| match paired_at(&pairs, k) {
+                None => "- | -".to_string(),
+                Some(p) => format!(
+                    "{:+.3} ± {:.3} | {} / {} / {}",
+                    p.mean, p.ci, p.better, p.equal, p.worse
+                ),
             };
             rows += &format!(
                 "| {} | {} | {} | {} | {} |\n",

@@ -13,7 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use agent::oc::{Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
+use agent::oc::{Acting, Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
 use agent::{EnvConfig, Episode, ExploreEnv};
 use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -21,7 +21,7 @@ use serde::Serialize;
 use sim::dataset::{Dataset, Split};
 use sim::LoadOptions;
 
-use crate::eval_cmd::{bundled_agent, load_assets};
+use crate::{bundled_agent, load_assets};
 use crate::{workspace_root, write_atomic};
 
 /// Arguments of `cargo xtask train`.
@@ -63,35 +63,6 @@ pub struct TrainArgs {
     pub threads: usize,
 }
 
-/// The preset's configuration for `method` (its goal snapping is the
-/// method's, [`Method::default_snap`]).
-pub fn preset(name: &str, method: Method) -> TrainConfig {
-    let mut c = preset_values(name);
-    c.snap = method.default_snap();
-    c
-}
-
-fn preset_values(name: &str) -> TrainConfig {
-    match name {
-        "quick" => {
-            let mut c = TrainConfig {
-                episodes: 8,
-                envs: 4,
-                macro_steps_per_update: 10,
-                minibatches: 2,
-                epochs: 2,
-                lr: 2.5e-4,
-                checkpoint_every: 2,
-                ..TrainConfig::default()
-            };
-            c.epsilon.decay_decisions = 200;
-            c.net.rgb = false;
-            c
-        }
-        _ => TrainConfig::default(),
-    }
-}
-
 /// The effective configuration of `method`: the preset, then the file's
 /// values.
 ///
@@ -103,7 +74,7 @@ pub fn resolve_config(
     method: Method,
     file: Option<&Path>,
 ) -> Result<TrainConfig> {
-    let base = preset(preset_name, method);
+    let base = TrainConfig::preset(preset_name, method);
     let cfg = match file {
         None => base,
         Some(p) => {
@@ -305,7 +276,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         metrics.flush()?;
         bar.set_position(t.counters.episodes.min(cfg.episodes));
         let coverage = mean.map_or("-".into(), |c| format!("{c:.3}"));
-        bar.set_message(if method.is_atomic() {
+        bar.set_message(if method.acting() == Acting::Atomic {
             format!(
                 "coverage {coverage} | pi {:.3} v {:.4} entropy {:.3}",
                 m.policy_loss, m.value_loss, m.entropy

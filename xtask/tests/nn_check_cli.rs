@@ -117,13 +117,28 @@ fn fails_above_tolerance_and_on_broken_files() {
         s(&peer),
     ]);
     assert!(ok, "a 1 % error beside a 0.5 % peer failed:\n{out}\n{err}");
-    let row = out.lines().find(|l| l.starts_with("| y_eval |")).unwrap_or("");
-    assert!(row.contains("| F32 |") && row.contains("| 1.5e-2 |"), "{out}");
-    assert!(out.contains("note: some references are not float64"), "{out}");
+    let row = out
+        .lines()
+        .find(|l| l.starts_with("| y_eval |"))
+        .unwrap_or("");
+    assert!(
+        row.contains("| F32 |") && row.contains("| 1.5e-2 |"),
+        "{out}"
+    );
+    assert!(
+        out.contains("note: some references are not float64"),
+        "{out}"
+    );
     let (ok, out, _) = run(&["nn-check", "--weights", s(&good), "--io", s(&bad)]);
     assert!(!ok);
-    let row = out.lines().find(|l| l.starts_with("| y_eval |")).unwrap_or("");
-    assert!(row.contains("FAIL") && !row.contains("| 0.0000 % |"), "{out}");
+    let row = out
+        .lines()
+        .find(|l| l.starts_with("| y_eval |"))
+        .unwrap_or("");
+    assert!(
+        row.contains("FAIL") && !row.contains("| 0.0000 % |"),
+        "{out}"
+    );
 
     // Truncated: the error names the file, and no panic.
     let bytes = std::fs::read(&good).expect("read");

@@ -193,19 +193,25 @@ fn bad_configurations_name_the_key() {
 
 #[test]
 fn the_documented_config_file_is_the_paper_preset() {
-    use agent::oc::{Method, Snap};
-    use xtask::train_cmd::{preset, resolve_config};
+    use agent::oc::{Method, Snap, TrainConfig};
+    use xtask::train_cmd::resolve_config;
     let file = xtask::workspace_root().join("configs/train.toml");
     let c = resolve_config("quick", Method::Full, Some(&file)).expect("configs/train.toml parses");
     assert_eq!(
         c,
-        preset("paper", Method::Full),
+        TrainConfig::preset("paper", Method::Full),
         "configs/train.toml drifted from the defaults"
     );
     // The arbitrary-goal baseline snaps to reachable cells unless told
     // otherwise; the file says `cell`, and is obeyed.
-    assert_eq!(preset("paper", Method::Arbitrary).snap, Snap::Reachable);
-    assert_eq!(preset("quick", Method::Disabled).snap, Snap::Cell);
+    assert_eq!(
+        TrainConfig::preset("paper", Method::Arbitrary).snap,
+        Snap::Reachable
+    );
+    assert_eq!(
+        TrainConfig::preset("quick", Method::Disabled).snap,
+        Snap::Cell
+    );
     let c = resolve_config("paper", Method::Arbitrary, Some(&file)).expect("parses");
     assert_eq!(c.snap, Snap::Cell);
     assert_eq!(

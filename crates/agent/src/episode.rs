@@ -215,20 +215,15 @@ impl Recorder {
         }
     }
 
-    /// Finishes the record, padding the curves to `budget` steps.
-    #[allow(clippy::too_many_arguments)]
+    /// Finishes the record of the episode `info` that ended on `map`,
+    /// padding the curves to `budget` steps.
     pub fn finish(
         mut self,
-        method: &str,
-        dataset: &str,
-        scene: &str,
-        index: usize,
-        seed: u64,
-        start: AgentPose,
-        explorable_m2: f64,
+        info: &EpisodeInfo<'_>,
         map: &MapState,
         budget: usize,
     ) -> EpisodeRecord {
+        let start = info.start;
         let taken = self.coverage.len();
         let ended = if taken >= budget {
             "budget"
@@ -251,13 +246,13 @@ impl Recorder {
             .unwrap_or([start.x, start.z]);
         self.trajectory.resize(budget, lt);
         EpisodeRecord {
-            method: method.into(),
-            dataset: dataset.into(),
-            scene: scene.into(),
-            index,
-            seed,
+            method: info.method.into(),
+            dataset: info.dataset.into(),
+            scene: info.scene.into(),
+            index: info.index,
+            seed: info.seed,
             start,
-            explorable_m2,
+            explorable_m2: info.explorable_m2,
             coverage: self.coverage,
             coverage_m2: self.coverage_m2,
             forward_actions: self.forward,
@@ -269,6 +264,25 @@ impl Recorder {
             final_map: FinalMap::of(map),
         }
     }
+}
+
+/// What names an episode in its record ([`Recorder::finish`]).
+#[derive(Clone, Copy, Debug)]
+pub struct EpisodeInfo<'a> {
+    /// The method (or its label).
+    pub method: &'a str,
+    /// The dataset.
+    pub dataset: &'a str,
+    /// The scene.
+    pub scene: &'a str,
+    /// Index of the start pose within the scene.
+    pub index: usize,
+    /// Seed of the start poses.
+    pub seed: u64,
+    /// The start pose.
+    pub start: AgentPose,
+    /// The scene's explorable area, m2.
+    pub explorable_m2: f64,
 }
 
 /// Parameters of the frontier agent.

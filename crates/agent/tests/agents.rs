@@ -66,13 +66,15 @@ fn the_episode_budget_is_exact() {
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
     assert_eq!(env.steps(), 37);
     let r = rec.finish(
-        "frontier",
-        "fake",
-        "two-rooms",
-        0,
-        0,
-        at(&env, 64, 45, 0.0),
-        0.0,
+        &agent::EpisodeInfo {
+            method: "frontier",
+            dataset: "fake",
+            scene: "two-rooms",
+            index: 0,
+            seed: 0,
+            start: at(&env, 64, 45, 0.0),
+            explorable_m2: 0.0,
+        },
         env.map(),
         37,
     );
@@ -151,13 +153,15 @@ fn frontier_agent_explores_the_fake_house_completely() {
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
     let r = rec.finish(
-        "frontier",
-        "fake",
-        "two-rooms",
-        0,
-        0,
-        start,
-        0.0,
+        &agent::EpisodeInfo {
+            method: "frontier",
+            dataset: "fake",
+            scene: "two-rooms",
+            index: 0,
+            seed: 0,
+            start,
+            explorable_m2: 0.0,
+        },
         env.map(),
         3000,
     );
@@ -194,13 +198,15 @@ fn frontier_agent_without_sweeps_turns_only_to_face_goals_and_still_finishes() {
             |_, _, _| {},
         );
         rec.finish(
-            "frontier",
-            "fake",
-            "two-rooms",
-            0,
-            0,
-            start,
-            0.0,
+            &agent::EpisodeInfo {
+                method: "frontier",
+                dataset: "fake",
+                scene: "two-rooms",
+                index: 0,
+                seed: 0,
+                start,
+                explorable_m2: 0.0,
+            },
             env.map(),
             3000,
         )
@@ -273,13 +279,15 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
     let r = rec.finish(
-        "frontier",
-        "test",
-        "two-rooms",
-        0,
-        0,
-        start,
-        asset.component.area_m2,
+        &agent::EpisodeInfo {
+            method: "frontier",
+            dataset: "test",
+            scene: "two-rooms",
+            index: 0,
+            seed: 0,
+            start,
+            explorable_m2: asset.component.area_m2,
+        },
         env.map(),
         1000,
     );
@@ -295,13 +303,15 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     let mut rec2 = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec2, |_, _, _| {});
     let r2 = rec2.finish(
-        "frontier",
-        "test",
-        "two-rooms",
-        0,
-        0,
-        start,
-        asset.component.area_m2,
+        &agent::EpisodeInfo {
+            method: "frontier",
+            dataset: "test",
+            scene: "two-rooms",
+            index: 0,
+            seed: 0,
+            start,
+            explorable_m2: asset.component.area_m2,
+        },
         env.map(),
         1000,
     );

@@ -256,7 +256,19 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
         let mut rec = agent::episode::Recorder::default();
         policy.run(&mut e, &mut rec, 5).expect("run");
         assert_eq!(e.steps(), 120, "runs to the budget");
-        let r = rec.finish("atomic", "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120);
+        let r = rec.finish(
+            &agent::EpisodeInfo {
+                method: "atomic",
+                dataset: "fake",
+                scene: "room",
+                index: 0,
+                seed: 5,
+                start: ep(0),
+                explorable_m2: 1.0,
+            },
+            e.map(),
+            120,
+        );
         assert_eq!(r.steps_taken, 120, "one record per atomic step");
         assert!(r.macros.is_empty(), "no macro-actions");
     }
@@ -277,7 +289,19 @@ fn greedy_episode(
     e.reset(&ep(0)).expect("reset");
     let mut rec = agent::episode::Recorder::default();
     policy.run(&mut e, &mut rec, 5).expect("run");
-    rec.finish(name, "fake", "room", 0, 5, ep(0), 1.0, e.map(), 120)
+    rec.finish(
+        &agent::EpisodeInfo {
+            method: name,
+            dataset: "fake",
+            scene: "room",
+            index: 0,
+            seed: 5,
+            start: ep(0),
+            explorable_m2: 1.0,
+        },
+        e.map(),
+        120,
+    )
 }
 
 #[test]

@@ -79,6 +79,19 @@ pub enum Split {
     All,
 }
 
+impl Split {
+    /// Its name on the command line and in results: `train`, `val`,
+    /// `test` or `all`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+            Split::All => "all",
+        }
+    }
+}
+
 impl std::str::FromStr for Split {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -348,6 +361,36 @@ impl Dataset {
             Split::All => return self.scenes.iter().collect(),
         };
         self.scenes.iter().filter(|s| ids.contains(&s.id)).collect()
+    }
+
+    /// Loads the scenes of a split with their ground truth for an agent of
+    /// `footprint` on a map of `cell_m` cells, in parallel, in split order.
+    ///
+    /// # Errors
+    /// An empty split, or a scene that does not load (naming its file).
+    pub fn load_assets(
+        &self,
+        split: Split,
+        footprint: &Footprint,
+        cell_m: f32,
+    ) -> Result<Vec<std::sync::Arc<SceneAsset>>, SceneError> {
+        use rayon::prelude::*;
+        let entries = self.split(split);
+        if entries.is_empty() {
+            return Err(SceneError::EmptySplit {
+                dataset: self.name.clone(),
+                split: split.name().into(),
+            });
+        }
+        entries
+            .par_iter()
+            .map(|e| {
+                let scene = self.load(e)?;
+                Ok(std::sync::Arc::new(SceneAsset::new(
+                    scene, footprint, cell_m,
+                )?))
+            })
+            .collect()
     }
 
     /// Loads one scene of this dataset.

@@ -169,6 +169,14 @@ pub enum SceneError {
         /// The file.
         path: PathBuf,
     },
+    /// A dataset split holds no scenes.
+    #[error("dataset {dataset} has no scenes in split {split}")]
+    EmptySplit {
+        /// The dataset.
+        dataset: String,
+        /// The split's name.
+        split: String,
+    },
 }
 
 impl SceneError {

@@ -10,11 +10,13 @@ use crate::env::EnvConfig;
 use crate::episode::Recorder;
 use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK};
+use crate::oc::checkpoint::read_checkpoint_meta;
+use crate::oc::error::TrainError;
+use crate::oc::method::{Acting, Method, Snap, ATOMIC};
 use crate::oc::net::OptionCriticNet;
-use crate::oc::options::{OptionRunner, Snap};
-use crate::oc::train::{
-    atomic_heads_of, decide, heads_of, observe_env, read_checkpoint_meta, rgb_features_of, Method,
-    PolicyEnv, TrainError, ATOMIC,
+use crate::oc::options::OptionRunner;
+use crate::oc::policy::{
+    atomic_heads_of, decide, heads_of, observe_env, rgb_features_of, PolicyEnv,
 };
 
 /// A trained policy.
@@ -64,11 +66,9 @@ impl PolicyAgent {
     pub fn from_checkpoint(bytes: &[u8]) -> Result<PolicyAgent, TrainError> {
         let meta = read_checkpoint_meta(bytes)?;
         let mut store = ParamStore::new();
-        let net = if meta.method.is_atomic() {
-            OptionCriticNet::new_atomic(&mut store, meta.config.net, &mut Rng::new(0))?
-        } else {
-            OptionCriticNet::new(&mut store, meta.config.net, &mut Rng::new(0))?
-        };
+        let net = meta
+            .method
+            .build_net(&mut store, meta.config.net, &mut Rng::new(0))?;
         let loaded = store.load_safetensors(bytes, "", false)?;
         if loaded.len() != store.len() {
             return Err(TrainError::Checkpoint(format!(
@@ -105,7 +105,7 @@ impl PolicyAgent {
         seed: u64,
     ) -> Result<(), TrainError> {
         let mut rng = Rng::new(seed);
-        if self.method.is_atomic() {
+        if self.method.acting() == Acting::Atomic {
             return self.run_atomic(env, rec, &mut rng);
         }
         let mut runner = OptionRunner::new(self.method, &self.macros, self.snap);
@@ -134,7 +134,7 @@ impl PolicyAgent {
             let start = env.steps();
             let (m, o) = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
             if self.method.allowed()[LOOK] {
-                rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values());
+                rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values);
             } else {
                 // One option only: its values decide nothing.
                 rec.macro_action(start, Some(d.option as u8), m, &o);

@@ -93,6 +93,39 @@ pub fn advantages(
     out
 }
 
+/// Targets and advantages of a policy without options (the atomic
+/// method): `U_t = r_t + gamma V(s_{t+1})` (`r_t` when the episode ended)
+/// and GAE, `A_t = delta_t + gamma tau A_{t+1}` with
+/// `delta_t = U_t - V(s_t)`, cut at episode ends. `values` has one entry
+/// per state (`T + 1`), `steps` a `(reward, done)` per transition. The
+/// same numbers as [`value_targets`] and [`advantages`] with one option
+/// that never terminates.
+///
+/// # Panics
+/// `values` not of length `steps.len() + 1`.
+pub fn gae(values: &[f32], steps: &[(f32, bool)], gamma: f32, tau: f32) -> (Vec<f32>, Vec<f32>) {
+    assert_eq!(
+        values.len(),
+        steps.len() + 1,
+        "values: one per state, T + 1"
+    );
+    let targets = steps
+        .iter()
+        .enumerate()
+        .map(|(t, &(r, done))| if done { r } else { r + gamma * values[t + 1] })
+        .collect();
+    let mut advs = vec![0.0f32; steps.len()];
+    let mut carry = 0.0f32;
+    for (t, &(r, done)) in steps.iter().enumerate().rev() {
+        let boot = if done { 0.0 } else { gamma * values[t + 1] };
+        let delta = r + boot - values[t];
+        let chained = !done && t + 1 < steps.len();
+        carry = delta + if chained { gamma * tau * carry } else { 0.0 };
+        advs[t] = carry;
+    }
+    (targets, advs)
+}
+
 /// Normalises advantages over a whole rollout (all environments):
 /// subtracts their mean and divides by their standard deviation, or by
 /// `min_sd` where that is larger (and never by less than `1e-8`). A floor
@@ -404,5 +437,30 @@ mod tests {
         let mut a = vec![vec![0.5; 3]];
         assert_eq!(normalise_advantages(&mut a, 0.0), 0.0);
         assert!(a[0].iter().all(|&x| x == 0.0));
+    }
+
+    /// The one-option form on hand-computed numbers, and equal bit for bit
+    /// to the option-critic's with one option that never terminates.
+    #[test]
+    fn gae_is_the_one_option_case() {
+        let (g, tau) = (0.5, 0.5);
+        let values = [1.0, 2.0, 4.0, 8.0];
+        let steps = [(1.0, false), (0.5, true), (0.25, false)];
+        let (u, a) = gae(&values, &steps, g, tau);
+        // U: 1 + 0.5 * 2, 0.5 (ended), 0.25 + 0.5 * 8.
+        assert_eq!(u, vec![2.0, 0.5, 4.25]);
+        // delta: 2 - 1, 0.5 - 2, 4.25 - 4; chained only from t = 0 to 1.
+        assert_eq!(a, vec![1.0 + 0.25 * -1.5, -1.5, 0.25]);
+        let mut rng = nn::Rng::new(9);
+        let values: Vec<f32> = (0..21).map(|_| rng.normal()).collect();
+        let steps: Vec<(f32, bool)> = (0..20)
+            .map(|_| (rng.uniform(), rng.uniform() < 0.2))
+            .collect();
+        let two: Vec<[f32; 2]> = values.iter().map(|&v| [v; 2]).collect();
+        let betas = vec![[0.0; 2]; two.len()];
+        let trs: Vec<Transition> = steps.iter().map(|&(r, d)| tr(0, r, d)).collect();
+        let (u, a) = gae(&values, &steps, 0.99, 0.95);
+        assert_eq!(u, value_targets(&two, &betas, &trs, 0.99));
+        assert_eq!(a, advantages(&two, &betas, &trs, 0.99, 0.95));
     }
 }

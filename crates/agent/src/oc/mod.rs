@@ -11,24 +11,31 @@
 //! never used for `t`'s targets.
 
 pub mod act;
+pub mod checkpoint;
+pub mod config;
+pub mod error;
 pub mod eval;
 pub mod loss;
+pub mod method;
 pub mod net;
 pub mod options;
+pub mod policy;
 pub mod train;
 
 pub use act::{
     choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
     terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
+pub use checkpoint::{read_checkpoint_meta, CheckpointMeta, Counters};
+pub use config::{ConfigError, TrainConfig, PRESETS};
+pub use error::TrainError;
 pub use eval::PolicyAgent;
 pub use loss::{
-    advantages, normalise_advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of,
+    advantages, gae, normalise_advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of,
     termination_coefs, termination_loss, value_loss, value_targets, Transition,
 };
+pub use method::{Acting, Method, Snap, ATOMIC};
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
-pub use options::{OptionRunner, Snap};
-pub use train::{
-    read_checkpoint_meta, CheckpointMeta, ConfigError, Counters, Method, PolicyEnv, TrainConfig,
-    TrainError, Trainer, UpdateMetrics, ATOMIC,
-};
+pub use options::OptionRunner;
+pub use policy::PolicyEnv;
+pub use train::{Trainer, UpdateMetrics};

@@ -2,41 +2,11 @@
 //! become macro-actions (a navigation goal, or an angle of at most a full
 //! turn), which the macro layer runs on the environment.
 
-use serde::{Deserialize, Serialize};
-
 use crate::env::{Env, StepResult};
 use crate::frontier::{ChooserConfig, FrontierDriver};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroStatus};
 use crate::oc::act::{goal_cell, look_angle, snap_to_frontier, LOOK};
-use crate::oc::train::Method;
-
-/// How the navigation option turns its sampled point on the map into a
-/// goal.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Snap {
-    /// The frontier cell nearest to the point, whatever it is
-    /// ([`snap_to_frontier`]), driven to itself. Many such cells cannot be
-    /// reached (at the foot of walls, inside the grown obstacles) or are
-    /// where the agent stands: those navigations end without a step and
-    /// the policy chooses again, which in practice works as re-sampling
-    /// until a near, reachable frontier comes up (the default: it covered
-    /// more than `reachable` in every configuration measured,
-    /// `docs/results.md`). For [`Method::Arbitrary`]: the sampled cell
-    /// itself, reachable or not (outside a mapped house it is not, and the
-    /// navigation ends without a step).
-    Cell,
-    /// The frontier cell nearest to the point among those the agent can
-    /// reach, in frontier regions of at least 6 cells (the frontier
-    /// agent's rules, [`crate::frontier::FrontierChooser::nearest_to`]); the agent drives to
-    /// it, or to the reachable cell nearest to it, and a frontier it fails
-    /// to reach, or already stands at, is blacklisted. For
-    /// [`Method::Arbitrary`]: the sampled cell if the agent can reach it,
-    /// else the reachable cell nearest to it
-    /// ([`crate::frontier::FrontierChooser::reachable_nearest_to`]), as a
-    /// planner through unknown space heads for a goal it cannot reach.
-    Reachable,
-}
+use crate::oc::method::{Method, Snap};
 
 /// Runs the options' macro-actions on one environment; keeps the planner's
 /// and the frontier search's buffers between calls.

@@ -1,0 +1,172 @@
+//! Checkpoints: a run's parameters, Adam's moments and the RNG in one
+//! safetensors file, with the method, configuration and counters in its
+//! header.
+
+use nn::{Adam, ParamStore, Rng};
+use serde::{Deserialize, Serialize};
+
+use crate::oc::config::TrainConfig;
+use crate::oc::error::TrainError;
+use crate::oc::method::Method;
+
+/// Counters of a run (saved in checkpoints).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Counters {
+    /// Finished training episodes.
+    pub episodes: u64,
+    /// Episodes started (the next episode's index).
+    pub started: u64,
+    /// Option choices made (0 for the atomic method).
+    pub decisions: u64,
+    /// Macro-actions run, the decision points that drive epsilon (for the
+    /// atomic method: its actions, one per step).
+    pub macro_steps: u64,
+    /// Atomic steps run.
+    pub atomic_steps: u64,
+    /// Updates done.
+    pub updates: u64,
+}
+
+/// The run description in a checkpoint's header.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CheckpointMeta {
+    /// Layout version.
+    pub format: u32,
+    /// The method.
+    pub method: Method,
+    /// The configuration.
+    pub config: TrainConfig,
+    /// The counters when it was written.
+    pub counters: Counters,
+    /// Adam's step count.
+    pub adam_t: u64,
+    /// ChaCha seed, hex.
+    pub rng_seed: String,
+    /// ChaCha word position.
+    pub rng_pos: String,
+}
+
+/// Reads the run description of checkpoint bytes.
+///
+/// # Errors
+/// Unreadable bytes, or no (or a malformed) `lexo.run` entry.
+pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
+    let meta = nn::read_metadata(bytes)?;
+    let json = meta.get("lexo.run").ok_or_else(|| {
+        TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into())
+    })?;
+    serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
+}
+
+/// A run's state as safetensors bytes: parameters and batch-norm buffers
+/// under their names, Adam's moments as `adam.m.NAME` and `adam.v.NAME`,
+/// and in the header (`lexo.run`, JSON) the method, the configuration, the
+/// counters, Adam's step and the RNG state.
+///
+/// # Errors
+/// Serialisation failed.
+pub(crate) fn write(
+    store: &ParamStore,
+    opt: &Adam,
+    rng: &Rng,
+    method: Method,
+    config: TrainConfig,
+    counters: Counters,
+) -> Result<Vec<u8>, TrainError> {
+    let mut all = store.clone();
+    let names: Vec<String> = store.ids().map(|id| store.name(id).to_string()).collect();
+    for (i, m, v) in opt.moments() {
+        all.add(&format!("adam.m.{}", names[i]), nn::Kind::Buffer, m.clone())?;
+        all.add(&format!("adam.v.{}", names[i]), nn::Kind::Buffer, v.clone())?;
+    }
+    let (seed, pos) = rng.state();
+    let meta = CheckpointMeta {
+        format: 1,
+        method,
+        config,
+        counters,
+        adam_t: opt.t,
+        rng_seed: seed.iter().map(|b| format!("{b:02x}")).collect(),
+        rng_pos: pos.to_string(),
+    };
+    let json = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let header = std::collections::HashMap::from([("lexo.run".to_string(), json)]);
+    Ok(all.to_safetensors(Some(header))?)
+}
+
+/// What [`restore`] gives back besides the parameters it loads.
+pub(crate) struct Restored {
+    /// Adam with its moments and step.
+    pub opt: Adam,
+    /// The RNG where the run left it.
+    pub rng: Rng,
+    /// The counters when it was written.
+    pub counters: Counters,
+}
+
+/// Loads a [`write`] of the same method and configuration into `store`.
+///
+/// # Errors
+/// Unreadable bytes (naming the tensor), another method or configuration,
+/// or missing tensors.
+pub(crate) fn restore(
+    bytes: &[u8],
+    method: Method,
+    config: &TrainConfig,
+    store: &mut ParamStore,
+    opt_config: nn::AdamConfig,
+) -> Result<Restored, TrainError> {
+    let meta = read_checkpoint_meta(bytes)?;
+    if meta.method != method {
+        return Err(TrainError::Checkpoint(format!(
+            "it belongs to method {:?}, not {:?}",
+            meta.method.name(),
+            method.name()
+        )));
+    }
+    if meta.config != *config {
+        return Err(TrainError::Checkpoint(
+            "it was written with another configuration; resume with the run's own config".into(),
+        ));
+    }
+    let loaded = store.load_safetensors(bytes, "", false)?;
+    if loaded.len() != store.len() {
+        let missing: Vec<&str> = store
+            .ids()
+            .map(|id| store.name(id))
+            .filter(|n| !loaded.iter().any(|l| l == n))
+            .take(3)
+            .collect();
+        return Err(TrainError::Checkpoint(format!(
+            "tensors missing: {}",
+            missing.join(", ")
+        )));
+    }
+    let all = nn::read_all(bytes)?;
+    let mut opt = Adam::new(opt_config);
+    for id in store.ids() {
+        let name = store.name(id);
+        if let (Some(m), Some(v)) = (
+            all.get(&format!("adam.m.{name}")),
+            all.get(&format!("adam.v.{name}")),
+        ) {
+            opt.set_moments(id.index(), m.clone(), v.clone());
+        }
+    }
+    opt.t = meta.adam_t;
+    let seed_bytes: Vec<u8> = (0..meta.rng_seed.len() / 2)
+        .filter_map(|i| u8::from_str_radix(meta.rng_seed.get(2 * i..2 * i + 2)?, 16).ok())
+        .collect();
+    let seed: [u8; 32] = seed_bytes
+        .try_into()
+        .map_err(|_| TrainError::Checkpoint("rng_seed is not 32 hex bytes".into()))?;
+    let pos: u128 = meta
+        .rng_pos
+        .parse()
+        .map_err(|_| TrainError::Checkpoint("rng_pos is not a number".into()))?;
+    Ok(Restored {
+        opt,
+        rng: Rng::from_state(seed, pos),
+        counters: meta.counters,
+    })
+}

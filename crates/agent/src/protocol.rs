@@ -1,0 +1,396 @@
+//! The evaluation protocol as a library: the agents an evaluation can run
+//! (parsed once), the episodes of a dataset split with their start poses
+//! and seeds, one episode's run, [`Results`] (the schema of
+//! `results.json`), and the statistics a report draws from them. The
+//! command line (`cargo xtask eval`) adds its arguments, files, resuming
+//! and progress; any other front end needs only this:
+//!
+//! ```no_run
+//! use agent::protocol::{evaluate, jobs, EvalAgent};
+//! use agent::EnvConfig;
+//! use sim::dataset::{Dataset, Split};
+//! use sim::{AgentSpec, Footprint, LoadOptions};
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let data = std::path::Path::new("data");
+//! let ds = Dataset::open("procgen-small", data, &LoadOptions::default())?;
+//! let spec = AgentSpec::from_file(&data.join("agents/agent.urdf"))?;
+//! let env = EnvConfig { max_steps: 500, ..EnvConfig::default() };
+//! let fp = Footprint { radius_m: spec.radius_m, height_m: spec.height_m, step_m: env.step_m };
+//! let assets = ds.load_assets(Split::Test, &fp, env.map.cell_m)?;
+//! let agent = EvalAgent::scripted("frontier")?;
+//! let results = evaluate(&agent, &ds.name, Split::Test, &jobs(&assets, 0, 2), env, &spec)?;
+//! println!("{} at 500 steps", results.mean_coverage(500));
+//! # Ok(())
+//! # }
+//! ```
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sim::dataset::{SceneAsset, Split};
+use sim::{AgentPose, AgentSpec};
+
+use crate::env::{Env, EnvConfig, EnvError, Episode, ExploreEnv};
+use crate::episode::{
+    run_frontier, run_frontier_with, EpisodeInfo, EpisodeRecord, FrontierConfig, Recorder,
+};
+use crate::macros::MacroConfig;
+use crate::oc::{Acting, PolicyAgent, TrainError};
+
+/// The agents that run without a checkpoint: the frontier agent, and the
+/// same without its full turns on arrival (a diagnostic: what looking
+/// around is worth on a dataset).
+pub const SCRIPTED: [&str; 2] = ["frontier", "frontier-nosweep"];
+
+/// An evaluation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ProtocolError {
+    /// No scripted agent of that name.
+    #[error("unknown method {name:?} (known: {}; learned methods need a checkpoint)", SCRIPTED.join(", "))]
+    UnknownMethod {
+        /// The name given.
+        name: String,
+    },
+    /// An epsilon out of range, or given to a policy without options.
+    #[error("{0}")]
+    Epsilon(String),
+    /// The environment could not be made or reset.
+    #[error(transparent)]
+    Env(#[from] EnvError),
+    /// The policy failed (a checkpoint that does not fit, an environment
+    /// that does not fit the network).
+    #[error(transparent)]
+    Policy(#[from] TrainError),
+}
+
+/// An agent to evaluate.
+#[derive(Clone)]
+pub enum EvalAgent {
+    /// Yamauchi's frontier agent: the nearest frontier, then a full turn.
+    Frontier,
+    /// The frontier agent without its full turns on arrival.
+    FrontierNoSweep,
+    /// A trained policy.
+    Learned(Box<PolicyAgent>),
+}
+
+impl EvalAgent {
+    /// A scripted agent by name ([`SCRIPTED`]).
+    ///
+    /// # Errors
+    /// An unknown name.
+    pub fn scripted(name: &str) -> Result<EvalAgent, ProtocolError> {
+        match name {
+            "frontier" => Ok(EvalAgent::Frontier),
+            "frontier-nosweep" => Ok(EvalAgent::FrontierNoSweep),
+            _ => Err(ProtocolError::UnknownMethod { name: name.into() }),
+        }
+    }
+
+    /// The trained policy of checkpoint bytes, choosing options
+    /// epsilon-greedily with `epsilon` (0 is the paper's greedy protocol).
+    ///
+    /// # Errors
+    /// Unreadable bytes, an epsilon outside [0, 1], or an epsilon above 0
+    /// for the atomic policy, which has no options.
+    pub fn learned(bytes: &[u8], epsilon: f32) -> Result<EvalAgent, ProtocolError> {
+        let mut agent = PolicyAgent::from_checkpoint(bytes)?;
+        if !(0.0..=1.0).contains(&epsilon) {
+            return Err(ProtocolError::Epsilon(format!(
+                "epsilon must be in [0, 1], got {epsilon}"
+            )));
+        }
+        if epsilon > 0.0 && agent.method.acting() == Acting::Atomic {
+            return Err(ProtocolError::Epsilon(
+                "epsilon applies to option policies; the atomic baseline has no options".into(),
+            ));
+        }
+        agent.epsilon = epsilon;
+        Ok(EvalAgent::Learned(Box::new(agent)))
+    }
+
+    /// Its name in results: the scripted agent's, or the method's
+    /// (`NAME-epsE` with an epsilon above 0).
+    pub fn name(&self) -> String {
+        match self {
+            EvalAgent::Frontier => SCRIPTED[0].into(),
+            EvalAgent::FrontierNoSweep => SCRIPTED[1].into(),
+            EvalAgent::Learned(p) if p.epsilon > 0.0 => {
+                format!("{}-eps{}", p.method.name(), p.epsilon)
+            }
+            EvalAgent::Learned(p) => p.method.name().into(),
+        }
+    }
+
+    /// The environment it should run in unless told otherwise: a policy's
+    /// training environment, the defaults for a scripted agent.
+    pub fn env(&self) -> EnvConfig {
+        match self {
+            EvalAgent::Learned(p) => p.env,
+            _ => EnvConfig::default(),
+        }
+    }
+}
+
+/// One episode to run: a scene, the index and seed of its start pose.
+#[derive(Clone)]
+pub struct EpisodeJob {
+    /// The scene.
+    pub asset: Arc<SceneAsset>,
+    /// Index of the start pose within the scene.
+    pub index: usize,
+    /// Seed of the start poses.
+    pub seed: u64,
+    /// The start pose.
+    pub start: AgentPose,
+}
+
+impl EpisodeJob {
+    /// The seed of a learned policy's terminations and sampled actions in
+    /// this episode: the same episode gives the same run.
+    pub fn policy_seed(&self) -> u64 {
+        self.seed
+            ^ (self.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ name_hash(self.asset.scene.name())
+    }
+}
+
+/// The episodes of an evaluation: `per_scene` start poses (drawn with
+/// `seed`) in every scene, scene by scene.
+pub fn jobs(assets: &[Arc<SceneAsset>], seed: u64, per_scene: usize) -> Vec<EpisodeJob> {
+    let mut out = Vec::new();
+    for asset in assets {
+        for (index, start) in asset.start_poses(seed, per_scene).into_iter().enumerate() {
+            out.push(EpisodeJob {
+                asset: asset.clone(),
+                index,
+                seed,
+                start,
+            });
+        }
+    }
+    out
+}
+
+/// FNV-1a of a scene name (episode seeds).
+fn name_hash(s: &str) -> u64 {
+    s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
+    })
+}
+
+/// Runs one episode of `agent` in an environment of `env_cfg` (its
+/// `max_steps` is the budget); the record carries the agent's name.
+///
+/// # Errors
+/// The environment cannot be made or reset, or the policy does not fit it.
+pub fn run_episode(
+    agent: &EvalAgent,
+    dataset: &str,
+    job: &EpisodeJob,
+    env_cfg: EnvConfig,
+    spec: &AgentSpec,
+) -> Result<EpisodeRecord, ProtocolError> {
+    let mut env = ExploreEnv::new(env_cfg, spec.clone())?;
+    env.reset(&Episode {
+        scene: job.asset.clone(),
+        start: job.start,
+    })?;
+    let mut rec = Recorder::default();
+    let macros = MacroConfig::default();
+    match agent {
+        EvalAgent::Frontier => run_frontier(&mut env, &macros, &mut rec, |_, _, _| {}),
+        EvalAgent::FrontierNoSweep => {
+            let fcfg = FrontierConfig {
+                sweeps: false,
+                ..FrontierConfig::default()
+            };
+            run_frontier_with(&mut env, &macros, &fcfg, &mut rec, |_, _, _| {});
+        }
+        EvalAgent::Learned(policy) => {
+            let mut p = (**policy).clone();
+            p.run(&mut env, &mut rec, job.policy_seed())?;
+        }
+    }
+    let area =
+        env.explorable().count_ones() as f64 * f64::from(env.map().geometry().cell_area_m2());
+    let name = agent.name();
+    let info = EpisodeInfo {
+        method: &name,
+        dataset,
+        scene: job.asset.scene.name(),
+        index: job.index,
+        seed: job.seed,
+        start: job.start,
+        explorable_m2: area,
+    };
+    Ok(rec.finish(&info, env.map(), env_cfg.max_steps))
+}
+
+/// Runs every job in parallel and gathers the results.
+///
+/// # Errors
+/// The first episode that failed.
+pub fn evaluate(
+    agent: &EvalAgent,
+    dataset: &str,
+    split: Split,
+    jobs: &[EpisodeJob],
+    env_cfg: EnvConfig,
+    spec: &AgentSpec,
+) -> Result<Results, ProtocolError> {
+    let episodes = jobs
+        .par_iter()
+        .map(|j| run_episode(agent, dataset, j, env_cfg, spec))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(Results::new(
+        agent.name(),
+        dataset,
+        split,
+        env_cfg,
+        jobs.first().map_or(0, |j| j.seed),
+        episodes,
+    ))
+}
+
+/// `results.json`: one method's episodes on one dataset split.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Results {
+    /// Method (or its label).
+    pub method: String,
+    /// Dataset name.
+    pub dataset: String,
+    /// Split ([`Split::name`]).
+    pub split: String,
+    /// Steps per episode.
+    pub steps: usize,
+    /// Start-pose seed.
+    pub seed: u64,
+    /// The environment (map, sensors, action sizes); results written
+    /// before it was recorded ran with the defaults.
+    #[serde(default)]
+    pub env: EnvConfig,
+    /// Episodes, sorted by scene and index.
+    pub episodes: Vec<EpisodeRecord>,
+}
+
+impl Results {
+    /// The results of `episodes` (sorted here by scene and index), run in
+    /// `env` (whose `max_steps` is the budget).
+    pub fn new(
+        method: String,
+        dataset: &str,
+        split: Split,
+        env: EnvConfig,
+        seed: u64,
+        mut episodes: Vec<EpisodeRecord>,
+    ) -> Results {
+        episodes.sort_by(|x, y| (&x.scene, x.index).cmp(&(&y.scene, y.index)));
+        Results {
+            method,
+            dataset: dataset.into(),
+            split: split.name().into(),
+            steps: env.max_steps,
+            seed,
+            env,
+            episodes,
+        }
+    }
+
+    /// Mean coverage after `step` steps (the last step where an episode is
+    /// shorter); NaN without episodes.
+    pub fn mean_coverage(&self, step: usize) -> f64 {
+        let k = step.max(1) - 1;
+        self.episodes
+            .iter()
+            .map(|e| f64::from(e.coverage[k.min(e.coverage.len().max(1) - 1)]))
+            .sum::<f64>()
+            / self.episodes.len() as f64
+    }
+}
+
+/// Mean and 95 % confidence half-width (normal approximation); NaN for no
+/// values, a half-width of 0 for one.
+pub fn mean_ci(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = xs.iter().sum::<f64>() / n;
+    if xs.len() < 2 {
+        return (m, 0.0);
+    }
+    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0);
+    (m, 1.96 * (var / n).sqrt())
+}
+
+/// An episode's coverage after `step` steps (1-based), if it ran that long.
+pub fn coverage_at(e: &EpisodeRecord, step: usize) -> Option<f64> {
+    (step >= 1 && step <= e.coverage.len()).then(|| f64::from(e.coverage[step - 1]))
+}
+
+/// A paired comparison at one step: the mean coverage difference over the
+/// episodes both ran, its 95 % half-width, and on how many episodes the
+/// method was better, equal or worse.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Paired {
+    /// Mean difference, method - baseline.
+    pub mean: f64,
+    /// 95 % half-width.
+    pub ci: f64,
+    /// Episodes where the method covered more.
+    pub better: usize,
+    /// Episodes with equal coverage.
+    pub equal: usize,
+    /// Episodes where it covered less.
+    pub worse: usize,
+}
+
+/// The episodes of `method` that `baseline` ran too (same scene, start
+/// index, seed and start pose), each with its baseline twin.
+pub fn pairs<'a>(
+    method: &'a [EpisodeRecord],
+    baseline: &'a [EpisodeRecord],
+) -> Vec<(&'a EpisodeRecord, &'a EpisodeRecord)> {
+    type Key = (String, usize, u64, u32, u32, u32);
+    let key = |e: &EpisodeRecord| -> Key {
+        (
+            e.scene.clone(),
+            e.index,
+            e.seed,
+            e.start.x.to_bits(),
+            e.start.z.to_bits(),
+            e.start.yaw.to_bits(),
+        )
+    };
+    let base: BTreeMap<Key, &EpisodeRecord> = baseline.iter().map(|e| (key(e), e)).collect();
+    method
+        .iter()
+        .filter_map(|e| base.get(&key(e)).map(|&b| (e, b)))
+        .collect()
+}
+
+/// The paired comparison of [`pairs`] at `step`; `None` when no pair ran
+/// that long.
+pub fn paired(pairs: &[(&EpisodeRecord, &EpisodeRecord)], step: usize) -> Option<Paired> {
+    let d: Vec<f64> = pairs
+        .iter()
+        .filter_map(|(e, b)| Some(coverage_at(e, step)? - coverage_at(b, step)?))
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    let (mean, ci) = mean_ci(&d);
+    let better = d.iter().filter(|&&x| x > 0.0).count();
+    let worse = d.iter().filter(|&&x| x < 0.0).count();
+    Some(Paired {
+        mean,
+        ci,
+        better,
+        equal: d.len() - better - worse,
+        worse,
+    })
+}

@@ -1,0 +1,457 @@
+//! 2-d convolution: im2col and one matrix product per image (or one over the batch for small outputs), its row-tiled and threaded forms, and its backward.
+
+use super::*;
+
+/// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`)
+/// and the weight `wv`, in tiles of `tile` output rows; `cols` holds
+/// `ckk x tile ow` values, `part` `o x tile ow` (unused when one tile
+/// covers the image).
+#[allow(clippy::too_many_arguments)]
+fn conv_image(
+    xn: &[f32],
+    wv: &[f32],
+    one: &Window,
+    o: usize,
+    tile: usize,
+    yn: &mut [f32],
+    cols: &mut [f32],
+    part: &mut [f32],
+) {
+    let (ckk, l) = (one.ckk(), one.l());
+    if tile >= one.oh {
+        im2col(xn, one, &mut cols[..ckk * l]);
+        conv_gemm(yn, o, l, ckk, wv, &cols[..ckk * l]);
+        return;
+    }
+    for r0 in (0..one.oh).step_by(tile) {
+        let r1 = (r0 + tile).min(one.oh);
+        let nc = (r1 - r0) * one.ow;
+        let p = &mut part[..o * nc];
+        conv_tile(xn, wv, one, o, r0..r1, cols, p);
+        for (oc, src) in p.chunks(nc).enumerate() {
+            yn[oc * l + r0 * one.ow..][..nc].copy_from_slice(src);
+        }
+    }
+}
+
+/// Output rows `rows` of one image's convolution into `out`
+/// (`[o, rows.len() ow]`), through the column buffer `cols`.
+fn conv_tile(
+    xn: &[f32],
+    wv: &[f32],
+    one: &Window,
+    o: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+    out: &mut [f32],
+) {
+    let (ckk, nc) = (one.ckk(), rows.len() * one.ow);
+    let c = &mut cols[..ckk * nc];
+    im2col_rows(xn, one, rows, c);
+    conv_gemm(out, o, nc, ckk, wv, c);
+}
+
+/// `dst (m x n) = a (m x k) * b (k x n)`, all row-major, for a
+/// convolution's products: short reductions on one thread take the
+/// unpacked kernel of `small_k`, the rest faer.
+fn conv_gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) {
+    if crate::kernel_threads() == 1 && crate::small_k::gemm(dst, m, n, k, a, b) {
+        return;
+    }
+    gemm(dst, m, n, k, a, false, b, false, false);
+}
+
+/// One image (`win.n == 1`) of a convolution on several threads: tiles of
+/// `tile` output rows are dealt round-robin to the column buffers in
+/// `cols` (one per thread), each tile's im2col and product run
+/// sequentially into its block of `tm` (`[o, rows ow]` blocks, tile after
+/// tile), then the blocks are copied to `y` (`[O, L]`) in parallel over
+/// the output channels.
+#[allow(clippy::too_many_arguments)]
+fn conv_image_rows_parallel(
+    xn: &[f32],
+    wv: &[f32],
+    win: &Window,
+    o: usize,
+    tile: usize,
+    y: &mut [f32],
+    tm: &mut [f32],
+    cols: &mut [Tensor],
+) {
+    use rayon::prelude::*;
+    let (l, ow) = (win.l(), win.ow);
+    let ranges: Vec<std::ops::Range<usize>> = (0..win.oh)
+        .step_by(tile)
+        .map(|r0| r0..(r0 + tile).min(win.oh))
+        .collect();
+    let t = cols.len();
+    let mut work: Vec<Vec<(std::ops::Range<usize>, &mut [f32])>> =
+        (0..t).map(|_| Vec::new()).collect();
+    let mut rest: &mut [f32] = &mut *tm;
+    for (k, r) in ranges.iter().enumerate() {
+        let (block, tail) = rest.split_at_mut(o * r.len() * ow);
+        work[k % t].push((r.clone(), block));
+        rest = tail;
+    }
+    work.par_iter_mut()
+        .zip(cols.par_iter_mut())
+        .for_each(|(tiles, c)| {
+            crate::sequential(|| {
+                for (r, block) in tiles.iter_mut() {
+                    conv_tile(xn, wv, win, o, r.clone(), c.data_mut(), block);
+                }
+            });
+        });
+    drop(work);
+    let tm: &[f32] = tm;
+    y.par_chunks_mut(l).enumerate().for_each(|(oc, yc)| {
+        let mut off = 0;
+        for r in &ranges {
+            let nc = r.len() * ow;
+            yc[r.start * ow..][..nc].copy_from_slice(&tm[off + oc * nc..][..nc]);
+            off += o * nc;
+        }
+    });
+}
+
+/// The per-image convolution backward, with groups of images on parallel
+/// threads when allowed (one group otherwise, whose products may then use
+/// the threads themselves): each group has its own column buffer and
+/// partial weight gradient (summed afterwards, in group order); input
+/// gradients of different images are disjoint.
+#[allow(clippy::too_many_arguments)]
+fn conv_backward_per_image(
+    nodes: &[Node],
+    params: &ParamStore,
+    pool: &mut Pool,
+    g: &mut [Option<Tensor>],
+    gyd: &[f32],
+    x: Var,
+    w: Var,
+    win: &Window,
+    o: usize,
+) {
+    use rayon::prelude::*;
+    let one = Window { n: 1, ..*win };
+    let (ckk, l) = (win.ckk(), win.l());
+    let xv = val(nodes, params, x);
+    let wv = val(nodes, params, w).data();
+    let chw: usize = xv.shape()[1..].iter().product();
+    let xd = xv.data();
+    let groups = crate::image_groups(win.n);
+    let per = win.n.div_ceil(groups);
+    let (nw, nx) = (nodes[w.0].grad, nodes[x.0].grad);
+    let mut cols: Vec<Tensor> = (0..groups).map(|_| alloc_dirty(pool, &[ckk, l])).collect();
+    // The weight transposed (`ckk x o`) for the short-reduction kernel of
+    // the input gradient's product, when it applies (sequential products:
+    // one thread, or groups of images each on its own).
+    let sequential_products = groups > 1 || crate::kernel_threads() == 1;
+    let wt = (nx && o <= crate::small_k::MAX_K && sequential_products).then(|| {
+        let mut t = alloc_dirty(pool, &[ckk, o]);
+        let td = t.data_mut();
+        for (oc, row) in wv.chunks(ckk).enumerate() {
+            for (q, &v) in row.iter().enumerate() {
+                td[q * o + oc] = v;
+            }
+        }
+        t
+    });
+    let mut dws: Vec<Tensor> = if nw {
+        (0..groups).map(|_| alloc(pool, &[o, ckk], 0.0)).collect()
+    } else {
+        Vec::new()
+    };
+    let dx = if nx {
+        slot(nodes, params, pool, g, x)
+    } else {
+        None
+    };
+    let mut dx_parts: Vec<Option<&mut [f32]>> = match dx {
+        Some(d) => d.chunks_mut(per * chw).map(Some).collect(),
+        None => (0..groups).map(|_| None).collect(),
+    };
+    let mut dw_parts: Vec<Option<&mut Tensor>> = if nw {
+        dws.iter_mut().map(Some).collect()
+    } else {
+        (0..groups).map(|_| None).collect()
+    };
+    let run =
+        |gi: usize, c: &mut Tensor, dxp: &mut Option<&mut [f32]>, dwp: &mut Option<&mut Tensor>| {
+            let first = gi * per;
+            for n in first..(first + per).min(win.n) {
+                let dy = &gyd[n * o * l..][..o * l];
+                if let Some(dw) = dwp.as_deref_mut() {
+                    im2col(&xd[n * chw..][..chw], &one, c.data_mut());
+                    gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
+                }
+                if let Some(dxg) = dxp.as_deref_mut() {
+                    match &wt {
+                        Some(t) => conv_gemm(c.data_mut(), ckk, l, o, t.data(), dy),
+                        None => gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false),
+                    }
+                    col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);
+                }
+            }
+        };
+    if groups > 1 {
+        cols.par_iter_mut()
+            .zip(dx_parts.par_iter_mut())
+            .zip(dw_parts.par_iter_mut())
+            .enumerate()
+            .for_each(|(gi, ((c, dxp), dwp))| crate::sequential(|| run(gi, c, dxp, dwp)));
+    } else {
+        run(0, &mut cols[0], &mut dx_parts[0], &mut dw_parts[0]);
+    }
+    drop(dx_parts);
+    drop(dw_parts);
+    if let Some(dw) = slot(nodes, params, pool, g, w) {
+        for part in &dws {
+            dw.iter_mut().zip(part.data()).for_each(|(a, b)| *a += b);
+        }
+    }
+    pool.extend(dws.into_iter().map(Tensor::into_data));
+    pool.extend(cols.into_iter().map(Tensor::into_data));
+    pool.extend(wt.map(Tensor::into_data));
+}
+
+/// Values of the column matrix per forward tile (1 MiB of f32, half of
+/// one core's 2 MiB L2 on this machine kind): the unfolded input of a tile is multiplied
+/// while it is still in cache, and the tile's product is large enough for
+/// the matrix kernel (a 256 KiB tile, one output row at ResNet18's widths,
+/// was measured slower).
+const COL_TILE: usize = 1 << 18;
+
+/// Whether a convolution runs image by image (large outputs, where one
+/// product per image is efficient and needs no reordering) or as one
+/// product over the batch (small outputs).
+fn per_image(win: &Window) -> bool {
+    win.n == 1 || win.l() >= 256
+}
+
+impl<'p> Graph<'p> {
+    /// 2-d convolution: `x` `[N, C, H, W]`, `w` `[O, C, kh, kw]`, optional
+    /// bias `[O]`; zero padding `pad` on every side.
+    ///
+    /// # Errors
+    /// Shapes that do not fit; the message names both.
+    pub fn conv2d(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        stride: usize,
+        pad: usize,
+    ) -> Result<Var, NnError> {
+        let xs = self.dims4("conv2d", x)?;
+        let ws = self.dims4("conv2d", w)?;
+        if ws[1] != xs[1] {
+            return Err(NnError::shape(
+                "conv2d",
+                "input channels differ from the weight's",
+                &xs,
+                &ws,
+            ));
+        }
+        if let Some(b) = b {
+            if self.shape(b) != [ws[0]] {
+                return Err(NnError::shape(
+                    "conv2d",
+                    "bias must be [out channels]",
+                    self.shape(b),
+                    &ws,
+                ));
+            }
+        }
+        let win = Window::new(xs, ws[2], ws[3], stride, pad).ok_or_else(|| {
+            NnError::shape(
+                "conv2d",
+                "kernel larger than the padded input, or stride 0",
+                &xs,
+                &ws,
+            )
+        })?;
+        let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
+        let mut y = self.alloc_dirty(&[win.n, o, win.oh, win.ow]);
+        let threads = crate::kernel_threads();
+        let cols = if win.n == 1 && threads > 1 && win.oh >= 2 {
+            // One image on several threads: its output rows in tiles
+            // spread over the threads, each tile's product sequential.
+            let tile = (COL_TILE / (ckk * win.ow).max(1))
+                .clamp(1, win.oh)
+                .min(win.oh.div_ceil(threads));
+            let mut colbufs: Vec<Tensor> = (0..threads)
+                .map(|_| self.alloc_dirty(&[ckk, tile * win.ow]))
+                .collect();
+            let mut tm = self.alloc_dirty(&[o, l]);
+            conv_image_rows_parallel(
+                self.value(x).data(),
+                self.value(w).data(),
+                &win,
+                o,
+                tile,
+                y.data_mut(),
+                tm.data_mut(),
+                &mut colbufs,
+            );
+            self.free(tm);
+            let mut it = colbufs.into_iter();
+            let first = it.next().unwrap_or_default();
+            for c in it {
+                self.free(c);
+            }
+            first
+        } else if per_image(&win) {
+            // One image at a time: the product lands in place.
+            let one = Window { n: 1, ..win };
+            let chw = xs[1] * xs[2] * xs[3];
+            // Output rows in tiles whose columns stay in cache; with
+            // threads, groups of images in parallel, each sequential.
+            let tile = (COL_TILE / (ckk * win.ow).max(1)).clamp(1, win.oh);
+            let tiled = tile < win.oh;
+            let groups = crate::image_groups(win.n);
+            let per = win.n.div_ceil(groups);
+            let mut bufs: Vec<(Tensor, Tensor)> = (0..groups)
+                .map(|_| {
+                    let c = self.alloc_dirty(&[ckk, tile * win.ow]);
+                    let p = if tiled {
+                        self.alloc_dirty(&[o, tile * win.ow])
+                    } else {
+                        Tensor::default()
+                    };
+                    (c, p)
+                })
+                .collect();
+            {
+                let (xd, wv) = (self.value(x).data(), self.value(w).data());
+                let run = |gi: usize, yc: &mut [f32], cols: &mut Tensor, part: &mut Tensor| {
+                    for (j, yn) in yc.chunks_mut(o * l).enumerate() {
+                        let n = gi * per + j;
+                        conv_image(
+                            &xd[n * chw..][..chw],
+                            wv,
+                            &one,
+                            o,
+                            tile,
+                            yn,
+                            cols.data_mut(),
+                            part.data_mut(),
+                        );
+                    }
+                };
+                if groups > 1 {
+                    use rayon::prelude::*;
+                    y.data_mut()
+                        .par_chunks_mut(per * o * l)
+                        .zip(bufs.par_iter_mut())
+                        .enumerate()
+                        .for_each(|(gi, (yc, (c, p)))| crate::sequential(|| run(gi, yc, c, p)));
+                } else {
+                    let (c, p) = &mut bufs[0];
+                    run(0, y.data_mut(), c, p);
+                }
+            }
+            let mut bufs = bufs.into_iter();
+            let (cols, first_part) = bufs.next().unwrap_or_default();
+            if tiled {
+                self.free(first_part);
+            }
+            for (c, p) in bufs {
+                self.free(c);
+                if tiled {
+                    self.free(p);
+                }
+            }
+            cols
+        } else {
+            // Small images: one product over the batch, then reorder.
+            let mut cols = self.alloc_dirty(&[ckk, nl]);
+            im2col(self.value(x).data(), &win, cols.data_mut());
+            let mut tmp = self.alloc_dirty(&[o, nl]);
+            gemm(
+                tmp.data_mut(),
+                o,
+                nl,
+                ckk,
+                self.value(w).data(),
+                false,
+                cols.data(),
+                false,
+                false,
+            );
+            let (t, yd) = (tmp.data(), y.data_mut());
+            for n in 0..win.n {
+                for oc in 0..o {
+                    yd[(n * o + oc) * l..][..l].copy_from_slice(&t[oc * nl + n * l..][..l]);
+                }
+            }
+            self.free(tmp);
+            cols
+        };
+        self.free(cols);
+        if let Some(b) = b {
+            let bv = self.value(b).data();
+            for (i, plane) in y.data_mut().chunks_mut(l).enumerate() {
+                let bo = bv[i % o];
+                plane.iter_mut().for_each(|v| *v += bo);
+            }
+        }
+        let grad = self.needs(x) || self.needs(w) || b.is_some_and(|b| self.needs(b));
+        Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
+    }
+}
+
+/// The backward of this file's ops.
+pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
+    let gyd = gy.data();
+    let (nodes, params, pool, g) = (c.nodes, c.params, &mut *c.pool, &mut *c.g);
+    let v = |x: Var| val(nodes, params, x);
+    let needs = |x: Var| nodes[x.0].grad;
+    if let Op::Conv { x, w, b, win } = op {
+        let (o, ckk, l, nl) = (v(*w).shape()[0], win.ckk(), win.l(), win.n * win.l());
+        if let Some(b) = b {
+            if let Some(db) = slot(nodes, params, pool, g, *b) {
+                for (p, plane) in gyd.chunks(l).enumerate() {
+                    db[p % o] += plane.iter().sum::<f32>();
+                }
+            }
+        }
+        if per_image(win) {
+            conv_backward_per_image(nodes, params, pool, g, gyd, *x, *w, win, o);
+        } else {
+            // dY as [O, N L].
+            let mut t = alloc_dirty(pool, &[o, nl]);
+            let td = t.data_mut();
+            for n in 0..win.n {
+                for oc in 0..o {
+                    td[oc * nl + n * l..][..l].copy_from_slice(&gyd[(n * o + oc) * l..][..l]);
+                }
+            }
+            let dy = t.data();
+            let mut cols = alloc_dirty(pool, &[ckk, nl]);
+            if needs(*w) {
+                im2col(v(*x).data(), win, cols.data_mut());
+                if let Some(dw) = slot(nodes, params, pool, g, *w) {
+                    gemm(dw, o, ckk, nl, dy, false, cols.data(), true, true);
+                }
+            }
+            if needs(*x) {
+                gemm(
+                    cols.data_mut(),
+                    ckk,
+                    nl,
+                    o,
+                    v(*w).data(),
+                    true,
+                    dy,
+                    false,
+                    false,
+                );
+                if let Some(dx) = slot(nodes, params, pool, g, *x) {
+                    col2im_add(cols.data(), win, dx);
+                }
+            }
+            pool.push(cols.into_data());
+            pool.push(t.into_data());
+        }
+    }
+}

@@ -1,0 +1,221 @@
+//! Batch norm over channels, in training mode (batch statistics, queued running updates) and evaluation mode, and its backward.
+
+use super::*;
+
+/// Batch-norm numerics.
+const BN_EPS: f32 = 1e-5;
+const BN_MOMENTUM: f32 = 0.1;
+
+impl<'p> Graph<'p> {
+    /// Batch norm over the channels of `x` `[N, C, H, W]` with weight and
+    /// bias `[C]` and running statistics `running_mean`, `running_var`
+    /// (store buffers) and `counter` (`num_batches_tracked`, optional). In
+    /// training mode it normalises with the batch statistics (biased
+    /// variance) and queues the running update (momentum 0.1, unbiased
+    /// variance); in evaluation mode it uses the running statistics.
+    ///
+    /// # Errors
+    /// Shapes that do not fit.
+    pub fn batch_norm(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Var,
+        running_mean: ParamId,
+        running_var: ParamId,
+        counter: Option<ParamId>,
+    ) -> Result<Var, NnError> {
+        let xs = self.dims4("batch_norm", x)?;
+        let c = xs[1];
+        for v in [w, b] {
+            if self.shape(v) != [c] {
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "weight and bias must be [channels]",
+                    self.shape(v),
+                    &xs,
+                ));
+            }
+        }
+        for id in [running_mean, running_var] {
+            if self.params.get(id).shape() != [c] {
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "running statistics must be [channels]",
+                    self.params.get(id).shape(),
+                    &xs,
+                ));
+            }
+        }
+        let (n, hw) = (xs[0], xs[2] * xs[3]);
+        let m = n * hw;
+        let mut mean = vec![0.0f32; c];
+        let mut inv_std = self.alloc(&[c], 0.0).into_data();
+        if self.train {
+            if m < 2 {
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "training needs more than one value per channel",
+                    &xs,
+                    &[],
+                ));
+            }
+            let xv = self.value(x).data();
+            let mut var = vec![0.0f32; c];
+            // Per-plane sums in parallel, reduced per channel in f64; the
+            // variance as the mean squared deviation (two passes).
+            let sums = plane_sums(xv, hw, |_, p| sum_f64(p, |v| v));
+            for ch in 0..c {
+                mean[ch] = ((0..n).map(|i| sums[i * c + ch]).sum::<f64>() / m as f64) as f32;
+            }
+            let mu = &mean;
+            let sq = plane_sums(xv, hw, |nc, p| {
+                let m = mu[nc % c];
+                sum_f64(p, |v| (v - m) * (v - m))
+            });
+            for ch in 0..c {
+                var[ch] = ((0..n).map(|i| sq[i * c + ch]).sum::<f64>() / m as f64) as f32;
+                inv_std[ch] = 1.0 / (var[ch] + BN_EPS).sqrt();
+            }
+            let rm = self.params.get(running_mean).data();
+            let rv = self.params.get(running_var).data();
+            let unbias = m as f32 / (m as f32 - 1.0);
+            let new_m: Vec<f32> = (0..c)
+                .map(|i| (1.0 - BN_MOMENTUM) * rm[i] + BN_MOMENTUM * mean[i])
+                .collect();
+            let new_v: Vec<f32> = (0..c)
+                .map(|i| (1.0 - BN_MOMENTUM) * rv[i] + BN_MOMENTUM * var[i] * unbias)
+                .collect();
+            self.updates.push((running_mean, Tensor::new(&[c], new_m)?));
+            self.updates.push((running_var, Tensor::new(&[c], new_v)?));
+            if let Some(k) = counter {
+                let t = self.params.get(k);
+                let next: Vec<f32> = t.data().iter().map(|v| v + 1.0).collect();
+                self.updates.push((k, Tensor::new(t.shape(), next)?));
+            }
+        } else {
+            let rm = self.params.get(running_mean).data();
+            let rv = self.params.get(running_var).data();
+            for ch in 0..c {
+                mean[ch] = rm[ch];
+                inv_std[ch] = 1.0 / (rv[ch] + BN_EPS).sqrt();
+            }
+        }
+        let mut y = self.alloc_dirty(&xs);
+        let grad = self.needs(x) || self.needs(w) || self.needs(b);
+        let keep = self.record && grad;
+        let mut xhat = if keep {
+            self.alloc_dirty(&xs)
+        } else {
+            Tensor::default()
+        };
+        {
+            let (xv, wv, bv) = (
+                self.value(x).data(),
+                self.value(w).data(),
+                self.value(b).data(),
+            );
+            let (mean, inv_std) = (&mean, &inv_std);
+            let coef = |nc: usize| {
+                let ch = nc % c;
+                (mean[ch], inv_std[ch], wv[ch], bv[ch])
+            };
+            if keep {
+                for_planes2(y.data_mut(), xhat.data_mut(), hw, |nc, dst, xh| {
+                    let (mu, is, wc, bc) = coef(nc);
+                    let src = &xv[nc * hw..][..hw];
+                    for k in 0..hw {
+                        let h = (src[k] - mu) * is;
+                        xh[k] = h;
+                        dst[k] = h * wc + bc;
+                    }
+                });
+            } else {
+                for_planes(y.data_mut(), hw, |nc, dst| {
+                    let (mu, is, wc, bc) = coef(nc);
+                    let (k1, k0) = (is * wc, bc - mu * is * wc);
+                    for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
+                        *d = v * k1 + k0;
+                    }
+                });
+            }
+        }
+        let train = self.train;
+        Ok(self.push(
+            y,
+            Op::Bn {
+                x,
+                w,
+                b,
+                xhat,
+                inv_std,
+                train,
+            },
+            grad,
+        ))
+    }
+}
+
+/// The backward of this file's ops.
+pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
+    let gyd = gy.data();
+    let (nodes, params, pool, g) = (c.nodes, c.params, &mut *c.pool, &mut *c.g);
+    let v = |x: Var| val(nodes, params, x);
+    let needs = |x: Var| nodes[x.0].grad;
+    if let Op::Bn {
+        x,
+        w,
+        b,
+        xhat,
+        inv_std,
+        train,
+    } = op
+    {
+        let xs = v(*x).shape().to_vec();
+        let (n, c, hw) = (xs[0], xs[1], xs[2] * xs[3]);
+        let m = (n * hw) as f32;
+        let xh = xhat.data();
+        let pg = plane_sums(gyd, hw, |_, p| sum_f64(p, |v| v));
+        let pgx = plane_sums(gyd, hw, |nc, p| {
+            let h = &xh[nc * hw..][..hw];
+            let mut t = 0.0f64;
+            for (pb, hb) in p.chunks(256).zip(h.chunks(256)) {
+                t += f64::from(pb.iter().zip(hb).map(|(a, b)| a * b).sum::<f32>());
+            }
+            t
+        });
+        let per_channel = |s: &[f64]| -> Vec<f32> {
+            (0..c)
+                .map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32)
+                .collect()
+        };
+        let (sg, sgx) = (per_channel(&pg), per_channel(&pgx));
+        if let Some(db) = slot(nodes, params, pool, g, *b) {
+            db.iter_mut().zip(&sg).for_each(|(d, s)| *d += s);
+        }
+        if let Some(dw) = slot(nodes, params, pool, g, *w) {
+            dw.iter_mut().zip(&sgx).for_each(|(d, s)| *d += s);
+        }
+        if needs(*x) {
+            let wv = v(*w).data();
+            let train = *train;
+            if let Some(dx) = slot(nodes, params, pool, g, *x) {
+                for_planes(dx, hw, |nc, ds| {
+                    let ch = nc % c;
+                    let k = wv[ch] * inv_std[ch];
+                    let (gs, hs) = (&gyd[nc * hw..][..hw], &xh[nc * hw..][..hw]);
+                    if train {
+                        let (a, bb) = (sg[ch] / m, sgx[ch] / m);
+                        for j in 0..hw {
+                            ds[j] += k * (gs[j] - a - hs[j] * bb);
+                        }
+                    } else {
+                        for j in 0..hw {
+                            ds[j] += k * gs[j];
+                        }
+                    }
+                });
+            }
+        }
+    }
+}

@@ -1,0 +1,63 @@
+//! The figures of `cargo xtask bench`: a sample's median and range, one
+//! line of output, and the peer figure beside it.
+
+use serde::Serialize;
+
+/// Median, min and max of samples.
+#[derive(Clone, Copy, Debug, Serialize)]
+pub struct Summary {
+    /// Median.
+    pub median: f64,
+    /// Minimum.
+    pub min: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl Summary {
+    /// Summary of a non-empty sample.
+    pub fn of(samples: &[f64]) -> Self {
+        let mut s = samples.to_vec();
+        s.sort_by(f64::total_cmp);
+        let n = s.len();
+        let median = if n % 2 == 1 {
+            s[n / 2]
+        } else {
+            0.5 * (s[n / 2 - 1] + s[n / 2])
+        };
+        Self {
+            median,
+            min: s[0],
+            max: s[n - 1],
+        }
+    }
+}
+
+/// One line of the bench output.
+#[derive(Clone, Debug, Serialize)]
+pub struct Record {
+    /// Group.
+    pub bench: String,
+    /// Case.
+    pub case: String,
+    /// Threads used.
+    pub threads: usize,
+    /// Unit of the figures.
+    pub figure: String,
+    /// Our figures.
+    #[serde(flatten)]
+    pub summary: Summary,
+    /// The peer's median on the same case and machine kind, if known.
+    pub peer: Option<Peer>,
+}
+
+/// A peer figure.
+#[derive(Clone, Debug, Serialize)]
+pub struct Peer {
+    /// Tool.
+    pub tool: &'static str,
+    /// Its median, same unit.
+    pub median: f64,
+    /// How many times faster we are (peer time / our time, or our rate / peer rate).
+    pub speedup: f64,
+}

@@ -209,7 +209,7 @@ fn no_crate_has_an_import_cycle_between_its_files() {
     let mut bad = Vec::new();
     for src in &srcs {
         let g = crate_graph(src);
-        assert!(g.len() > 1, "{}: no modules found", src.display());
+        assert!(!g.is_empty(), "{}: no sources found", src.display());
         if let Some(c) = cycle(&g) {
             bad.push(format!("{}: {}", src.display(), c.join(" -> ")));
         }

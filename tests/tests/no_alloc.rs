@@ -2,10 +2,6 @@
 //! allocate nothing:
 //! counted with a global allocator that tallies every allocation of this test
 //! binary (one test function, so no other test allocates meanwhile).
-#![allow(unsafe_code)] // a counting GlobalAlloc needs `unsafe impl`
-
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use glam::Vec3;
 use mapping::synthetic::BoxRoom;
@@ -14,35 +10,13 @@ use planning::{
     DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions, Stop, Window,
 };
 
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator unchanged; only counts calls.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 fn allocations_during(f: impl FnOnce()) -> usize {
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = testkit::total_allocations();
     f();
-    ALLOCATIONS.load(Ordering::Relaxed) - before
+    (testkit::total_allocations() - before) as usize
 }
 
 #[test]

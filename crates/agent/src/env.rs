@@ -320,7 +320,6 @@ pub struct ExploreEnv {
     depth_cam: Camera,
     rgb_cam: Camera,
     depth: Frame,
-    map_depth: Vec<f32>,
     rgb: Frame,
     steps: usize,
     coverage: Coverage,
@@ -346,7 +345,6 @@ impl ExploreEnv {
             depth_cam: cam(s.depth_width, s.depth_height),
             rgb_cam: cam(s.rgb_width, s.rgb_height),
             depth: Frame::new(s.depth_width, s.depth_height),
-            map_depth: Vec::new(),
             rgb: Frame::new(s.rgb_width, s.rgb_height),
             cfg,
             scene: None,
@@ -460,24 +458,18 @@ impl ExploreEnv {
         let t1 = Instant::now();
         self.timings.depth_s += (t1 - t).as_secs_f64();
         let k: Intrinsics = self.depth_cam.intrinsics();
-        // A ray that hit nothing within the range saw free space up to it:
-        // give the map a depth beyond the range (only the ray's direction
-        // matters there), exactly what the full-range depth would give.
-        let depth: &[f32] = if limited {
-            self.map_depth.clear();
-            self.map_depth.extend(self.depth.depth.iter().map(|&d| {
-                if d > 0.0 {
-                    d
-                } else {
-                    2.0 * range
-                }
-            }));
-            &self.map_depth
-        } else {
-            &self.depth.depth
-        };
-        // Sizes match by construction.
-        let _ = self.map.integrate_depth(depth, &k, &pose, world.floor_y());
+        // The renderer's 0 is "nothing within the traced depth"; traced to
+        // the range (or beyond), such a ray saw free space out to it. The
+        // frame and the intrinsics come from one camera, so their sizes
+        // agree and the update cannot fail.
+        let updated = self.map.integrate_depth_traced(
+            &self.depth.depth,
+            &k,
+            &pose,
+            world.floor_y(),
+            cam.max_depth_m,
+        );
+        debug_assert!(updated.is_ok(), "depth frame and intrinsics disagree");
         let p = world.pose();
         self.map.set_agent(p.x, p.z);
         // Shapes match by construction.

@@ -229,6 +229,25 @@ impl MapState {
         pose: &CameraPose,
         floor_y: f32,
     ) -> Result<UpdateStats, MapError> {
+        self.integrate_depth_traced(depth, k, pose, floor_y, 0.0)
+    }
+
+    /// [`MapState::integrate_depth`] for a depth image whose 0 means "no
+    /// surface within `traced_m` metres" (a ray tracer's convention, as
+    /// `sim`'s renderer): when `traced_m` reaches the map's range, such a
+    /// ray saw free space out to the range, and explores it; otherwise it
+    /// is no return. Non-finite values are no return either way.
+    ///
+    /// # Errors
+    /// If `depth.len()` does not match the intrinsics.
+    pub fn integrate_depth_traced(
+        &mut self,
+        depth: &[f32],
+        k: &Intrinsics,
+        pose: &CameraPose,
+        floor_y: f32,
+        traced_m: f32,
+    ) -> Result<UpdateStats, MapError> {
         if depth.len() != k.width * k.height {
             return Err(MapError::DepthSize {
                 got: depth.len(),
@@ -240,6 +259,7 @@ impl MapState {
         let mut stats = UpdateStats::default();
         let cam = Vec2::new(pose.position.x, pose.position.z);
         let range = self.config.max_range_m;
+        let free_when_empty = traced_m >= range;
         let (hmin, hmax) = (
             self.config.obstacle_min_height_m,
             self.config.obstacle_max_height_m,
@@ -250,6 +270,14 @@ impl MapState {
         for v in 0..k.height {
             let row = &depth[v * k.width..(v + 1) * k.width];
             for (u, &d) in row.iter().enumerate() {
+                // Nothing within the traced depth, which reaches past the
+                // range: any depth beyond the range gives the ray's free
+                // extent (only its direction matters there).
+                let d = if d == 0.0 && free_when_empty {
+                    2.0 * range
+                } else {
+                    d
+                };
                 if !(d.is_finite() && d > 0.0) {
                     continue;
                 }

@@ -398,3 +398,36 @@ proptest! {
         prop_assert_eq!(again.newly_explored, 0);
     }
 }
+
+/// A tracer's 0 ("nothing within the traced depth"): traced to the range or
+/// beyond, the ray explores out to the range exactly as a far depth does;
+/// traced short of it, and in `integrate_depth`, it is no return.
+#[test]
+fn an_empty_ray_traced_past_the_range_is_free_out_to_it() {
+    let k = Intrinsics::from_hfov(32, 32, HFOV);
+    let pose = CameraPose::from_yaw(Vec3::new(0.0, 1.25, 0.0), 0.0);
+    let empty = vec![0.0f32; 32 * 32];
+    let range = MapConfig::default().max_range_m;
+    let far = vec![50.0f32; 32 * 32];
+    let fresh = || MapState::new(MapConfig::default(), 0.0, 0.0).expect("config");
+    let mut want = fresh();
+    want.integrate_depth(&far, &k, &pose, 0.0).expect("update");
+    let mut traced = fresh();
+    traced
+        .integrate_depth_traced(&empty, &k, &pose, 0.0, range)
+        .expect("update");
+    assert!(want.layer(Layer::Explored).count_ones() > 100);
+    assert_eq!(
+        traced.layer(Layer::Explored),
+        want.layer(Layer::Explored),
+        "traced to the range"
+    );
+    for short in [0.0, 0.5 * range] {
+        let mut m = fresh();
+        let s = m
+            .integrate_depth_traced(&empty, &k, &pose, 0.0, short)
+            .expect("update");
+        assert_eq!(s.valid_pixels, 0, "traced to {short} m");
+        assert_eq!(s.newly_explored, 0, "traced to {short} m");
+    }
+}

@@ -1,38 +1,11 @@
 //! Typed errors for bad shapes and bad safetensors, checkpoints that
 //! round-trip, and training steps that stop allocating once warm.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use nn::models::{MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, NnError, ParamStore, Rng, Tensor, Workspace};
 
-/// Counts bytes allocated (not freed) so a test can see allocation per step.
-struct Counting;
-
-static ALLOCATED: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards to the system allocator; only counts.
-#[allow(unsafe_code)]
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATED.fetch_add(layout.size(), Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATED.fetch_add(new_size.saturating_sub(layout.size()), Ordering::Relaxed);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: testkit::Counting = testkit::Counting;
 
 fn shape_err(e: NnError) -> (String, Vec<usize>, Vec<usize>) {
     match e {
@@ -228,7 +201,7 @@ fn training_steps_stop_allocating_once_warm() {
     let mut ws = Workspace::new();
     let mut per_step = Vec::new();
     for _ in 0..6 {
-        let before = ALLOCATED.load(Ordering::Relaxed);
+        let before = testkit::thread_allocations().1;
         grads.zero();
         let updates = {
             let mut g = Graph::new(&store, ws);
@@ -244,7 +217,7 @@ fn training_steps_stop_allocating_once_warm() {
         };
         store.apply_updates(updates);
         adam.step(&mut store, &grads);
-        per_step.push(ALLOCATED.load(Ordering::Relaxed) - before);
+        per_step.push(testkit::thread_allocations().1 - before);
     }
     // The first step allocates the activations; later ones reuse them.
     // What remains is bookkeeping (node list entries, shapes, the batch

@@ -6,9 +6,8 @@ use sim::dataset::Dataset;
 use sim::{load_scene, AgentSpec, LoadOptions, SceneError, UpAxis};
 
 fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("lexo-bad-input-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("tmp dir");
-    dir.join(name)
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| testkit::tmp("bad-input")).join(name)
 }
 
 fn write(name: &str, bytes: &[u8]) -> PathBuf {

@@ -3,7 +3,7 @@
 
 #![allow(dead_code)]
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 /// The `xtask` binary under test.
@@ -21,13 +21,8 @@ pub fn run(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-/// An empty scratch folder `xtask-TAG-PID` in the temporary directory.
-pub fn tmp(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("xtask-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("temp dir");
-    d
-}
+#[allow(unused_imports)]
+pub use testkit::tmp;
 
 /// A path as `&str` for an argument list.
 pub fn s(p: &Path) -> &str {

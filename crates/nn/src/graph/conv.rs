@@ -1,4 +1,6 @@
-//! 2-d convolution: im2col and one matrix product per image (or one over the batch for small outputs), its row-tiled and threaded forms, and its backward.
+//! 2-d convolution: im2col and one matrix product per image (or one over the
+//! batch for small outputs), its row-tiled and threaded forms, and its
+//! backward.
 
 use super::*;
 

@@ -1,4 +1,5 @@
-//! Elementwise ops: activations, scaling, clamping and the binary arithmetic, each with its backward.
+//! Elementwise ops: activations, scaling, clamping and the binary arithmetic,
+//! each with its backward.
 
 use super::*;
 

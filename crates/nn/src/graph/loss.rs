@@ -1,4 +1,5 @@
-//! Softmax, losses and distributions: (log-)softmax, MSE and Huber, Gaussian and categorical log-probabilities and entropies, with their backward.
+//! Softmax, losses and distributions: (log-)softmax, MSE and Huber, Gaussian
+//! and categorical log-probabilities and entropies, with their backward.
 
 use super::*;
 

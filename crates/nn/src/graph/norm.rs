@@ -1,4 +1,5 @@
-//! Batch norm over channels, in training mode (batch statistics, queued running updates) and evaluation mode, and its backward.
+//! Batch norm over channels, in training mode (batch statistics, queued
+//! running updates) and evaluation mode, and its backward.
 
 use super::*;
 

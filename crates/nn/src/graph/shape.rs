@@ -1,4 +1,5 @@
-//! Ops that move or sum values without arithmetic on them: concatenation, reshapes, gathers, row broadcasts and sums, each with its backward.
+//! Ops that move or sum values without arithmetic on them: concatenation,
+//! reshapes, gathers, row broadcasts and sums, each with its backward.
 
 use super::*;
 

@@ -14,6 +14,8 @@ pub mod npy;
 pub mod record_cmd;
 pub mod render_cmd;
 pub mod report_cmd;
+pub mod report_data;
+pub mod report_plot;
 pub mod scenes_cmd;
 pub mod train_cmd;
 

@@ -60,7 +60,9 @@ pub fn total_allocations() -> u64 {
 
 /// A file or folder of the workspace, by its path from the root.
 pub fn workspace_path(rel: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..").join(rel)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(rel)
 }
 
 /// An empty scratch folder `lexo-TAG-PID` in the temporary directory.

@@ -269,3 +269,23 @@ impl Env for FakeEnv {
         &self.cfg
     }
 }
+
+/// How a record names an episode on the fake environment: dataset `fake`,
+/// start index 0.
+pub fn episode_info<'a>(
+    method: &'a str,
+    scene: &'a str,
+    start: AgentPose,
+    explorable_m2: f64,
+    seed: u64,
+) -> crate::episode::EpisodeInfo<'a> {
+    crate::episode::EpisodeInfo {
+        method,
+        dataset: "fake",
+        scene,
+        index: 0,
+        seed,
+        start,
+        explorable_m2,
+    }
+}

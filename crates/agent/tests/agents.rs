@@ -153,15 +153,7 @@ fn frontier_agent_explores_the_fake_house_completely() {
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
     let r = rec.finish(
-        &agent::EpisodeInfo {
-            method: "frontier",
-            dataset: "fake",
-            scene: "two-rooms",
-            index: 0,
-            seed: 0,
-            start,
-            explorable_m2: 0.0,
-        },
+        &agent::fake::episode_info("frontier", "two-rooms", start, 0.0, 0),
         env.map(),
         3000,
     );
@@ -198,15 +190,7 @@ fn frontier_agent_without_sweeps_turns_only_to_face_goals_and_still_finishes() {
             |_, _, _| {},
         );
         rec.finish(
-            &agent::EpisodeInfo {
-                method: "frontier",
-                dataset: "fake",
-                scene: "two-rooms",
-                index: 0,
-                seed: 0,
-                start,
-                explorable_m2: 0.0,
-            },
+            &agent::fake::episode_info("frontier", "two-rooms", start, 0.0, 0),
             env.map(),
             3000,
         )
@@ -275,22 +259,19 @@ fn frontier_agent_finishes_a_small_simulated_house() {
         scene: asset.clone(),
         start,
     };
+    let info = agent::EpisodeInfo {
+        method: "frontier",
+        dataset: "test",
+        scene: "two-rooms",
+        index: 0,
+        seed: 0,
+        start,
+        explorable_m2: asset.component.area_m2,
+    };
     env.reset(&ep).expect("reset");
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
-    let r = rec.finish(
-        &agent::EpisodeInfo {
-            method: "frontier",
-            dataset: "test",
-            scene: "two-rooms",
-            index: 0,
-            seed: 0,
-            start,
-            explorable_m2: asset.component.area_m2,
-        },
-        env.map(),
-        1000,
-    );
+    let r = rec.finish(&info, env.map(), 1000);
     let last = *r.coverage.last().expect("steps");
     assert!(
         last > 0.95,
@@ -302,19 +283,7 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     env.reset(&ep).expect("reset");
     let mut rec2 = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec2, |_, _, _| {});
-    let r2 = rec2.finish(
-        &agent::EpisodeInfo {
-            method: "frontier",
-            dataset: "test",
-            scene: "two-rooms",
-            index: 0,
-            seed: 0,
-            start,
-            explorable_m2: asset.component.area_m2,
-        },
-        env.map(),
-        1000,
-    );
+    let r2 = rec2.finish(&info, env.map(), 1000);
     assert_eq!(r, r2);
 }
 

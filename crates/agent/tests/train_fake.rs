@@ -257,15 +257,7 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
         policy.run(&mut e, &mut rec, 5).expect("run");
         assert_eq!(e.steps(), 120, "runs to the budget");
         let r = rec.finish(
-            &agent::EpisodeInfo {
-                method: "atomic",
-                dataset: "fake",
-                scene: "room",
-                index: 0,
-                seed: 5,
-                start: ep(0),
-                explorable_m2: 1.0,
-            },
+            &agent::fake::episode_info("atomic", "room", ep(0), 1.0, 5),
             e.map(),
             120,
         );
@@ -290,15 +282,7 @@ fn greedy_episode(
     let mut rec = agent::episode::Recorder::default();
     policy.run(&mut e, &mut rec, 5).expect("run");
     rec.finish(
-        &agent::EpisodeInfo {
-            method: name,
-            dataset: "fake",
-            scene: "room",
-            index: 0,
-            seed: 5,
-            start: ep(0),
-            explorable_m2: 1.0,
-        },
+        &agent::fake::episode_info(name, "room", ep(0), 1.0, 5),
         e.map(),
         120,
     )

@@ -21,6 +21,30 @@ struct Case {
     pad: usize,
 }
 
+impl Case {
+    /// `n` square `h x h` images of `c` channels into `o`, kernel `k`.
+    const fn square(
+        n: usize,
+        c: usize,
+        h: usize,
+        o: usize,
+        k: usize,
+        stride: usize,
+        pad: usize,
+    ) -> Case {
+        Case {
+            n,
+            c,
+            h,
+            w: h,
+            o,
+            k,
+            stride,
+            pad,
+        }
+    }
+}
+
 /// Direct convolution: y, and for the seed gy, dx and dw.
 fn direct(cs: &Case, x: &[f32], wt: &[f32], gy: &[f32]) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     let oh = (cs.h + 2 * cs.pad - cs.k) / cs.stride + 1;
@@ -160,98 +184,18 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 0,
         },
-        // ResNet18's third stage at 96 x 96 and 80 x 80 (batch 2): the
-        // strided 3 x 3, the 1 x 1 downsample, and the stride-1 3 x 3.
-        Case {
-            n: 2,
-            c: 3,
-            h: 96,
-            w: 96,
-            o: 64,
-            k: 7,
-            stride: 2,
-            pad: 3,
-        },
-        Case {
-            n: 2,
-            c: 3,
-            h: 160,
-            w: 160,
-            o: 64,
-            k: 7,
-            stride: 2,
-            pad: 3,
-        },
-        Case {
-            n: 2,
-            c: 128,
-            h: 12,
-            w: 12,
-            o: 256,
-            k: 3,
-            stride: 2,
-            pad: 1,
-        },
-        Case {
-            n: 2,
-            c: 128,
-            h: 12,
-            w: 12,
-            o: 256,
-            k: 1,
-            stride: 2,
-            pad: 0,
-        },
-        Case {
-            n: 2,
-            c: 256,
-            h: 6,
-            w: 6,
-            o: 256,
-            k: 3,
-            stride: 1,
-            pad: 1,
-        },
-        Case {
-            n: 2,
-            c: 256,
-            h: 6,
-            w: 6,
-            o: 512,
-            k: 3,
-            stride: 2,
-            pad: 1,
-        },
-        Case {
-            n: 2,
-            c: 256,
-            h: 6,
-            w: 6,
-            o: 512,
-            k: 1,
-            stride: 2,
-            pad: 0,
-        },
-        Case {
-            n: 2,
-            c: 128,
-            h: 10,
-            w: 10,
-            o: 256,
-            k: 1,
-            stride: 2,
-            pad: 0,
-        },
-        Case {
-            n: 2,
-            c: 256,
-            h: 10,
-            w: 10,
-            o: 512,
-            k: 1,
-            stride: 2,
-            pad: 0,
-        },
+        // ResNet18 at 96 x 96 and 160 x 160, batch 2: the stem, and the
+        // third and fourth stages' strided 3 x 3, 1 x 1 downsample and
+        // stride-1 3 x 3 (and 80 x 80's downsamples).
+        Case::square(2, 3, 96, 64, 7, 2, 3),
+        Case::square(2, 3, 160, 64, 7, 2, 3),
+        Case::square(2, 128, 12, 256, 3, 2, 1),
+        Case::square(2, 128, 12, 256, 1, 2, 0),
+        Case::square(2, 256, 6, 256, 3, 1, 1),
+        Case::square(2, 256, 6, 512, 3, 2, 1),
+        Case::square(2, 256, 6, 512, 1, 2, 0),
+        Case::square(2, 128, 10, 256, 1, 2, 0),
+        Case::square(2, 256, 10, 512, 1, 2, 0),
     ];
     // One thread, and two and three (groups of images, or one image's
     // output rows, on parallel threads).

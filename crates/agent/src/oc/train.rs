@@ -286,8 +286,13 @@ impl<E: PolicyEnv> Trainer<E> {
         Ok(())
     }
 
-    /// Observes every environment and computes the states' RGB features.
-    fn observe(&mut self) -> Result<(Vec<StateIn>, Vec<Vec<f32>>), TrainError> {
+    /// Observes every environment, computes the states' RGB features and
+    /// `heads` on them, and appends the states to `r`; returns the heads.
+    fn observe_into<H>(
+        &mut self,
+        r: &mut Rollout,
+        heads: impl FnOnce(&mut Self, &[StateIn], &[Vec<f32>]) -> Result<Vec<H>, TrainError>,
+    ) -> Result<Vec<H>, TrainError> {
         let nc = self.config.net;
         let obs: Vec<StateIn> = self
             .slots
@@ -295,7 +300,12 @@ impl<E: PolicyEnv> Trainer<E> {
             .map(|s| observe_env(&mut s.env, &nc))
             .collect::<Result<_, _>>()?;
         let f = rgb_features_of(&self.net, &self.store, &mut self.ws_rgb, &obs)?;
-        Ok((obs, f))
+        let h = heads(self, &obs, &f)?;
+        for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
+            r.states[i].push(o);
+            r.feats[i].push(fi);
+        }
+        Ok(h)
     }
 
     /// Records the end of a decision in environment `i`: counts it, and
@@ -472,12 +482,11 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
         let mut r = Rollout::new(e_n, t_max);
         let mut heads: Vec<Vec<HeadVals>> = vec![Vec::with_capacity(t_max + 1); e_n];
         for t in 0..=t_max {
-            let (obs, f) = tr.observe()?;
-            let h = heads_of(&tr.net, &tr.store, &mut tr.ws, &obs, &f)?;
-            for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
-                r.states[i].push(o);
-                r.feats[i].push(fi);
-                heads[i].push(h[i].clone());
+            let h = tr.observe_into(&mut r, |tr, obs, f| {
+                heads_of(&tr.net, &tr.store, &mut tr.ws, obs, f)
+            })?;
+            for (hs, hv) in heads.iter_mut().zip(&h) {
+                hs.push(hv.clone());
             }
             if t == t_max {
                 break;
@@ -644,12 +653,11 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
         let mut r = Rollout::new(e_n, t_max);
         let mut values: Vec<Vec<f32>> = vec![Vec::with_capacity(t_max + 1); e_n];
         for t in 0..=t_max {
-            let (obs, f) = tr.observe()?;
-            let h = atomic_heads_of(&tr.net, &tr.store, &mut tr.ws, &obs, &f)?;
-            for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
-                r.states[i].push(o);
-                r.feats[i].push(fi);
-                values[i].push(h[i].0);
+            let h = tr.observe_into(&mut r, |tr, obs, f| {
+                atomic_heads_of(&tr.net, &tr.store, &mut tr.ws, obs, f)
+            })?;
+            for (vs, hv) in values.iter_mut().zip(&h) {
+                vs.push(hv.0);
             }
             if t == t_max {
                 break;

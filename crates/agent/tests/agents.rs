@@ -35,6 +35,35 @@ fn at(env: &FakeEnv, r: usize, c: usize, yaw: f32) -> AgentPose {
     AgentPose { x, z, yaw }
 }
 
+/// No decision is free: an option that would move nothing (a look-around
+/// of no angle, a navigation to the cell the agent stands on) costs one
+/// turn step, and one step only.
+#[test]
+fn an_option_that_moves_nothing_still_costs_a_step() {
+    use agent::oc::{Method, OptionRunner, Snap, LOOK, NAVIGATE};
+    let mut env = two_rooms(1000);
+    let start = at(&env, 64, 45, 0.0);
+    env.reset(&start).expect("reset");
+    let mut runner = OptionRunner::new(Method::Full, &MacroConfig::default(), Snap::Cell);
+    let o = runner.run(&mut env, LOOK, &[0.0], |_, _| {});
+    assert_eq!(o.action, MacroAction::Rotate { angle_rad: 0.0 });
+    assert_eq!((o.outcome.steps, o.steps(), env.steps()), (0, 1, 1));
+    assert!(o.charge.is_some());
+    assert!(
+        (env.pose().yaw - 10f32.to_radians()).abs() < 1e-4,
+        "one turn step"
+    );
+    let o = runner.run(&mut env, LOOK, &[0.5], |_, _| {});
+    assert!(
+        o.steps() > 1 && o.charge.is_none(),
+        "a real look-around is not charged"
+    );
+    let before = env.steps();
+    // The map's centre is the start cell: a goal there is reached at once.
+    let o = runner.run(&mut env, NAVIGATE, &[0.0, 0.0], |_, _| {});
+    assert!(o.steps() >= 1 && env.steps() > before);
+}
+
 #[test]
 fn rotation_takes_one_turn_per_ten_degrees_and_respects_the_cap() {
     let mut env = two_rooms(1000);
@@ -304,10 +333,10 @@ fn wasted_navigations(
         if env.done() {
             break;
         }
-        let (m, o) = runner.run(&mut env, NAVIGATE, a, |_, _| {});
-        if matches!(m, MacroAction::Navigate { .. }) {
+        let o = runner.run(&mut env, NAVIGATE, a, |_, _| {});
+        if matches!(o.action, MacroAction::Navigate { .. }) {
             navs += 1;
-            failed += usize::from(o.steps == 0);
+            failed += usize::from(o.outcome.steps == 0);
         }
     }
     (navs, failed)

@@ -132,12 +132,17 @@ impl PolicyAgent {
             );
             option = Some(d.option);
             let start = env.steps();
-            let (m, o) = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
-            if self.method.allowed()[LOOK] {
-                rec.macro_action_valued(start, d.option as u8, m, &o, h[0].values);
-            } else {
-                // One option only: its values decide nothing.
-                rec.macro_action(start, Some(d.option as u8), m, &o);
+            let done = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
+            // The charged turn, if any, is recorded as the decision's second
+            // macro-action.
+            let charge = done.charge.map(|(m, o)| (done.outcome.steps, m, o));
+            for (at, m, o) in [(0, done.action, done.outcome)].into_iter().chain(charge) {
+                if self.method.allowed()[LOOK] {
+                    rec.macro_action_valued(start + at, d.option as u8, m, &o, h[0].values);
+                } else {
+                    // One option only: its values decide nothing.
+                    rec.macro_action(start + at, Some(d.option as u8), m, &o);
+                }
             }
         }
         Ok(())

@@ -13,11 +13,32 @@ pub struct Transition {
     pub done: bool,
 }
 
-/// `V(s_{t+1}, w_t)`, `max_w V(s_{t+1}, w)` and `beta(s_{t+1}, w_t)` for
-/// transition `t`: everything about the state after the macro-action.
-fn next(values: &[[f32; 2]], betas: &[[f32; 2]], tr: &Transition, t: usize) -> (f32, f32, f32) {
+/// The largest of `v` over the options `allowed` permits (the policy over
+/// options never picks another, so no other enters a target).
+pub fn max_allowed(v: [f32; 2], allowed: [bool; 2]) -> f32 {
+    match allowed {
+        [true, false] => v[0],
+        [false, true] => v[1],
+        _ => v[0].max(v[1]),
+    }
+}
+
+/// `V(s_{t+1}, w_t)`, `max_w V(s_{t+1}, w)` over the allowed options and
+/// `beta(s_{t+1}, w_t)` for transition `t`: everything about the state
+/// after the macro-action.
+fn next(
+    values: &[[f32; 2]],
+    betas: &[[f32; 2]],
+    tr: &Transition,
+    t: usize,
+    allowed: [bool; 2],
+) -> (f32, f32, f32) {
     let v = values[t + 1];
-    (v[tr.option], v[0].max(v[1]), betas[t + 1][tr.option])
+    (
+        v[tr.option],
+        max_allowed(v, allowed),
+        betas[t + 1][tr.option],
+    )
 }
 
 fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]) {
@@ -39,7 +60,8 @@ fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]
 
 /// The option-value regression target of the paper:
 /// `U_t = r_t + gamma ((1 - beta(s', w)) V(s', w) + beta(s', w) max V(s', .))`
-/// with `s' = s_{t+1}`, and `U_t = r_t` when the episode ended.
+/// with `s' = s_{t+1}`, the max over the options `allowed` permits, and
+/// `U_t = r_t` when the episode ended.
 ///
 /// # Panics
 /// `values` or `betas` not of length `rollout.len() + 1`, or an option
@@ -49,6 +71,7 @@ pub fn value_targets(
     betas: &[[f32; 2]],
     rollout: &[Transition],
     gamma: f32,
+    allowed: [bool; 2],
 ) -> Vec<f32> {
     check_lengths(values, betas, rollout);
     rollout
@@ -58,7 +81,7 @@ pub fn value_targets(
             if tr.done {
                 return tr.reward;
             }
-            let (vw, vmax, beta) = next(values, betas, tr, t);
+            let (vw, vmax, beta) = next(values, betas, tr, t, allowed);
             tr.reward + gamma * ((1.0 - beta) * vw + beta * vmax)
         })
         .collect()
@@ -83,7 +106,7 @@ pub fn advantages(
     let mut out = vec![0.0f32; rollout.len()];
     let mut carry = 0.0f32;
     for (t, tr) in rollout.iter().enumerate().rev() {
-        let (vw, _, _) = next(values, betas, tr, t);
+        let vw = values[t + 1][tr.option];
         let boot = if tr.done { 0.0 } else { gamma * vw };
         let delta = tr.reward + boot - values[t][tr.option];
         let chained = !tr.done && rollout.get(t + 1).is_some_and(|n| n.option == tr.option);
@@ -183,51 +206,63 @@ pub fn ppo_clip_loss(
     Ok(g.scale(mean, -1.0))
 }
 
-/// Coefficients of the termination loss, `V(s_{t+1}, w_t) - max V(s_{t+1}, .)
-/// + xi` per transition, 0 for transitions that ended the episode.
+/// Coefficients of the termination loss, per transition and option:
+/// `V(s_{t+1}, w) - max V(s_{t+1}, .) + xi` for every option `allowed`
+/// permits (the paper sums the termination gradient over both options),
+/// 0 for the others and for transitions that ended the episode. Row-major
+/// `[T, 2]`.
 ///
 /// # Panics
 /// `values` not of length `rollout.len() + 1`.
-pub fn termination_coefs(values: &[[f32; 2]], rollout: &[Transition], xi: f32) -> Vec<f32> {
+pub fn termination_coefs(
+    values: &[[f32; 2]],
+    rollout: &[Transition],
+    xi: f32,
+    allowed: [bool; 2],
+) -> Vec<f32> {
     assert_eq!(
         values.len(),
         rollout.len() + 1,
         "values: one per state, T + 1"
     );
-    rollout
-        .iter()
-        .enumerate()
-        .map(|(t, tr)| {
-            if tr.done {
-                return 0.0;
-            }
-            let v = values[t + 1];
-            v[tr.option] - v[0].max(v[1]) + xi
-        })
-        .collect()
+    let mut out = Vec::with_capacity(2 * rollout.len());
+    for (t, tr) in rollout.iter().enumerate() {
+        let v = values[t + 1];
+        let best = max_allowed(v, allowed);
+        for w in 0..2 {
+            out.push(if tr.done || !allowed[w] {
+                0.0
+            } else {
+                v[w] - best + xi
+            });
+        }
+    }
+    out
 }
 
-/// The termination loss, `mean(beta(s_{t+1}, w_t) * coef_t)` with the
-/// coefficients of [`termination_coefs`] (constants, no gradient).
-/// `beta_next` is `[B]` on the tape, evaluated at the state *after* each
-/// macro-action for the option taken. Minimising it raises beta where the
-/// option is worse than the best by more than the margin `xi`.
+/// The termination loss, `sum_t sum_w beta(s_{t+1}, w) coef_{t,w} / T` with
+/// the coefficients of [`termination_coefs`] (constants, no gradient).
+/// `beta_next` is `[2 T]` on the tape, both options' terminations at the
+/// state *after* each macro-action, row-major like the coefficients.
+/// Minimising it raises beta where an option is worse than the best by more
+/// than the margin `xi`.
 ///
 /// # Errors
-/// `beta_next` not `[coefs.len()]`.
+/// `beta_next` not `[coefs.len()]`, or an odd length.
 pub fn termination_loss(g: &mut Graph<'_>, beta_next: Var, coefs: &[f32]) -> Result<Var, NnError> {
     let b = coefs.len();
-    if g.shape(beta_next) != [b] {
+    if g.shape(beta_next) != [b] || b % 2 != 0 {
         return Err(NnError::shape(
             "termination_loss",
-            "beta_next must be [transitions]",
+            "beta_next must be [2 x transitions]",
             g.shape(beta_next),
             &[b],
         ));
     }
     let c = g.input(Tensor::new(&[b], coefs.to_vec())?);
     let m = g.mul(beta_next, c)?;
-    Ok(g.mean(m))
+    let s = g.sum(m);
+    Ok(g.scale(s, 2.0 / b.max(2) as f32))
 }
 
 /// The option-value regression loss, `mean((V(s_t, w_t) - U_t)^2)`; `v`
@@ -309,12 +344,33 @@ mod tests {
         let values = [[1.5, 9.0], [2.0, 4.0], [100.0, 100.0]];
         let betas = [[0.9, 0.9], [0.25, 0.7], [0.5, 0.5]];
         let rollout = [tr(0, 0.1, false), tr(1, 0.2, true)];
-        let u = value_targets(&values, &betas, &rollout, 0.99);
+        let u = value_targets(&values, &betas, &rollout, 0.99, [true, true]);
         // 0.1 + 0.99 * ((1 - 0.25) * 2 + 0.25 * 4): beta(s1, option 0) = 0.25.
         close(u[0], 0.1 + 0.99 * (0.75 * 2.0 + 0.25 * 4.0));
         close(u[0], 2.575);
         // Episode end: no bootstrap from the next episode's state.
         close(u[1], 0.2);
+    }
+
+    /// With look-around disabled, its (untrained) value never enters a
+    /// target or a termination coefficient, however large it is.
+    #[test]
+    fn targets_and_terminations_take_the_max_over_the_allowed_options_only() {
+        let values = [[1.5, 9.0], [2.0, 40.0], [3.0, 50.0]];
+        let betas = [[0.5, 0.5]; 3];
+        let rollout = [tr(0, 0.1, false), tr(0, 0.2, false)];
+        let nav = [true, false];
+        let u = value_targets(&values, &betas, &rollout, 0.99, nav);
+        // max over navigation alone is V(s', nav) itself.
+        close(u[0], 0.1 + 0.99 * 2.0);
+        close(u[1], 0.2 + 0.99 * 3.0);
+        let both = value_targets(&values, &betas, &rollout, 0.99, [true, true]);
+        close(both[0], 0.1 + 0.99 * (0.5 * 2.0 + 0.5 * 40.0));
+        let c = termination_coefs(&values, &rollout, 0.01, nav);
+        // Navigation is the best allowed option: only the margin; the
+        // disallowed option gets nothing.
+        assert_eq!(c, vec![0.01, 0.0, 0.01, 0.0]);
+        assert_eq!(max_allowed([1.0, 5.0], [false, true]), 5.0);
     }
 
     #[test]
@@ -368,19 +424,29 @@ mod tests {
         close(gr[3], -0.5 / 4.0);
     }
 
+    /// Both options' terminations get the paper's gradient, each with its
+    /// own coefficient, whichever option was taken.
     #[test]
     fn termination_pushes_beta_up_where_the_option_is_worse_and_ignores_episode_ends() {
         let values = [[0.0, 0.0], [1.0, 3.0], [5.0, 2.0], [1.0, 9.0]];
-        let rollout = [tr(0, 0.0, false), tr(0, 0.0, false), tr(0, 0.0, true)];
-        let beta_next = [0.5f32, 0.5, 0.5];
-        let coefs = termination_coefs(&values, &rollout, 0.01);
+        let rollout = [tr(0, 0.0, false), tr(1, 0.0, false), tr(0, 0.0, true)];
+        let beta_next = [0.5f32; 6];
+        let coefs = termination_coefs(&values, &rollout, 0.01, [true, true]);
+        // s1: navigation worth 1 vs best 3: -1.99; look-around is the best:
+        // 0.01. s2: navigation best: 0.01; look-around 2 - 5 + 0.01 = -2.99
+        // (taken or not). s3 belongs to the next episode.
+        let want = [-1.99, 0.01, 0.01, -2.99, 0.0, 0.0];
+        for (c, w) in coefs.iter().zip(want) {
+            close(*c, w);
+        }
         let (l, gr) = with_grad(&beta_next, |g, v| termination_loss(g, v, &coefs).unwrap());
-        // s1: option 0 worth 1 vs best 3: coefficient 1 - 3 + 0.01 = -1.99;
-        // s2: option 0 is the best: 0 + 0.01; s3 belongs to the next episode.
-        close(l, 0.5 * (-1.99 + 0.01) / 3.0);
-        close(gr[0], -1.99 / 3.0); // negative: descent raises beta
-        close(gr[1], 0.01 / 3.0);
-        close(gr[2], 0.0);
+        // Summed over the options, averaged over the 3 transitions.
+        close(l, 0.5 * want.iter().sum::<f32>() / 3.0);
+        for (g, w) in gr.iter().zip(want) {
+            close(*g, w / 3.0); // negative: descent raises beta
+        }
+        // The option not taken at s2 (look-around) is pushed to terminate.
+        assert!(gr[3] < 0.0);
     }
 
     #[test]
@@ -460,7 +526,7 @@ mod tests {
         let betas = vec![[0.0; 2]; two.len()];
         let trs: Vec<Transition> = steps.iter().map(|&(r, d)| tr(0, r, d)).collect();
         let (u, a) = gae(&values, &steps, 0.99, 0.95);
-        assert_eq!(u, value_targets(&two, &betas, &trs, 0.99));
+        assert_eq!(u, value_targets(&two, &betas, &trs, 0.99, [true, false]));
         assert_eq!(a, advantages(&two, &betas, &trs, 0.99, 0.95));
     }
 }

@@ -31,11 +31,12 @@ pub use config::{ConfigError, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::PolicyAgent;
 pub use loss::{
-    advantages, gae, normalise_advantages, ppo_clip_loss, squashed_log_prob, squashed_log_prob_of,
-    termination_coefs, termination_loss, value_loss, value_targets, Transition,
+    advantages, gae, max_allowed, normalise_advantages, ppo_clip_loss, squashed_log_prob,
+    squashed_log_prob_of, termination_coefs, termination_loss, value_loss, value_targets,
+    Transition,
 };
 pub use method::{Acting, Method, Snap, ATOMIC};
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
-pub use options::OptionRunner;
+pub use options::{OptionOutcome, OptionRunner};
 pub use policy::PolicyEnv;
 pub use train::{Trainer, UpdateMetrics};

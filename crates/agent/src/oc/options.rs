@@ -8,6 +8,30 @@ use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroStatus};
 use crate::oc::act::{goal_cell, look_angle, snap_to_frontier, LOOK};
 use crate::oc::method::{Method, Snap};
 
+/// What an option did: the macro-action it asked for and how that went,
+/// and the turn it was charged when that moved nothing.
+#[derive(Clone, Copy, Debug)]
+pub struct OptionOutcome {
+    /// The macro-action.
+    pub action: MacroAction,
+    /// How it went.
+    pub outcome: MacroOutcome,
+    /// The one-step turn charged for a macro-action that took no step.
+    pub charge: Option<(MacroAction, MacroOutcome)>,
+}
+
+impl OptionOutcome {
+    /// Atomic steps taken, the charge included.
+    pub fn steps(&self) -> usize {
+        self.outcome.steps + self.charge.map_or(0, |(_, c)| c.steps)
+    }
+
+    /// Coverage gained, the charge included.
+    pub fn reward(&self) -> f64 {
+        self.outcome.reward + self.charge.map_or(0.0, |(_, c)| c.reward)
+    }
+}
+
 /// Runs the options' macro-actions on one environment; keeps the planner's
 /// and the frontier search's buffers between calls.
 pub struct OptionRunner {
@@ -33,8 +57,32 @@ impl OptionRunner {
     }
 
     /// Runs option `w` with squashed action `a` on `env`, calling `on_step`
-    /// after every atomic step; returns what it asked and what it did.
+    /// after every atomic step. No decision is free: an option that moved
+    /// nothing (a goal the agent stands at or cannot reach, a look-around
+    /// of less than half a turn step) is charged one turn step in place, so
+    /// every decision costs at least one step of the budget.
     pub fn run<E: Env>(
+        &mut self,
+        env: &mut E,
+        w: usize,
+        a: &[f32],
+        mut on_step: impl FnMut(&mut E, &StepResult),
+    ) -> OptionOutcome {
+        let (action, outcome) = self.run_option(env, w, a, &mut on_step);
+        let charge = (outcome.steps == 0 && !env.done()).then(|| {
+            let turn = MacroAction::Rotate {
+                angle_rad: env.config().actions.turn_rad,
+            };
+            (turn, self.driver.runner.run(env, turn, &mut on_step))
+        });
+        OptionOutcome {
+            action,
+            outcome,
+            charge,
+        }
+    }
+
+    fn run_option<E: Env>(
         &mut self,
         env: &mut E,
         w: usize,

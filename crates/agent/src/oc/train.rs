@@ -509,10 +509,10 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                 .zip(&actions)
                 .map(|(s, d)| {
                     let mut coverage = 0.0;
-                    let (_, o) = s.runner.run(&mut s.env, d.option, &d.a, |_, r| {
+                    let o = s.runner.run(&mut s.env, d.option, &d.a, |_, r| {
                         coverage = r.obs.coverage.ratio
                     });
-                    (o.reward, o.steps, s.env.done(), coverage)
+                    (o.reward(), o.steps(), s.env.done(), coverage)
                 })
                 .collect();
             for (i, (d, &(reward, n_steps, done, coverage))) in
@@ -536,10 +536,11 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
             let betas: Vec<[f32; 2]> = h.iter().map(|h| h.betas).collect();
             let trs: Vec<Transition> = steps.iter().map(Step::transition).collect();
             r.targets
-                .push(value_targets(&values, &betas, &trs, cfg.gamma));
+                .push(value_targets(&values, &betas, &trs, cfg.gamma, allowed));
             r.advs
                 .push(advantages(&values, &betas, &trs, cfg.gamma, cfg.gae_tau));
-            r.coefs.push(termination_coefs(&values, &trs, cfg.xi));
+            r.coefs
+                .push(termination_coefs(&values, &trs, cfg.xi, allowed));
         }
         r.goal_mean_abs = goal_mean_abs(&heads, &r.steps);
         r.epsilon = cfg.epsilon.at(tr.counters.macro_steps);
@@ -579,7 +580,9 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                 let row = gi * t1 + t;
                 let option = s.transition().option;
                 pick_now.push(row * 2 + option);
-                pick_next.push((row + 1) * 2 + option);
+                // Both options' terminations at s_{t+1} (the paper sums the
+                // termination gradient over the options).
+                pick_next.extend([(row + 1) * 2, (row + 1) * 2 + 1]);
                 logp_old.push(s.logp);
                 looks += usize::from(s.looked());
             }

@@ -251,7 +251,7 @@ pub fn termination_coefs(
 /// `beta_next` not `[coefs.len()]`, or an odd length.
 pub fn termination_loss(g: &mut Graph<'_>, beta_next: Var, coefs: &[f32]) -> Result<Var, NnError> {
     let b = coefs.len();
-    if g.shape(beta_next) != [b] || b % 2 != 0 {
+    if g.shape(beta_next) != [b] || !b.is_multiple_of(2) {
         return Err(NnError::shape(
             "termination_loss",
             "beta_next must be [2 x transitions]",

@@ -67,12 +67,51 @@ fn resize_rgb(rgb: &[u8], w: usize, h: usize, side: usize, out: &mut [f32]) {
 /// The network's inputs for one state.
 #[derive(Clone)]
 pub(crate) struct StateIn {
-    /// The map layers max-pooled to `[5, map_input, map_input]`.
-    pub map: Vec<f32>,
+    /// The map layers max-pooled to `[5, map_input, map_input]`, a bit a
+    /// value.
+    pub map: PackedMap,
     /// The camera image `[3, rgb_input, rgb_input]` (empty without RGB).
     pub rgb: Vec<f32>,
     /// `cos`, `sin` of the agent's yaw (read by the atomic network only).
     pub heading: [f32; 2],
+}
+
+/// Values that are all 0 or 1 (the max-pooled bit layers), packed 64 to a
+/// word: a rollout's states hold their maps at 1/32 of the f32 size, and
+/// are expanded only when batched for the network.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct PackedMap {
+    bits: Vec<u64>,
+    len: usize,
+}
+
+impl PackedMap {
+    /// `values` packed; `None` when one of them is neither 0 nor 1.
+    pub fn pack(values: &[f32]) -> Option<PackedMap> {
+        let mut bits = vec![0u64; values.len().div_ceil(64)];
+        for (i, &v) in values.iter().enumerate() {
+            if v == 1.0 {
+                bits[i / 64] |= 1 << (i % 64);
+            } else if v != 0.0 {
+                return None;
+            }
+        }
+        Some(PackedMap {
+            bits,
+            len: values.len(),
+        })
+    }
+
+    /// Appends the values, as 0.0 and 1.0, to `out`.
+    pub fn extend_into(&self, out: &mut Vec<f32>) {
+        out.extend((0..self.len).map(|i| (self.bits[i / 64] >> (i % 64) & 1) as f32));
+    }
+
+    /// Bytes held.
+    #[cfg(test)]
+    pub fn bytes(&self) -> usize {
+        8 * self.bits.len()
+    }
 }
 
 /// Observes one environment: its map pooled to the network's input and,
@@ -103,7 +142,9 @@ pub(crate) fn observe_env<E: PolicyEnv>(
     }
     let yaw = env.pose().yaw;
     Ok(StateIn {
-        map: m,
+        map: PackedMap::pack(&m).ok_or_else(|| {
+            TrainError::Mismatch("a max-pooled map layer holds a value other than 0 or 1".into())
+        })?,
         rgb,
         heading: [yaw.cos(), yaw.sin()],
     })
@@ -285,7 +326,7 @@ pub(crate) fn batch_inputs(
     let s = nc.map_input;
     let mut maps = Vec::with_capacity(b * 5 * s * s);
     for st in states {
-        maps.extend_from_slice(&st.map);
+        st.map.extend_into(&mut maps);
     }
     let maps = Tensor::new(&[b, 5, s, s], maps)?;
     let rgb = if nc.rgb {
@@ -330,9 +371,12 @@ mod tests {
         }
         let states: Vec<StateIn> = (0..8)
             .map(|_| StateIn {
-                map: (0..5 * 128 * 128)
-                    .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
-                    .collect(),
+                map: PackedMap::pack(
+                    &(0..5 * 128 * 128)
+                        .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
+                        .collect::<Vec<_>>(),
+                )
+                .unwrap(),
                 rgb: (0..3 * 32 * 32).map(|_| rng.normal()).collect(),
                 heading: [1.0, 0.0],
             })
@@ -363,5 +407,24 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Packing keeps every value and its position, refuses anything but
+    /// 0 and 1, and holds a 5 x 128 x 128 map in 1/32 of the f32 bytes.
+    #[test]
+    fn packed_maps_round_trip_at_a_thirty_second_of_the_size() {
+        let mut rng = Rng::new(8);
+        let v: Vec<f32> = (0..5 * 128 * 128 + 7)
+            .map(|_| f32::from(u8::from(rng.uniform() < 0.4)))
+            .collect();
+        let p = PackedMap::pack(&v).unwrap();
+        let mut out = vec![9.0];
+        p.extend_into(&mut out);
+        assert_eq!(out[0], 9.0);
+        assert_eq!(&out[1..], &v[..]);
+        assert_eq!(p.bytes(), 8 * v.len().div_ceil(64));
+        assert!(p.bytes() * 32 <= 4 * v.len() + 8 * 32);
+        assert!(PackedMap::pack(&[0.0, 0.5]).is_none());
+        assert!(PackedMap::pack(&[1.0, f32::NAN]).is_none());
     }
 }

@@ -301,7 +301,11 @@ impl<E: PolicyEnv> Trainer<E> {
             .collect::<Result<_, _>>()?;
         let f = rgb_features_of(&self.net, &self.store, &mut self.ws_rgb, &obs)?;
         let h = heads(self, &obs, &f)?;
-        for (i, (o, fi)) in obs.into_iter().zip(f).enumerate() {
+        for (i, (mut o, fi)) in obs.into_iter().zip(f).enumerate() {
+            // The update reads the RGB features, not the image (ResNet18 is
+            // fixed): the rollout keeps the 2 KB of features, not the 48 KB
+            // of pixels.
+            o.rgb = Vec::new();
             r.states[i].push(o);
             r.feats[i].push(fi);
         }

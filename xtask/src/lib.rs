@@ -11,6 +11,7 @@ pub mod fmm_cmd;
 pub mod grid;
 pub mod nn_check;
 pub mod npy;
+pub mod probe_cmd;
 pub mod record_cmd;
 pub mod render_cmd;
 pub mod report_cmd;

@@ -42,6 +42,10 @@ enum Command {
     /// Checks ResNet18 or the map encoder against reference tensors
     /// (PyTorch): eval and train outputs, gradients; fails above tolerance.
     NnCheck(xtask::nn_check::NnCheckArgs),
+    /// Probes a trained option policy: how much its map and RGB features
+    /// and option values vary across states, and how its values move when
+    /// the frontier layer is blanked.
+    Probe(xtask::probe_cmd::ProbeArgs),
     /// Lists a dataset's scenes (triangles, size, explorable area); can draw
     /// each from above.
     Scenes(xtask::scenes_cmd::ScenesArgs),
@@ -59,6 +63,7 @@ fn main() -> std::process::ExitCode {
         Command::Report(a) => xtask::report_cmd::run(a),
         Command::Render(a) => xtask::render_cmd::run(a),
         Command::NnCheck(a) => xtask::nn_check::run(a),
+        Command::Probe(a) => xtask::probe_cmd::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
     };
     match result {

@@ -432,3 +432,53 @@ fn the_goal_mean_penalty_pulls_an_edge_goal_back_and_is_logged() {
     assert!((1..5).all(|k| held[k] < free[k]), "{held:?} vs {free:?}");
     assert!(held[4] < free[4] - 0.5, "{held:?} vs {free:?}");
 }
+
+/// The map encoder's batch-norm statistics taken from the rollouts make its
+/// features follow the map; frozen at mean 0 and variance 1 they hardly
+/// move (the issue this setting fixes). Same seed, same states.
+#[test]
+fn batch_norm_statistics_from_the_rollouts_make_the_features_follow_the_map() {
+    use agent::oc::NormStats;
+    let probe_env = env();
+    let ep = episode(&probe_env);
+    let spread = |norm_stats: NormStats| {
+        let cfg = TrainConfig {
+            norm_stats,
+            ..config()
+        };
+        let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+        t.start(&ep).expect("start");
+        let stop = AtomicBool::new(false);
+        for _ in 0..3 {
+            t.iterate(&ep, &stop).expect("iterate");
+        }
+        let policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
+            .expect("policy");
+        // States along one episode of the frontier agent.
+        let mut e = env();
+        e.reset(&ep(1)).expect("reset");
+        let mut states = Vec::new();
+        let mut rec = agent::Recorder::default();
+        agent::run_frontier(
+            &mut e,
+            &agent::MacroConfig::default(),
+            &mut rec,
+            |e, _, _| {
+                if e.steps() % 10 == 0 {
+                    states.push(policy.observe(e).expect("observe"));
+                }
+            },
+        );
+        policy.probe(&states).expect("probe")
+    };
+    let rollout = spread(NormStats::Rollout);
+    let frozen = spread(NormStats::Frozen);
+    assert!(rollout.states >= 5);
+    assert!(
+        rollout.map_spread.median > 10.0 * frozen.map_spread.median,
+        "rollout {:?} vs frozen {:?}",
+        rollout.map_spread,
+        frozen.map_spread
+    );
+    assert!(rollout.value_sd[0] > 10.0 * frozen.value_sd[0]);
+}

@@ -60,6 +60,13 @@ pub struct TrainConfig {
     /// around the mean all give nearly the same goal and the policy
     /// gradient on the mean is noise.
     pub goal_mean_reg: f32,
+    /// Where the map encoder's batch-norm statistics come from: `rollout`
+    /// (the default: after every update they are set to those of the
+    /// rollout's states, so the next rollout and its update normalise with
+    /// the same ones) or `frozen` (the initial mean 0 and variance 1,
+    /// which normalise nothing: the encoder's output then hardly depends
+    /// on the map).
+    pub norm_stats: NormStats,
     /// Epsilon-greedy policy over options.
     pub epsilon: EpsilonSchedule,
     /// Write a checkpoint every this many updates (and at the end).
@@ -107,6 +114,7 @@ impl Default for TrainConfig {
             max_grad_norm: 0.5,
             adv_min_sd: 0.0,
             goal_mean_reg: 0.0,
+            norm_stats: NormStats::Rollout,
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
             net: NetConfig::default(),
@@ -118,6 +126,16 @@ impl Default for TrainConfig {
             env: EnvConfig::default(),
         }
     }
+}
+
+/// Where batch norm's statistics come from ([`TrainConfig::norm_stats`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum NormStats {
+    /// The statistics of the last rollout's states.
+    Rollout,
+    /// Never updated.
+    Frozen,
 }
 
 /// A configuration value out of range: the dotted key and why.

@@ -18,6 +18,7 @@ use crate::oc::options::OptionRunner;
 use crate::oc::policy::{
     atomic_heads_of, decide, heads_of, observe_env, rgb_features_of, PolicyEnv,
 };
+use crate::oc::probe::{probe, Observed, Probe};
 
 /// A trained policy.
 pub struct PolicyAgent {
@@ -165,5 +166,24 @@ impl PolicyAgent {
             rec.step(&r);
         }
         Ok(())
+    }
+
+    /// The network's view of `env`'s current state, for [`PolicyAgent::probe`].
+    ///
+    /// # Errors
+    /// The environment does not fit the network (map size, camera).
+    pub fn observe<E: PolicyEnv>(&self, env: &mut E) -> Result<Observed, TrainError> {
+        Ok(Observed(observe_env(env, &self.net.config)?))
+    }
+
+    /// How much the network's features and values vary across `states`,
+    /// and how its values move when the frontier layer is blanked
+    /// ([`crate::oc::probe`]).
+    ///
+    /// # Errors
+    /// Fewer than two states, or states of another network.
+    pub fn probe(&self, states: &[Observed]) -> Result<Probe, TrainError> {
+        let s: Vec<_> = states.iter().map(|o| o.0.clone()).collect();
+        probe(&self.net, &self.store, &s)
     }
 }

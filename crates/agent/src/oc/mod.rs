@@ -20,6 +20,7 @@ pub mod method;
 pub mod net;
 pub mod options;
 pub mod policy;
+pub mod probe;
 pub mod train;
 
 pub use act::{
@@ -27,7 +28,7 @@ pub use act::{
     terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 pub use checkpoint::{read_checkpoint_meta, CheckpointMeta, Counters};
-pub use config::{ConfigError, TrainConfig, PRESETS};
+pub use config::{ConfigError, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::PolicyAgent;
 pub use loss::{
@@ -39,4 +40,5 @@ pub use method::{Acting, Method, Snap, ATOMIC};
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
 pub use options::{OptionOutcome, OptionRunner};
 pub use policy::PolicyEnv;
+pub use probe::{Observed, Probe, Quartiles};
 pub use train::{Trainer, UpdateMetrics};

@@ -298,6 +298,14 @@ impl OptionCriticNet {
         Ok(g.relu(t))
     }
 
+    /// The map encoder's features of maps `[B, 5, S, S]`, `[B, map_hidden]`.
+    ///
+    /// # Errors
+    /// Shapes that do not fit.
+    pub fn map_features(&self, g: &mut Graph<'_>, maps: Var) -> Result<Var, NnError> {
+        self.map.forward(g, maps)
+    }
+
     /// Whether the RGB branch's parameters are trained.
     pub fn trains_rgb(&self) -> bool {
         self.rgb.is_some() && self.config.rgb_trainable

@@ -15,8 +15,10 @@
 //!
 //! Batch norm: the network is always evaluated with its running
 //! statistics (the rollout's and the update's log-probabilities must come
-//! from the same function for the PPO ratio), so batch norm acts as a
-//! learnt per-channel affine map and its statistics are never updated.
+//! from the same function for the PPO ratio). After each update the map
+//! encoder's statistics are set to those of the rollout's states
+//! (`TrainConfig::norm_stats`), so the next rollout and its update share
+//! them and the encoder's output follows the map.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -27,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK, NAVIGATE};
 use crate::oc::checkpoint::{self, Counters};
-use crate::oc::config::TrainConfig;
+use crate::oc::config::{NormStats, TrainConfig};
 use crate::oc::error::TrainError;
 use crate::oc::loss::{
     advantages, gae, normalise_advantages, ppo_clip_loss, squashed_log_prob, termination_coefs,
@@ -220,6 +222,7 @@ pub struct Trainer<E: PolicyEnv> {
     ws: Workspace,
     ws_rgb: Workspace,
     ws_update: Workspace,
+    ws_norm: Workspace,
 }
 
 impl<E: PolicyEnv> Trainer<E> {
@@ -269,6 +272,7 @@ impl<E: PolicyEnv> Trainer<E> {
             ws: Workspace::new(),
             ws_rgb: Workspace::new(),
             ws_update: Workspace::new(),
+            ws_norm: Workspace::new(),
         })
     }
 
@@ -362,6 +366,9 @@ impl<E: PolicyEnv> Trainer<E> {
             return Ok(None);
         };
         let m = self.update(learner, &mut r)?;
+        if self.config.norm_stats == NormStats::Rollout {
+            self.refresh_norm(&r)?;
+        }
         self.counters.updates += 1;
         let (mean_reward, look_fraction) = rollout_figures(&r.steps);
         Ok(Some(UpdateMetrics {
@@ -420,6 +427,22 @@ impl<E: PolicyEnv> Trainer<E> {
             adv_sd,
             ..Default::default()
         })
+    }
+
+    /// Sets the map encoder's batch-norm statistics to those of the
+    /// rollout's states (a training-mode pass without a tape, momentum 1).
+    fn refresh_norm(&mut self, r: &Rollout) -> Result<(), TrainError> {
+        let st: Vec<&StateIn> = r.states.iter().flatten().collect();
+        let ft: Vec<&Vec<f32>> = r.feats.iter().flatten().collect();
+        let (maps, _) = batch_inputs(&self.config.net, &st, &ft)?;
+        let mut g = Graph::no_grad(&self.store, std::mem::take(&mut self.ws_norm));
+        g.set_train(true).set_bn_momentum(1.0);
+        let mv = g.input(maps);
+        self.net.map_features(&mut g, mv)?;
+        let updates = g.take_buffer_updates();
+        self.ws_norm = g.into_workspace();
+        self.store.apply_updates(updates);
+        Ok(())
     }
 
     /// The run's state as safetensors bytes: parameters and batch-norm

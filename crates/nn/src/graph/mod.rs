@@ -22,6 +22,9 @@ use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};
 use pool::{alloc, alloc_dirty, Pool};
 
+/// PyTorch's batch-norm momentum.
+const BN_MOMENTUM: f32 = 0.1;
+
 /// What an op's backward reads and writes: the tape, the store, the buffer
 /// pool, and the gradients of the nodes (filled from the last node down).
 struct Back<'a> {
@@ -139,6 +142,8 @@ pub struct Graph<'p> {
     pool: Pool,
     record: bool,
     train: bool,
+    /// Batch norm's momentum for its running statistics.
+    bn_momentum: f32,
     updates: Vec<(ParamId, Tensor)>,
     leaf_grads: Vec<(Var, Tensor)>,
 }
@@ -183,6 +188,7 @@ impl<'p> Graph<'p> {
             },
             record: true,
             train: false,
+            bn_momentum: BN_MOMENTUM,
             updates: Vec::new(),
             leaf_grads: Vec::new(),
         }
@@ -201,6 +207,14 @@ impl<'p> Graph<'p> {
     /// queues running-statistic updates ([`Graph::take_buffer_updates`]).
     pub fn set_train(&mut self, train: bool) -> &mut Self {
         self.train = train;
+        self
+    }
+
+    /// The momentum of batch norm's running-statistic updates in training
+    /// mode: `running = (1 - m) running + m batch` (PyTorch's 0.1 by
+    /// default; 1 replaces the statistics with the batch's).
+    pub fn set_bn_momentum(&mut self, m: f32) -> &mut Self {
+        self.bn_momentum = m;
         self
     }
 

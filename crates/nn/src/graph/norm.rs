@@ -5,15 +5,14 @@ use super::*;
 
 /// Batch-norm numerics.
 const BN_EPS: f32 = 1e-5;
-const BN_MOMENTUM: f32 = 0.1;
 
 impl<'p> Graph<'p> {
     /// Batch norm over the channels of `x` `[N, C, H, W]` with weight and
     /// bias `[C]` and running statistics `running_mean`, `running_var`
     /// (store buffers) and `counter` (`num_batches_tracked`, optional). In
     /// training mode it normalises with the batch statistics (biased
-    /// variance) and queues the running update (momentum 0.1, unbiased
-    /// variance); in evaluation mode it uses the running statistics.
+    /// variance) and queues the running update (momentum 0.1 unless
+    /// [`Graph::set_bn_momentum`] says otherwise, unbiased variance); in evaluation mode it uses the running statistics.
     ///
     /// # Errors
     /// Shapes that do not fit.
@@ -78,14 +77,15 @@ impl<'p> Graph<'p> {
                 var[ch] = ((0..n).map(|i| sq[i * c + ch]).sum::<f64>() / m as f64) as f32;
                 inv_std[ch] = 1.0 / (var[ch] + BN_EPS).sqrt();
             }
+            let mom = self.bn_momentum;
             let rm = self.params.get(running_mean).data();
             let rv = self.params.get(running_var).data();
             let unbias = m as f32 / (m as f32 - 1.0);
             let new_m: Vec<f32> = (0..c)
-                .map(|i| (1.0 - BN_MOMENTUM) * rm[i] + BN_MOMENTUM * mean[i])
+                .map(|i| (1.0 - mom) * rm[i] + mom * mean[i])
                 .collect();
             let new_v: Vec<f32> = (0..c)
-                .map(|i| (1.0 - BN_MOMENTUM) * rv[i] + BN_MOMENTUM * var[i] * unbias)
+                .map(|i| (1.0 - mom) * rv[i] + mom * var[i] * unbias)
                 .collect();
             self.updates.push((running_mean, Tensor::new(&[c], new_m)?));
             self.updates.push((running_var, Tensor::new(&[c], new_v)?));

@@ -81,6 +81,11 @@ pub struct EvalArgs {
     /// (one without `[env]` means the defaults).
     #[arg(long)]
     pub env_config: Option<PathBuf>,
+    /// Run only slice I of N of the episodes (`I/N`, 0-based): job k of
+    /// the episode list is in slice k mod N, with the start pose and seed
+    /// it has in the whole run. `cargo xtask merge` joins the slices.
+    #[arg(long, value_parser = protocol::Shard::parse)]
+    pub shard: Option<(usize, usize)>,
     /// Name of the method in the results, table and figure names (default:
     /// the method's, or `NAME-epsE`): to tell apart runs of one method,
     /// e.g. `full-150` and `full-750`, in one report. Letters, digits,
@@ -172,6 +177,13 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     };
     let assets = load_assets(&ds, a.split, &spec, &env_cfg)?;
     let jobs = protocol::jobs(&assets, a.seed, a.episodes_per_scene);
+    let (shard, jobs) = match a.shard {
+        Some((i, n)) => {
+            let (sh, mine) = protocol::Shard::select(jobs, i, n);
+            (Some(sh), mine)
+        }
+        None => (None, jobs),
+    };
     std::fs::create_dir_all(a.out.join("episodes"))
         .with_context(|| format!("creating {}", a.out.display()))?;
     let bar = if a.quiet {
@@ -222,7 +234,8 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         .collect();
     bar.finish_and_clear();
     let episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
-    let results = Results::new(name.clone(), &ds.name, a.split, env_cfg, a.seed, episodes);
+    let mut results = Results::new(name.clone(), &ds.name, a.split, env_cfg, a.seed, episodes);
+    results.shard = shard;
     let path = a.out.join("results.json");
     crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;
 

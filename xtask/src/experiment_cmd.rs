@@ -102,6 +102,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             report: false,
             epsilon: 0.0,
             label: None,
+            shard: None,
             // The frontier agent runs in the environment trained in.
             env_config: a.config.clone(),
         })?;

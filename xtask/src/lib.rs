@@ -9,6 +9,7 @@ pub mod eval_cmd;
 pub mod experiment_cmd;
 pub mod fmm_cmd;
 pub mod grid;
+pub mod merge_cmd;
 pub mod nn_check;
 pub mod npy;
 pub mod probe_cmd;

@@ -24,6 +24,9 @@ enum Command {
     /// DIR/results.json (coverage and trajectory length per step, macro-actions,
     /// final maps).
     Eval(xtask::eval_cmd::EvalArgs),
+    /// Joins the shards of one evaluation (eval --shard I/N) into the
+    /// results.json the unsharded run gives.
+    Merge(xtask::merge_cmd::MergeArgs),
     /// Trains an option-critic method with PPO on a dataset's train split:
     /// metrics.jsonl, atomic checkpoints, --resume, Ctrl-C saves and stops.
     Train(xtask::train_cmd::TrainArgs),
@@ -57,6 +60,7 @@ fn main() -> std::process::ExitCode {
         Command::Fmm(a) => xtask::fmm_cmd::run(a),
         Command::Bench(a) => xtask::bench::run(a),
         Command::Eval(a) => xtask::eval_cmd::run(a).map(|_| ()),
+        Command::Merge(a) => xtask::merge_cmd::run(a).map(|_| ()),
         Command::Train(a) => xtask::train_cmd::run(a),
         Command::Experiment(a) => xtask::experiment_cmd::run(a),
         Command::Record(a) => xtask::record_cmd::run(a),

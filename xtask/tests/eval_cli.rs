@@ -317,3 +317,99 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
     }
     let _ = std::fs::remove_dir_all(&d);
 }
+
+/// `eval --shard I/N` run as a Slurm array would run it (the array script
+/// in a loop over the task ids, no scheduler), then `merge`: the same
+/// results as the unsharded run, episode for episode; and `merge` refuses
+/// what does not add up, naming the shard.
+#[test]
+fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
+    let out = tmp("eval-shards");
+    let common = [
+        "--method",
+        "frontier",
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "60",
+    ];
+    let whole = out.join("whole");
+    let mut args = vec!["eval", "--quiet", "--out", s(&whole)];
+    args.extend(common);
+    let (ok, _, err) = run(&args);
+    assert!(ok, "{err}");
+    let script = xtask::workspace_root().join("scripts/slurm_eval.sh");
+    for id in 0..3 {
+        let o = std::process::Command::new("bash")
+            .arg(&script)
+            .args(common)
+            .env("SLURM_ARRAY_TASK_ID", id.to_string())
+            .env("SLURM_ARRAY_TASK_COUNT", "3")
+            .env("OUT", &out)
+            .env("XTASK", env!("CARGO_BIN_EXE_xtask"))
+            .output()
+            .expect("bash");
+        assert!(
+            o.status.success(),
+            "task {id}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
+    let shard = |i: usize| out.join(format!("shard-{i}"));
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p.join("results.json")).expect("results"))
+            .expect("JSON")
+    };
+    let sizes: Vec<usize> = (0..3)
+        .map(|i| {
+            read(&shard(i))["episodes"]
+                .as_array()
+                .expect("episodes")
+                .len()
+        })
+        .collect();
+    assert!(sizes.iter().all(|&n| n >= 1), "{sizes:?}");
+    let merged = out.join("merged");
+    let (ok, _, err) = run(&[
+        "merge",
+        s(&shard(2)),
+        s(&shard(0)),
+        s(&shard(1)),
+        "--out",
+        s(&merged),
+    ]);
+    assert!(ok, "{err}");
+    assert_eq!(read(&merged), read(&whole));
+    assert_eq!(
+        std::fs::read(merged.join("results.json")).expect("merged"),
+        std::fs::read(whole.join("results.json")).expect("whole"),
+        "byte for byte"
+    );
+    let refused = |dirs: &[&std::path::Path], needle: &str| {
+        let mut a = vec!["merge"];
+        a.extend(dirs.iter().map(|d| s(d)));
+        a.extend(["--out", s(&merged)]);
+        let (ok, _, err) = run(&a);
+        assert!(
+            !ok && err.contains(needle) && !err.contains("panicked"),
+            "{needle}: {err}"
+        );
+    };
+    refused(&[&shard(0), &shard(1)], "shards missing: 2/3");
+    refused(&[&shard(0), &shard(0), &shard(1), &shard(2)], "given twice");
+    refused(&[&whole, &shard(0)], "not a shard");
+    let other = out.join("other");
+    let mut a = vec!["eval", "--quiet", "--shard", "1/3", "--out", s(&other)];
+    a.extend(common);
+    *a.last_mut().expect("steps") = "50";
+    let (ok, _, err) = run(&a);
+    assert!(ok, "{err}");
+    refused(&[&shard(0), &other, &shard(2)], "its steps differs");
+    let (ok, _, err) = run(&["eval", "--shard", "3/3", "--out", s(&out)]);
+    assert!(!ok && err.contains("0 <= I < N"), "{err}");
+    std::fs::remove_dir_all(&out).ok();
+}

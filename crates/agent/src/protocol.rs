@@ -175,6 +175,181 @@ pub fn jobs(assets: &[Arc<SceneAsset>], seed: u64, per_scene: usize) -> Vec<Epis
     out
 }
 
+/// Which of `count` disjoint slices of an evaluation's episodes a run
+/// holds: job `k` (in [`jobs`] order) belongs to slice `k % count`, so the
+/// slices cover every episode once, and each episode keeps the start pose
+/// and seed it has in the whole run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Shard {
+    /// This slice, `0..count`.
+    pub index: usize,
+    /// Slices in all.
+    pub count: usize,
+    /// Episodes of the whole evaluation.
+    pub total: usize,
+}
+
+impl Shard {
+    /// Parses `I/N` (`0 <= I < N`).
+    ///
+    /// # Errors
+    /// Not of that form.
+    pub fn parse(s: &str) -> Result<(usize, usize), String> {
+        let bad = || format!("shard {s:?}: expected I/N with 0 <= I < N, e.g. 0/4");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (i, n): (usize, usize) = (
+            i.trim().parse().map_err(|_| bad())?,
+            n.trim().parse().map_err(|_| bad())?,
+        );
+        if n == 0 || i >= n {
+            return Err(bad());
+        }
+        Ok((i, n))
+    }
+
+    /// The jobs of slice `index` of `count`, with the slice's description.
+    pub fn select(jobs: Vec<EpisodeJob>, index: usize, count: usize) -> (Shard, Vec<EpisodeJob>) {
+        let total = jobs.len();
+        let mine = jobs
+            .into_iter()
+            .enumerate()
+            .filter(|(k, _)| k % count.max(1) == index)
+            .map(|(_, j)| j)
+            .collect();
+        (
+            Shard {
+                index,
+                count,
+                total,
+            },
+            mine,
+        )
+    }
+}
+
+/// Merging shards failed: what is wrong, naming the shard.
+#[derive(Debug, thiserror::Error)]
+pub enum MergeError {
+    /// No results given.
+    #[error("no shards to merge")]
+    Empty,
+    /// A results file is not a shard.
+    #[error("{0}: not a shard (run eval with --shard I/N)")]
+    NotAShard(String),
+    /// Two shards of different runs.
+    #[error("{name}: its {what} differs from {first}'s")]
+    Differs {
+        /// The shard that differs.
+        name: String,
+        /// The first shard.
+        first: String,
+        /// What differs (method, dataset, split, steps, seed, environment, shard count).
+        what: &'static str,
+    },
+    /// A slice given twice, or an episode in two shards.
+    #[error("{name}: {what}")]
+    Overlap {
+        /// The shard.
+        name: String,
+        /// What overlaps.
+        what: String,
+    },
+    /// Slices or episodes missing.
+    #[error("{0}")]
+    Missing(String),
+}
+
+/// Merges the results of the `count` shards of one evaluation, each named
+/// (for errors) by `name`, into the results an unsharded run gives.
+///
+/// # Errors
+/// Shards of different runs, a slice given twice or missing, or an episode
+/// in two shards; the error names the shard.
+pub fn merge(shards: Vec<(String, Results)>) -> Result<Results, MergeError> {
+    let mut it = shards.into_iter();
+    let (first_name, first) = it.next().ok_or(MergeError::Empty)?;
+    let fs = first
+        .shard
+        .ok_or_else(|| MergeError::NotAShard(first_name.clone()))?;
+    let mut seen = vec![false; fs.count];
+    seen[fs.index] = true;
+    let mut keys: BTreeMap<(String, usize), String> = BTreeMap::new();
+    let mut episodes = Vec::new();
+    let mut add = |name: &str, eps: Vec<EpisodeRecord>| -> Result<(), MergeError> {
+        for e in eps {
+            if let Some(other) = keys.insert((e.scene.clone(), e.index), name.to_string()) {
+                return Err(MergeError::Overlap {
+                    name: name.into(),
+                    what: format!("episode {} {} is in {other} too", e.scene, e.index),
+                });
+            }
+            episodes.push(e);
+        }
+        Ok(())
+    };
+    let mut base = first.clone();
+    add(&first_name, first.episodes)?;
+    for (name, r) in it {
+        let sh = r.shard.ok_or_else(|| MergeError::NotAShard(name.clone()))?;
+        let differs = |what| MergeError::Differs {
+            name: name.clone(),
+            first: first_name.clone(),
+            what,
+        };
+        if r.method != base.method {
+            return Err(differs("method"));
+        }
+        if r.dataset != base.dataset {
+            return Err(differs("dataset"));
+        }
+        if r.split != base.split {
+            return Err(differs("split"));
+        }
+        if r.steps != base.steps {
+            return Err(differs("steps"));
+        }
+        if r.seed != base.seed {
+            return Err(differs("seed"));
+        }
+        if r.env != base.env {
+            return Err(differs("environment"));
+        }
+        if sh.count != fs.count || sh.total != fs.total {
+            return Err(differs("shard count"));
+        }
+        if std::mem::replace(&mut seen[sh.index], true) {
+            return Err(MergeError::Overlap {
+                name,
+                what: format!("slice {}/{} given twice", sh.index, sh.count),
+            });
+        }
+        add(&name, r.episodes)?;
+    }
+    let missing: Vec<String> = seen
+        .iter()
+        .enumerate()
+        .filter(|(_, &s)| !s)
+        .map(|(i, _)| format!("{i}/{}", fs.count))
+        .collect();
+    if !missing.is_empty() {
+        return Err(MergeError::Missing(format!(
+            "shards missing: {}",
+            missing.join(", ")
+        )));
+    }
+    if episodes.len() != fs.total {
+        return Err(MergeError::Missing(format!(
+            "{} episodes in the shards, {} in the evaluation",
+            episodes.len(),
+            fs.total
+        )));
+    }
+    base.shard = None;
+    episodes.sort_by(|x, y| (&x.scene, x.index).cmp(&(&y.scene, y.index)));
+    base.episodes = episodes;
+    Ok(base)
+}
+
 /// FNV-1a of a scene name (episode seeds).
 fn name_hash(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
@@ -275,6 +450,9 @@ pub struct Results {
     pub env: EnvConfig,
     /// Episodes, sorted by scene and index.
     pub episodes: Vec<EpisodeRecord>,
+    /// The slice of the evaluation these results hold (`None`: all of it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
 impl Results {
@@ -297,6 +475,7 @@ impl Results {
             seed,
             env,
             episodes,
+            shard: None,
         }
     }
 

@@ -64,8 +64,13 @@ pub struct EvalArgs {
     /// Keep the episodes an interrupted run of the same command already
     /// wrote to DIR/episodes (same method, seed, steps and start pose)
     /// instead of running them again.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "force")]
     pub resume: bool,
+    /// Start over in a folder that holds an evaluation: its episodes and
+    /// results are deleted first. Without it (or --resume) such a folder is
+    /// refused, so two runs never mix.
+    #[arg(long)]
+    pub force: bool,
     /// Epsilon of a learned option policy's choice of options (0 = greedy,
     /// the paper's protocol); a value above 0 labels the method
     /// `NAME-epsE` in the results.
@@ -118,6 +123,36 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
 fn episode_path(out: &Path, scene: &str, index: usize) -> PathBuf {
     out.join("episodes")
         .join(format!("{scene}-{index:03}.json"))
+}
+
+/// Makes `out` ready for an evaluation: a folder that holds one already
+/// (a `results.json`, or episodes) is continued with `resume`, cleared with
+/// `force`, and refused otherwise.
+fn prepare_out(out: &Path, resume: bool, force: bool) -> Result<()> {
+    let episodes = out.join("episodes");
+    let results = out.join("results.json");
+    let held: Vec<PathBuf> = std::fs::read_dir(&episodes)
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.path())
+                .filter(|p| p.extension().is_some_and(|x| x == "json"))
+                .collect()
+        })
+        .unwrap_or_default();
+    if !resume && (results.exists() || !held.is_empty()) {
+        if !force {
+            bail!(
+                "{} holds an evaluation already ({} episodes{}); pass --resume to continue it or --force to start over",
+                out.display(),
+                held.len(),
+                if results.exists() { ", results.json" } else { "" }
+            );
+        }
+        for p in held.iter().chain(results.exists().then_some(&results)) {
+            std::fs::remove_file(p).with_context(|| format!("removing {}", p.display()))?;
+        }
+    }
+    std::fs::create_dir_all(&episodes).with_context(|| format!("creating {}", episodes.display()))
 }
 
 /// Reads a checkpoint given as a run folder or a file.
@@ -184,8 +219,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         }
         None => (None, jobs),
     };
-    std::fs::create_dir_all(a.out.join("episodes"))
-        .with_context(|| format!("creating {}", a.out.display()))?;
+    prepare_out(&a.out, a.resume, a.force)?;
     let bar = if a.quiet {
         ProgressBar::hidden()
     } else {

@@ -42,8 +42,14 @@ pub struct ExperimentArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Continue an interrupted experiment in --out.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "force")]
     pub resume: bool,
+    /// Run the evaluations in --out again from scratch (their episodes are
+    /// deleted first; finished training runs are kept: delete
+    /// train/METHOD to train it again). Without it (or --resume) a folder
+    /// that holds evaluations is refused.
+    #[arg(long)]
+    pub force: bool,
     /// Hide progress bars.
     #[arg(long)]
     pub quiet: bool,
@@ -99,6 +105,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             out: out.clone(),
             quiet: a.quiet,
             resume: a.resume,
+            force: a.force,
             report: false,
             epsilon: 0.0,
             label: None,

@@ -413,3 +413,68 @@ fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
     assert!(!ok && err.contains("0 <= I < N"), "{err}");
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// A folder that holds an evaluation is continued with --resume, cleared
+/// with --force, and refused otherwise; the refusal leaves it as it was.
+#[test]
+fn a_rerun_into_a_used_folder_resumes_starts_over_or_is_refused() {
+    let out = tmp("eval-rerun");
+    let args = [
+        "eval",
+        "--method",
+        "frontier",
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "40",
+        "--quiet",
+        "--out",
+        s(&out),
+    ];
+    let (ok, _, err) = run(&args);
+    assert!(ok, "{err}");
+    let first = std::fs::read(out.join("results.json")).expect("results");
+    let episodes = || {
+        std::fs::read_dir(out.join("episodes"))
+            .expect("episodes")
+            .count()
+    };
+    let n = episodes();
+    // A stray episode of another run, as an interrupted run would leave.
+    std::fs::write(out.join("episodes/stray-000.json"), b"{}").expect("write");
+    let (ok, _, err) = run(&args);
+    assert!(
+        !ok && err.contains("--resume") && err.contains("--force"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("results.json")).expect("kept"),
+        first
+    );
+    assert_eq!(episodes(), n + 1, "nothing deleted on refusal");
+    let mut force = args.to_vec();
+    force.push("--force");
+    let (ok, _, err) = run(&force);
+    assert!(ok, "{err}");
+    assert_eq!(episodes(), n, "the stray episode went with the old run");
+    assert_eq!(
+        std::fs::read(out.join("results.json")).expect("again"),
+        first
+    );
+    let mut resume = args.to_vec();
+    resume.push("--resume");
+    let (ok, _, err) = run(&resume);
+    assert!(ok, "{err}");
+    assert_eq!(
+        std::fs::read(out.join("results.json")).expect("resumed"),
+        first
+    );
+    let mut both = resume.clone();
+    both.push("--force");
+    assert!(!run(&both).0, "--resume and --force together are refused");
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -21,6 +21,7 @@ use crate::{bundled_agent, load_assets, workspace_root};
 
 /// Arguments of `cargo xtask eval`.
 #[derive(clap::Args, Debug, Clone)]
+#[command(group = clap::ArgGroup::new("source").required(true).args(["dataset", "scenes"]))]
 pub struct EvalArgs {
     /// Method: frontier (no learning), or frontier-nosweep (the same
     /// without its full turn on arrival); the learned methods come with

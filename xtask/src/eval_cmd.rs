@@ -11,7 +11,6 @@ use std::path::{Path, PathBuf};
 use agent::protocol::{self, run_episode, EvalAgent, Results};
 use agent::{EnvConfig, EpisodeRecord};
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 use serde::Deserialize;
 use sim::dataset::{Dataset, Split};
@@ -221,19 +220,11 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         None => (None, jobs),
     };
     prepare_out(&a.out, a.resume, a.force)?;
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(jobs.len() as u64)
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
+    let bar = crate::progress::Progress::new(
+        jobs.len() as u64,
+        format!("{name} on {}/{}", ds.name, a.split.name()),
+        a.quiet,
     );
-    bar.set_prefix(format!("{name} on {}/{}", ds.name, a.split.name()));
     let records: Vec<Result<EpisodeRecord>> = jobs
         .par_iter()
         .map(|job| {

@@ -13,6 +13,7 @@ pub mod merge_cmd;
 pub mod nn_check;
 pub mod npy;
 pub mod probe_cmd;
+pub mod progress;
 pub mod record_cmd;
 pub mod render_cmd;
 pub mod report_cmd;

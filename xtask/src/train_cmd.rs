@@ -16,7 +16,6 @@ use std::time::Instant;
 use agent::oc::{Acting, Method, TrainConfig, TrainError, Trainer, UpdateMetrics};
 use agent::{EnvConfig, Episode, ExploreEnv};
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use sim::dataset::{Dataset, Split};
 use sim::LoadOptions;
@@ -218,19 +217,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         let s = stop.clone();
         let _ = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst));
     }
-    let bar = if a.quiet {
-        ProgressBar::hidden()
-    } else {
-        ProgressBar::new(cfg.episodes)
-    };
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}",
-        )
-        .unwrap_or_else(|_| ProgressStyle::default_bar())
-        .progress_chars("=> "),
+    let bar = crate::progress::Progress::new(
+        cfg.episodes,
+        format!("train {} on {}", method.name(), ds.name),
+        a.quiet,
     );
-    bar.set_prefix(format!("train {} on {}", method.name(), ds.name));
     bar.set_position(t.counters.episodes.min(cfg.episodes));
     let started = Instant::now();
     let mut metrics = std::fs::OpenOptions::new()

@@ -478,3 +478,45 @@ fn a_rerun_into_a_used_folder_resumes_starts_over_or_is_refused() {
     assert!(!run(&both).0, "--resume and --force together are refused");
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// Where the output is not a terminal (here: a pipe) the progress comes as
+/// plain lines instead of a bar; --quiet silences them.
+#[test]
+fn progress_is_a_plain_line_when_the_output_is_not_a_terminal() {
+    let out = tmp("eval-plain-progress");
+    let args = [
+        "eval",
+        "--method",
+        "frontier",
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "30",
+        "--out",
+        s(&out),
+    ];
+    let o = common::xtask()
+        .args(args)
+        .env("LEXO_PROGRESS_SECONDS", "0")
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("frontier on floorplans/test: "))
+        .collect();
+    assert!(lines.len() >= 2 && lines[0].contains("episodes,"), "{err}");
+    let o = common::xtask()
+        .args(args)
+        .args(["--quiet", "--force"])
+        .env("LEXO_PROGRESS_SECONDS", "0")
+        .output()
+        .expect("run");
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("episodes, "));
+    std::fs::remove_dir_all(&out).ok();
+}

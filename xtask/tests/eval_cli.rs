@@ -5,6 +5,24 @@ use base64::Engine;
 mod common;
 use common::{run, s, tmp};
 
+/// `eval` of the frontier agent on one start per test floor plan, `steps`
+/// steps each.
+fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
+    vec![
+        "eval",
+        "--method",
+        "frontier",
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        steps,
+    ]
+}
+
 #[test]
 fn eval_and_report_on_the_bundled_floor_plans() {
     let out = tmp("eval-floorplans");
@@ -325,18 +343,8 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
 #[test]
 fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
     let out = tmp("eval-shards");
-    let common = [
-        "--method",
-        "frontier",
-        "--dataset",
-        "floorplans",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "60",
-    ];
+    let eval = floorplan_eval("60");
+    let common = &eval[1..];
     let whole = out.join("whole");
     let mut args = vec!["eval", "--quiet", "--out", s(&whole)];
     args.extend(common);
@@ -419,22 +427,8 @@ fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
 #[test]
 fn a_rerun_into_a_used_folder_resumes_starts_over_or_is_refused() {
     let out = tmp("eval-rerun");
-    let args = [
-        "eval",
-        "--method",
-        "frontier",
-        "--dataset",
-        "floorplans",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "40",
-        "--quiet",
-        "--out",
-        s(&out),
-    ];
+    let mut args = floorplan_eval("40");
+    args.extend(["--quiet", "--out", s(&out)]);
     let (ok, _, err) = run(&args);
     assert!(ok, "{err}");
     let first = std::fs::read(out.join("results.json")).expect("results");
@@ -484,23 +478,10 @@ fn a_rerun_into_a_used_folder_resumes_starts_over_or_is_refused() {
 #[test]
 fn progress_is_a_plain_line_when_the_output_is_not_a_terminal() {
     let out = tmp("eval-plain-progress");
-    let args = [
-        "eval",
-        "--method",
-        "frontier",
-        "--dataset",
-        "floorplans",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "30",
-        "--out",
-        s(&out),
-    ];
+    let mut args = floorplan_eval("30");
+    args.extend(["--out", s(&out)]);
     let o = common::xtask()
-        .args(args)
+        .args(&args)
         .env("LEXO_PROGRESS_SECONDS", "0")
         .output()
         .expect("run");
@@ -512,7 +493,7 @@ fn progress_is_a_plain_line_when_the_output_is_not_a_terminal() {
         .collect();
     assert!(lines.len() >= 2 && lines[0].contains("episodes,"), "{err}");
     let o = common::xtask()
-        .args(args)
+        .args(&args)
         .args(["--quiet", "--force"])
         .env("LEXO_PROGRESS_SECONDS", "0")
         .output()

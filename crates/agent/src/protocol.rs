@@ -296,26 +296,17 @@ pub fn merge(shards: Vec<(String, Results)>) -> Result<Results, MergeError> {
             first: first_name.clone(),
             what,
         };
-        if r.method != base.method {
-            return Err(differs("method"));
-        }
-        if r.dataset != base.dataset {
-            return Err(differs("dataset"));
-        }
-        if r.split != base.split {
-            return Err(differs("split"));
-        }
-        if r.steps != base.steps {
-            return Err(differs("steps"));
-        }
-        if r.seed != base.seed {
-            return Err(differs("seed"));
-        }
-        if r.env != base.env {
-            return Err(differs("environment"));
-        }
-        if sh.count != fs.count || sh.total != fs.total {
-            return Err(differs("shard count"));
+        let checks = [
+            (r.method != base.method, "method"),
+            (r.dataset != base.dataset, "dataset"),
+            (r.split != base.split, "split"),
+            (r.steps != base.steps, "steps"),
+            (r.seed != base.seed, "seed"),
+            (r.env != base.env, "environment"),
+            (sh.count != fs.count || sh.total != fs.total, "shard count"),
+        ];
+        if let Some(&(_, what)) = checks.iter().find(|(bad, _)| *bad) {
+            return Err(differs(what));
         }
         if std::mem::replace(&mut seen[sh.index], true) {
             return Err(MergeError::Overlap {

@@ -369,18 +369,7 @@ mod tests {
                 .iter_mut()
                 .for_each(|v| *v *= 100.0);
         }
-        let states: Vec<StateIn> = (0..8)
-            .map(|_| StateIn {
-                map: PackedMap::pack(
-                    &(0..5 * 128 * 128)
-                        .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
-                        .collect::<Vec<_>>(),
-                )
-                .unwrap(),
-                rgb: (0..3 * 32 * 32).map(|_| rng.normal()).collect(),
-                heading: [1.0, 0.0],
-            })
-            .collect();
+        let states = random_states(&mut rng, 8, 32);
         let (mut ws_rgb, mut ws) = (Workspace::new(), Workspace::new());
         let f = rgb_features_of(&net, &store, &mut ws_rgb, &states).unwrap();
         let batched = heads_of(&net, &store, &mut ws, &states, &f).unwrap();
@@ -427,4 +416,23 @@ mod tests {
         assert!(PackedMap::pack(&[0.0, 0.5]).is_none());
         assert!(PackedMap::pack(&[1.0, f32::NAN]).is_none());
     }
+}
+
+/// `n` states with random 128 x 128 maps (30 % of cells set) and, for
+/// `rgb` above 0, random `rgb x rgb` images: inputs for tests of the
+/// network.
+#[cfg(test)]
+pub(crate) fn random_states(rng: &mut Rng, n: usize, rgb: usize) -> Vec<StateIn> {
+    (0..n)
+        .map(|_| StateIn {
+            map: PackedMap::pack(
+                &(0..5 * 128 * 128)
+                    .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
+                    .collect::<Vec<_>>(),
+            )
+            .unwrap_or_else(|| unreachable!("0 and 1 pack")),
+            rgb: (0..3 * rgb * rgb).map(|_| rng.normal()).collect(),
+            heading: [1.0, 0.0],
+        })
+        .collect()
 }

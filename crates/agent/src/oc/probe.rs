@@ -165,7 +165,6 @@ pub(crate) fn probe(
 mod tests {
     use super::*;
     use crate::oc::net::NetConfig;
-    use crate::oc::policy::PackedMap;
     use nn::Rng;
 
     /// Quartiles and spreads on hand-computed numbers.
@@ -194,18 +193,7 @@ mod tests {
         let mut store = ParamStore::new();
         let mut rng = Rng::new(3);
         let net = OptionCriticNet::new(&mut store, nc, &mut rng).unwrap();
-        let states: Vec<StateIn> = (0..6)
-            .map(|_| StateIn {
-                map: PackedMap::pack(
-                    &(0..5 * 128 * 128)
-                        .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
-                        .collect::<Vec<_>>(),
-                )
-                .unwrap(),
-                rgb: Vec::new(),
-                heading: [1.0, 0.0],
-            })
-            .collect();
+        let states = crate::oc::policy::random_states(&mut rng, 6, 0);
         let p = probe(&net, &store, &states).unwrap();
         assert_eq!((p.states, p.map_features), (6, 32));
         assert!(p.map_spread.median > 0.0 && p.map_spread.median.is_finite());

@@ -26,22 +26,8 @@ fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
 #[test]
 fn eval_and_report_on_the_bundled_floor_plans() {
     let out = tmp("eval-floorplans");
-    let args = [
-        "eval",
-        "--method",
-        "frontier",
-        "--dataset",
-        "floorplans",
-        "--split",
-        "test",
-        "--episodes-per-scene",
-        "1",
-        "--steps",
-        "150",
-        "--quiet",
-        "--out",
-        s(&out),
-    ];
+    let mut args = floorplan_eval("150");
+    args.extend(["--quiet", "--out", s(&out)]);
     let (ok, _, err) = run(&args);
     assert!(ok, "{err}");
     let bytes = std::fs::read(out.join("results.json")).expect("results.json");

@@ -341,6 +341,25 @@ pub(crate) fn batch_inputs(
     Ok((maps, rgb))
 }
 
+/// `n` states with random 128 x 128 maps (30 % of cells set) and, for
+/// `rgb` above 0, random `rgb x rgb` images: inputs for tests of the
+/// network.
+#[cfg(test)]
+pub(crate) fn random_states(rng: &mut Rng, n: usize, rgb: usize) -> Vec<StateIn> {
+    (0..n)
+        .map(|_| StateIn {
+            map: PackedMap::pack(
+                &(0..5 * 128 * 128)
+                    .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
+                    .collect::<Vec<_>>(),
+            )
+            .unwrap_or_else(|| unreachable!("0 and 1 pack")),
+            rgb: (0..3 * rgb * rgb).map(|_| rng.normal()).collect(),
+            heading: [1.0, 0.0],
+        })
+        .collect()
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -416,23 +435,4 @@ mod tests {
         assert!(PackedMap::pack(&[0.0, 0.5]).is_none());
         assert!(PackedMap::pack(&[1.0, f32::NAN]).is_none());
     }
-}
-
-/// `n` states with random 128 x 128 maps (30 % of cells set) and, for
-/// `rgb` above 0, random `rgb x rgb` images: inputs for tests of the
-/// network.
-#[cfg(test)]
-pub(crate) fn random_states(rng: &mut Rng, n: usize, rgb: usize) -> Vec<StateIn> {
-    (0..n)
-        .map(|_| StateIn {
-            map: PackedMap::pack(
-                &(0..5 * 128 * 128)
-                    .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
-                    .collect::<Vec<_>>(),
-            )
-            .unwrap_or_else(|| unreachable!("0 and 1 pack")),
-            rgb: (0..3 * rgb * rgb).map(|_| rng.normal()).collect(),
-            heading: [1.0, 0.0],
-        })
-        .collect()
 }

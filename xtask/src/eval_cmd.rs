@@ -155,21 +155,26 @@ fn prepare_out(out: &Path, resume: bool, force: bool) -> Result<()> {
     std::fs::create_dir_all(&episodes).with_context(|| format!("creating {}", episodes.display()))
 }
 
-/// Reads a checkpoint given as a run folder or a file.
-fn read_checkpoint(p: &Path) -> Result<Vec<u8>> {
+/// Reads a checkpoint given as a run folder or a file: the file and its
+/// bytes.
+fn read_checkpoint(p: &Path) -> Result<(PathBuf, Vec<u8>)> {
     let file = if p.is_dir() {
         p.join("checkpoint.safetensors")
     } else {
         p.to_path_buf()
     };
-    std::fs::read(&file).with_context(|| format!("reading {}", file.display()))
+    let bytes = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+    Ok((file, bytes))
 }
 
 /// Runs the command; returns the results it wrote.
 pub fn run(a: &EvalArgs) -> Result<Results> {
     let agent = match &a.checkpoint {
-        Some(p) => EvalAgent::learned(&read_checkpoint(p)?, a.epsilon)
-            .with_context(|| format!("reading {}", p.display()))?,
+        Some(p) => {
+            let (file, bytes) = read_checkpoint(p)?;
+            EvalAgent::learned(&bytes, a.epsilon)
+                .with_context(|| format!("reading {}", file.display()))?
+        }
         None => {
             if a.epsilon != 0.0 {
                 bail!("--epsilon applies to learned option policies (--checkpoint)");

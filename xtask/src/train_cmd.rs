@@ -62,6 +62,41 @@ pub struct TrainArgs {
     pub threads: usize,
 }
 
+/// Restores `t` from the first of `files` that exists and is whole,
+/// saying so when it skips a damaged one.
+///
+/// # Errors
+/// None of them restores (each failure named), or one belongs to another
+/// method or configuration.
+fn restore_latest<E: agent::oc::PolicyEnv>(t: &mut Trainer<E>, files: &[&Path]) -> Result<()> {
+    let mut failed = Vec::new();
+    for f in files.iter().filter(|f| f.exists()) {
+        let attempt = std::fs::read(f).map_err(anyhow::Error::from).and_then(|b| {
+            agent::oc::verify_checkpoint(&b)?;
+            Ok(b)
+        });
+        let bytes = match attempt {
+            Ok(b) => b,
+            Err(e) => {
+                eprintln!(
+                    "{} is damaged ({e}); trying the checkpoint before it",
+                    f.display()
+                );
+                failed.push(format!("{}: {e}", f.display()));
+                continue;
+            }
+        };
+        // Refuses another method or configuration, naming why.
+        t.restore(&bytes)
+            .with_context(|| format!("reading {}", f.display()))?;
+        if !failed.is_empty() {
+            eprintln!("resuming from {}", f.display());
+        }
+        return Ok(());
+    }
+    bail!("no checkpoint to resume from: {}", failed.join("; "))
+}
+
 /// The effective configuration of `method`: the preset, then the file's
 /// values.
 ///
@@ -163,7 +198,10 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let out = a.out.clone().context("--out is required")?;
     nn::set_threads(a.threads);
     let ckpt = out.join("checkpoint.safetensors");
-    if ckpt.exists() && !a.resume {
+    // The checkpoint before the last, kept so that a damaged last one
+    // (a full disk, a cut copy) does not lose the run.
+    let prev = out.join("checkpoint.prev.safetensors");
+    if (ckpt.exists() || prev.exists()) && !a.resume {
         bail!(
             "{} holds a run already; pass --resume to continue it, or choose another --out",
             out.display()
@@ -187,11 +225,8 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut t = Trainer::new(cfg, method, envs)?;
-    let seconds_before = if a.resume && ckpt.exists() {
-        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        // Refuses another method or configuration, naming why.
-        t.restore(&bytes)
-            .with_context(|| format!("reading {}", ckpt.display()))?;
+    let seconds_before = if a.resume && (ckpt.exists() || prev.exists()) {
+        restore_latest(&mut t, &[&ckpt, &prev])?;
         trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?
     } else {
         trim_metrics(&out.join("metrics.jsonl"), 0)?
@@ -229,7 +264,14 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .append(true)
         .open(out.join("metrics.jsonl"))
         .with_context(|| format!("opening {}", out.join("metrics.jsonl").display()))?;
-    let save = |t: &Trainer<ExploreEnv>| -> Result<()> { write_atomic(&ckpt, &t.checkpoint()?) };
+    let save = |t: &Trainer<ExploreEnv>| -> Result<()> {
+        let bytes = t.checkpoint()?;
+        if ckpt.exists() {
+            std::fs::rename(&ckpt, &prev)
+                .with_context(|| format!("renaming {} to {}", ckpt.display(), prev.display()))?;
+        }
+        write_atomic(&ckpt, &bytes)
+    };
     // Ctrl-C, seen inside an update or between two: save, and say so also
     // where the progress bar is hidden (output not a terminal).
     let interrupted = |t: &Trainer<ExploreEnv>| -> Result<()> {

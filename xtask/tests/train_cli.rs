@@ -339,3 +339,85 @@ fn the_atomic_baseline_trains_and_evaluates_from_the_command_line() {
     );
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// A checkpoint cut short, with a flipped byte or with its header zeroed is
+/// found out (naming the file), and `--resume` goes on from the checkpoint
+/// before it, which training keeps.
+#[test]
+fn a_damaged_checkpoint_is_refused_and_resume_falls_back_to_the_one_before() {
+    let d = tmp("train-damaged");
+    let cfg = d.join("tiny.toml");
+    std::fs::write(&cfg, TINY).expect("config");
+    let pristine = d.join("pristine");
+    let args = |out: &Path| {
+        vec![
+            "train".to_string(),
+            "--preset".into(),
+            "quick".into(),
+            "--config".into(),
+            s(&cfg).into(),
+            "--out".into(),
+            s(out).into(),
+            "--quiet".into(),
+        ]
+    };
+    let a: Vec<String> = args(&pristine);
+    let (ok, _, err) = run(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(ok, "{err}");
+    let ckpt = "checkpoint.safetensors";
+    assert!(pristine.join("checkpoint.prev.safetensors").exists());
+    let good = std::fs::read(pristine.join(ckpt)).expect("checkpoint");
+    agent::oc::verify_checkpoint(&good).expect("a fresh checkpoint is whole");
+    type Damage = fn(&mut Vec<u8>);
+    let damages: [(&str, Damage); 3] = [
+        ("truncated", |b| b.truncate(b.len() / 2)),
+        ("flipped", |b| {
+            let i = b.len() - 100;
+            b[i] ^= 0x40;
+        }),
+        ("zeroed", |b| b[..8].fill(0)),
+    ];
+    for (name, damage) in damages {
+        let out = d.join(name);
+        std::fs::create_dir_all(&out).expect("dir");
+        for e in std::fs::read_dir(&pristine).expect("run") {
+            let p = e.expect("entry").path();
+            std::fs::copy(&p, out.join(p.file_name().expect("name"))).expect("copy");
+        }
+        std::fs::remove_file(out.join("done")).expect("done");
+        let mut bytes = good.clone();
+        damage(&mut bytes);
+        std::fs::write(out.join(ckpt), &bytes).expect("write");
+        assert!(
+            agent::oc::verify_checkpoint(&bytes).is_err(),
+            "{name}: not found out"
+        );
+        // Evaluating it names the file.
+        let ev = d.join(format!("eval-{name}"));
+        let (ok, _, err) = run(&[
+            "eval",
+            "--checkpoint",
+            s(&out),
+            "--dataset",
+            "floorplans",
+            "--out",
+            s(&ev),
+        ]);
+        assert!(
+            !ok && err.contains(ckpt) && !err.contains("panicked"),
+            "{name}: {err}"
+        );
+        let mut resume = args(&out);
+        resume.push("--resume".into());
+        let (ok, _, err) = run(&resume.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(ok, "{name}: {err}");
+        assert!(
+            err.contains("is damaged") && err.contains("resuming from") && err.contains("prev"),
+            "{name}: {err}"
+        );
+        assert!(out.join("done").exists(), "{name}: finished");
+        agent::oc::verify_checkpoint(&std::fs::read(out.join(ckpt)).expect("new"))
+            .expect("the new checkpoint is whole");
+    }
+    std::fs::remove_dir_all(&d).ok();
+}

@@ -44,18 +44,21 @@ pub struct CheckpointMeta {
     pub rng_seed: String,
     /// ChaCha word position.
     pub rng_pos: String,
+    /// FNV-1a (hex) of this description without the checksum and of every
+    /// tensor ([`verify`]); absent in checkpoints written before it was
+    /// recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub checksum: Option<String>,
 }
 
-/// Reads the run description of checkpoint bytes.
+/// Reads the run description of checkpoint bytes, once [`verify`] has
+/// found them whole.
 ///
 /// # Errors
-/// Unreadable bytes, or no (or a malformed) `lexo.run` entry.
+/// Unreadable or damaged bytes, or no (or a malformed) `lexo.run` entry.
 pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
-    let meta = nn::read_metadata(bytes)?;
-    let json = meta.get("lexo.run").ok_or_else(|| {
-        TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into())
-    })?;
-    serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
+    verify(bytes)?;
+    parse_meta(bytes)
 }
 
 /// A run's state as safetensors bytes: parameters and batch-norm buffers
@@ -80,7 +83,7 @@ pub(crate) fn write(
         all.add(&format!("adam.v.{}", names[i]), nn::Kind::Buffer, v.clone())?;
     }
     let (seed, pos) = rng.state();
-    let meta = CheckpointMeta {
+    let mut meta = CheckpointMeta {
         format: 1,
         method,
         config,
@@ -88,10 +91,72 @@ pub(crate) fn write(
         adam_t: opt.t,
         rng_seed: seed.iter().map(|b| format!("{b:02x}")).collect(),
         rng_pos: pos.to_string(),
+        checksum: None,
     };
-    let json = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
-    let header = std::collections::HashMap::from([("lexo.run".to_string(), json)]);
-    Ok(all.to_safetensors(Some(header))?)
+    let header = |meta: &CheckpointMeta| -> Result<_, TrainError> {
+        let json =
+            serde_json::to_string(meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+        Ok(std::collections::HashMap::from([("lexo.run".to_string(), json)]))
+    };
+    // The checksum covers the description without it and every tensor:
+    // written once without it, the tensors' bytes are the final file's.
+    let plain = all.to_safetensors(Some(header(&meta)?))?;
+    meta.checksum = Some(checksum(&plain)?);
+    Ok(all.to_safetensors(Some(header(&meta)?))?)
+}
+
+/// FNV-1a (64 bits, hex) of checkpoint bytes' run description with its
+/// checksum left out, and of every tensor's name, dtype, shape and bytes,
+/// in name order.
+fn checksum(bytes: &[u8]) -> Result<String, TrainError> {
+    let mut meta = parse_meta(bytes)?;
+    meta.checksum = None;
+    let run = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| TrainError::Checkpoint(format!("unreadable: {e}")))?;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    let mut eat = |b: &[u8]| {
+        for &x in b {
+            h = (h ^ u64::from(x)).wrapping_mul(0x100_0000_01b3);
+        }
+    };
+    eat(run.as_bytes());
+    let mut tensors = st.tensors();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, v) in tensors {
+        eat(name.as_bytes());
+        eat(format!("{:?}{:?}", v.dtype(), v.shape()).as_bytes());
+        eat(v.data());
+    }
+    Ok(format!("{h:016x}"))
+}
+
+/// The run description of checkpoint bytes, unchecked.
+fn parse_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
+    let meta = nn::read_metadata(bytes)?;
+    let json = meta.get("lexo.run").ok_or_else(|| {
+        TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into())
+    })?;
+    serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
+}
+
+/// Checks that checkpoint bytes are whole: they parse, and the checksum in
+/// their run description (where present) matches their contents.
+///
+/// # Errors
+/// Unreadable bytes (cut short, a damaged header), no run description, or
+/// contents that do not match the checksum.
+pub fn verify(bytes: &[u8]) -> Result<(), TrainError> {
+    let Some(want) = parse_meta(bytes)?.checksum else {
+        return Ok(());
+    };
+    let got = checksum(bytes)?;
+    if got != want {
+        return Err(TrainError::Checkpoint(format!(
+            "its contents do not match its checksum ({got} against {want}): the file is damaged"
+        )));
+    }
+    Ok(())
 }
 
 /// What [`restore`] gives back besides the parameters it loads.

@@ -27,7 +27,7 @@ pub use act::{
     choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
     terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
-pub use checkpoint::{read_checkpoint_meta, CheckpointMeta, Counters};
+pub use checkpoint::{read_checkpoint_meta, verify as verify_checkpoint, CheckpointMeta, Counters};
 pub use config::{ConfigError, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::PolicyAgent;

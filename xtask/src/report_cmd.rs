@@ -132,15 +132,18 @@ fn paired(groups: &[Group], baseline: &str) -> String {
 /// first). Empty when no record carries values.
 fn value_gaps(groups: &[Group]) -> String {
     let mut s = String::new();
+    let mut constant = Vec::new();
     for g in groups {
         let mut gaps = Vec::new();
         let mut first = Vec::new();
+        let mut nav = Vec::new();
         let mut looks = 0usize;
         for e in &g.episodes {
             for (k, m) in e.macros.iter().enumerate() {
                 if let Some(v) = m.values {
                     let gap = f64::from(v[1]) - f64::from(v[0]);
                     gaps.push(gap);
+                    nav.push(f64::from(v[0]));
                     if k == 0 {
                         first.push(gap);
                     }
@@ -153,6 +156,9 @@ fn value_gaps(groups: &[Group]) -> String {
         }
         if s.is_empty() {
             s += "\n| Method | Dataset | Decisions | Look-around taken | V(look) > V(nav) | gap median | gap 5 % / 95 % | gap at the first decision |\n|---|---|---|---|---|---|---|---|\n";
+        }
+        if values_constant(&nav) {
+            constant.push(format!("`{}` on {}", g.method, g.dataset));
         }
         let above = gaps.iter().filter(|&&x| x > 0.0).count();
         gaps.sort_by(f64::total_cmp);
@@ -173,10 +179,29 @@ fn value_gaps(groups: &[Group]) -> String {
             fci
         );
     }
+    if !constant.is_empty() {
+        s += &format!(
+            "\nValues constant across states ({}): V(s, navigate) varies by less than 0.1 % of its size over the decisions, so the policy has not learned to tell states apart; its choices come from the design, not from learning (`cargo xtask probe` shows why).\n",
+            constant.join(", ")
+        );
+    }
     if !s.is_empty() {
         s += "\nGap = V(s, look around) - V(s, navigate) at each decision (every macro-step: keep or choose), in the values' unit (discounted coverage fraction); the greedy policy over options chooses look-around only where it is positive.\n";
     }
     s
+}
+
+/// Whether values hardly vary: their standard deviation is below 0.1 % of
+/// their mean magnitude.
+fn values_constant(v: &[f64]) -> bool {
+    let n = v.len() as f64;
+    if v.len() < 2 {
+        return false;
+    }
+    let mean = v.iter().sum::<f64>() / n;
+    let mag = v.iter().map(|x| x.abs()).sum::<f64>() / n;
+    let sd = (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / n).sqrt();
+    sd <= 1e-3 * mag
 }
 
 /// How each method's macro-actions went: navigations, their mean length
@@ -432,6 +457,22 @@ mod tests {
             options(&root, "t", &g).unwrap();
         }
         assert!(svg.contains("look around") && svg.contains("3 (50.0 %)"));
+    }
+
+    #[test]
+    fn constant_values_are_flagged() {
+        let e = episode_with(
+            &[Some([0.5, 0.25]), Some([0.5, 0.5]), Some([0.5001, 0.1])],
+            &[0, 0, 0],
+        );
+        let g = Group {
+            env: EnvConfig::default(),
+            method: "full".into(),
+            dataset: "d".into(),
+            episodes: vec![e],
+        };
+        assert!(value_gaps(&[g]).contains("Values constant across states (`full` on d)"));
+        assert!(!values_constant(&[0.5, 0.6, 0.4]));
     }
 
     #[test]

@@ -96,7 +96,10 @@ pub(crate) fn write(
     let header = |meta: &CheckpointMeta| -> Result<_, TrainError> {
         let json =
             serde_json::to_string(meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
-        Ok(std::collections::HashMap::from([("lexo.run".to_string(), json)]))
+        Ok(std::collections::HashMap::from([(
+            "lexo.run".to_string(),
+            json,
+        )]))
     };
     // The checksum covers the description without it and every tensor:
     // written once without it, the tensors' bytes are the final file's.

@@ -421,3 +421,43 @@ fn a_damaged_checkpoint_is_refused_and_resume_falls_back_to_the_one_before() {
     }
     std::fs::remove_dir_all(&d).ok();
 }
+
+/// With `rgb_trainable` ResNet18 learns inside PPO: its weights move from
+/// the same initialisation that a fixed run keeps.
+#[test]
+fn a_trainable_resnet_moves_and_a_fixed_one_does_not() {
+    let d = tmp("train-rgb");
+    let weights = |trainable: bool| {
+        let cfg = d.join(format!("rgb-{trainable}.toml"));
+        let text = TINY.replace("episodes = 6", "episodes = 2").replace(
+            "rgb = false",
+            &format!("rgb = true\nrgb_input = 32\nrgb_trainable = {trainable}"),
+        );
+        std::fs::write(&cfg, text).expect("config");
+        let out = d.join(format!("run-{trainable}"));
+        let (ok, _, err) = run(&[
+            "train",
+            "--preset",
+            "quick",
+            "--config",
+            s(&cfg),
+            "--out",
+            s(&out),
+            "--quiet",
+        ]);
+        assert!(ok, "{err}");
+        let bytes = std::fs::read(out.join("checkpoint.safetensors")).expect("checkpoint");
+        let all = nn::read_all(&bytes).expect("tensors");
+        (
+            all["rgb.conv1.weight"].clone(),
+            all["rgb.layer4.1.conv2.weight"].clone(),
+        )
+    };
+    let fixed = weights(false);
+    let trained = weights(true);
+    // Same seed, same initialisation: the fixed run kept it.
+    let moved = |a: &nn::Tensor, b: &nn::Tensor| a.max_abs_diff(b).expect("shapes") > 0.0;
+    assert!(moved(&fixed.0, &trained.0), "conv1 did not move");
+    assert!(moved(&fixed.1, &trained.1), "layer4 did not move");
+    std::fs::remove_dir_all(&d).ok();
+}

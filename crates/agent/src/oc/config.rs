@@ -235,8 +235,8 @@ impl TrainConfig {
         if n.rgb && n.rgb_input < 32 {
             return bad("net.rgb_input", "must be at least 32");
         }
-        if n.rgb_trainable {
-            return bad("net.rgb_trainable", "training ResNet18 inside PPO is not supported; it is a fixed feature extractor (load weights with rgb_weights)");
+        if n.rgb_trainable && !n.rgb {
+            return bad("net.rgb_trainable", "needs net.rgb = true");
         }
         if !n.init_log_std.is_finite() {
             return bad("net.init_log_std", "must be finite");

@@ -305,11 +305,14 @@ impl<E: PolicyEnv> Trainer<E> {
             .collect::<Result<_, _>>()?;
         let f = rgb_features_of(&self.net, &self.store, &mut self.ws_rgb, &obs)?;
         let h = heads(self, &obs, &f)?;
+        let keep_rgb = self.net.trains_rgb();
         for (i, (mut o, fi)) in obs.into_iter().zip(f).enumerate() {
-            // The update reads the RGB features, not the image (ResNet18 is
-            // fixed): the rollout keeps the 2 KB of features, not the 48 KB
+            // With ResNet18 fixed the update reads the RGB features, not the
+            // image: the rollout keeps the 2 KB of features, not the 48 KB
             // of pixels.
-            o.rgb = Vec::new();
+            if !keep_rgb {
+                o.rgb = Vec::new();
+            }
             r.states[i].push(o);
             r.feats[i].push(fi);
         }
@@ -622,7 +625,7 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
         let (maps, rgb) = batch_inputs(&cfg.net, &st, &ft)?;
         let mut g = Graph::new(&tr.store, std::mem::take(&mut tr.ws_update));
         let mv = g.input(maps);
-        let rv = rgb.map(|r| g.input(r));
+        let rv = rgb_on_tape(&tr.net, &mut g, &st, rgb)?;
         let o = tr.net.forward(&mut g, mv, rv)?;
         let un = Tensor::new(&[m, 2], u_nav)?;
         let ul = Tensor::new(&[m, 1], u_look)?;
@@ -763,7 +766,7 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
         let heading = heading_input(&st)?;
         let mut g = Graph::new(&tr.store, std::mem::take(&mut tr.ws_update));
         let mv = g.input(maps);
-        let rv = rgb.map(|r| g.input(r));
+        let rv = rgb_on_tape(&tr.net, &mut g, &st, rgb)?;
         let hv = g.input(heading);
         let o = tr.net.forward_atomic(&mut g, mv, rv, hv)?;
         let logp = g.categorical_log_prob(o.logits, &actions)?;
@@ -786,6 +789,28 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
         tr.ws_update = backward_finite(g, total, grads, tr.counters.updates)?;
         Ok(parts)
     }
+}
+
+/// The RGB input of an update's forward: the rollout's features as
+/// constants while ResNet18 is fixed, or with `rgb_trainable` its features
+/// of the states' images computed on the tape, so that its parameters
+/// get gradients.
+fn rgb_on_tape(
+    net: &OptionCriticNet,
+    g: &mut Graph<'_>,
+    states: &[&StateIn],
+    features: Option<Tensor>,
+) -> Result<Option<Var>, TrainError> {
+    if !net.trains_rgb() {
+        return Ok(features.map(|f| g.input(f)));
+    }
+    let side = net.config.rgb_input;
+    let mut x = Vec::with_capacity(states.len() * 3 * side * side);
+    for st in states {
+        x.extend_from_slice(&st.rgb);
+    }
+    let xv = g.input(Tensor::new(&[states.len(), 3, side, side], x)?);
+    Ok(Some(net.rgb_features(g, xv)?))
 }
 
 /// Mean reward per decision of a rollout and the fraction of its decisions

@@ -9,13 +9,7 @@ use mapping::{BitGrid, CameraPose, Coverage, Intrinsics, MapConfig, MapError, Ma
 use serde::{Deserialize, Serialize};
 use sim::{Action, ActionConfig, AgentPose, Camera, Frame, RenderOptions, SceneAsset, World};
 
-const ZERO_COVERAGE: Coverage = Coverage {
-    covered_cells: 0,
-    explorable_cells: 0,
-    ratio: 0.0,
-    covered_m2: 0.0,
-    explorable_m2: 0.0,
-};
+const ZERO_COVERAGE: Coverage = Coverage::ZERO;
 
 /// Sensor settings: depth for the map and RGB for the policy are rendered
 /// separately, each at its own resolution.
@@ -92,6 +86,39 @@ pub struct EnvConfig {
     pub collision_threshold_m: f32,
     /// Obstacles lower than this are stepped over, metres.
     pub step_m: f32,
+    /// What a step earns: `coverage` (the default: the increase of the
+    /// explored part of the explorable area) or `known` (the paper's: the
+    /// increase of the area known anywhere, free or obstacle, over the
+    /// explorable area).
+    #[serde(default, skip_serializing_if = "Reward::is_coverage")]
+    pub reward: Reward,
+}
+
+/// What a step is rewarded with ([`EnvConfig::reward`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reward {
+    /// Increase of explored explorable cells over the explorable cells.
+    #[default]
+    Coverage,
+    /// Increase of cells known as free or obstacle, anywhere, over the
+    /// explorable cells.
+    Known,
+}
+
+impl Reward {
+    /// Whether it is the default (`coverage`; left out of files).
+    pub fn is_coverage(&self) -> bool {
+        *self == Reward::Coverage
+    }
+
+    /// The reward of a step from `before` to `now`.
+    pub fn of(self, now: &Coverage, before: &Coverage) -> f64 {
+        match self {
+            Reward::Coverage => now.reward_since(before),
+            Reward::Known => now.known_reward_since(before),
+        }
+    }
 }
 
 impl Default for EnvConfig {
@@ -103,6 +130,7 @@ impl Default for EnvConfig {
             max_steps: 1000,
             collision_threshold_m: 0.2,
             step_m: 0.1,
+            reward: Reward::Coverage,
         }
     }
 }
@@ -571,7 +599,7 @@ impl Env for ExploreEnv {
         self.sense();
         StepResult {
             obs: self.obs(),
-            reward: self.coverage.reward_since(&before),
+            reward: self.cfg.reward.of(&self.coverage, &before),
             terminated: false,
             truncated: self.done(),
             info: StepInfo {

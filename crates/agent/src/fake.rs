@@ -78,13 +78,7 @@ impl FakeEnv {
                 yaw: 0.0,
             },
             steps: 0,
-            coverage: Coverage {
-                covered_cells: 0,
-                explorable_cells: 0,
-                ratio: 0.0,
-                covered_m2: 0.0,
-                explorable_m2: 0.0,
-            },
+            coverage: Coverage::ZERO,
             range_cells: 50.0,
             radius_cells: 3.0,
         })
@@ -238,7 +232,7 @@ impl Env for FakeEnv {
         self.sense();
         StepResult {
             obs: self.obs(),
-            reward: self.coverage.reward_since(&before),
+            reward: self.cfg.reward.of(&self.coverage, &before),
             terminated: false,
             truncated: self.done(),
             info: StepInfo {

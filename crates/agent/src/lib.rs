@@ -14,7 +14,7 @@ pub mod oc;
 pub mod protocol;
 
 pub use env::{
-    Env, EnvConfig, EnvError, EnvTimings, Episode, ExploreEnv, Obs, SensorConfig, StepInfo,
+    Env, EnvConfig, EnvError, EnvTimings, Episode, ExploreEnv, Obs, Reward, SensorConfig, StepInfo,
     StepResult,
 };
 pub use episode::{

@@ -392,3 +392,38 @@ fn arbitrary_goals_outside_the_house_lead_to_the_nearest_reachable_cell_with_rea
         "reachable: {failed_r} of {navs_r} navigations took no step"
     );
 }
+
+/// The paper's reward counts what becomes known anywhere, free or
+/// obstacle: on the same episode it sums to more than the coverage reward
+/// (walls are known but not explorable), and both sum to what they say.
+#[test]
+fn the_known_area_reward_counts_obstacles_too() {
+    let run = |reward: agent::Reward| {
+        let world = FakeWorld::room(128, 60, 90, true, 20);
+        let mut env = FakeEnv::new(EnvConfig { reward, ..cfg(300) }, world).expect("fake env");
+        env.range_cells = 30.0;
+        env.reset(&at(&env, 64, 45, 0.0)).expect("reset");
+        let mut rewards = Vec::new();
+        let mut last = None;
+        let mut rec = Recorder::default();
+        run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, r, _| {
+            rewards.push(r.reward);
+            last = Some(r.obs.coverage);
+        });
+        (rewards, last.expect("steps"))
+    };
+    let (cov, c) = run(agent::Reward::Coverage);
+    let (known, k) = run(agent::Reward::Known);
+    assert_eq!(cov.len(), known.len(), "the same episode");
+    let sum = |v: &[f64]| v.iter().sum::<f64>();
+    // What the first view showed is not a step's reward.
+    assert!(sum(&cov) > 0.1 && sum(&cov) <= c.ratio + 1e-9);
+    assert!(
+        sum(&known) > sum(&cov) + 0.01,
+        "{} vs {}",
+        sum(&known),
+        sum(&cov)
+    );
+    assert!(known.iter().all(|&r| r >= 0.0));
+    assert!(sum(&known) <= k.known_cells as f64 / k.explorable_cells as f64 + 1e-9);
+}

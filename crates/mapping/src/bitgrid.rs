@@ -212,6 +212,17 @@ impl BitGrid {
             .sum()
     }
 
+    /// Number of cells set in `self` or in `other`.
+    #[track_caller]
+    pub fn count_or(&self, other: &BitGrid) -> usize {
+        self.assert_same_shape(other, "count_or");
+        self.words
+            .iter()
+            .zip(&other.words)
+            .map(|(a, b)| (a | b).count_ones() as usize)
+            .sum()
+    }
+
     /// `self |= other`.
     #[track_caller]
     pub fn or_assign(&mut self, other: &BitGrid) {

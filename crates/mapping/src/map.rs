@@ -425,6 +425,7 @@ impl MapState {
         }
         let total = explorable.count_ones();
         let covered = self.explored.count_and(explorable);
+        let known = self.explored.count_or(&self.occupancy);
         let cell = self.geometry.cell_area_m2() as f64;
         Ok(Coverage {
             covered_cells: covered,
@@ -436,6 +437,7 @@ impl MapState {
             },
             covered_m2: covered as f64 * cell,
             explorable_m2: total as f64 * cell,
+            known_cells: known,
         })
     }
 
@@ -465,9 +467,33 @@ pub struct Coverage {
     pub covered_m2: f64,
     /// Explorable area, square metres.
     pub explorable_m2: f64,
+    /// Cells known anywhere on the map: explored, or seen as an obstacle
+    /// (the paper's "new explored area can either be free space or
+    /// obstacles").
+    pub known_cells: usize,
 }
 
 impl Coverage {
+    /// Nothing explored of nothing.
+    pub const ZERO: Coverage = Coverage {
+        covered_cells: 0,
+        explorable_cells: 0,
+        ratio: 0.0,
+        covered_m2: 0.0,
+        explorable_m2: 0.0,
+        known_cells: 0,
+    };
+
+    /// The paper's per-step reward: increase of the known area (free or
+    /// obstacle, anywhere) over the explorable area since `previous`.
+    pub fn known_reward_since(&self, previous: &Coverage) -> f64 {
+        if self.explorable_cells == 0 {
+            0.0
+        } else {
+            (self.known_cells as f64 - previous.known_cells as f64) / self.explorable_cells as f64
+        }
+    }
+
     /// The per-step reward: increase of explored area over explorable area since
     /// `previous`.
     pub fn reward_since(&self, previous: &Coverage) -> f64 {

@@ -59,6 +59,14 @@ pub struct MacroConfig {
     pub explored_radius_cells: u32,
     /// Radius of the blacklisted disk around an abandoned goal, cells.
     pub blacklist_radius_cells: u32,
+    /// The paper's "50 steps for all macro-actions": a learned option's
+    /// decision runs for exactly `max_steps` steps (or to the end of the
+    /// episode). A navigation that arrives early, gives up or moves nothing
+    /// goes on to the nearest reachable frontier (the frontier agent's
+    /// choice), and a look-around that ends early turns on, for what is
+    /// left. Off: a decision ends with its macro-action, at most
+    /// `max_steps` steps.
+    pub fixed_steps: bool,
     /// The planner (agent radius, lookahead, window).
     #[serde(skip)]
     pub planner: PlannerConfig,
@@ -73,6 +81,7 @@ impl Default for MacroConfig {
             stop_when_explored: true,
             explored_radius_cells: 6,
             blacklist_radius_cells: 2,
+            fixed_steps: false,
             planner: PlannerConfig {
                 window_margin: Some(40),
                 ..PlannerConfig::default()

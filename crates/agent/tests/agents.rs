@@ -48,20 +48,62 @@ fn an_option_that_moves_nothing_still_costs_a_step() {
     let o = runner.run(&mut env, LOOK, &[0.0], |_, _| {});
     assert_eq!(o.action, MacroAction::Rotate { angle_rad: 0.0 });
     assert_eq!((o.outcome.steps, o.steps(), env.steps()), (0, 1, 1));
-    assert!(o.charge.is_some());
+    assert_eq!(o.then.len(), 1, "one charged turn");
     assert!(
         (env.pose().yaw - 10f32.to_radians()).abs() < 1e-4,
         "one turn step"
     );
     let o = runner.run(&mut env, LOOK, &[0.5], |_, _| {});
     assert!(
-        o.steps() > 1 && o.charge.is_none(),
+        o.steps() > 1 && o.then.is_empty(),
         "a real look-around is not charged"
     );
     let before = env.steps();
     // The map's centre is the start cell: a goal there is reached at once.
     let o = runner.run(&mut env, NAVIGATE, &[0.0, 0.0], |_, _| {});
     assert!(o.steps() >= 1 && env.steps() > before);
+}
+
+/// The paper's "50 steps for all macro-actions": with `fixed_steps` every
+/// decision, navigation or look-around, however early its own macro-action
+/// ends, takes exactly the cap (until the episode's budget runs out).
+#[test]
+fn fixed_length_decisions_take_exactly_the_cap() {
+    use agent::oc::{Method, OptionRunner, Snap, LOOK, NAVIGATE};
+    let mut env = two_rooms(420);
+    env.reset(&at(&env, 64, 45, 0.0)).expect("reset");
+    let macros = MacroConfig {
+        fixed_steps: true,
+        ..MacroConfig::default()
+    };
+    let mut runner = OptionRunner::new(Method::Full, &macros, Snap::Cell);
+    let decisions: [(usize, &[f32]); 9] = [
+        (LOOK, &[0.0]),
+        (NAVIGATE, &[0.0, 0.0]),
+        (NAVIGATE, &[0.9, -0.9]),
+        (LOOK, &[0.3]),
+        (NAVIGATE, &[-0.5, 0.5]),
+        (NAVIGATE, &[0.0, 0.0]),
+        (LOOK, &[-1.0]),
+        (NAVIGATE, &[0.2, 0.7]),
+        (NAVIGATE, &[0.1, 0.1]),
+    ];
+    for (k, (w, a)) in decisions.into_iter().enumerate() {
+        let before = env.steps();
+        let o = runner.run(&mut env, w, a, |_, _| {});
+        assert_eq!(o.steps(), env.steps() - before);
+        if k < 8 {
+            assert_eq!(
+                o.steps(),
+                50,
+                "decision {k}: {:?} then {:?}",
+                o.action,
+                o.then
+            );
+        } else {
+            assert_eq!(env.steps(), 420, "the last one ends with the budget");
+        }
+    }
 }
 
 #[test]

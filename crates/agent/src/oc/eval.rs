@@ -134,16 +134,19 @@ impl PolicyAgent {
             option = Some(d.option);
             let start = env.steps();
             let done = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
-            // The charged turn, if any, is recorded as the decision's second
-            // macro-action.
-            let charge = done.charge.map(|(m, o)| (done.outcome.steps, m, o));
-            for (at, m, o) in [(0, done.action, done.outcome)].into_iter().chain(charge) {
+            // What ran after the option's macro-action (a charged turn, or the
+            // rest of a fixed-length decision) is recorded after it.
+            let mut at = 0;
+            let parts =
+                std::iter::once((done.action, done.outcome)).chain(done.then.iter().copied());
+            for (m, o) in parts {
                 if self.method.allowed()[LOOK] {
                     rec.macro_action_valued(start + at, d.option as u8, m, &o, h[0].values);
                 } else {
                     // One option only: its values decide nothing.
                     rec.macro_action(start + at, Some(d.option as u8), m, &o);
                 }
+                at += o.steps;
             }
         }
         Ok(())

@@ -9,26 +9,28 @@ use crate::oc::act::{goal_cell, look_angle, snap_to_frontier, LOOK};
 use crate::oc::method::{Method, Snap};
 
 /// What an option did: the macro-action it asked for and how that went,
-/// and the turn it was charged when that moved nothing.
-#[derive(Clone, Copy, Debug)]
+/// and what the decision ran after it: the one-step turn charged when it
+/// moved nothing, or with `MacroConfig::fixed_steps` the navigations (and
+/// turns) that fill its steps.
+#[derive(Clone, Debug)]
 pub struct OptionOutcome {
     /// The macro-action.
     pub action: MacroAction,
     /// How it went.
     pub outcome: MacroOutcome,
-    /// The one-step turn charged for a macro-action that took no step.
-    pub charge: Option<(MacroAction, MacroOutcome)>,
+    /// What ran after it within the same decision, in order.
+    pub then: Vec<(MacroAction, MacroOutcome)>,
 }
 
 impl OptionOutcome {
-    /// Atomic steps taken, the charge included.
+    /// Atomic steps taken by the decision.
     pub fn steps(&self) -> usize {
-        self.outcome.steps + self.charge.map_or(0, |(_, c)| c.steps)
+        self.outcome.steps + self.then.iter().map(|(_, o)| o.steps).sum::<usize>()
     }
 
-    /// Coverage gained, the charge included.
+    /// Coverage gained by the decision.
     pub fn reward(&self) -> f64 {
-        self.outcome.reward + self.charge.map_or(0.0, |(_, c)| c.reward)
+        self.outcome.reward + self.then.iter().map(|(_, o)| o.reward).sum::<f64>()
     }
 }
 
@@ -69,17 +71,74 @@ impl OptionRunner {
         mut on_step: impl FnMut(&mut E, &StepResult),
     ) -> OptionOutcome {
         let (action, outcome) = self.run_option(env, w, a, &mut on_step);
-        let charge = (outcome.steps == 0 && !env.done()).then(|| {
-            let turn = MacroAction::Rotate {
-                angle_rad: env.config().actions.turn_rad,
-            };
-            (turn, self.driver.runner.run(env, turn, &mut on_step))
-        });
-        OptionOutcome {
+        let mut done = OptionOutcome {
             action,
             outcome,
-            charge,
+            then: Vec::new(),
+        };
+        let cfg = *self.macro_config();
+        let turn = env.config().actions.turn_rad;
+        if cfg.fixed_steps {
+            while done.steps() < cfg.max_steps && !env.done() {
+                let left = cfg.max_steps - done.steps();
+                let (m, o) = self.fill(env, w, left, turn, &mut on_step);
+                done.then.push((m, o));
+            }
+        } else if done.outcome.steps == 0 && !env.done() {
+            let m = MacroAction::Rotate { angle_rad: turn };
+            done.then
+                .push((m, self.driver.runner.run(env, m, &mut on_step)));
         }
+        done
+    }
+
+    /// Up to `left` more steps of a fixed-length decision of option `w`:
+    /// a look-around turns on; a navigation goes to the nearest reachable
+    /// frontier, or turns one step when there is none or it moved nothing.
+    fn fill<E: Env>(
+        &mut self,
+        env: &mut E,
+        w: usize,
+        left: usize,
+        turn: f32,
+        on_step: &mut impl FnMut(&mut E, &StepResult),
+    ) -> (MacroAction, MacroOutcome) {
+        let g = *env.map().geometry();
+        let pose = env.pose();
+        let (r, c) = g.cell_of(pose.x, pose.z);
+        let agent = g.contains(r, c).then_some((r as usize, c as usize));
+        let step = MacroAction::Rotate { angle_rad: turn };
+        let found = (w != LOOK).then_some(agent).flatten().and_then(|agent| {
+            self.driver
+                .choose(env.map(), |ch, map, c| ch.nearest(map, agent, c))
+        });
+        let (m, o) = match found {
+            Some((goal, runner)) => {
+                let m = MacroAction::Navigate {
+                    goal: goal.approach,
+                };
+                let cap = std::mem::replace(&mut runner.config.max_steps, left);
+                let o = runner.run(env, m, &mut *on_step);
+                runner.config.max_steps = cap;
+                if o.steps == 0 {
+                    // Standing at it: it would be chosen again.
+                    let radius = runner.config.blacklist_radius_cells;
+                    env.map_mut()
+                        .blacklist_disk(goal.frontier.0, goal.frontier.1, radius);
+                }
+                (m, o)
+            }
+            None => {
+                let m = MacroAction::Rotate {
+                    angle_rad: turn * left as f32,
+                };
+                (m, self.driver.runner.run(env, m, &mut *on_step))
+            }
+        };
+        if o.steps > 0 || env.done() {
+            return (m, o);
+        }
+        (step, self.driver.runner.run(env, step, &mut *on_step))
     }
 
     fn run_option<E: Env>(

@@ -44,7 +44,7 @@ fn an_option_that_moves_nothing_still_costs_a_step() {
     let mut env = two_rooms(1000);
     let start = at(&env, 64, 45, 0.0);
     env.reset(&start).expect("reset");
-    let mut runner = OptionRunner::new(Method::Full, &MacroConfig::default(), Snap::Cell);
+    let mut runner = OptionRunner::new(Method::Full, &MacroConfig::default(), Snap::Cell, 1.0);
     let o = runner.run(&mut env, LOOK, &[0.0], |_, _| {});
     assert_eq!(o.action, MacroAction::Rotate { angle_rad: 0.0 });
     assert_eq!((o.outcome.steps, o.steps(), env.steps()), (0, 1, 1));
@@ -76,7 +76,7 @@ fn fixed_length_decisions_take_exactly_the_cap() {
         fixed_steps: true,
         ..MacroConfig::default()
     };
-    let mut runner = OptionRunner::new(Method::Full, &macros, Snap::Cell);
+    let mut runner = OptionRunner::new(Method::Full, &macros, Snap::Cell, 1.0);
     let decisions: [(usize, &[f32]); 9] = [
         (LOOK, &[0.0]),
         (NAVIGATE, &[0.0, 0.0]),
@@ -369,7 +369,7 @@ fn wasted_navigations(
     use agent::oc::{OptionRunner, NAVIGATE};
     let mut env = two_rooms(400);
     env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
-    let mut runner = OptionRunner::new(method, &MacroConfig::default(), snap);
+    let mut runner = OptionRunner::new(method, &MacroConfig::default(), snap, 1.0);
     let (mut navs, mut failed) = (0, 0);
     for a in points {
         if env.done() {

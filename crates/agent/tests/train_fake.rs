@@ -145,6 +145,11 @@ fn bad_config_values_name_their_key() {
     let mut c = config();
     c.net.map_input = 64;
     assert_eq!(c.validate().expect_err("map").key, "net.map_input");
+    for v in [0.0, 1.2, f32::NAN] {
+        let mut c = config();
+        c.net.look_full_at = v;
+        assert_eq!(c.validate().expect_err("look").key, "net.look_full_at");
+    }
     // The [env] table: sensors, map and actions, named as in the file.
     let mut c = config();
     c.env.sensor.hfov_deg = 0.0;
@@ -442,10 +447,13 @@ fn batch_norm_statistics_from_the_rollouts_make_the_features_follow_the_map() {
     let probe_env = env();
     let ep = episode(&probe_env);
     let spread = |norm_stats: NormStats| {
-        let cfg = TrainConfig {
+        let mut cfg = TrainConfig {
             norm_stats,
             ..config()
         };
+        // The value's spread along one episode then comes from the map
+        // alone (the time left would move it whatever the map did).
+        cfg.net.state_inputs = false;
         let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
         t.start(&ep).expect("start");
         let stop = AtomicBool::new(false);
@@ -481,4 +489,62 @@ fn batch_norm_statistics_from_the_rollouts_make_the_features_follow_the_map() {
         frozen.map_spread
     );
     assert!(rollout.value_sd[0] > 10.0 * frozen.value_sd[0]);
+}
+
+/// A checkpoint of the first layout (no `state_inputs`, no `look_full_at`
+/// and, before checksums, no checksum) reads as the network it was: a
+/// trunk without the agent's state and angles scaled to a full turn at 1.
+#[test]
+fn a_first_layout_checkpoint_reads_as_the_network_it_was() {
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let mut cfg = config();
+    cfg.net.state_inputs = false;
+    cfg.net.look_full_at = 1.0;
+    let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+    t.start(&ep).expect("start");
+    t.iterate(&ep, &stop).expect("iterate");
+    let bytes = t.checkpoint().expect("checkpoint");
+    // The same bytes with the header as layout 1 wrote it.
+    let old = rewrite_run(&bytes, |run| {
+        run["format"] = 1.into();
+        let o = run.as_object_mut().expect("object");
+        o.remove("checksum");
+        let net = o["config"]["net"].as_object_mut().expect("net");
+        net.remove("state_inputs");
+        net.remove("look_full_at");
+    });
+    let meta = agent::oc::read_checkpoint_meta(&old).expect("layout 1 reads");
+    assert_eq!((meta.format, meta.config.net), (1, cfg.net));
+    // It acts and restores; the current defaults would not fit its trunk.
+    agent::oc::PolicyAgent::from_checkpoint(&old).expect("acts");
+    let mut r = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+    r.restore(&old).expect("restores");
+    let mut d = trainer(Method::Full);
+    let e = d.restore(&old).expect_err("other network");
+    assert!(!e.to_string().is_empty());
+    // A layout from the future is refused, by name.
+    let future = rewrite_run(&old, |run| run["format"] = 9.into());
+    let e = agent::oc::read_checkpoint_meta(&future).expect_err("future");
+    assert!(e.to_string().contains("newer"), "{e}");
+}
+
+/// Checkpoint bytes with their `lexo.run` header entry edited.
+fn rewrite_run(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u8> {
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let mut header: serde_json::Value =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("header json");
+    let run = header["__metadata__"]["lexo.run"].as_str().expect("run");
+    let mut run: serde_json::Value = serde_json::from_str(run).expect("run json");
+    edit(&mut run);
+    header["__metadata__"]["lexo.run"] = run.to_string().into();
+    let mut h = serde_json::to_vec(&header).expect("header");
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = (h.len() as u64).to_le_bytes().to_vec();
+    out.extend_from_slice(&h);
+    out.extend_from_slice(&bytes[8 + n..]);
+    out
 }

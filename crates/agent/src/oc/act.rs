@@ -128,10 +128,11 @@ pub fn snap_to_frontier(map: &MapState, cell: (usize, usize)) -> Option<(usize, 
         })
 }
 
-/// The look-around angle of a squashed sample in `[-1, 1]`: up to a full
-/// turn either way, radians (positive = left).
-pub fn look_angle(a: f32) -> f32 {
-    a.clamp(-1.0, 1.0) * std::f32::consts::TAU
+/// The look-around angle of a squashed sample in `[-1, 1]`, radians
+/// (positive = left): linear in it, reaching a full turn either way at
+/// `|a| = full_at` ([`crate::oc::NetConfig::look_full_at`]) and held there.
+pub fn look_angle(a: f32, full_at: f32) -> f32 {
+    (a / full_at).clamp(-1.0, 1.0) * std::f32::consts::TAU
 }
 
 /// A category drawn from the softmax of `logits` (its most probable one,
@@ -255,8 +256,20 @@ mod tests {
         }
         assert_eq!(snap_to_frontier(&map, (28, 10)), Some((30, 12)));
         assert_eq!(snap_to_frontier(&map, (0, 63)), Some((5, 40)));
-        assert!((look_angle(-1.0) + std::f32::consts::TAU).abs() < 1e-6);
-        assert!((look_angle(0.25) - std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        let tau = std::f32::consts::TAU;
+        assert!((look_angle(-1.0, 1.0) + tau).abs() < 1e-6);
+        assert!((look_angle(0.25, 1.0) - std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        // With the default 0.8 a full turn takes a pre-squash value of
+        // atanh(0.8) = 1.1, where tanh still has slope 0.36, not 1 (which
+        // tanh reaches only at infinity in float32's 1 - 6e-8).
+        let full_at = crate::oc::NetConfig::default().look_full_at;
+        assert_eq!(look_angle(1.1f32.tanh(), full_at), tau);
+        assert_eq!(look_angle(-3.0f32.tanh(), full_at), -tau);
+        assert!((look_angle(0.2, full_at) - tau / 4.0).abs() < 1e-6);
+        assert!(
+            look_angle(8.0f32.tanh(), 1.0) < tau,
+            "1 is out of reach before"
+        );
     }
 
     #[test]

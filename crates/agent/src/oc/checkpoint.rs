@@ -84,7 +84,7 @@ pub(crate) fn write(
     }
     let (seed, pos) = rng.state();
     let mut meta = CheckpointMeta {
-        format: 1,
+        format: FORMAT,
         method,
         config,
         counters,
@@ -108,13 +108,28 @@ pub(crate) fn write(
     Ok(all.to_safetensors(Some(header(&meta)?))?)
 }
 
-/// FNV-1a (64 bits, hex) of checkpoint bytes' run description with its
-/// checksum left out, and of every tensor's name, dtype, shape and bytes,
-/// in name order.
+/// The checkpoint layout written. 2: the network reads the agent's state
+/// and a look-around reaches a full turn before `tanh` saturates
+/// ([`crate::oc::NetConfig::state_inputs`], `look_full_at`); a layout-1
+/// checkpoint reads as the network it was (neither).
+pub const FORMAT: u32 = 2;
+
+/// FNV-1a (64 bits, hex) of checkpoint bytes' run description as written,
+/// with its checksum entry left out, and of every tensor's name, dtype,
+/// shape and bytes, in name order. The description is hashed as text, so
+/// fields added later do not change an older checkpoint's checksum.
 fn checksum(bytes: &[u8]) -> Result<String, TrainError> {
-    let mut meta = parse_meta(bytes)?;
-    meta.checksum = None;
-    let run = serde_json::to_string(&meta).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+    let run = run_json(bytes)?;
+    let run = match run.rfind(",\"checksum\":\"") {
+        Some(i) => {
+            let end = run[i + 13..]
+                .find('"')
+                .map(|j| i + 13 + j + 1)
+                .ok_or_else(|| TrainError::Checkpoint("lexo.run: a checksum cut short".into()))?;
+            format!("{}{}", &run[..i], &run[end..])
+        }
+        None => run,
+    };
     let st = safetensors::SafeTensors::deserialize(bytes)
         .map_err(|e| TrainError::Checkpoint(format!("unreadable: {e}")))?;
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -134,13 +149,35 @@ fn checksum(bytes: &[u8]) -> Result<String, TrainError> {
     Ok(format!("{h:016x}"))
 }
 
-/// The run description of checkpoint bytes, unchecked.
-fn parse_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
-    let meta = nn::read_metadata(bytes)?;
-    let json = meta.get("lexo.run").ok_or_else(|| {
+/// The `lexo.run` header entry of checkpoint bytes, as written.
+fn run_json(bytes: &[u8]) -> Result<String, TrainError> {
+    let mut meta = nn::read_metadata(bytes)?;
+    meta.remove("lexo.run").ok_or_else(|| {
         TrainError::Checkpoint("no lexo.run entry in the header (not a training checkpoint)".into())
-    })?;
-    serde_json::from_str(json).map_err(|e| TrainError::Checkpoint(format!("lexo.run: {e}")))
+    })
+}
+
+/// The run description of checkpoint bytes, unchecked; an older layout's
+/// fields that did not exist yet read as what it did.
+fn parse_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> {
+    let bad = |e: serde_json::Error| TrainError::Checkpoint(format!("lexo.run: {e}"));
+    let mut v: serde_json::Value = serde_json::from_str(&run_json(bytes)?).map_err(bad)?;
+    let format = v
+        .get("format")
+        .and_then(serde_json::Value::as_u64)
+        .unwrap_or(0);
+    if format > u64::from(FORMAT) {
+        return Err(TrainError::Checkpoint(format!(
+            "lexo.run: layout {format}, written by a newer lexo (this one reads up to {FORMAT})"
+        )));
+    }
+    if format < 2 {
+        if let Some(net) = v.pointer_mut("/config/net").and_then(|n| n.as_object_mut()) {
+            net.entry("state_inputs").or_insert(false.into());
+            net.entry("look_full_at").or_insert(1.0.into());
+        }
+    }
+    serde_json::from_value(v).map_err(bad)
 }
 
 /// Checks that checkpoint bytes are whole: they parse, and the checksum in

@@ -241,6 +241,9 @@ impl TrainConfig {
         if !n.init_log_std.is_finite() {
             return bad("net.init_log_std", "must be finite");
         }
+        if !(n.look_full_at > 0.0 && n.look_full_at <= 1.0) {
+            return bad("net.look_full_at", "must be in (0, 1]");
+        }
         let m = &self.macros;
         if m.max_steps == 0 {
             return bad("macros.max_steps", "must be at least 1");

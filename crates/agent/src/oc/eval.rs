@@ -109,9 +109,9 @@ impl PolicyAgent {
         if self.method.acting() == Acting::Atomic {
             return self.run_atomic(env, rec, &mut rng);
         }
-        let mut runner = OptionRunner::new(self.method, &self.macros, self.snap);
-        let mut option = None;
         let nc = self.net.config;
+        let mut runner = OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at);
+        let mut option = None;
         // Every macro-action takes at least one step or ends the episode,
         // but a policy may choose one that does neither (a goal it stands
         // on); the cap bounds such a run.

@@ -38,6 +38,19 @@ pub struct NetConfig {
     pub trunk: usize,
     /// Initial log standard deviation of both squashed Gaussians.
     pub init_log_std: f32,
+    /// The trunk also reads the agent's state: the heading (`cos`, `sin`
+    /// of the yaw), which the allocentric map does not show and a
+    /// look-around angle is relative to, and the share of the episode's
+    /// step budget left, on which the value of looking depends. (The atomic
+    /// network always reads the heading; this adds the time left.)
+    /// Checkpoints written before it existed read as `false`.
+    pub state_inputs: bool,
+    /// The squashed look-around value `|a|` at which the angle reaches a
+    /// full turn (`angle = clamp(a / look_full_at, -1, 1) * 2 pi`). Below
+    /// 1, a full turn is reachable without saturating `tanh`: at 0.8 it
+    /// takes a pre-squash value of 1.1. Checkpoints written before it
+    /// existed read as 1.
+    pub look_full_at: f32,
 }
 
 impl Default for NetConfig {
@@ -51,7 +64,17 @@ impl Default for NetConfig {
             rgb_trainable: false,
             trunk: 256,
             init_log_std: -0.5,
+            state_inputs: true,
+            look_full_at: 0.8,
         }
+    }
+}
+
+impl NetConfig {
+    /// Width of the agent-state input the trunk reads (heading, then time
+    /// left), for the option-critic or the `atomic` network; 0 for none.
+    pub fn state_width(&self, atomic: bool) -> usize {
+        2 * usize::from(atomic) + usize::from(self.state_inputs) * if atomic { 1 } else { 3 }
     }
 }
 
@@ -126,7 +149,7 @@ impl OptionCriticNet {
         rng: &mut Rng,
     ) -> Result<OptionCriticNet, NnError> {
         let (map, rgb) = encoders(store, &config, rng)?;
-        let feat = config.map_hidden + if config.rgb { 512 } else { 0 };
+        let feat = config.map_hidden + if config.rgb { 512 } else { 0 } + config.state_width(false);
         let trunk = Linear::new(store, "trunk", feat, config.trunk, true, rng)?;
         let value = head(store, config.trunk, "value", 2, rng)?;
         let beta = head(store, config.trunk, "beta", 2, rng)?;
@@ -170,7 +193,7 @@ impl OptionCriticNet {
         rng: &mut Rng,
     ) -> Result<OptionCriticNet, NnError> {
         let (map, rgb) = encoders(store, &config, rng)?;
-        let feat = config.map_hidden + if config.rgb { 512 } else { 0 } + 2;
+        let feat = config.map_hidden + if config.rgb { 512 } else { 0 } + config.state_width(true);
         let trunk = Linear::new(store, "trunk", feat, config.trunk, true, rng)?;
         let value = head(store, config.trunk, "value", 1, rng)?;
         let logits = head(store, config.trunk, "logits", ATOMIC_ACTIONS, rng)?;
@@ -199,16 +222,20 @@ impl OptionCriticNet {
         }
     }
 
-    /// The heads over maps `[B, 5, S, S]` and, when the network has an RGB
-    /// branch, RGB features `[B, 512]` (from [`OptionCriticNet::rgb_features`]).
+    /// The heads over maps `[B, 5, S, S]`, when the network has an RGB
+    /// branch RGB features `[B, 512]` (from [`OptionCriticNet::rgb_features`]),
+    /// and with [`NetConfig::state_inputs`] the agent's state `[B, 3]`
+    /// (`cos`, `sin` of the yaw, share of the step budget left).
     ///
     /// # Errors
-    /// Shapes that do not fit, or RGB features missing or unexpected.
+    /// Shapes that do not fit, or RGB features or state missing or
+    /// unexpected.
     pub fn forward(
         &self,
         g: &mut Graph<'_>,
         maps: Var,
         rgb_features: Option<Var>,
+        state: Option<Var>,
     ) -> Result<NetOut, NnError> {
         let Heads::Options {
             value,
@@ -223,7 +250,7 @@ impl OptionCriticNet {
                 "the atomic network has no option heads".into(),
             ));
         };
-        let t = self.trunk_out(g, maps, rgb_features, None)?;
+        let t = self.trunk_out(g, maps, rgb_features, state)?;
         let b = g.shape(t)[0];
         let values = value.forward(g, t)?;
         let bl = beta.forward(g, t)?;
@@ -245,8 +272,10 @@ impl OptionCriticNet {
     }
 
     /// The atomic baseline's heads over maps, RGB features (as
-    /// [`OptionCriticNet::forward`]) and headings `[B, 2]` (`cos`, `sin` of
-    /// the yaw).
+    /// [`OptionCriticNet::forward`]) and the agent's state: headings
+    /// `[B, 2]` (`cos`, `sin` of the yaw), and with
+    /// [`NetConfig::state_inputs`] the share of the budget left after them
+    /// (`[B, 3]`).
     ///
     /// # Errors
     /// Not the atomic network, or shapes that do not fit.
@@ -255,14 +284,14 @@ impl OptionCriticNet {
         g: &mut Graph<'_>,
         maps: Var,
         rgb_features: Option<Var>,
-        heading: Var,
+        state: Var,
     ) -> Result<AtomicOut, NnError> {
         let Heads::Atomic { value, logits } = &self.heads else {
             return Err(NnError::Graph(
                 "the option-critic network has no atomic heads".into(),
             ));
         };
-        let t = self.trunk_out(g, maps, rgb_features, Some(heading))?;
+        let t = self.trunk_out(g, maps, rgb_features, Some(state))?;
         Ok(AtomicOut {
             value: value.forward(g, t)?,
             logits: logits.forward(g, t)?,
@@ -288,7 +317,20 @@ impl OptionCriticNet {
                 ))
             }
         }
-        parts.extend(extra);
+        let want = self.config.state_width(self.is_atomic());
+        match extra {
+            Some(e) if want > 0 && g.shape(e).get(1) == Some(&want) => parts.push(e),
+            None if want == 0 => {}
+            _ => {
+                return Err(NnError::Graph(format!(
+                    "the network reads an agent state of width {want} ({})",
+                    extra.map_or("none given".to_string(), |e| format!(
+                        "given {:?}",
+                        g.shape(e)
+                    ))
+                )))
+            }
+        }
         let feat = if parts.len() == 1 {
             m
         } else {
@@ -373,6 +415,7 @@ mod tests {
             rgb_trainable: false,
             trunk: 16,
             init_log_std: -0.5,
+            ..NetConfig::default()
         }
     }
 
@@ -404,7 +447,10 @@ mod tests {
         let f = net.rgb_features(&mut g, rv).unwrap();
         assert_eq!(g.shape(f), [b, 512]);
         let mv = g.input(maps);
-        let out = net.forward(&mut g, mv, Some(f)).unwrap();
+        // Headings east, north, east; time left 1, 1, 0.2.
+        let state = Tensor::new(&[b, 3], vec![1., 0., 1., 0., 1., 1., 1., 0., 0.2]).unwrap();
+        let sv = g.input(state.clone());
+        let out = net.forward(&mut g, mv, Some(f), Some(sv)).unwrap();
         assert_eq!(g.shape(out.values), [b, 2]);
         assert_eq!(g.shape(out.betas), [b, 2]);
         assert_eq!(g.shape(out.nav_mean), [b, 2]);
@@ -439,10 +485,47 @@ mod tests {
                 "map.0.weight",
             ],
         );
-        // Features without an RGB branch are refused, and the other way round.
+        // One map and one image, three states: the values and the angle
+        // move with the heading and with the time left.
+        let mut g = Graph::no_grad(&store, Workspace::new());
+        let one: Vec<f32> = (0..5 * 128 * 128)
+            .map(|i| (i % 3 == 0) as u8 as f32)
+            .collect();
+        let mv = g.input(Tensor::new(&[b, 5, 128, 128], one.repeat(b)).unwrap());
+        let rv = g.input(Tensor::new(&[b, 512], vec![0.5; b * 512]).unwrap());
+        let sv = g.input(state);
+        let out = net.forward(&mut g, mv, Some(rv), Some(sv)).unwrap();
+        let v = g.value(out.values).data().to_vec();
+        let la = g.value(out.look_mean).data().to_vec();
+        assert_ne!(v[0..2], v[2..4], "heading");
+        assert_ne!(v[0..2], v[4..6], "time left");
+        assert_ne!(la[0], la[1], "look-around angle and heading");
+        // Features without an RGB branch are refused, and the other way
+        // round; so is a missing or wrong-sized state.
         let mut g = Graph::no_grad(&store, Workspace::new());
         let mv = g.input(Tensor::zeros(&[1, 5, 128, 128]));
-        assert!(net.forward(&mut g, mv, None).is_err());
+        let s3 = g.input(Tensor::zeros(&[1, 3]));
+        let s2 = g.input(Tensor::zeros(&[1, 2]));
+        let rv = g.input(Tensor::zeros(&[1, 512]));
+        assert!(net.forward(&mut g, mv, None, Some(s3)).is_err());
+        assert!(net.forward(&mut g, mv, Some(rv), None).is_err());
+        assert!(net.forward(&mut g, mv, Some(rv), Some(s2)).is_err());
+        assert!(net.forward(&mut g, mv, Some(rv), Some(s3)).is_ok());
+        // Without state inputs the trunk is as before: no state taken.
+        let mut c = small();
+        c.state_inputs = false;
+        let mut store2 = ParamStore::new();
+        let plain = OptionCriticNet::new(&mut store2, c, &mut Rng::new(1)).unwrap();
+        let mut g = Graph::no_grad(&store2, Workspace::new());
+        let mv = g.input(Tensor::zeros(&[1, 5, 128, 128]));
+        let rv = g.input(Tensor::zeros(&[1, 512]));
+        let s3 = g.input(Tensor::zeros(&[1, 3]));
+        assert!(plain.forward(&mut g, mv, Some(rv), None).is_ok());
+        assert!(plain.forward(&mut g, mv, Some(rv), Some(s3)).is_err());
+        assert_eq!(
+            store2.get(store2.id("trunk.weight").unwrap()).shape()[1] + 3,
+            store.get(store.id("trunk.weight").unwrap()).shape()[1]
+        );
     }
 
     #[test]
@@ -462,7 +545,8 @@ mod tests {
                 .collect(),
         )
         .unwrap();
-        let heading = Tensor::new(&[b, 2], vec![1.0, 0.0, 0.0, 1.0]).unwrap();
+        // Headings east and north, the same time left.
+        let heading = Tensor::new(&[b, 3], vec![1.0, 0.0, 0.5, 0.0, 1.0, 0.5]).unwrap();
         let mut g = Graph::new(&store, Workspace::new());
         let mv = g.input(maps.clone());
         let hv = g.input(heading);
@@ -489,7 +573,10 @@ mod tests {
         );
         let mut g = Graph::no_grad(&store, Workspace::new());
         let mv = g.input(maps);
-        assert!(net.forward(&mut g, mv, None).is_err(), "no option heads");
+        assert!(
+            net.forward(&mut g, mv, None, None).is_err(),
+            "no option heads"
+        );
     }
 
     /// Every parameter named has a gradient with a non-zero entry.

@@ -39,16 +39,25 @@ impl OptionOutcome {
 pub struct OptionRunner {
     method: Method,
     snap: Snap,
+    look_full_at: f32,
     driver: FrontierDriver,
 }
 
 impl OptionRunner {
     /// The runner of `method` with the macro-action settings `macros`
-    /// (adjusted for the method, [`Method::macro_config`]) and `snap`.
-    pub fn new(method: Method, macros: &MacroConfig, snap: Snap) -> OptionRunner {
+    /// (adjusted for the method, [`Method::macro_config`]), `snap`, and
+    /// the squashed value at which a look-around reaches a full turn
+    /// ([`crate::oc::NetConfig::look_full_at`]).
+    pub fn new(
+        method: Method,
+        macros: &MacroConfig,
+        snap: Snap,
+        look_full_at: f32,
+    ) -> OptionRunner {
         OptionRunner {
             method,
             snap,
+            look_full_at,
             driver: FrontierDriver::new(method.macro_config(macros), ChooserConfig::default()),
         }
     }
@@ -153,7 +162,7 @@ impl OptionRunner {
         };
         if w == LOOK {
             let m = MacroAction::Rotate {
-                angle_rad: look_angle(a[0]),
+                angle_rad: look_angle(a[0], self.look_full_at),
             };
             return (m, self.driver.runner.run(env, m, on_step));
         }

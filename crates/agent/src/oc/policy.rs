@@ -72,8 +72,10 @@ pub(crate) struct StateIn {
     pub map: PackedMap,
     /// The camera image `[3, rgb_input, rgb_input]` (empty without RGB).
     pub rgb: Vec<f32>,
-    /// `cos`, `sin` of the agent's yaw (read by the atomic network only).
+    /// `cos`, `sin` of the agent's yaw.
     pub heading: [f32; 2],
+    /// The share of the episode's step budget left, in [0, 1].
+    pub time_left: f32,
 }
 
 /// Values that are all 0 or 1 (the max-pooled bit layers), packed 64 to a
@@ -141,12 +143,15 @@ pub(crate) fn observe_env<E: PolicyEnv>(
         }
     }
     let yaw = env.pose().yaw;
+    let budget = env.config().max_steps.max(1);
+    let time_left = budget.saturating_sub(env.steps()) as f32 / budget as f32;
     Ok(StateIn {
         map: PackedMap::pack(&m).ok_or_else(|| {
             TrainError::Mismatch("a max-pooled map layer holds a value other than 0 or 1".into())
         })?,
         rgb,
         heading: [yaw.cos(), yaw.sin()],
+        time_left,
     })
 }
 
@@ -189,7 +194,8 @@ pub(crate) fn heads_of(
     let (maps, rgb) = batch_inputs(&net.config, &sr, &fr)?;
     let mv = g.input(maps);
     let rv = rgb.map(|r| g.input(r));
-    let o = net.forward(&mut g, mv, rv)?;
+    let sv = state_input(&net.config, &sr, false)?.map(|s| g.input(s));
+    let o = net.forward(&mut g, mv, rv, sv)?;
     let get = |v: Var, k: usize| {
         g.value(v)
             .data()
@@ -232,7 +238,9 @@ pub(crate) fn atomic_heads_of(
     let (maps, rgb) = batch_inputs(&net.config, &sr, &fr)?;
     let mv = g.input(maps);
     let rv = rgb.map(|r| g.input(r));
-    let hv = g.input(heading_input(&sr)?);
+    let hv = state_input(&net.config, &sr, true)?
+        .map(|s| g.input(s))
+        .ok_or_else(|| TrainError::Mismatch("the atomic network reads no state".into()))?;
     let o = net.forward_atomic(&mut g, mv, rv, hv)?;
     let v = g.value(o.value).data().to_vec();
     let l = g.value(o.logits).data();
@@ -247,12 +255,24 @@ pub(crate) fn atomic_heads_of(
     Ok(out)
 }
 
-/// The headings of states, `[B, 2]`.
-pub(crate) fn heading_input(states: &[&StateIn]) -> Result<Tensor, NnError> {
-    Tensor::new(
-        &[states.len(), 2],
-        states.iter().flat_map(|s| s.heading).collect(),
-    )
+/// The agent-state input of states for the option-critic or the `atomic`
+/// network ([`NetConfig::state_width`]: the heading, then the time left),
+/// `[B, width]`; `None` when the network reads none.
+pub(crate) fn state_input(
+    nc: &NetConfig,
+    states: &[&StateIn],
+    atomic: bool,
+) -> Result<Option<Tensor>, NnError> {
+    let w = nc.state_width(atomic);
+    if w == 0 {
+        return Ok(None);
+    }
+    let mut v = Vec::with_capacity(states.len() * w);
+    for s in states {
+        let all = [s.heading[0], s.heading[1], s.time_left];
+        v.extend_from_slice(if w == 2 { &all[..2] } else { &all });
+    }
+    Tensor::new(&[states.len(), w], v).map(Some)
 }
 
 /// One decision of Algorithm 1.
@@ -356,6 +376,7 @@ pub(crate) fn random_states(rng: &mut Rng, n: usize, rgb: usize) -> Vec<StateIn>
             .unwrap_or_else(|| unreachable!("0 and 1 pack")),
             rgb: (0..3 * rgb * rgb).map(|_| rng.normal()).collect(),
             heading: [1.0, 0.0],
+            time_left: 1.0,
         })
         .collect()
 }

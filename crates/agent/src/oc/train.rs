@@ -39,7 +39,7 @@ use crate::oc::method::{Acting, Method, ATOMIC};
 use crate::oc::net::OptionCriticNet;
 use crate::oc::options::OptionRunner;
 use crate::oc::policy::{
-    atomic_heads_of, batch_inputs, decide, heading_input, heads_of, observe_env, rgb_features_of,
+    atomic_heads_of, batch_inputs, decide, heads_of, observe_env, rgb_features_of, state_input,
     HeadVals, PolicyEnv, StateIn,
 };
 
@@ -256,7 +256,12 @@ impl<E: PolicyEnv> Trainer<E> {
             .into_iter()
             .map(|env| Slot {
                 env,
-                runner: OptionRunner::new(method, &config.macros, config.snap),
+                runner: OptionRunner::new(
+                    method,
+                    &config.macros,
+                    config.snap,
+                    config.net.look_full_at,
+                ),
                 option: None,
             })
             .collect();
@@ -626,7 +631,8 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
         let mut g = Graph::new(&tr.store, std::mem::take(&mut tr.ws_update));
         let mv = g.input(maps);
         let rv = rgb_on_tape(&tr.net, &mut g, &st, rgb)?;
-        let o = tr.net.forward(&mut g, mv, rv)?;
+        let sv = state_input(&cfg.net, &st, false)?.map(|s| g.input(s));
+        let o = tr.net.forward(&mut g, mv, rv, sv)?;
         let un = Tensor::new(&[m, 2], u_nav)?;
         let ul = Tensor::new(&[m, 1], u_look)?;
         let lp_nav = squashed_log_prob(&mut g, o.nav_mean, o.nav_log_std, &un)?;
@@ -763,11 +769,12 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
         }
         let b = st.len();
         let (maps, rgb) = batch_inputs(&cfg.net, &st, &ft)?;
-        let heading = heading_input(&st)?;
+        let state = state_input(&cfg.net, &st, true)?
+            .ok_or_else(|| TrainError::Mismatch("the atomic network reads no state".into()))?;
         let mut g = Graph::new(&tr.store, std::mem::take(&mut tr.ws_update));
         let mv = g.input(maps);
         let rv = rgb_on_tape(&tr.net, &mut g, &st, rgb)?;
-        let hv = g.input(heading);
+        let hv = g.input(state);
         let o = tr.net.forward_atomic(&mut g, mv, rv, hv)?;
         let logp = g.categorical_log_prob(o.logits, &actions)?;
         let l_pi = ppo_clip_loss(&mut g, logp, &logp_old, &adv, cfg.clip)?;

@@ -418,6 +418,11 @@ impl ExploreEnv {
         &self.rgb
     }
 
+    /// Coverage so far.
+    pub fn coverage(&self) -> Coverage {
+        self.coverage
+    }
+
     /// Forward actions taken (the paper's trajectory length).
     pub fn forward_actions(&self) -> usize {
         self.forward_actions

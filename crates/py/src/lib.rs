@@ -502,24 +502,108 @@ impl VecEnv {
                     .zip(tr.par_iter_mut().zip(cv.par_iter_mut()))
                     .zip(st.par_iter_mut().zip(wr.par_iter_mut()))
                     .try_for_each(|((((((slot, need), out), &a), (r, t)), (u, c)), (s, w))| {
-                        let o = if *need {
-                            slot.reset(None, None, None)?
-                        } else {
-                            slot.step(a)?
-                        };
-                        *w = *need;
-                        *need = o.terminated || o.truncated;
+                        let (o, reset) = step_or_reset(slot, need, a, out)?;
+                        *w = reset;
                         *r = o.reward;
                         *t = o.terminated;
                         *u = o.truncated;
                         *c = o.coverage;
                         *s = o.steps as i64;
-                        slot.write_obs(out)
+                        Ok::<(), String>(())
                     })
             })
         })
         .map_err(value_err)
     }
+
+    /// The same work as `steps` calls of `step` with uniformly random
+    /// actions (drawn with `seed`), as a loop in Rust with buffers of its
+    /// own: the reference the Python-side loop is timed against. Returns
+    /// the seconds it took and the environment steps it made.
+    fn rust_loop(&mut self, py: Python<'_>, steps: usize, seed: u64) -> PyResult<(f64, usize)> {
+        let n = self.slots.len();
+        let sp = self.slots[0].spec();
+        let mut depth = vec![0.0f32; n * sp.depth_len()];
+        let mut rgb = vec![0u8; n * sp.rgb_len()];
+        let mut map = vec![0u8; n * sp.map_len()];
+        let mut pose = vec![0.0f32; n * 3];
+        let mut heading = vec![0.0f32; n * 2];
+        let slots = &mut self.slots;
+        let needs = &mut self.needs_reset;
+        let pool = &self.pool;
+        py.detach(|| {
+            let t = std::time::Instant::now();
+            let mut state = seed;
+            for _ in 0..steps {
+                let acts: Vec<i64> = (0..n).map(|_| (slot::splitmix(&mut state) % 3) as i64).collect();
+                let rows = obs_rows(n, &sp, &mut depth, &mut rgb, &mut map, &mut pose, &mut heading);
+                pool.install(|| {
+                    slots
+                        .par_iter_mut()
+                        .zip(needs.par_iter_mut())
+                        .zip(rows)
+                        .zip(acts.par_iter())
+                        .try_for_each(|(((slot, need), out), &a)| {
+                            step_or_reset(slot, need, a, out).map(|_| ())
+                        })
+                })?;
+            }
+            Ok::<_, String>((t.elapsed().as_secs_f64(), steps * n))
+        })
+        .map_err(value_err)
+    }
+}
+
+/// One environment's part of a vector step: a step with `action`, or the
+/// next-step autoreset when its last step ended its episode (then the
+/// action is ignored and the reward is 0); the observation goes to `out`.
+/// Returns the status and whether it was a reset.
+fn step_or_reset(
+    slot: &mut Slot,
+    need: &mut bool,
+    action: i64,
+    out: ObsOut<'_>,
+) -> Result<(StepOut, bool), String> {
+    let reset = *need;
+    let o = if reset {
+        slot.reset(None, None, None)?
+    } else {
+        slot.step(action)?
+    };
+    *need = o.terminated || o.truncated;
+    slot.write_obs(out)?;
+    Ok((o, reset))
+}
+
+/// One [`ObsOut`] per environment over batch slices.
+fn obs_rows<'a>(
+    n: usize,
+    sp: &ObsSpec,
+    depth: &'a mut [f32],
+    rgb: &'a mut [u8],
+    map: &'a mut [u8],
+    pose: &'a mut [f32],
+    heading: &'a mut [f32],
+) -> Vec<ObsOut<'a>> {
+    let rgb = if sp.rgb.is_some() {
+        split_rows(rgb, n)
+    } else {
+        (0..n).map(|_| <&mut [u8]>::default()).collect()
+    };
+    split_rows(depth, n)
+        .into_iter()
+        .zip(rgb)
+        .zip(split_rows(map, n))
+        .zip(split_rows(pose, n))
+        .zip(split_rows(heading, n))
+        .map(|((((depth, rgb), map), pose), heading)| ObsOut {
+            depth,
+            rgb,
+            map,
+            pose,
+            heading,
+        })
+        .collect()
 }
 
 /// The batch arrays of a vector step, checked once.
@@ -559,28 +643,15 @@ impl<'py> Batch<'py> {
     /// One [`ObsOut`] per environment.
     fn rows(&mut self, n: usize) -> PyResult<Vec<ObsOut<'_>>> {
         let sp = self.spec;
-        let depth = split_rows(slice_mut(&mut self.depth, n * sp.depth_len(), "depth")?, n);
-        let rgb = match &mut self.rgb {
-            Some(r) => split_rows(slice_mut(r, n * sp.rgb_len(), "rgb")?, n),
-            None => (0..n).map(|_| <&mut [u8]>::default()).collect(),
+        let depth = slice_mut(&mut self.depth, n * sp.depth_len(), "depth")?;
+        let rgb: &mut [u8] = match &mut self.rgb {
+            Some(r) => slice_mut(r, n * sp.rgb_len(), "rgb")?,
+            None => &mut [],
         };
-        let map = split_rows(slice_mut(&mut self.map, n * sp.map_len(), "map")?, n);
-        let pose = split_rows(slice_mut(&mut self.pose, n * 3, "pose")?, n);
-        let heading = split_rows(slice_mut(&mut self.heading, n * 2, "heading")?, n);
-        Ok(depth
-            .into_iter()
-            .zip(rgb)
-            .zip(map)
-            .zip(pose)
-            .zip(heading)
-            .map(|((((depth, rgb), map), pose), heading)| ObsOut {
-                depth,
-                rgb,
-                map,
-                pose,
-                heading,
-            })
-            .collect())
+        let map = slice_mut(&mut self.map, n * sp.map_len(), "map")?;
+        let pose = slice_mut(&mut self.pose, n * 3, "pose")?;
+        let heading = slice_mut(&mut self.heading, n * 2, "heading")?;
+        Ok(obs_rows(n, &sp, depth, rgb, map, pose, heading))
     }
 }
 

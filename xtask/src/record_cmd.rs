@@ -147,6 +147,15 @@ fn load_scene(a: &RecordArgs) -> Result<Arc<SceneAsset>> {
             };
             ds.load(e)?
         }
+        Some((ds, _))
+            if !std::path::Path::new(&a.scene).exists() && !ds.contains(['/', '\\', '.']) =>
+        {
+            bail!(
+                "--scene {}: unknown dataset {ds:?} (known: {})",
+                a.scene,
+                sim::dataset::BUILTIN.join(", ")
+            )
+        }
         _ => sim::load_scene(
             std::path::Path::new(&a.scene),
             &LoadOptions {

@@ -209,6 +209,16 @@ fn bad_arguments_fail_cleanly() {
             ],
             "no-such",
         ),
+        (
+            vec![
+                "record",
+                "--scene",
+                "procgen-smal:small-0048",
+                "--out",
+                "/tmp/x.mcap",
+            ],
+            "unknown dataset \"procgen-smal\" (known: procgen-small",
+        ),
     ] {
         let (ok, _, err) = run(&args);
         assert!(!ok, "{args:?} should fail");

@@ -36,7 +36,7 @@ fn value_err(msg: impl Into<String>) -> PyErr {
 /// command line's.
 fn scene_err(e: SceneError) -> PyErr {
     match &e {
-        SceneError::Io { source, .. } if source.kind() == std::io::ErrorKind::NotFound => {
+        SceneError::Io { cause, .. } if cause.kind() == std::io::ErrorKind::NotFound => {
             PyFileNotFoundError::new_err(e.to_string())
         }
         _ => value_err(e.to_string()),

@@ -257,9 +257,9 @@ impl Dataset {
     /// Every supported scene file in `dir` (not recursive), sorted by name,
     /// split deterministically (every 4th test, every 8th from the 3rd val).
     pub fn from_dir(dir: &Path, opts: &LoadOptions) -> Result<Dataset, SceneError> {
-        let rd = std::fs::read_dir(dir).map_err(|source| SceneError::Io {
+        let rd = std::fs::read_dir(dir).map_err(|cause| SceneError::Io {
             path: dir.to_path_buf(),
-            source,
+            cause,
         })?;
         let mut files: Vec<PathBuf> = rd
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -302,9 +302,9 @@ impl Dataset {
     /// Reads a manifest; relative scene paths resolve against its folder.
     /// Every split entry must name a scene.
     pub fn from_manifest(path: &Path) -> Result<Dataset, SceneError> {
-        let text = std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+        let text = std::fs::read_to_string(path).map_err(|cause| SceneError::Io {
             path: path.to_path_buf(),
-            source,
+            cause,
         })?;
         let mut ds: Dataset = serde_json::from_str(&text)
             .map_err(|e| SceneError::parse(path, format!("manifest: {e}")))?;
@@ -551,9 +551,9 @@ pub struct PointNavStart {
 /// Reads a Habitat PointNav episode file (`.json.gz` or `.json`): scene id,
 /// start position and start rotation (quaternion `[x, y, z, w]`) per episode.
 pub fn load_pointnav(path: &Path) -> Result<Vec<PointNavStart>, SceneError> {
-    let bytes = std::fs::read(path).map_err(|source| SceneError::Io {
+    let bytes = std::fs::read(path).map_err(|cause| SceneError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     })?;
     let text = if bytes.starts_with(&[0x1f, 0x8b]) {
         let mut s = String::new();

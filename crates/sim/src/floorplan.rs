@@ -199,16 +199,16 @@ pub fn extrude(
 }
 
 fn read_text(path: &Path) -> Result<String, SceneError> {
-    std::fs::read_to_string(path).map_err(|source| SceneError::Io {
+    std::fs::read_to_string(path).map_err(|cause| SceneError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     })
 }
 
 fn load_gray(path: &Path) -> Result<image::GrayImage, SceneError> {
-    let bytes = std::fs::read(path).map_err(|source| SceneError::Io {
+    let bytes = std::fs::read(path).map_err(|cause| SceneError::Io {
         path: path.to_path_buf(),
-        source,
+        cause,
     })?;
     let img = image::load_from_memory(&bytes)
         .map_err(|e| SceneError::parse(path, format!("image: {e}")))?;

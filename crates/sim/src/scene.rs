@@ -108,12 +108,13 @@ pub struct Scene {
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
     /// The file cannot be read.
-    #[error("{}: cannot read: {source}", path.display())]
+    #[error("{}: cannot read: {cause}", path.display())]
     Io {
         /// The file.
         path: PathBuf,
-        /// The cause.
-        source: std::io::Error,
+        /// The cause (in the message, not a separate source, so that an
+        /// error chain does not print it twice).
+        cause: std::io::Error,
     },
     /// The file does not parse in its format.
     #[error("{}: {what}", path.display())]

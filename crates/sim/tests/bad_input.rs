@@ -186,6 +186,10 @@ fn unsupported_and_missing_files() {
     let e = load(&p);
     assert!(matches!(e, SceneError::Io { .. }), "{e}");
     names_file(&e, &p);
+    // The cause is said once: in the message, not again as a source that
+    // an error chain would print after it.
+    assert!(std::error::Error::source(&e).is_none());
+    assert!(e.to_string().contains("No such file"), "{e}");
     let p = write("plain.png", b"not really a png");
     let msg = names_file(&load(&p), &p);
     assert!(msg.contains("resolution"), "{msg}");

@@ -13,7 +13,7 @@
 
 use std::path::PathBuf;
 
-use agent::{EpisodeRecord, MacroAction};
+use agent::MacroAction;
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
 
@@ -311,12 +311,15 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             )
         })
         .collect();
-    figure!(out, "coverage_vs_steps", (800, 520), |root| line_chart(
+    figure!(out, "coverage_vs_steps", (800, 520), |root| {
+        line_chart(
         &root,
         "Coverage vs time steps",
         "time steps",
-        &by_steps
-    ));
+        &by_steps,
+        "Mean coverage of the explorable area over the episodes after each atomic step; band: 95 % interval."
+    )
+    });
     let max_len = groups
         .iter()
         .flat_map(|g| {
@@ -337,14 +340,17 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             )
         })
         .collect();
-    figure!(out, "coverage_vs_length", (800, 520), |root| line_chart(
+    figure!(out, "coverage_vs_length", (800, 520), |root| {
+        line_chart(
         &root,
         "Coverage vs trajectory length",
         "forward actions",
-        &by_len
-    ));
+        &by_len,
+        "Against forward moves only: turns (the frontier agent's sweeps, look-arounds) cost steps but no length."
+    )
+    });
     for g in &groups {
-        let eps: Vec<&EpisodeRecord> = g.episodes.iter().take(a.trajectories).collect();
+        let eps = crate::report_plot::trajectory_panels(&g.episodes, a.trajectories);
         if !eps.is_empty() {
             let name = format!("trajectories_{}_{}", g.method, g.dataset);
             let title = format!("{} on {}: final maps and trajectories", g.method, g.dataset);
@@ -367,13 +373,21 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             .iter()
             .map(|r| training_curve(r))
             .collect::<Result<Vec<_>>>()?;
-        let title = format!("Training: final coverage, mean of the last {TRAIN_WINDOW} episodes");
-        figure!(out, "training_curves", (800, 520), |root| line_chart(
+        let most = series.iter().map(|(_, s)| s.len()).max().unwrap_or(0);
+        let title = if most > TRAIN_WINDOW {
+            format!("Training: final coverage, mean of the last {TRAIN_WINDOW} episodes")
+        } else {
+            format!("Training: final coverage, mean of all {most} episodes so far")
+        };
+        figure!(out, "training_curves", (800, 520), |root| {
+            line_chart(
             &root,
             &title,
             "training episodes",
-            &series
-        ));
+            &series,
+            "Each training episode's final coverage, as a trailing mean in the order episodes finished; band: 95 % interval."
+        )
+        });
     }
     eprintln!("wrote table.md and figures (PNG, SVG) to {}", out.display());
     Ok(())
@@ -384,7 +398,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
 mod tests {
     use super::*;
     use crate::report_plot::{count_label, option_counts};
-    use agent::EnvConfig;
+    use agent::{EnvConfig, EpisodeRecord};
 
     /// An episode record whose macro-actions carry `values` (None = no
     /// values recorded), each taking option `options[k]`.
@@ -403,6 +417,28 @@ mod tests {
             macros.join(",")
         );
         serde_json::from_str(&json).unwrap()
+    }
+
+    #[test]
+    fn trajectory_panels_come_from_different_scenes_first() {
+        let eps: Vec<EpisodeRecord> = [("a", 0), ("a", 1), ("b", 0), ("b", 1), ("c", 0)]
+            .iter()
+            .map(|&(scene, index)| {
+                let mut e = episode_with(&[], &[]);
+                e.scene = scene.into();
+                e.index = index;
+                e
+            })
+            .collect();
+        let pick = |k| {
+            crate::report_plot::trajectory_panels(&eps, k)
+                .iter()
+                .map(|e| format!("{}{}", e.scene, e.index))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(pick(2), ["a0", "b0"]);
+        assert_eq!(pick(4), ["a0", "b0", "c0", "a1"]);
+        assert_eq!(pick(9).len(), 5);
     }
 
     #[test]

@@ -72,16 +72,42 @@ pub(crate) fn count_label(v: f64) -> String {
     }
 }
 
+/// A caption line under a figure: what it shows, in one sentence.
+fn caption_line<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    text: &str,
+) -> Result<DrawingArea<DB, Shift>>
+where
+    DB::ErrorType: 'static,
+{
+    let h = root.dim_in_pixel().1;
+    let (main, foot) = root.split_vertically(h.saturating_sub(CAPTION_PX));
+    foot.draw(&Text::new(
+        text.to_string(),
+        (10, 4),
+        ("sans-serif", 13).into_font().color(&RGBColor(60, 60, 60)),
+    ))
+    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    Ok(main)
+}
+
+/// Height of a figure's caption line, pixels.
+pub(crate) const CAPTION_PX: u32 = 24;
+
+/// Coverage curves (mean with a 95 % band, clipped to [0, 1]) with a
+/// legend, and `caption` under the chart.
 pub(crate) fn line_chart<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,
     xlabel: &str,
     series: &[Series],
+    caption: &str,
 ) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
     root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    let root = &caption_line(root, caption)?;
     let xmax = series
         .iter()
         .flat_map(|(_, s)| s.iter().map(|p| p.0))
@@ -154,6 +180,9 @@ where
     let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
     root.fill(&WHITE).map_err(err)?;
     let root = root.titled(title, ("sans-serif", 22)).map_err(err)?;
+    let h = root.dim_in_pixel().1;
+    let (root, key) = root.split_vertically(h.saturating_sub(KEY_PX));
+    draw_key(&key)?;
     let panels = root.split_evenly((1, eps.len().max(1)));
     for (panel, e) in panels.iter().zip(eps) {
         let m = &e.final_map;
@@ -215,19 +244,87 @@ where
             .chain(e.trajectory.iter().map(to_cell))
             .collect();
         chart
-            .draw_series(LineSeries::new(path, RGBColor(200, 30, 30).stroke_width(2)))
+            .draw_series(LineSeries::new(path, PATH_RGB.stroke_width(2)))
             .map_err(err)?;
         let s = to_cell(&[e.start.x, e.start.z]);
         chart
-            .draw_series(std::iter::once(Circle::new(
-                s,
-                4,
-                RGBColor(20, 20, 160).filled(),
-            )))
+            .draw_series(std::iter::once(Circle::new(s, 4, START_RGB.filled())))
             .map_err(err)?;
+        if let Some(end) = e.trajectory.last().map(to_cell) {
+            chart
+                .draw_series(std::iter::once(TriangleMarker::new(
+                    end,
+                    6,
+                    END_RGB.filled(),
+                )))
+                .map_err(err)?;
+        }
     }
     root.present().map_err(err)?;
     Ok(())
+}
+
+const PATH_RGB: RGBColor = RGBColor(200, 30, 30);
+const START_RGB: RGBColor = RGBColor(20, 20, 160);
+const END_RGB: RGBColor = RGBColor(20, 150, 60);
+
+/// Height of the trajectory figure's key, pixels.
+const KEY_PX: u32 = 28;
+
+/// The trajectory figure's key: the map classes, the path, start and end.
+fn draw_key<DB: DrawingBackend>(key: &DrawingArea<DB, Shift>) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| anyhow::anyhow!("{e:?}");
+    let font = ("sans-serif", 13).into_font();
+    let mut x = 10i32;
+    let items: [(&str, RGBColor); 5] = [
+        ("explored free", CLASS_RGB[class::FREE as usize]),
+        ("obstacle", CLASS_RGB[class::OBSTACLE as usize]),
+        ("frontier", CLASS_RGB[class::FRONTIER as usize]),
+        ("unexplored (white)", RGBColor(255, 255, 255)),
+        ("path", PATH_RGB),
+    ];
+    for (name, c) in items {
+        key.draw(&Rectangle::new([(x, 8), (x + 14, 20)], c.filled()))
+            .map_err(err)?;
+        key.draw(&Rectangle::new(
+            [(x, 8), (x + 14, 20)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(err)?;
+        key.draw(&Text::new(name.to_string(), (x + 18, 8), font.clone()))
+            .map_err(err)?;
+        x += 26 + 8 * name.len() as i32;
+    }
+    key.draw(&Circle::new((x + 6, 14), 4, START_RGB.filled()))
+        .map_err(err)?;
+    key.draw(&Text::new("start".to_string(), (x + 14, 8), font.clone()))
+        .map_err(err)?;
+    x += 60;
+    key.draw(&TriangleMarker::new((x + 6, 14), 6, END_RGB.filled()))
+        .map_err(err)?;
+    key.draw(&Text::new("end".to_string(), (x + 14, 8), font))
+        .map_err(err)?;
+    Ok(())
+}
+
+/// Up to `k` episodes for the trajectory figure, each from another scene
+/// while scenes last (the first episode of each, in order), then the rest.
+pub(crate) fn trajectory_panels(eps: &[EpisodeRecord], k: usize) -> Vec<&EpisodeRecord> {
+    let mut out: Vec<&EpisodeRecord> = Vec::new();
+    for e in eps {
+        if out.len() < k && !out.iter().any(|o| o.scene == e.scene) {
+            out.push(e);
+        }
+    }
+    for e in eps {
+        if out.len() < k && !out.iter().any(|o| std::ptr::eq(*o, e)) {
+            out.push(e);
+        }
+    }
+    out
 }
 
 /// Options chosen per macro-step (first episodes) and their histogram.

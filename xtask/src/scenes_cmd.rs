@@ -13,7 +13,7 @@ use crate::workspace_root;
 /// Arguments of `cargo xtask scenes`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ScenesArgs {
-    /// Built-in dataset (procgen-small, procgen-large, floorplans, meshes), a
+    /// Built-in dataset (procgen-small, procgen-large, procgen-furnished, floorplans, meshes), a
     /// manifest .json, or a folder of scene files.
     #[arg(long, default_value = "procgen-small")]
     pub dataset: String,
@@ -99,7 +99,7 @@ pub fn run(a: &ScenesArgs) -> Result<()> {
             }
         }
     }
-    println!("\n{} scenes in {} / {:?}", entries.len(), ds.name, a.split);
+    println!("\n{} scenes in {} / {}", entries.len(), ds.name, a.split.name());
     if let Some(m) = &a.manifest {
         crate::write_atomic(m, ds.to_json().as_bytes())?;
     }

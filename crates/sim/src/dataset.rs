@@ -125,7 +125,13 @@ pub struct Dataset {
 }
 
 /// Names of the built-in datasets.
-pub const BUILTIN: &[&str] = &["procgen-small", "procgen-large", "floorplans", "meshes"];
+pub const BUILTIN: &[&str] = &[
+    "procgen-small",
+    "procgen-large",
+    "procgen-furnished",
+    "floorplans",
+    "meshes",
+];
 
 /// Deterministic split of `n` sorted scenes: every 4th is test, every 8th
 /// (offset 2) is val, the rest train.
@@ -171,12 +177,15 @@ impl Dataset {
     ///
     /// - `procgen-small`: 60 small houses (train 40, val 8, test 12);
     /// - `procgen-large`: 30 large houses (train 20, val 4, test 6);
+    /// - `procgen-furnished`: 60 small houses furnished through the
+    ///   interiors, with partitioned rooms (train 40, val 8, test 12);
     /// - `floorplans`: the bundled HouseExpo layouts and ROS maps;
     /// - `meshes`: the bundled glTF scenes (all in every split's test).
     pub fn builtin(name: &str, data: &Path) -> Result<Dataset, SceneError> {
         match name {
             "procgen-small" => Ok(procgen_dataset(name, Family::Small, 40, 8, 12)),
             "procgen-large" => Ok(procgen_dataset(name, Family::Large, 20, 4, 6)),
+            "procgen-furnished" => Ok(procgen_dataset(name, Family::Furnished, 40, 8, 12)),
             "floorplans" => {
                 let mut a =
                     Dataset::from_dir(&data.join("scenes/houseexpo"), &LoadOptions::default())?;
@@ -426,10 +435,13 @@ impl Dataset {
                 let fam = match family.as_str() {
                     "small" => Family::Small,
                     "large" => Family::Large,
+                    "furnished" => Family::Furnished,
                     other => {
                         return Err(SceneError::parse(
                             Path::new(&entry.id),
-                            format!("field `family`: unknown `{other}` (small or large)"),
+                            format!(
+                                "field `family`: unknown `{other}` (small, large or furnished)"
+                            ),
                         ))
                     }
                 };

@@ -78,14 +78,20 @@ pub enum Family {
     Small,
     /// MP3D-like: about 150-600 m2, a corridor and many rooms.
     Large,
+    /// Gibson-like as `Small` (40-150 m2), furnished through the
+    /// interiors: islands, tables, sofas and shelves away from the walls,
+    /// and partitions that turn rooms into L shapes with occluded pockets,
+    /// so that a look from the doorway no longer sees a whole room.
+    Furnished,
 }
 
 impl Family {
-    /// `small` or `large`.
+    /// `small`, `large` or `furnished`.
     pub fn name(self) -> &'static str {
         match self {
             Family::Small => "small",
             Family::Large => "large",
+            Family::Furnished => "furnished",
         }
     }
 }
@@ -211,16 +217,17 @@ fn find(parent: &mut [usize], mut i: usize) -> usize {
 pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
     let origin = format!("procgen-{}-{seed}", family.name());
     let mut rng = SplitMix64::new(
-        seed ^ if family == Family::Large {
-            0x5EED_1A46E
-        } else {
-            0x5EED_5A11
+        seed ^ match family {
+            Family::Large => 0x5EED_1A46E,
+            Family::Small => 0x5EED_5A11,
+            Family::Furnished => 0x5EED_F0F0,
         },
     );
     let m = |x: f32| (x / CELL).round() as i64;
     let (area, max_room, min_side) = match family {
         Family::Small => (rng.range(35.0, 140.0), rng.range(9.0, 20.0), m(2.2)),
         Family::Large => (rng.range(170.0, 560.0), rng.range(14.0, 32.0), m(2.6)),
+        Family::Furnished => (rng.range(40.0, 150.0), rng.range(10.0, 22.0), m(2.6)),
     };
     let aspect = rng.range(1.0, 1.8);
     // w = sqrt(area * aspect) without libm: Newton's method, fixed steps.
@@ -368,6 +375,14 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         .collect();
     // Furniture against walls, away from doors; the corridor stays empty.
     let heights = [0.45f32, 0.75, 0.9, 1.8];
+    let plan = Plan {
+        rows,
+        cols,
+        pad,
+        rooms: &rooms,
+        door_clear: m(1.0),
+        door_side: m(0.3),
+    };
     let mut furniture: Vec<(Rect, f32, [u8; 3])> = Vec::new();
     let mut blocked = solid.clone();
     for (k, room) in rooms.iter().enumerate() {
@@ -416,34 +431,102 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
                 },
             };
             // Keep 1 m clear of every door and 0.6 m from other furniture.
-            let near_door = door_cells.iter().any(|&(vertical, pos, ds, de)| {
-                let (dx0, dx1, dz0, dz1) = if vertical {
-                    (pos - m(1.0), pos + m(1.0), ds - m(0.3), de + m(0.3))
-                } else {
-                    (ds - m(0.3), de + m(0.3), pos - m(1.0), pos + m(1.0))
-                };
-                f.x0 < dx1 && f.x1 > dx0 && f.z0 < dz1 && f.z1 > dz0
-            });
-            let g = m(0.6);
-            let crowded = furniture.iter().any(|(o, _, _)| {
-                f.x0 < o.x1 + g && f.x1 > o.x0 - g && f.z0 < o.z1 + g && f.z1 > o.z0 - g
-            });
-            if near_door || crowded {
+            let Some(trial) = place(&f, m(0.6), &plan, &door_cells, &furniture, &blocked) else {
                 continue;
-            }
-            let mut trial = blocked.clone();
-            for z in f.z0..f.z1 {
-                for x in f.x0..f.x1 {
-                    trial[idx(x, z)] = true;
-                }
-            }
-            if !connected(&trial, rows, cols, &rooms, pad) {
-                continue;
-            }
+            };
             blocked = trial;
             placed += 1;
             let h = heights[rng.int(0, heights.len() as i64 - 1) as usize];
             furniture.push((f, h, pastel(&mut rng).map(|c| c / 2 + 40)));
+        }
+    }
+    if family == Family::Furnished {
+        for room in &rooms {
+            let inner = interior(room);
+            let area = room.area_m2();
+            if area < 6.0 {
+                continue;
+            }
+            // A partition from one wall partway across: an L-shaped room
+            // with a pocket the doorway does not see.
+            if area >= 10.0 && rng.chance(0.6) {
+                let along_z = rng.chance(0.5);
+                let (span, across) = if along_z {
+                    (inner.d(), inner.w())
+                } else {
+                    (inner.w(), inner.d())
+                };
+                let len = (span as f32 * rng.range(0.4, 0.65)) as i64;
+                let at = (across as f32 * rng.range(0.35, 0.65)) as i64;
+                let t = m(0.12).max(2);
+                let from_low = rng.chance(0.5);
+                let (lo, hi) = if from_low {
+                    (0, len)
+                } else {
+                    (span - len, span)
+                };
+                let f = if along_z {
+                    Rect {
+                        x0: inner.x0 + at,
+                        x1: inner.x0 + at + t,
+                        z0: inner.z0 + lo,
+                        z1: inner.z0 + hi,
+                    }
+                } else {
+                    Rect {
+                        z0: inner.z0 + at,
+                        z1: inner.z0 + at + t,
+                        x0: inner.x0 + lo,
+                        x1: inner.x0 + hi,
+                    }
+                };
+                if let Some(trial) = place(&f, m(0.6), &plan, &door_cells, &furniture, &blocked) {
+                    blocked = trial;
+                    furniture.push((f, WALL_H, palette.walls[0]));
+                }
+            }
+            // Islands, tables, sofas and shelves, 0.8 m or more from the
+            // walls so that the agent can walk round them.
+            let pieces = rng.int(1, if area > 14.0 { 3 } else { 2 });
+            let mut placed = 0;
+            for _ in 0..pieces * 4 {
+                if placed >= pieces {
+                    break;
+                }
+                let (len, dep) = (m(rng.range(0.6, 2.0)), m(rng.range(0.5, 1.2)));
+                let (fw, fd) = if rng.chance(0.5) {
+                    (len, dep)
+                } else {
+                    (dep, len)
+                };
+                let room_in = Rect {
+                    x0: inner.x0 + m(0.8),
+                    x1: inner.x1 - m(0.8) - fw,
+                    z0: inner.z0 + m(0.8),
+                    z1: inner.z1 - m(0.8) - fd,
+                };
+                if room_in.x1 <= room_in.x0 || room_in.z1 <= room_in.z0 {
+                    continue;
+                }
+                let (x, z) = (
+                    rng.int(room_in.x0, room_in.x1),
+                    rng.int(room_in.z0, room_in.z1),
+                );
+                let f = Rect {
+                    x0: x,
+                    x1: x + fw,
+                    z0: z,
+                    z1: z + fd,
+                };
+                let Some(trial) = place(&f, m(0.7), &plan, &door_cells, &furniture, &blocked)
+                else {
+                    continue;
+                };
+                blocked = trial;
+                placed += 1;
+                let h = heights[rng.int(0, heights.len() as i64 - 1) as usize];
+                furniture.push((f, h, pastel(&mut rng).map(|c| c / 2 + 40)));
+            }
         }
     }
     if !connected(&blocked, rows, cols, &rooms, pad) {
@@ -493,6 +576,52 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         doors,
         footprint_m2: footprint.area_m2(),
     })
+}
+
+/// The plan grid's layout, for placing furniture.
+struct Plan<'a> {
+    rows: usize,
+    cols: usize,
+    pad: i64,
+    rooms: &'a [Rect],
+    /// Clearance in front of a door and beside it, cells.
+    door_clear: i64,
+    door_side: i64,
+}
+
+/// `blocked` with `f` added, when `f` keeps clear of every door, `gap`
+/// cells from other furniture, and leaves every room reachable; `None`
+/// otherwise.
+fn place(
+    f: &Rect,
+    gap: i64,
+    plan: &Plan<'_>,
+    door_cells: &[(bool, i64, i64, i64)],
+    furniture: &[(Rect, f32, [u8; 3])],
+    blocked: &[bool],
+) -> Option<Vec<bool>> {
+    let (c, s) = (plan.door_clear, plan.door_side);
+    let near_door = door_cells.iter().any(|&(vertical, pos, ds, de)| {
+        let (dx0, dx1, dz0, dz1) = if vertical {
+            (pos - c, pos + c, ds - s, de + s)
+        } else {
+            (ds - s, de + s, pos - c, pos + c)
+        };
+        f.x0 < dx1 && f.x1 > dx0 && f.z0 < dz1 && f.z1 > dz0
+    });
+    let crowded = furniture.iter().any(|(o, _, _)| {
+        f.x0 < o.x1 + gap && f.x1 > o.x0 - gap && f.z0 < o.z1 + gap && f.z1 > o.z0 - gap
+    });
+    if near_door || crowded {
+        return None;
+    }
+    let mut trial = blocked.to_vec();
+    for z in f.z0..f.z1 {
+        for x in f.x0..f.x1 {
+            trial[(z + plan.pad) as usize * plan.cols + (x + plan.pad) as usize] = true;
+        }
+    }
+    connected(&trial, plan.rows, plan.cols, plan.rooms, plan.pad).then_some(trial)
 }
 
 /// Every room's centre region reachable from room 0 for a disk agent of

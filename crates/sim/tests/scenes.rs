@@ -252,7 +252,11 @@ fn body_stops_at_walls_and_slides_along_them() {
 
 #[test]
 fn procgen_is_deterministic_sized_and_connected() {
-    for (family, lo, hi) in [(Family::Small, 30.0, 150.0), (Family::Large, 150.0, 600.0)] {
+    for (family, lo, hi) in [
+        (Family::Small, 30.0, 150.0),
+        (Family::Large, 150.0, 600.0),
+        (Family::Furnished, 35.0, 155.0),
+    ] {
         for seed in 0..6 {
             let a = generate(family, seed).expect("generates");
             let b = generate(family, seed).expect("generates");
@@ -385,6 +389,50 @@ fn bundled_meshes_load_and_are_walkable() {
 fn procedural_houses_are_walkable_from_their_starts() {
     check_dataset("procgen-small", 12);
     check_dataset("procgen-large", 4);
+    check_dataset("procgen-furnished", 12);
+}
+
+/// Rooms with an obstacle 1.2 m or more inside their walls: none in the
+/// small houses (their furniture stands against the walls), most in the
+/// furnished ones (islands, tables, partitions).
+#[test]
+fn furnished_houses_have_obstacles_inside_their_rooms() {
+    let inner_blocked = |family: Family, seed: u64| -> (usize, usize) {
+        let h = generate(family, seed).expect("generates");
+        let asset =
+            SceneAsset::new(h.scene.clone(), &Footprint::default(), 0.05).expect("navigable");
+        let g = asset.topdown.geometry;
+        let margin = 24; // cells of 5 cm
+        let mut with = 0;
+        let mut rooms = 0;
+        for room in &h.rooms {
+            if room.x1 - room.x0 <= 2 * margin + 4 || room.z1 - room.z0 <= 2 * margin + 4 {
+                continue;
+            }
+            rooms += 1;
+            let blocked = (room.z0 + margin..room.z1 - margin).any(|z| {
+                (room.x0 + margin..room.x1 - margin).any(|x| {
+                    let (wx, wz) = ((x as f32 + 0.5) * 0.05, (z as f32 + 0.5) * 0.05);
+                    let (r, c) = g.cell_of(wx, wz);
+                    g.contains(r, c) && !asset.component.mask[r as usize * g.cols + c as usize]
+                })
+            });
+            with += usize::from(blocked);
+        }
+        (with, rooms)
+    };
+    let (mut small, mut furnished, mut rooms) = (0, 0, 0);
+    for seed in 0..6 {
+        small += inner_blocked(Family::Small, seed).0;
+        let (w, n) = inner_blocked(Family::Furnished, seed);
+        furnished += w;
+        rooms += n;
+    }
+    assert_eq!(small, 0, "small houses keep their room centres clear");
+    assert!(
+        2 * furnished >= rooms,
+        "{furnished} of {rooms} furnished rooms have an obstacle inside"
+    );
 }
 
 #[test]

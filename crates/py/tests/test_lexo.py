@@ -275,3 +275,30 @@ def test_a_policy_gradient_loop_runs_end_to_end_on_the_vector_env():
     assert np.isfinite(w_pi).all() and np.isfinite(w_v).all()
     assert np.abs(w_pi).sum() > 0, "the policy moved"
     assert sum(returns) > 0, "exploring earns coverage"
+
+
+def test_the_example_in_docs_python_md_runs(monkeypatch, tmp_path):
+    """docs/python.md's example, as written (the plot calls go to a stub
+    when matplotlib is not installed)."""
+    import re
+    import sys
+    import types
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[3] / "docs" / "python.md"
+    code = re.search(r"```python\n(import gymnasium, lexo.*?)```", doc.read_text(), re.S).group(1)
+    assert len(code.strip().splitlines()) <= 20
+    if "matplotlib" not in sys.modules:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:
+            plt = types.SimpleNamespace(**{k: (lambda *a, **kw: None) for k in
+                                           ["plot", "xlabel", "ylabel", "title", "savefig"]})
+            mpl = types.ModuleType("matplotlib")
+            mpl.pyplot = plt
+            monkeypatch.setitem(sys.modules, "matplotlib", mpl)
+            monkeypatch.setitem(sys.modules, "matplotlib.pyplot", plt)
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(code, scope)
+    assert scope["coverage"][-1] > 0.5 and scope["steps"][-1] <= 1000

@@ -8,6 +8,7 @@ pub mod bench_record;
 pub mod eval_cmd;
 pub mod experiment_cmd;
 pub mod fmm_cmd;
+pub mod fuzz;
 pub mod grid;
 pub mod merge_cmd;
 pub mod nn_check;

@@ -52,6 +52,9 @@ enum Command {
     /// Lists a dataset's scenes (triangles, size, explorable area); can draw
     /// each from above.
     Scenes(xtask::scenes_cmd::ScenesArgs),
+    /// Feeds every loader mutated inputs (seeded from the bundled files);
+    /// a panic, a slow input or an oversized allocation is a finding.
+    Fuzz(xtask::fuzz::FuzzArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -69,6 +72,7 @@ fn main() -> std::process::ExitCode {
         Command::NnCheck(a) => xtask::nn_check::run(a),
         Command::Probe(a) => xtask::probe_cmd::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
+        Command::Fuzz(a) => xtask::fuzz::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

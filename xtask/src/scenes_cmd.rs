@@ -99,7 +99,12 @@ pub fn run(a: &ScenesArgs) -> Result<()> {
             }
         }
     }
-    println!("\n{} scenes in {} / {}", entries.len(), ds.name, a.split.name());
+    println!(
+        "\n{} scenes in {} / {}",
+        entries.len(),
+        ds.name,
+        a.split.name()
+    );
     if let Some(m) = &a.manifest {
         crate::write_atomic(m, ds.to_json().as_bytes())?;
     }

@@ -470,14 +470,23 @@ pub fn load_houseexpo(path: &Path, opts: &FloorPlanOptions) -> Result<Scene, Sce
     }
     // One solid cell of margin all round.
     let (x0, z0) = (lo[0] - cell, lo[1] - cell);
-    let cols = ((hi[0] - x0) / cell).ceil() as usize + 1;
-    let rows = ((hi[1] - z0) / cell).ceil() as usize + 1;
-    if rows * cols > 64 << 20 {
+    // Sized in floating point first: a far-flung vertex must not overflow
+    // the cell count. At most 16 M cells (a 200 m square at 5 cm), which
+    // also bounds the time a hostile file can take.
+    let (w, d) = ((hi[0] - x0) / cell + 1.0, (hi[1] - z0) / cell + 1.0);
+    if !(w.is_finite() && d.is_finite() && w.ceil() * d.ceil() <= f64::from(16u32 << 20)) {
         return Err(SceneError::parse(
             path,
-            format!("field `verts` spans {rows} x {cols} cells, too large to rasterise"),
+            format!(
+                "field `verts` spans {:.0} x {:.0} m ({:.3e} x {:.3e} cells), too large to rasterise",
+                hi[1] - lo[1],
+                hi[0] - lo[0],
+                d.ceil(),
+                w.ceil()
+            ),
         ));
     }
+    let (cols, rows) = (w.ceil() as usize, d.ceil() as usize);
     let mut solid = vec![true; rows * cols];
     for r in 0..rows {
         for c in 0..cols {

@@ -29,6 +29,59 @@ fn finish(
     Scene::new(path, vertices, triangles, Colors::PerVertex(colors))
 }
 
+/// Refuses a PLY header whose element counts the file cannot hold (every
+/// entry takes at least one byte): the parser would reserve memory for
+/// them before reading any.
+fn check_ply_counts(path: &Path, bytes: &[u8]) -> Result<(), SceneError> {
+    let end = bytes
+        .windows(10)
+        .position(|w| w == b"end_header")
+        .unwrap_or(bytes.len().min(64 << 10));
+    let header = String::from_utf8_lossy(&bytes[..end]);
+    let body = bytes.len() - end;
+    for line in header.lines() {
+        let mut it = line.split_whitespace();
+        if it.next() != Some("element") {
+            continue;
+        }
+        let (name, count) = (it.next().unwrap_or(""), it.next().unwrap_or(""));
+        let n: u128 = count.parse().map_err(|_| {
+            SceneError::parse(
+                path,
+                format!("PLY: element {name}: count {count:?} is not a number"),
+            )
+        })?;
+        if n > body as u128 {
+            return Err(SceneError::parse(
+                path,
+                format!("PLY: element {name} claims {n} entries, more than the file's {body} bytes after the header hold"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Runs a third-party parser over an untrusted file: a panic inside it
+/// (an index out of bounds, an overflow on a malformed file) becomes a
+/// parse error naming the file instead of ending the process.
+fn guarded<T>(
+    path: &Path,
+    format: &str,
+    f: impl FnOnce() -> Result<T, SceneError>,
+) -> Result<T, SceneError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).unwrap_or_else(|p| {
+        let why = p
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| p.downcast_ref::<&str>().copied())
+            .unwrap_or("no message");
+        Err(SceneError::parse(
+            path,
+            format!("{format}: the parser failed on malformed input ({why})"),
+        ))
+    })
+}
+
 fn read(path: &Path) -> Result<Vec<u8>, SceneError> {
     std::fs::read(path).map_err(|cause| SceneError::Io {
         path: path.to_path_buf(),
@@ -48,8 +101,9 @@ pub fn load_obj(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
         ignore_points: true,
         ignore_lines: true,
     };
-    let (models, materials) =
-        tobj::load_obj(path, &opts).map_err(|e| SceneError::parse(path, format!("OBJ: {e}")))?;
+    let (models, materials) = guarded(path, "OBJ", || {
+        tobj::load_obj(path, &opts).map_err(|e| SceneError::parse(path, format!("OBJ: {e}")))
+    })?;
     // A missing or broken MTL file is not fatal: surfaces fall back to grey.
     let materials = materials.unwrap_or_default();
     let mut vertices = Vec::new();
@@ -103,10 +157,13 @@ pub fn load_ply(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
     use ply_rs_bw::ply::{DefaultElement, Property};
 
     let bytes = read(path)?;
+    check_ply_counts(path, &bytes)?;
     let parser = Parser::<DefaultElement>::new();
-    let ply = parser
-        .read_ply(&mut bytes.as_slice())
-        .map_err(|e| SceneError::parse(path, format!("PLY: {e}")))?;
+    let ply = guarded(path, "PLY", || {
+        parser
+            .read_ply(&mut bytes.as_slice())
+            .map_err(|e| SceneError::parse(path, format!("PLY: {e}")))
+    })?;
     let number = |p: Option<&Property>| -> Option<f64> {
         Some(match p? {
             Property::Char(x) => f64::from(*x),
@@ -222,6 +279,12 @@ pub fn load_ply(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
 /// node transforms. Colour per vertex = material base colour x `COLOR_0` x
 /// the base-colour texture sampled at `TEXCOORD_0` (nearest texel).
 pub fn load_gltf(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
+    // The glTF crates validate and read accessors themselves; malformed
+    // files can make them panic, which becomes a parse error here.
+    guarded(path, "glTF", || load_gltf_unguarded(path, up))
+}
+
+fn load_gltf_unguarded(path: &Path, up: UpAxis) -> Result<Scene, SceneError> {
     let bytes = read(path)?;
     let (doc, buffers, images) = if bytes.starts_with(b"glTF") {
         gltf::import_slice(&bytes)

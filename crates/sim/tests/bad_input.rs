@@ -204,3 +204,28 @@ fn unknown_scene_keys_are_named() {
     let ds = Dataset::from_manifest(&p).expect("valid manifest");
     assert_eq!(ds.load(&ds.scenes[0]).expect("generates").name(), "a");
 }
+
+/// What `cargo xtask fuzz` found (`tests/data/fuzz/README.md`): each file
+/// now gives a parse error naming it, with no panic escaping.
+#[test]
+fn fuzz_findings_are_typed_errors() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/fuzz");
+    for (file, needle) in [
+        ("gltf_json_index_out_of_bounds.glb", "glTF"),
+        ("tobj_multiply_overflow.obj", "OBJ"),
+        ("ply_header_count_overflow.ply", "PLY"),
+        ("ply_huge_count_reserves_memory.ply", "claims 4000000000 entries"),
+        (
+            "houseexpo_far_vertex_overflow.json",
+            "too large to rasterise",
+        ),
+    ] {
+        let p = dir.join(file);
+        let r = std::panic::catch_unwind(|| load_scene(&p, &LoadOptions::default()));
+        let e = r
+            .unwrap_or_else(|_| panic!("{file}: a panic escaped the loader"))
+            .expect_err(file);
+        let msg = names_file(&e, &p);
+        assert!(msg.contains(needle), "{file}: {msg}");
+    }
+}

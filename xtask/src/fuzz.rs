@@ -1,0 +1,470 @@
+//! `cargo xtask fuzz TARGET --iterations N`: every loader fed mutated
+//! inputs on the stable toolchain. Seeds are the bundled files (and small
+//! ones written here for formats the repository bundles none of); each
+//! input is a seed put through one to four mutations, byte-level (bit
+//! flips, special bytes, insertions, deletions, duplicated ranges, cuts,
+//! splices with another seed) or, for the text formats, structure-aware
+//! (a number replaced by an extreme one, a line dropped or repeated). Every
+//! input is written to a file with the format's extension and loaded. A
+//! panic, an input that takes more than the time limit, or one that
+//! allocates more than the cap is a finding; the input is kept.
+
+use std::io::Write as _;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use sim::floorplan::FloorPlanOptions;
+use sim::LoadOptions;
+
+use crate::workspace_root;
+
+/// The loaders, by name.
+pub const TARGETS: &[&str] = &[
+    "glb",
+    "obj",
+    "ply",
+    "ros-yaml",
+    "ros-image",
+    "houseexpo",
+    "pointnav",
+    "checkpoint",
+    "toml",
+];
+
+/// Arguments of `cargo xtask fuzz`.
+#[derive(clap::Args, Debug)]
+pub struct FuzzArgs {
+    /// Loader: glb, obj, ply, ros-yaml, ros-image, houseexpo, pointnav,
+    /// checkpoint, toml, or all.
+    pub target: String,
+    /// Inputs per loader.
+    #[arg(long, default_value_t = 100_000)]
+    pub iterations: u64,
+    /// Seed of the mutations.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// An input slower than this is a finding, seconds.
+    #[arg(long, default_value_t = 1.0)]
+    pub time_limit: f64,
+    /// Folder for the findings' inputs.
+    #[arg(long, default_value = "target/fuzz")]
+    pub out: PathBuf,
+}
+
+/// What one loader's run found.
+#[derive(Debug, Default)]
+pub struct FuzzReport {
+    /// The loader.
+    pub target: String,
+    /// Inputs tried.
+    pub inputs: u64,
+    /// Inputs the loader accepted.
+    pub accepted: u64,
+    /// Inputs it refused with an error.
+    pub refused: u64,
+    /// Panics, with the message and the file holding the input.
+    pub panics: Vec<(String, PathBuf)>,
+    /// Inputs over the time limit, with their time and file.
+    pub slow: Vec<(Duration, PathBuf)>,
+    /// The slowest input, seconds.
+    pub slowest: f64,
+}
+
+/// SplitMix64, the mutations' random source.
+struct Rng(u64);
+
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    fn below(&mut self, n: usize) -> usize {
+        (self.next() % n.max(1) as u64) as usize
+    }
+}
+
+const NUMBERS: &[&str] = &[
+    "0",
+    "-1",
+    "1e308",
+    "-1e308",
+    "1e-320",
+    "NaN",
+    "inf",
+    "99999999999",
+    "4294967296",
+    "-2147483649",
+    "0.0000001",
+    "184467440737095516150",
+];
+
+/// One mutation of `data` (`text`: the format is text, so structure-aware
+/// mutations apply too).
+fn mutate(rng: &mut Rng, data: &mut Vec<u8>, seeds: &[Vec<u8>], text: bool) {
+    let n = data.len();
+    let kinds = if text { 10 } else { 7 };
+    match rng.below(kinds) {
+        0 if n > 0 => {
+            let i = rng.below(n);
+            data[i] ^= 1 << rng.below(8);
+        }
+        1 if n > 0 => {
+            let i = rng.below(n);
+            data[i] = [0u8, 1, 0x7f, 0x80, 0xff, b'"', b'{', b'-'][rng.below(8)];
+        }
+        2 => {
+            let i = rng.below(n + 1);
+            let k = 1 + rng.below(16);
+            let bytes: Vec<u8> = (0..k).map(|_| rng.next() as u8).collect();
+            data.splice(i..i, bytes);
+        }
+        3 if n > 0 => {
+            let i = rng.below(n);
+            let k = 1 + rng.below((n - i).min(64));
+            data.drain(i..i + k);
+        }
+        4 if n > 0 => {
+            let i = rng.below(n);
+            let k = 1 + rng.below((n - i).min(256));
+            let copy = data[i..i + k].to_vec();
+            let at = rng.below(n + 1);
+            data.splice(at..at, copy);
+        }
+        5 if n > 0 => data.truncate(rng.below(n)),
+        6 if !seeds.is_empty() => {
+            let other = &seeds[rng.below(seeds.len())];
+            let i = rng.below(n + 1);
+            let j = rng.below(other.len() + 1);
+            data.truncate(i);
+            data.extend_from_slice(&other[j..]);
+        }
+        7 | 8 => {
+            // A number token replaced by an extreme one.
+            let starts: Vec<usize> = (0..n)
+                .filter(|&i| {
+                    data[i].is_ascii_digit() && (i == 0 || !data[i - 1].is_ascii_alphanumeric())
+                })
+                .collect();
+            if let Some(&s) = starts.get(rng.below(starts.len())) {
+                let mut e = s;
+                while e < n && (data[e].is_ascii_digit() || matches!(data[e], b'.' | b'e' | b'-')) {
+                    e += 1;
+                }
+                let v = NUMBERS[rng.below(NUMBERS.len())].as_bytes().to_vec();
+                data.splice(s..e, v);
+            }
+        }
+        9 => {
+            // A line dropped or repeated.
+            let lines: Vec<usize> = std::iter::once(0)
+                .chain((0..n).filter(|&i| data[i] == b'\n').map(|i| i + 1))
+                .collect();
+            let a = lines[rng.below(lines.len())];
+            let b = data[a..]
+                .iter()
+                .position(|&c| c == b'\n')
+                .map_or(n, |p| a + p + 1);
+            if rng.below(2) == 0 {
+                data.drain(a..b);
+            } else {
+                let copy = data[a..b].to_vec();
+                data.splice(b..b, copy);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// The seeds of a loader, and whether its format is text.
+fn seeds(target: &str) -> Result<(Vec<Vec<u8>>, bool)> {
+    let data = workspace_root().join("data/scenes");
+    let read = |p: PathBuf| std::fs::read(&p).with_context(|| format!("seed {}", p.display()));
+    Ok(match target {
+        "glb" => (vec![read(data.join("meshes/simple_room.glb"))?], false),
+        "obj" => (
+            vec![b"# a box\nmtllib box.mtl\nv 0 0 0\nv 2 0 0\nv 2 0 2\nv 0 0 2\nv 0 2 0\nv 2 2 0\nvn 0 1 0\nvt 0 0\nusemtl wall\nf 1 2 3\nf 1 3 4\nf 1/1/1 2/1/1 6/1/1\nf 1 6 5\n".to_vec()],
+            true,
+        ),
+        "ply" => (
+            vec![
+                b"ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement face 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0 255 0 0\n2 0 0 0 255 0\n2 0 2 0 0 255\n0 2 2 9 9 9\n3 0 1 2\n3 0 2 3\n".to_vec(),
+                ply_binary(),
+            ],
+            true,
+        ),
+        "ros-yaml" => (
+            vec![
+                read(data.join("ros/building_31.yaml"))?,
+                read(data.join("ros/3_1_16_localization.yaml"))?,
+            ],
+            true,
+        ),
+        "ros-image" => (vec![read(data.join("ros/building_31.png"))?], false),
+        "houseexpo" => {
+            let mut v = Vec::new();
+            for e in std::fs::read_dir(data.join("houseexpo"))?.flatten().take(4) {
+                if e.path().extension().is_some_and(|x| x == "json") {
+                    v.push(read(e.path())?);
+                }
+            }
+            (v, true)
+        }
+        "pointnav" => (
+            vec![br#"{"episodes": [{"episode_id": "0", "scene_id": "gibson/Adrian.glb", "start_position": [1.5, 0.1, -2.0], "start_rotation": [0, 0.7071, 0, 0.7071]}, {"episode_id": "1", "scene_id": "mp3d/x.glb", "start_position": [0, 0, 0], "start_rotation": [0, 0, 0, 1]}]}"#.to_vec()],
+            true,
+        ),
+        "checkpoint" => (checkpoint_seeds()?, false),
+        "toml" => (vec![read(workspace_root().join("configs/train.toml"))?], true),
+        other => bail!("unknown fuzz target {other:?} (known: {}, all)", TARGETS.join(", ")),
+    })
+}
+
+/// A binary little-endian PLY: two triangles.
+fn ply_binary() -> Vec<u8> {
+    let mut v = b"ply\nformat binary_little_endian 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\nelement face 2\nproperty list uchar uint vertex_indices\nend_header\n".to_vec();
+    for p in [[0f32, 0., 0.], [1., 0., 0.], [1., 0., 1.], [0., 1., 1.]] {
+        for x in p {
+            v.extend_from_slice(&x.to_le_bytes());
+        }
+    }
+    for f in [[0u32, 1, 2], [0, 2, 3]] {
+        v.push(3);
+        for i in f {
+            v.extend_from_slice(&i.to_le_bytes());
+        }
+    }
+    v
+}
+
+/// Checkpoints of a tiny option-critic on the fake environment, with and
+/// without their checksum (without, a mutation reaches the parser rather
+/// than the checksum).
+fn checkpoint_seeds() -> Result<Vec<Vec<u8>>> {
+    use agent::fake::{FakeEnv, FakeWorld};
+    use agent::oc::{Method, NetConfig, TrainConfig, Trainer};
+    let cfg = TrainConfig {
+        envs: 1,
+        minibatches: 1,
+        net: NetConfig {
+            map_input: 128,
+            map_channels: [2, 2, 2, 2, 2, 2, 2],
+            map_hidden: 4,
+            rgb: false,
+            trunk: 4,
+            ..NetConfig::default()
+        },
+        ..TrainConfig::default()
+    };
+    let world = FakeWorld::room(128, 60, 90, true, 20);
+    let env = FakeEnv::new(
+        agent::EnvConfig {
+            max_steps: 50,
+            ..Default::default()
+        },
+        world,
+    )?;
+    let t = Trainer::new(cfg, Method::Full, vec![env])?;
+    let bytes = t.checkpoint()?;
+    let n = u64::from_le_bytes(bytes[..8].try_into()?) as usize;
+    let header = String::from_utf8(bytes[8..8 + n].to_vec())?;
+    // The header without the checksum, padded to its length.
+    let plain = match header.find(",\\\"checksum\\\":\\\"") {
+        Some(i) => {
+            let end = i + header[i..].find("\\\"}").context("checksum end")? + 2;
+            let mut h = format!("{}{}", &header[..i], &header[end..]);
+            while h.len() < n {
+                h.push(' ');
+            }
+            let mut v = bytes[..8].to_vec();
+            v.extend_from_slice(h.as_bytes());
+            v.extend_from_slice(&bytes[8 + n..]);
+            v
+        }
+        None => bytes.clone(),
+    };
+    Ok(vec![bytes, plain])
+}
+
+/// Loads one input of `target` from `dir` (the file written there).
+fn load(target: &str, dir: &Path, input: &[u8], second: &[u8]) -> Result<()> {
+    let write = |name: &str, b: &[u8]| -> Result<PathBuf> {
+        let p = dir.join(name);
+        std::fs::write(&p, b)?;
+        Ok(p)
+    };
+    let opts = LoadOptions::default();
+    match target {
+        "glb" => drop(sim::load_scene(&write("in.glb", input)?, &opts)?),
+        "obj" => {
+            write("box.mtl", b"newmtl wall\nKd 0.8 0.7 0.6\n")?;
+            drop(sim::load_scene(&write("in.obj", input)?, &opts)?);
+        }
+        "ply" => drop(sim::load_scene(&write("in.ply", input)?, &opts)?),
+        "ros-yaml" => {
+            // Both bundled yamls name their image; give them one.
+            write("building_31.png", second)?;
+            write("3_1_16_localization.png", second)?;
+            let p = write("in.yaml", input)?;
+            drop(sim::floorplan::load_ros_map(
+                &p,
+                &FloorPlanOptions::default(),
+            )?);
+        }
+        "ros-image" => {
+            write("building_31.png", input)?;
+            let p = write("in.yaml", second)?;
+            drop(sim::floorplan::load_ros_map(
+                &p,
+                &FloorPlanOptions::default(),
+            )?);
+        }
+        "houseexpo" => drop(sim::load_scene(&write("in.json", input)?, &opts)?),
+        "pointnav" => {
+            let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
+            gz.write_all(input)?;
+            let p = write("in.json.gz", &gz.finish()?)?;
+            drop(sim::dataset::load_pointnav(&p)?);
+        }
+        "checkpoint" => {
+            drop(agent::oc::read_checkpoint_meta(input)?);
+            drop(agent::oc::PolicyAgent::from_checkpoint(input)?);
+        }
+        "toml" => {
+            let p = write("in.toml", input)?;
+            crate::train_cmd::resolve_config("paper", agent::oc::Method::Full, Some(&p))?;
+        }
+        other => bail!("unknown fuzz target {other:?}"),
+    }
+    Ok(())
+}
+
+/// Runs `iterations` inputs through `target`'s loader; `alloc_cap` (bytes
+/// asked for by this thread during one input, read with `allocated`) makes
+/// an input over it a finding, where the caller can count allocations.
+///
+/// # Errors
+/// An unknown target or unreadable seeds.
+pub fn fuzz(
+    target: &str,
+    iterations: u64,
+    seed: u64,
+    time_limit: Duration,
+    out: &Path,
+    allocated: Option<(&dyn Fn() -> u64, u64)>,
+) -> Result<FuzzReport> {
+    let (seeds, text) = seeds(target)?;
+    let second = match target {
+        "ros-yaml" => std::fs::read(workspace_root().join("data/scenes/ros/building_31.png"))?,
+        "ros-image" => std::fs::read(workspace_root().join("data/scenes/ros/building_31.yaml"))?,
+        _ => Vec::new(),
+    };
+    let dir = std::env::temp_dir().join(format!("lexo-fuzz-{target}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let mut rng = Rng(seed ^ 0xF022_u64.wrapping_mul(target.len() as u64 + 1));
+    let mut r = FuzzReport {
+        target: target.into(),
+        ..Default::default()
+    };
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let keep = |r: &FuzzReport, input: &[u8], kind: &str| -> Result<PathBuf> {
+        std::fs::create_dir_all(out)?;
+        let p = out.join(format!("{target}-{kind}-{}", r.inputs));
+        std::fs::write(&p, input)?;
+        Ok(p)
+    };
+    for _ in 0..iterations {
+        let mut input = seeds[rng.below(seeds.len())].clone();
+        for _ in 0..1 + rng.below(4) {
+            mutate(&mut rng, &mut input, &seeds, text);
+        }
+        let before = allocated.map(|(f, _)| f());
+        let t = Instant::now();
+        let res = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input, &second)));
+        let dt = t.elapsed();
+        r.inputs += 1;
+        r.slowest = r.slowest.max(dt.as_secs_f64());
+        match res {
+            Ok(Ok(())) => r.accepted += 1,
+            Ok(Err(_)) => r.refused += 1,
+            Err(p) => {
+                let msg = p
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| p.downcast_ref::<&str>().map(|s| (*s).to_string()))
+                    .unwrap_or_default();
+                let f = keep(&r, &input, "panic")?;
+                r.panics.push((msg, f));
+            }
+        }
+        if dt > time_limit {
+            let f = keep(&r, &input, "slow")?;
+            r.slow.push((dt, f));
+        }
+        if let (Some(b), Some((f, cap))) = (before, allocated) {
+            let used = f().saturating_sub(b);
+            if used > cap {
+                let f = keep(&r, &input, "alloc")?;
+                r.panics
+                    .push((format!("allocated {used} bytes (cap {cap})"), f));
+            }
+        }
+    }
+    std::panic::set_hook(hook);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(r)
+}
+
+/// Runs the command.
+pub fn run(a: &FuzzArgs) -> Result<()> {
+    let targets: Vec<&str> = if a.target == "all" {
+        TARGETS.to_vec()
+    } else {
+        vec![a.target.as_str()]
+    };
+    let out = if a.out.is_absolute() {
+        a.out.clone()
+    } else {
+        workspace_root().join(&a.out)
+    };
+    let mut bad = 0;
+    println!(
+        "| loader | inputs | accepted | refused | panics | over {} s | slowest s |",
+        a.time_limit
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for t in targets {
+        let r = fuzz(
+            t,
+            a.iterations,
+            a.seed,
+            Duration::from_secs_f64(a.time_limit),
+            &out,
+            None,
+        )?;
+        println!(
+            "| {} | {} | {} | {} | {} | {} | {:.3} |",
+            r.target,
+            r.inputs,
+            r.accepted,
+            r.refused,
+            r.panics.len(),
+            r.slow.len(),
+            r.slowest
+        );
+        for (m, f) in r.panics.iter().take(5) {
+            eprintln!("  panic: {m} ({})", f.display());
+        }
+        bad += r.panics.len() + r.slow.len();
+    }
+    if bad > 0 {
+        bail!("{bad} findings, inputs kept in {}", out.display());
+    }
+    Ok(())
+}

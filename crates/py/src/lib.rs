@@ -76,6 +76,18 @@ fn parse_split(split: &str) -> PyResult<Split> {
     split.parse::<Split>().map_err(value_err)
 }
 
+/// Runs `f` on a rayon pool of its own, dropped (its threads ended) when
+/// `f` returns. The module never starts rayon's global pool: a process
+/// that forks after using lexo (gymnasium's `AsyncVectorEnv`,
+/// `multiprocessing`) would otherwise leave its children a global pool
+/// whose threads did not survive the fork, and they would hang in it.
+fn on_own_pool<T: Send>(f: impl FnOnce() -> T + Send) -> PyResult<T> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .build()
+        .map_err(|e| value_err(format!("threads: {e}")))?;
+    Ok(pool.install(f))
+}
+
 fn load_assets(
     ds: &Dataset,
     split: Split,
@@ -87,9 +99,8 @@ fn load_assets(
         height_m: spec.height_m,
         step_m: cfg.step_m,
     };
-    Ok(Arc::new(
-        ds.load_assets(split, &fp, cfg.map.cell_m).map_err(scene_err)?,
-    ))
+    let assets = on_own_pool(|| ds.load_assets(split, &fp, cfg.map.cell_m))?;
+    Ok(Arc::new(assets.map_err(scene_err)?))
 }
 
 /// The start an episode's options ask for: an index, or `(x, z, yaw)`.
@@ -706,7 +717,9 @@ fn evaluate(
     let assets = load_assets(&ds, split, &spec, &env_cfg)?;
     let jobs = protocol::jobs(&assets, seed, episodes_per_scene);
     let mut results = py
-        .detach(|| protocol::evaluate(&agent, &ds.name, split, &jobs, env_cfg, &spec))
+        .detach(|| {
+            on_own_pool(|| protocol::evaluate(&agent, &ds.name, split, &jobs, env_cfg, &spec))
+        })?
         .map_err(|e| value_err(e.to_string()))?;
     if let Some(l) = label {
         results.method.clone_from(&l);

@@ -302,3 +302,31 @@ def test_the_example_in_docs_python_md_runs(monkeypatch, tmp_path):
     scope: dict = {}
     exec(code, scope)
     assert scope["coverage"][-1] > 0.5 and scope["steps"][-1] <= 1000
+
+
+def _child_explores(q):
+    env = lexo.ExploreEnv(max_steps=5)
+    env.reset(seed=1)
+    _, r, *_ = env.step(0)
+    q.put(float(r))
+
+
+def test_a_forked_process_can_use_lexo_after_the_parent_did():
+    """gymnasium's AsyncVectorEnv forks by default: lexo's Rust threads must
+    not leave a child hanging (rayon's global pool is never started)."""
+    import multiprocessing as mp
+
+    venv = lexo.ExploreVectorEnv(num_envs=2, max_steps=5)
+    venv.reset(seed=0)
+    venv.step(np.zeros(2, np.int64))
+    lexo.evaluate("frontier", dataset="procgen-small", split="test", episodes_per_scene=1, steps=3)
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=_child_explores, args=(q,))
+    p.start()
+    p.join(timeout=120)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive, "the forked child hung"
+    assert p.exitcode == 0 and q.get(timeout=5) >= 0.0

@@ -12,10 +12,7 @@ use std::sync::Arc;
 
 use agent::protocol::{self, EvalAgent};
 use agent::EnvConfig;
-use numpy::{
-    PyReadonlyArray1, PyReadwriteArray1, PyReadwriteArrayDyn,
-    PyUntypedArrayMethods,
-};
+use numpy::{PyReadonlyArray1, PyReadwriteArray1, PyReadwriteArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -112,7 +109,11 @@ fn parse_start(start: Option<&Bound<'_, PyAny>>) -> PyResult<Option<Start>> {
     if let Ok(k) = s.extract::<i64>() {
         return usize::try_from(k)
             .map(|k| Some(Start::Index(k)))
-            .map_err(|_| value_err(format!("options[\"start\"] = {k}: an index must be at least 0")));
+            .map_err(|_| {
+                value_err(format!(
+                    "options[\"start\"] = {k}: an index must be at least 0"
+                ))
+            });
     }
     if let Ok((x, z, yaw)) = s.extract::<(f32, f32, f32)>() {
         return Ok(Some(Start::Pose(AgentPose { x, z, yaw })));
@@ -243,7 +244,8 @@ impl Env {
 
     /// The environment settings, as JSON.
     fn env_json(&self) -> PyResult<String> {
-        serde_json::to_string(agent::Env::config(self.slot.env())).map_err(|e| value_err(e.to_string()))
+        serde_json::to_string(agent::Env::config(self.slot.env()))
+            .map_err(|e| value_err(e.to_string()))
     }
 
     /// Starts an episode; returns its status.
@@ -303,7 +305,11 @@ impl Env {
         let rgb_s: &mut [u8] = match (&mut rgb, sp.rgb) {
             (Some(r), Some(_)) => slice_mut(r, sp.rgb_len(), "rgb")?,
             (None, None) => &mut [],
-            _ => return Err(value_err("rgb: give an array exactly when the env renders RGB")),
+            _ => {
+                return Err(value_err(
+                    "rgb: give an array exactly when the env renders RGB",
+                ))
+            }
         };
         let out = ObsOut {
             depth: slice_mut(&mut depth, sp.depth_len(), "depth")?,
@@ -413,7 +419,10 @@ impl VecEnv {
     ) -> PyResult<()> {
         let n = self.slots.len();
         if seeds.len() != n {
-            return Err(value_err(format!("{} seeds for {n} environments", seeds.len())));
+            return Err(value_err(format!(
+                "{} seeds for {n} environments",
+                seeds.len()
+            )));
         }
         let start = parse_start(start)?;
         let mut b = Batch::new(n, &self.slots[0].spec(), depth, rgb, map, pose, heading)?;
@@ -421,7 +430,10 @@ impl VecEnv {
             .as_slice_mut()
             .map_err(|_| value_err("coverage: the array must be C-contiguous"))?;
         if cov.len() != n {
-            return Err(value_err(format!("coverage: {} values, expected {n}", cov.len())));
+            return Err(value_err(format!(
+                "coverage: {} values, expected {n}",
+                cov.len()
+            )));
         }
         let rows = b.rows(n)?;
         let slots = &mut self.slots;
@@ -472,7 +484,10 @@ impl VecEnv {
             .as_slice()
             .map_err(|_| value_err("actions: the array must be C-contiguous"))?;
         if acts.len() != n {
-            return Err(value_err(format!("{} actions for {n} environments", acts.len())));
+            return Err(value_err(format!(
+                "{} actions for {n} environments",
+                acts.len()
+            )));
         }
         let mut b = Batch::new(n, &self.slots[0].spec(), depth, rgb, map, pose, heading)?;
         let rows = b.rows(n)?;
@@ -480,26 +495,47 @@ impl VecEnv {
             if a.len() == n {
                 Ok(())
             } else {
-                Err(value_err(format!("{what}: {} values, expected {n}", a.len())))
+                Err(value_err(format!(
+                    "{what}: {} values, expected {n}",
+                    a.len()
+                )))
             }
         };
         per(&mut reward, "reward")?;
         per(&mut coverage, "coverage")?;
-        for (a, what) in [(&terminated, "terminated"), (&truncated, "truncated"), (&was_reset, "was_reset")] {
+        for (a, what) in [
+            (&terminated, "terminated"),
+            (&truncated, "truncated"),
+            (&was_reset, "was_reset"),
+        ] {
             if a.len() != n {
-                return Err(value_err(format!("{what}: {} values, expected {n}", a.len())));
+                return Err(value_err(format!(
+                    "{what}: {} values, expected {n}",
+                    a.len()
+                )));
             }
         }
         if steps.len() != n {
-            return Err(value_err(format!("steps: {} values, expected {n}", steps.len())));
+            return Err(value_err(format!(
+                "steps: {} values, expected {n}",
+                steps.len()
+            )));
         }
         let contiguous = |what: &str| value_err(format!("{what}: the array must be C-contiguous"));
         let rw = reward.as_slice_mut().map_err(|_| contiguous("reward"))?;
-        let te = terminated.as_slice_mut().map_err(|_| contiguous("terminated"))?;
-        let tr = truncated.as_slice_mut().map_err(|_| contiguous("truncated"))?;
-        let cv = coverage.as_slice_mut().map_err(|_| contiguous("coverage"))?;
+        let te = terminated
+            .as_slice_mut()
+            .map_err(|_| contiguous("terminated"))?;
+        let tr = truncated
+            .as_slice_mut()
+            .map_err(|_| contiguous("truncated"))?;
+        let cv = coverage
+            .as_slice_mut()
+            .map_err(|_| contiguous("coverage"))?;
         let st = steps.as_slice_mut().map_err(|_| contiguous("steps"))?;
-        let wr = was_reset.as_slice_mut().map_err(|_| contiguous("was_reset"))?;
+        let wr = was_reset
+            .as_slice_mut()
+            .map_err(|_| contiguous("was_reset"))?;
         let slots = &mut self.slots;
         let needs = &mut self.needs_reset;
         py.detach(|| {
@@ -546,8 +582,18 @@ impl VecEnv {
             let t = std::time::Instant::now();
             let mut state = seed;
             for _ in 0..steps {
-                let acts: Vec<i64> = (0..n).map(|_| (slot::splitmix(&mut state) % 3) as i64).collect();
-                let rows = obs_rows(n, &sp, &mut depth, &mut rgb, &mut map, &mut pose, &mut heading);
+                let acts: Vec<i64> = (0..n)
+                    .map(|_| (slot::splitmix(&mut state) % 3) as i64)
+                    .collect();
+                let rows = obs_rows(
+                    n,
+                    &sp,
+                    &mut depth,
+                    &mut rgb,
+                    &mut map,
+                    &mut pose,
+                    &mut heading,
+                );
                 pool.install(|| {
                     slots
                         .par_iter_mut()
@@ -638,7 +684,9 @@ impl<'py> Batch<'py> {
         heading: PyReadwriteArrayDyn<'py, f32>,
     ) -> PyResult<Batch<'py>> {
         if rgb.is_some() != spec.rgb.is_some() {
-            return Err(value_err("rgb: give an array exactly when the env renders RGB"));
+            return Err(value_err(
+                "rgb: give an array exactly when the env renders RGB",
+            ));
         }
         let _ = n;
         Ok(Batch {

@@ -166,7 +166,10 @@ impl Slot {
 
     /// Names of the scenes episodes are drawn from.
     pub fn scene_names(&self) -> Vec<String> {
-        self.assets.iter().map(|a| a.scene.name().to_string()).collect()
+        self.assets
+            .iter()
+            .map(|a| a.scene.name().to_string())
+            .collect()
     }
 
     /// The current episode: scene name, start index (`None` for a pose
@@ -259,12 +262,20 @@ impl Slot {
     /// `goal` (map rows and columns scaled to `[-1, 1]`, snapped to the
     /// nearest frontier), option 1 turns by `angle` radians (at most a
     /// full turn either way; positive turns left).
-    pub fn macro_step(&mut self, option: i64, goal: [f32; 2], angle: f32) -> Result<MacroOut, String> {
+    pub fn macro_step(
+        &mut self,
+        option: i64,
+        goal: [f32; 2],
+        angle: f32,
+    ) -> Result<MacroOut, String> {
         self.check_started()?;
         let tau = std::f32::consts::TAU;
         let a = match option {
             0 => {
-                if !goal.iter().all(|g| g.is_finite() && (-1.0..=1.0).contains(g)) {
+                if !goal
+                    .iter()
+                    .all(|g| g.is_finite() && (-1.0..=1.0).contains(g))
+                {
                     return Err(format!("goal {goal:?}: both values must be in [-1, 1]"));
                 }
                 vec![goal[0], goal[1]]
@@ -282,9 +293,9 @@ impl Slot {
             }
         };
         let mut collided = false;
-        let o = self
-            .runner
-            .run(&mut self.env, option as usize, &a, |_, r| collided |= r.info.collided);
+        let o = self.runner.run(&mut self.env, option as usize, &a, |_, r| {
+            collided |= r.info.collided
+        });
         Ok(MacroOut {
             step: self.status(o.reward(), collided),
             atomic_steps: o.steps(),

@@ -214,7 +214,10 @@ fn fuzz_findings_are_typed_errors() {
         ("gltf_json_index_out_of_bounds.glb", "glTF"),
         ("tobj_multiply_overflow.obj", "OBJ"),
         ("ply_header_count_overflow.ply", "PLY"),
-        ("ply_huge_count_reserves_memory.ply", "claims 4000000000 entries"),
+        (
+            "ply_huge_count_reserves_memory.ply",
+            "claims 4000000000 entries",
+        ),
         (
             "houseexpo_far_vertex_overflow.json",
             "too large to rasterise",

@@ -122,7 +122,7 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
 
 fn episode_path(out: &Path, scene: &str, index: usize) -> PathBuf {
     out.join("episodes")
-        .join(format!("{scene}-{index:03}.json"))
+        .join(protocol::episode_file(scene, index))
 }
 
 /// Makes `out` ready for an evaluation: a folder that holds one already

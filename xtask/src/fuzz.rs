@@ -16,6 +16,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use sim::floorplan::FloorPlanOptions;
+use sim::procgen::SplitMix64;
 use sim::LoadOptions;
 
 use crate::workspace_root;
@@ -72,21 +73,9 @@ pub struct FuzzReport {
     pub slowest: f64,
 }
 
-/// SplitMix64, the mutations' random source.
-struct Rng(u64);
-
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    fn below(&mut self, n: usize) -> usize {
-        (self.next() % n.max(1) as u64) as usize
-    }
+/// A uniform index below `n` (0 for an empty range).
+fn below(rng: &mut SplitMix64, n: usize) -> usize {
+    (rng.next_u64() % n.max(1) as u64) as usize
 }
 
 const NUMBERS: &[&str] = &[
@@ -106,41 +95,41 @@ const NUMBERS: &[&str] = &[
 
 /// One mutation of `data` (`text`: the format is text, so structure-aware
 /// mutations apply too).
-fn mutate(rng: &mut Rng, data: &mut Vec<u8>, seeds: &[Vec<u8>], text: bool) {
+fn mutate(rng: &mut SplitMix64, data: &mut Vec<u8>, seeds: &[Vec<u8>], text: bool) {
     let n = data.len();
     let kinds = if text { 10 } else { 7 };
-    match rng.below(kinds) {
+    match below(rng, kinds) {
         0 if n > 0 => {
-            let i = rng.below(n);
-            data[i] ^= 1 << rng.below(8);
+            let i = below(rng, n);
+            data[i] ^= 1 << below(rng, 8);
         }
         1 if n > 0 => {
-            let i = rng.below(n);
-            data[i] = [0u8, 1, 0x7f, 0x80, 0xff, b'"', b'{', b'-'][rng.below(8)];
+            let i = below(rng, n);
+            data[i] = [0u8, 1, 0x7f, 0x80, 0xff, b'"', b'{', b'-'][below(rng, 8)];
         }
         2 => {
-            let i = rng.below(n + 1);
-            let k = 1 + rng.below(16);
-            let bytes: Vec<u8> = (0..k).map(|_| rng.next() as u8).collect();
+            let i = below(rng, n + 1);
+            let k = 1 + below(rng, 16);
+            let bytes: Vec<u8> = (0..k).map(|_| rng.next_u64() as u8).collect();
             data.splice(i..i, bytes);
         }
         3 if n > 0 => {
-            let i = rng.below(n);
-            let k = 1 + rng.below((n - i).min(64));
+            let i = below(rng, n);
+            let k = 1 + below(rng, (n - i).min(64));
             data.drain(i..i + k);
         }
         4 if n > 0 => {
-            let i = rng.below(n);
-            let k = 1 + rng.below((n - i).min(256));
+            let i = below(rng, n);
+            let k = 1 + below(rng, (n - i).min(256));
             let copy = data[i..i + k].to_vec();
-            let at = rng.below(n + 1);
+            let at = below(rng, n + 1);
             data.splice(at..at, copy);
         }
-        5 if n > 0 => data.truncate(rng.below(n)),
+        5 if n > 0 => data.truncate(below(rng, n)),
         6 if !seeds.is_empty() => {
-            let other = &seeds[rng.below(seeds.len())];
-            let i = rng.below(n + 1);
-            let j = rng.below(other.len() + 1);
+            let other = &seeds[below(rng, seeds.len())];
+            let i = below(rng, n + 1);
+            let j = below(rng, other.len() + 1);
             data.truncate(i);
             data.extend_from_slice(&other[j..]);
         }
@@ -151,12 +140,12 @@ fn mutate(rng: &mut Rng, data: &mut Vec<u8>, seeds: &[Vec<u8>], text: bool) {
                     data[i].is_ascii_digit() && (i == 0 || !data[i - 1].is_ascii_alphanumeric())
                 })
                 .collect();
-            if let Some(&s) = starts.get(rng.below(starts.len())) {
+            if let Some(&s) = starts.get(below(rng, starts.len())) {
                 let mut e = s;
                 while e < n && (data[e].is_ascii_digit() || matches!(data[e], b'.' | b'e' | b'-')) {
                     e += 1;
                 }
-                let v = NUMBERS[rng.below(NUMBERS.len())].as_bytes().to_vec();
+                let v = NUMBERS[below(rng, NUMBERS.len())].as_bytes().to_vec();
                 data.splice(s..e, v);
             }
         }
@@ -165,12 +154,12 @@ fn mutate(rng: &mut Rng, data: &mut Vec<u8>, seeds: &[Vec<u8>], text: bool) {
             let lines: Vec<usize> = std::iter::once(0)
                 .chain((0..n).filter(|&i| data[i] == b'\n').map(|i| i + 1))
                 .collect();
-            let a = lines[rng.below(lines.len())];
+            let a = lines[below(rng, lines.len())];
             let b = data[a..]
                 .iter()
                 .position(|&c| c == b'\n')
                 .map_or(n, |p| a + p + 1);
-            if rng.below(2) == 0 {
+            if below(rng, 2) == 0 {
                 data.drain(a..b);
             } else {
                 let copy = data[a..b].to_vec();
@@ -291,8 +280,29 @@ fn checkpoint_seeds() -> Result<Vec<Vec<u8>>> {
     Ok(vec![bytes, plain])
 }
 
-/// Loads one input of `target` from `dir` (the file written there).
-fn load(target: &str, dir: &Path, input: &[u8], second: &[u8]) -> Result<()> {
+/// The files beside a target's input that stay the same for every input,
+/// written once: an OBJ's material library, a ROS map's image (for the
+/// yaml target) or its yaml (for the image target).
+fn companions(target: &str) -> Result<Vec<(&'static str, Vec<u8>)>> {
+    let ros = workspace_root().join("data/scenes/ros");
+    Ok(match target {
+        "obj" => vec![("box.mtl", b"newmtl wall\nKd 0.8 0.7 0.6\n".to_vec())],
+        "ros-yaml" => {
+            // Both bundled yamls name their image; give them one.
+            let png = std::fs::read(ros.join("building_31.png"))?;
+            vec![
+                ("building_31.png", png.clone()),
+                ("3_1_16_localization.png", png),
+            ]
+        }
+        "ros-image" => vec![("in.yaml", std::fs::read(ros.join("building_31.yaml"))?)],
+        _ => Vec::new(),
+    })
+}
+
+/// Loads one input of `target`, written into `dir` beside its
+/// [`companions`].
+fn load(target: &str, dir: &Path, input: &[u8]) -> Result<()> {
     let write = |name: &str, b: &[u8]| -> Result<PathBuf> {
         let p = dir.join(name);
         std::fs::write(&p, b)?;
@@ -301,15 +311,9 @@ fn load(target: &str, dir: &Path, input: &[u8], second: &[u8]) -> Result<()> {
     let opts = LoadOptions::default();
     match target {
         "glb" => drop(sim::load_scene(&write("in.glb", input)?, &opts)?),
-        "obj" => {
-            write("box.mtl", b"newmtl wall\nKd 0.8 0.7 0.6\n")?;
-            drop(sim::load_scene(&write("in.obj", input)?, &opts)?);
-        }
+        "obj" => drop(sim::load_scene(&write("in.obj", input)?, &opts)?),
         "ply" => drop(sim::load_scene(&write("in.ply", input)?, &opts)?),
         "ros-yaml" => {
-            // Both bundled yamls name their image; give them one.
-            write("building_31.png", second)?;
-            write("3_1_16_localization.png", second)?;
             let p = write("in.yaml", input)?;
             drop(sim::floorplan::load_ros_map(
                 &p,
@@ -318,7 +322,7 @@ fn load(target: &str, dir: &Path, input: &[u8], second: &[u8]) -> Result<()> {
         }
         "ros-image" => {
             write("building_31.png", input)?;
-            let p = write("in.yaml", second)?;
+            let p = dir.join("in.yaml");
             drop(sim::floorplan::load_ros_map(
                 &p,
                 &FloorPlanOptions::default(),
@@ -331,10 +335,8 @@ fn load(target: &str, dir: &Path, input: &[u8], second: &[u8]) -> Result<()> {
             let p = write("in.json.gz", &gz.finish()?)?;
             drop(sim::dataset::load_pointnav(&p)?);
         }
-        "checkpoint" => {
-            drop(agent::oc::read_checkpoint_meta(input)?);
-            drop(agent::oc::PolicyAgent::from_checkpoint(input)?);
-        }
+        // Verifies and parses the header, then the tensors.
+        "checkpoint" => drop(agent::oc::PolicyAgent::from_checkpoint(input)?),
         "toml" => {
             let p = write("in.toml", input)?;
             crate::train_cmd::resolve_config("paper", agent::oc::Method::Full, Some(&p))?;
@@ -359,14 +361,12 @@ pub fn fuzz(
     allocated: Option<(&dyn Fn() -> u64, u64)>,
 ) -> Result<FuzzReport> {
     let (seeds, text) = seeds(target)?;
-    let second = match target {
-        "ros-yaml" => std::fs::read(workspace_root().join("data/scenes/ros/building_31.png"))?,
-        "ros-image" => std::fs::read(workspace_root().join("data/scenes/ros/building_31.yaml"))?,
-        _ => Vec::new(),
-    };
     let dir = std::env::temp_dir().join(format!("lexo-fuzz-{target}-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
-    let mut rng = Rng(seed ^ 0xF022_u64.wrapping_mul(target.len() as u64 + 1));
+    for (name, bytes) in companions(target)? {
+        std::fs::write(dir.join(name), bytes)?;
+    }
+    let mut rng = SplitMix64::new(seed ^ 0xF022_u64.wrapping_mul(target.len() as u64 + 1));
     let mut r = FuzzReport {
         target: target.into(),
         ..Default::default()
@@ -380,13 +380,13 @@ pub fn fuzz(
         Ok(p)
     };
     for _ in 0..iterations {
-        let mut input = seeds[rng.below(seeds.len())].clone();
-        for _ in 0..1 + rng.below(4) {
+        let mut input = seeds[below(&mut rng, seeds.len())].clone();
+        for _ in 0..1 + below(&mut rng, 4) {
             mutate(&mut rng, &mut input, &seeds, text);
         }
         let before = allocated.map(|(f, _)| f());
         let t = Instant::now();
-        let res = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input, &second)));
+        let res = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input)));
         let dt = t.elapsed();
         r.inputs += 1;
         r.slowest = r.slowest.max(dt.as_secs_f64());

@@ -396,6 +396,12 @@ pub fn run_episode(
     Ok(rec.finish(&info, env.map(), env_cfg.max_steps))
 }
 
+/// The file an evaluation writes an episode's record to, under its
+/// `episodes/` folder: `SCENE-III.json`.
+pub fn episode_file(scene: &str, index: usize) -> String {
+    format!("{scene}-{index:03}.json")
+}
+
 /// Runs every job in parallel and gathers the results.
 ///
 /// # Errors

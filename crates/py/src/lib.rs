@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use agent::protocol::{self, EvalAgent};
 use agent::EnvConfig;
-use numpy::{PyReadonlyArray1, PyReadwriteArray1, PyReadwriteArrayDyn, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArray1, PyReadwriteArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -413,7 +413,7 @@ impl VecEnv {
         map: PyReadwriteArrayDyn<'_, u8>,
         pose: PyReadwriteArrayDyn<'_, f32>,
         heading: PyReadwriteArrayDyn<'_, f32>,
-        mut coverage: PyReadwriteArray1<'_, f64>,
+        mut coverage: PyReadwriteArrayDyn<'_, f64>,
         scene: Option<&str>,
         start: Option<&Bound<'_, PyAny>>,
     ) -> PyResult<()> {
@@ -425,16 +425,8 @@ impl VecEnv {
             )));
         }
         let start = parse_start(start)?;
-        let mut b = Batch::new(n, &self.slots[0].spec(), depth, rgb, map, pose, heading)?;
-        let cov = coverage
-            .as_slice_mut()
-            .map_err(|_| value_err("coverage: the array must be C-contiguous"))?;
-        if cov.len() != n {
-            return Err(value_err(format!(
-                "coverage: {} values, expected {n}",
-                cov.len()
-            )));
-        }
+        let mut b = Batch::new(&self.slots[0].spec(), depth, rgb, map, pose, heading)?;
+        let cov = slice_mut(&mut coverage, n, "coverage")?;
         let rows = b.rows(n)?;
         let slots = &mut self.slots;
         let needs = &mut self.needs_reset;
@@ -472,12 +464,12 @@ impl VecEnv {
         map: PyReadwriteArrayDyn<'_, u8>,
         pose: PyReadwriteArrayDyn<'_, f32>,
         heading: PyReadwriteArrayDyn<'_, f32>,
-        mut reward: PyReadwriteArray1<'_, f64>,
-        mut terminated: PyReadwriteArray1<'_, bool>,
-        mut truncated: PyReadwriteArray1<'_, bool>,
-        mut coverage: PyReadwriteArray1<'_, f64>,
-        mut steps: PyReadwriteArray1<'_, i64>,
-        mut was_reset: PyReadwriteArray1<'_, bool>,
+        mut reward: PyReadwriteArrayDyn<'_, f64>,
+        mut terminated: PyReadwriteArrayDyn<'_, bool>,
+        mut truncated: PyReadwriteArrayDyn<'_, bool>,
+        mut coverage: PyReadwriteArrayDyn<'_, f64>,
+        mut steps: PyReadwriteArrayDyn<'_, i64>,
+        mut was_reset: PyReadwriteArrayDyn<'_, bool>,
     ) -> PyResult<()> {
         let n = self.slots.len();
         let acts = actions
@@ -489,53 +481,14 @@ impl VecEnv {
                 acts.len()
             )));
         }
-        let mut b = Batch::new(n, &self.slots[0].spec(), depth, rgb, map, pose, heading)?;
+        let mut b = Batch::new(&self.slots[0].spec(), depth, rgb, map, pose, heading)?;
         let rows = b.rows(n)?;
-        let per = |a: &mut PyReadwriteArray1<'_, f64>, what: &str| -> PyResult<()> {
-            if a.len() == n {
-                Ok(())
-            } else {
-                Err(value_err(format!(
-                    "{what}: {} values, expected {n}",
-                    a.len()
-                )))
-            }
-        };
-        per(&mut reward, "reward")?;
-        per(&mut coverage, "coverage")?;
-        for (a, what) in [
-            (&terminated, "terminated"),
-            (&truncated, "truncated"),
-            (&was_reset, "was_reset"),
-        ] {
-            if a.len() != n {
-                return Err(value_err(format!(
-                    "{what}: {} values, expected {n}",
-                    a.len()
-                )));
-            }
-        }
-        if steps.len() != n {
-            return Err(value_err(format!(
-                "steps: {} values, expected {n}",
-                steps.len()
-            )));
-        }
-        let contiguous = |what: &str| value_err(format!("{what}: the array must be C-contiguous"));
-        let rw = reward.as_slice_mut().map_err(|_| contiguous("reward"))?;
-        let te = terminated
-            .as_slice_mut()
-            .map_err(|_| contiguous("terminated"))?;
-        let tr = truncated
-            .as_slice_mut()
-            .map_err(|_| contiguous("truncated"))?;
-        let cv = coverage
-            .as_slice_mut()
-            .map_err(|_| contiguous("coverage"))?;
-        let st = steps.as_slice_mut().map_err(|_| contiguous("steps"))?;
-        let wr = was_reset
-            .as_slice_mut()
-            .map_err(|_| contiguous("was_reset"))?;
+        let rw = slice_mut(&mut reward, n, "reward")?;
+        let te = slice_mut(&mut terminated, n, "terminated")?;
+        let tr = slice_mut(&mut truncated, n, "truncated")?;
+        let cv = slice_mut(&mut coverage, n, "coverage")?;
+        let st = slice_mut(&mut steps, n, "steps")?;
+        let wr = slice_mut(&mut was_reset, n, "was_reset")?;
         let slots = &mut self.slots;
         let needs = &mut self.needs_reset;
         py.detach(|| {
@@ -580,11 +533,9 @@ impl VecEnv {
         let pool = &self.pool;
         py.detach(|| {
             let t = std::time::Instant::now();
-            let mut state = seed;
+            let mut rng = sim::procgen::SplitMix64::new(seed);
             for _ in 0..steps {
-                let acts: Vec<i64> = (0..n)
-                    .map(|_| (slot::splitmix(&mut state) % 3) as i64)
-                    .collect();
+                let acts: Vec<i64> = (0..n).map(|_| (rng.next_u64() % 3) as i64).collect();
                 let rows = obs_rows(
                     n,
                     &sp,
@@ -675,7 +626,6 @@ struct Batch<'py> {
 
 impl<'py> Batch<'py> {
     fn new(
-        n: usize,
         spec: &ObsSpec,
         depth: PyReadwriteArrayDyn<'py, f32>,
         rgb: Option<PyReadwriteArrayDyn<'py, u8>>,
@@ -688,7 +638,6 @@ impl<'py> Batch<'py> {
                 "rgb: give an array exactly when the env renders RGB",
             ));
         }
-        let _ = n;
         Ok(Batch {
             depth,
             rgb,
@@ -781,7 +730,7 @@ fn evaluate(
         let eps = dir.join("episodes");
         std::fs::create_dir_all(&eps).map_err(|e| io(e, &eps))?;
         for e in &results.episodes {
-            let p = eps.join(format!("{}-{:03}.json", e.scene, e.index));
+            let p = eps.join(protocol::episode_file(&e.scene, e.index));
             let bytes = serde_json::to_vec(e).map_err(|e| value_err(e.to_string()))?;
             std::fs::write(&p, bytes).map_err(|e| io(e, &p))?;
         }
@@ -828,13 +777,7 @@ fn rust_rollout(
         .map_err(|e| value_err(e.to_string()))?;
         let mut out = Vec::with_capacity(actions.len());
         for a in actions {
-            let act = match a {
-                0 => sim::Action::MoveForward,
-                1 => sim::Action::TurnLeft,
-                2 => sim::Action::TurnRight,
-                other => return Err(value_err(format!("action {other}"))),
-            };
-            let r = env.step(act);
+            let r = env.step(slot::atomic_action(a).map_err(value_err)?);
             let p = r.obs.pose;
             out.push((r.obs.coverage.ratio, p.x, p.z, p.yaw));
         }

@@ -8,6 +8,7 @@ use std::sync::Arc;
 use agent::oc::{Method, OptionRunner, Snap};
 use agent::{Env, EnvConfig, Episode, ExploreEnv, MacroConfig};
 use mapping::Pool;
+use sim::procgen::SplitMix64;
 use sim::{Action, AgentPose, SceneAsset};
 
 /// What an observation holds, and at which sizes.
@@ -115,7 +116,7 @@ pub struct Slot {
     /// The start index and seed of the current episode.
     start: (usize, u64),
     /// Seed stream for resets without a seed.
-    next_seed: u64,
+    seeds: SplitMix64,
     started: bool,
 }
 
@@ -154,7 +155,7 @@ impl Slot {
             pool: vec![0.0; spec.map_len()],
             scene: 0,
             start: (0, 0),
-            next_seed: 0,
+            seeds: SplitMix64::new(0),
             started: false,
         })
     }
@@ -194,9 +195,8 @@ impl Slot {
         scene: Option<&str>,
         start: Option<Start>,
     ) -> Result<StepOut, String> {
-        let seed = seed.unwrap_or_else(|| splitmix(&mut self.next_seed));
-        self.next_seed = seed ^ 0xA076_1D64_78BD_642F;
-        let mut draw = seed;
+        let seed = seed.unwrap_or_else(|| self.seeds.next_u64());
+        self.seeds = SplitMix64::new(seed ^ 0xA076_1D64_78BD_642F);
         let scene = match scene {
             Some(name) => self
                 .assets
@@ -209,7 +209,7 @@ impl Slot {
                         preview(&self.scene_names())
                     )
                 })?,
-            None => (splitmix(&mut draw) % self.assets.len() as u64) as usize,
+            None => (SplitMix64::new(seed).next_u64() % self.assets.len() as u64) as usize,
         };
         let asset = self.assets[scene].clone();
         let (index, pose) = match start.unwrap_or(Start::Index(0)) {
@@ -244,17 +244,7 @@ impl Slot {
     /// One atomic step: 0 forward, 1 left, 2 right.
     pub fn step(&mut self, action: i64) -> Result<StepOut, String> {
         self.check_started()?;
-        let a = match action {
-            0 => Action::MoveForward,
-            1 => Action::TurnLeft,
-            2 => Action::TurnRight,
-            other => {
-                return Err(format!(
-                    "action {other}: expected 0 (forward), 1 (left) or 2 (right)"
-                ))
-            }
-        };
-        let r = self.env.step(a);
+        let r = self.env.step(atomic_action(action)?);
         Ok(self.status(r.reward, r.info.collided))
     }
 
@@ -345,13 +335,16 @@ impl Slot {
     }
 }
 
-/// SplitMix64's next value of `state`.
-pub fn splitmix(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
+/// The atomic action of its number: 0 forward, 1 left, 2 right.
+pub fn atomic_action(action: i64) -> Result<Action, String> {
+    match action {
+        0 => Ok(Action::MoveForward),
+        1 => Ok(Action::TurnLeft),
+        2 => Ok(Action::TurnRight),
+        other => Err(format!(
+            "action {other}: expected 0 (forward), 1 (left) or 2 (right)"
+        )),
+    }
 }
 
 /// The first few of `names`, for messages.

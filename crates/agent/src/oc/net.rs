@@ -74,7 +74,11 @@ impl NetConfig {
     /// Width of the agent-state input the trunk reads (heading, then time
     /// left), for the option-critic or the `atomic` network; 0 for none.
     pub fn state_width(&self, atomic: bool) -> usize {
-        2 * usize::from(atomic) + usize::from(self.state_inputs) * if atomic { 1 } else { 3 }
+        match (self.state_inputs, atomic) {
+            (true, _) => 3,
+            (false, true) => 2,
+            (false, false) => 0,
+        }
     }
 }
 

@@ -14,6 +14,7 @@ use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use serde::Deserialize;
 use sim::dataset::{Dataset, Split};
+use sim::pointnav::{pointnav_set, PaperSplit, PointNavSet};
 use sim::{LoadOptions, UpAxis};
 
 use crate::{bundled_agent, load_assets, workspace_root};
@@ -46,9 +47,24 @@ pub struct EvalArgs {
     /// `all` for every file).
     #[arg(long, default_value = "test")]
     pub split: Split,
-    /// Start poses per scene.
-    #[arg(long, default_value_t = 5)]
-    pub episodes_per_scene: usize,
+    /// Start poses per scene [default: 5; with --episodes, every start
+    /// the file has; with --paper-split, the paper's count].
+    #[arg(long)]
+    pub episodes_per_scene: Option<usize>,
+    /// A Habitat PointNav episode file (`.json.gz` or `.json`): the
+    /// episodes are its starts, in file order, in the scenes it names,
+    /// which are looked for under --scenes (a `scene_id` as it is, then
+    /// with leading folders dropped). The up axis of a mesh is --up, else
+    /// what Habitat's `*.stage_config.json` / `*.scene_dataset_config.json`
+    /// say, else Y.
+    #[arg(long, requires = "scenes", conflicts_with = "paper_split")]
+    pub episodes: Option<PathBuf>,
+    /// The paper's evaluation over Habitat's PointNav v1 episodes:
+    /// `gibson-val` (14 scenes x 71 starts) or `mp3d-test` (18 x 51), with
+    /// --scenes Habitat's `data` folder (holding `datasets/pointnav/...`
+    /// and `scene_datasets/...`).
+    #[arg(long, requires = "scenes")]
+    pub paper_split: Option<String>,
     /// Atomic steps per episode.
     #[arg(long, default_value_t = 1000)]
     pub steps: usize,
@@ -167,6 +183,63 @@ fn read_checkpoint(p: &Path) -> Result<(PathBuf, Vec<u8>)> {
     Ok((file, bytes))
 }
 
+/// An episode file's evaluation: the file, the scene folder, the starts
+/// per scene at most, and the paper split it is.
+type EpisodeFile = (PathBuf, PathBuf, Option<usize>, Option<PaperSplit>);
+
+/// The episode file `--episodes` or `--paper-split` gives, if any.
+fn episode_file(a: &EvalArgs) -> Result<Option<EpisodeFile>> {
+    Ok(match (&a.episodes, &a.paper_split, &a.scenes) {
+        (Some(f), None, Some(dir)) => Some((f.clone(), dir.clone(), a.episodes_per_scene, None)),
+        (None, Some(name), Some(root)) => {
+            let p = PaperSplit::named(name).map_err(anyhow::Error::msg)?;
+            let cap = a.episodes_per_scene.unwrap_or(p.per_scene);
+            Some((
+                root.join(p.episodes),
+                root.join(p.scenes),
+                Some(cap),
+                Some(p),
+            ))
+        }
+        _ => None,
+    })
+}
+
+/// The paper's split has its scenes, each with at least `want` starts
+/// (the paper's count unless `--episodes-per-scene` says fewer).
+fn check_paper_split(p: &PaperSplit, want: usize, set: &PointNavSet, file: &Path) -> Result<()> {
+    let n = set.dataset.scenes.len();
+    if n != p.scene_count {
+        bail!(
+            "{}: names {n} scenes; the paper's {} has {}",
+            file.display(),
+            p.name,
+            p.scene_count
+        );
+    }
+    let short: Vec<String> = set
+        .dataset
+        .scenes
+        .iter()
+        .enumerate()
+        .filter_map(|(k, e)| {
+            let have = set.starts.iter().filter(|s| s.scene == k).count();
+            (have < want).then(|| format!("{} ({have})", e.id))
+        })
+        .collect();
+    if !short.is_empty() {
+        bail!(
+            "{}: {} starts per scene wanted ({} in the paper's {}); these scenes have fewer: {}",
+            file.display(),
+            want,
+            p.per_scene,
+            p.name,
+            short.join(", ")
+        );
+    }
+    Ok(())
+}
+
 /// Runs the command; returns the results it wrote.
 pub fn run(a: &EvalArgs) -> Result<Results> {
     let agent = match &a.checkpoint {
@@ -193,7 +266,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     }
     // The name the results carry.
     let name = a.label.clone().unwrap_or_else(|| agent.name());
-    if a.steps == 0 || a.episodes_per_scene == 0 {
+    if a.steps == 0 || a.episodes_per_scene == Some(0) {
         bail!("--steps and --episodes-per-scene must be at least 1");
     }
     let opts = LoadOptions {
@@ -201,9 +274,17 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         ..Default::default()
     };
     let data = workspace_root().join("data");
-    let ds = match (&a.dataset, &a.scenes) {
-        (Some(name), None) => Dataset::open(name, &data, &opts)?,
-        (None, Some(dir)) => Dataset::from_dir(dir, &opts)?,
+    let episode_file = episode_file(a)?;
+    let (ds, split, set) = match (&episode_file, &a.dataset, &a.scenes) {
+        (Some((file, dir, cap, paper)), None, Some(_)) => {
+            let set = pointnav_set(file, dir, &opts, *cap)?;
+            if let Some(p) = paper {
+                check_paper_split(p, cap.unwrap_or(p.per_scene), &set, file)?;
+            }
+            (set.dataset.clone(), Split::All, Some(set))
+        }
+        (None, Some(name), None) => (Dataset::open(name, &data, &opts)?, a.split, None),
+        (None, None, Some(dir)) => (Dataset::from_dir(dir, &opts)?, a.split, None),
         _ => bail!("give --dataset NAME or --scenes DIR"),
     };
     let spec = bundled_agent()?;
@@ -215,8 +296,13 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         max_steps: a.steps,
         ..env_base
     };
-    let assets = load_assets(&ds, a.split, &spec, &env_cfg)?;
-    let jobs = protocol::jobs(&assets, a.seed, a.episodes_per_scene);
+    let assets = load_assets(&ds, split, &spec, &env_cfg)?;
+    let jobs = match (&set, &episode_file) {
+        (Some(set), Some((file, ..))) => {
+            protocol::pointnav_jobs(set, &assets, a.seed, &file.display().to_string())?
+        }
+        _ => protocol::jobs(&assets, a.seed, a.episodes_per_scene.unwrap_or(5)),
+    };
     let (shard, jobs) = match a.shard {
         Some((i, n)) => {
             let (sh, mine) = protocol::Shard::select(jobs, i, n);
@@ -227,7 +313,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     prepare_out(&a.out, a.resume, a.force)?;
     let bar = crate::progress::Progress::new(
         jobs.len() as u64,
-        format!("{name} on {}/{}", ds.name, a.split.name()),
+        format!("{name} on {}/{}", ds.name, split.name()),
         a.quiet,
     );
     let records: Vec<Result<EpisodeRecord>> = jobs
@@ -265,7 +351,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         .collect();
     bar.finish_and_clear();
     let episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
-    let mut results = Results::new(name.clone(), &ds.name, a.split, env_cfg, a.seed, episodes);
+    let mut results = Results::new(name.clone(), &ds.name, split, env_cfg, a.seed, episodes);
     results.shard = shard;
     let path = a.out.join("results.json");
     crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;

@@ -333,7 +333,7 @@ fn load(target: &str, dir: &Path, input: &[u8]) -> Result<()> {
             let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::fast());
             gz.write_all(input)?;
             let p = write("in.json.gz", &gz.finish()?)?;
-            drop(sim::dataset::load_pointnav(&p)?);
+            drop(sim::pointnav::load_pointnav(&p)?);
         }
         // Verifies and parses the header, then the tensors.
         "checkpoint" => drop(agent::oc::PolicyAgent::from_checkpoint(input)?),

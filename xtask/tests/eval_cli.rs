@@ -497,3 +497,208 @@ fn progress_is_a_plain_line_when_the_output_is_not_a_terminal() {
     assert!(!String::from_utf8_lossy(&o.stderr).contains("episodes, "));
     std::fs::remove_dir_all(&out).ok();
 }
+
+/// A Habitat PointNav episode file over a folder laid out as Habitat's:
+/// its starts in its scenes, found by `scene_id` with leading folders
+/// dropped, the Z-up stage turned by its `stage_config.json`.
+#[test]
+fn a_habitat_episode_file_gives_the_episodes_and_their_starts() {
+    use std::io::Write;
+    let out = tmp("eval-pointnav");
+    // Starts where the agent can stand: the first two seeded starts of
+    // each bundled Habitat stage.
+    let seeded = out.join("seeded");
+    let (ok, _, err) = run(&[
+        "eval",
+        "--quiet",
+        "--dataset",
+        "meshes",
+        "--episodes-per-scene",
+        "2",
+        "--steps",
+        "1",
+        "--out",
+        s(&seeded),
+    ]);
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(seeded.join("results.json")).expect("results"))
+            .expect("JSON");
+    let start_of = |scene: &str| -> Vec<(f64, f64, f64)> {
+        r["episodes"]
+            .as_array()
+            .expect("episodes")
+            .iter()
+            .filter(|e| e["scene"] == scene)
+            .map(|e| {
+                let p = &e["start"];
+                let f = |k: &str| p[k].as_f64().expect("number");
+                (f("x"), f("z"), f("yaw"))
+            })
+            .collect()
+    };
+    let room = start_of("habitat-simple-room");
+    let floor = start_of("habitat-stage-floor1");
+    assert_eq!((room.len(), floor.len()), (2, 2));
+    // Habitat's layout: data/scene_datasets/<dataset>/...
+    let root = out.join("scene_datasets");
+    let stages = root.join("test-assets/stages");
+    std::fs::create_dir_all(&stages).expect("mkdir");
+    let meshes = xtask::workspace_root().join("data/scenes/meshes");
+    for f in ["simple_room.glb", "stage_floor1.glb"] {
+        std::fs::copy(meshes.join(f), stages.join(f)).expect("copy");
+    }
+    std::fs::write(
+        stages.join("simple_room.stage_config.json"),
+        r#"{"render_asset": "simple_room.glb", "up": [0, 0, 1], "front": [0, 1, 0]}"#,
+    )
+    .expect("stage config");
+    // Rotation of `yaw` about +Y (our yaw: 0 looks along -Z, + turns left).
+    let episode = |id: usize, scene: &str, (x, z, yaw): (f64, f64, f64)| {
+        let (sn, cs) = (yaw / 2.0).sin_cos();
+        format!(
+            r#"{{"episode_id": "{id}", "scene_id": "{scene}", "start_position": [{x}, 0.0, {z}], "start_rotation": [0.0, {sn}, 0.0, {cs}], "goals": []}}"#
+        )
+    };
+    let room_id = "data/scene_datasets/test-assets/stages/simple_room.glb";
+    let floor_id = "test-assets/stages/stage_floor1.glb";
+    let eps = [
+        episode(0, room_id, room[0]),
+        episode(1, floor_id, floor[0]),
+        episode(2, room_id, room[1]),
+        episode(3, floor_id, floor[1]),
+    ];
+    let write_file = |name: &str, eps: &[String]| {
+        let path = out.join(name);
+        let json = format!(r#"{{"episodes": [{}]}}"#, eps.join(", "));
+        let mut gz = flate2::write::GzEncoder::new(Vec::new(), flate2::Compression::default());
+        gz.write_all(json.as_bytes()).expect("gzip");
+        std::fs::write(&path, gz.finish().expect("gzip")).expect("write");
+        path
+    };
+    let file = write_file("val.json.gz", &eps);
+    let eval = |file: &std::path::Path, dir: &str, extra: &[&str]| {
+        let o = out.join(dir);
+        let mut a = vec![
+            "eval",
+            "--quiet",
+            "--method",
+            "frontier",
+            "--scenes",
+            s(&root),
+            "--episodes",
+            s(file),
+            "--steps",
+            "40",
+            "--force",
+            "--out",
+            s(&o),
+        ];
+        a.extend(extra);
+        let (ok, _, err) = run(&a);
+        (ok, err, o)
+    };
+    let (ok, err, o) = eval(&file, "all", &[]);
+    assert!(ok, "{err}");
+    let got: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(o.join("results.json")).expect("results"))
+            .expect("JSON");
+    assert_eq!(got["dataset"], "scene_datasets-val");
+    let eps_out = got["episodes"].as_array().expect("episodes");
+    assert_eq!(eps_out.len(), 4);
+    for (scene, want) in [("simple_room", &room), ("stage_floor1", &floor)] {
+        for (i, w) in want.iter().enumerate() {
+            let e = eps_out
+                .iter()
+                .find(|e| e["scene"] == scene && e["index"] == i)
+                .unwrap_or_else(|| panic!("{scene} {i} missing"));
+            let p = &e["start"];
+            let f = |k: &str| p[k].as_f64().expect("number");
+            // The seeded starts are cell centres on the floor: kept as given.
+            assert!(
+                (f("x") - w.0).abs() < 1e-6 && (f("z") - w.1).abs() < 1e-6,
+                "{p} vs {w:?}"
+            );
+            let dyaw = (f("yaw") - w.2).abs();
+            assert!(
+                dyaw.min(std::f64::consts::TAU - dyaw) < 1e-5,
+                "{p} vs {w:?}"
+            );
+            let cov = e["coverage"].as_array().expect("coverage");
+            assert_eq!(cov.len(), 40);
+            assert!(cov[39].as_f64().expect("number") > 0.0, "{scene} {i}");
+        }
+    }
+    // --episodes-per-scene takes the first starts of each scene.
+    let (ok, err, o) = eval(&file, "one", &["--episodes-per-scene", "1"]);
+    assert!(ok, "{err}");
+    let one: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(o.join("results.json")).expect("results"))
+            .expect("JSON");
+    let idx: Vec<(String, u64)> = one["episodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .map(|e| {
+            (
+                e["scene"].as_str().expect("scene").into(),
+                e["index"].as_u64().expect("index"),
+            )
+        })
+        .collect();
+    assert_eq!(idx, [("simple_room".into(), 0), ("stage_floor1".into(), 0)]);
+    // Without its stage config the room is read Y up: its floor is a wall,
+    // and the start is refused, naming the file and the episode.
+    std::fs::remove_file(stages.join("simple_room.stage_config.json")).expect("rm");
+    let (ok, err, _) = eval(&file, "yup", &[]);
+    assert!(
+        !ok && err.contains("val.json.gz")
+            && err.contains("episodes[0]")
+            && err.contains("navigable floor")
+            && !err.contains("panicked"),
+        "{err}"
+    );
+    // --up z gives it back.
+    let (ok, err, _) = eval(&file, "upz", &["--up", "z", "--episodes-per-scene", "1"]);
+    // stage_floor1 is Y up: read as Z up, it has no floor, which is named.
+    assert!(
+        !ok && err.contains("stage_floor1")
+            && err.contains("no navigable floor")
+            && !err.contains("panicked"),
+        "{err}"
+    );
+    // A scene the folder does not hold is named with the paths tried.
+    let bad = write_file("bad.json.gz", &[episode(0, "gibson/Nowhere.glb", room[0])]);
+    let (ok, err, _) = eval(&bad, "bad", &[]);
+    assert!(
+        !ok && err.contains("bad.json.gz")
+            && err.contains("episodes[0].scene_id `gibson/Nowhere.glb`")
+            && err.contains("no such file"),
+        "{err}"
+    );
+    // The paper's splits check their scene count.
+    let (ok, _, err) = run(&[
+        "eval",
+        "--scenes",
+        s(&out),
+        "--paper-split",
+        "gibson-val",
+        "--out",
+        s(&out.join("paper")),
+    ]);
+    assert!(
+        !ok && err.contains("val.json.gz") && !err.contains("panicked"),
+        "{err}"
+    );
+    let (ok, _, err) = run(&[
+        "eval",
+        "--scenes",
+        s(&out),
+        "--paper-split",
+        "gibson-test",
+        "--out",
+        s(&out.join("paper")),
+    ]);
+    assert!(!ok && err.contains("known: gibson-val, mp3d-test"), "{err}");
+    std::fs::remove_dir_all(&out).ok();
+}

@@ -31,6 +31,7 @@ use std::sync::Arc;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sim::dataset::{SceneAsset, Split};
+use sim::pointnav::PointNavSet;
 use sim::{AgentPose, AgentSpec};
 
 use crate::env::{Env, EnvConfig, EnvError, Episode, ExploreEnv};
@@ -64,7 +65,30 @@ pub enum ProtocolError {
     /// that does not fit the network).
     #[error(transparent)]
     Policy(#[from] TrainError),
+    /// A start of an episode file where the agent cannot stand.
+    #[error("{file}: episodes[{file_index}] (episode_id {episode_id}): start ({x:.2}, {z:.2}) is not within {max_m} m of navigable floor in scene {scene} (a mesh with the wrong up axis? pass --up)")]
+    OffFloor {
+        /// The episode file.
+        file: String,
+        /// The episode's position in the file.
+        file_index: usize,
+        /// Its id.
+        episode_id: String,
+        /// Its scene.
+        scene: String,
+        /// Start x, metres.
+        x: f32,
+        /// Start z, metres.
+        z: f32,
+        /// How far a start may be moved onto the floor, metres.
+        max_m: f32,
+    },
 }
+
+/// How far a start from an episode file may be moved to the nearest
+/// navigable cell, metres: another simulator's navigable area differs
+/// from ours at its edges by about an agent radius.
+pub const START_SNAP_M: f32 = 0.5;
 
 /// An agent to evaluate.
 #[derive(Clone)]
@@ -173,6 +197,46 @@ pub fn jobs(assets: &[Arc<SceneAsset>], seed: u64, per_scene: usize) -> Vec<Epis
         }
     }
     out
+}
+
+/// The episodes of an episode file ([`sim::pointnav::pointnav_set`]),
+/// in file order, over `assets` (the set's scenes, loaded in its order):
+/// each start placed on the floor ([`SceneAsset::place_start`] within
+/// [`START_SNAP_M`]), its index the one it has among its scene's starts.
+///
+/// # Errors
+/// A start with no navigable floor near it, naming `file` and the episode.
+pub fn pointnav_jobs(
+    set: &PointNavSet,
+    assets: &[Arc<SceneAsset>],
+    seed: u64,
+    file: &str,
+) -> Result<Vec<EpisodeJob>, ProtocolError> {
+    set.starts
+        .iter()
+        .map(|e| {
+            let asset = &assets[e.scene];
+            let p = e.start.pose;
+            let start =
+                asset
+                    .place_start(p, START_SNAP_M)
+                    .ok_or_else(|| ProtocolError::OffFloor {
+                        file: file.into(),
+                        file_index: e.file_index,
+                        episode_id: e.start.episode_id.clone(),
+                        scene: asset.scene.name().into(),
+                        x: p.x,
+                        z: p.z,
+                        max_m: START_SNAP_M,
+                    })?;
+            Ok(EpisodeJob {
+                asset: asset.clone(),
+                index: e.index,
+                seed,
+                start,
+            })
+        })
+        .collect()
 }
 
 /// Which of `count` disjoint slices of an evaluation's episodes a run

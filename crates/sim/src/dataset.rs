@@ -1,12 +1,9 @@
 //! Datasets (scenes with train / val / test splits), loaded scene assets with
-//! their ground truth, deterministic start poses, and Habitat PointNav
-//! episode files.
+//! their ground truth, and deterministic start poses.
 
 use std::f32::consts::TAU;
-use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use glam::{Quat, Vec3};
 use serde::{Deserialize, Serialize};
 
 use crate::body::AgentPose;
@@ -528,6 +525,22 @@ impl SceneAsset {
             .collect()
     }
 
+    /// `pose` where the agent can stand: as it is when its cell is
+    /// navigable, else moved to the centre of the nearest navigable cell
+    /// within `max_m` metres (heading kept); `None` when there is none.
+    /// Starts given from outside (an episode file) go through this, since
+    /// another simulator's notion of navigable differs at the edges.
+    pub fn place_start(&self, pose: AgentPose, max_m: f32) -> Option<AgentPose> {
+        let g = &self.topdown.geometry;
+        let (r, c) = g.cell_of(pose.x, pose.z);
+        if g.contains(r, c) && self.topdown.navigable[r as usize * g.cols + c as usize] {
+            return Some(pose);
+        }
+        let (r, c) = self.topdown.nearest_navigable(pose.x, pose.z, max_m)?;
+        let (x, z) = g.cell_centre(r, c);
+        Some(AgentPose { x, z, ..pose })
+    }
+
     /// Explorable area of an episode starting at `start`, in a map grid.
     pub fn explorable_in(
         &self,
@@ -545,86 +558,4 @@ impl SceneAsset {
         let area = mask.count_ones() as f64 * f64::from(map.cell_area_m2());
         (mask, area)
     }
-}
-
-/// One start of a Habitat PointNav episode file.
-#[derive(Clone, Debug, PartialEq)]
-pub struct PointNavStart {
-    /// Episode id.
-    pub episode_id: String,
-    /// Habitat's scene path (e.g. `data/scene_datasets/gibson/Adrian.glb`).
-    pub scene_id: String,
-    /// Start position, world frame (Habitat is Y up like us), metres.
-    pub position: Vec3,
-    /// Start pose on the floor.
-    pub pose: AgentPose,
-}
-
-/// Reads a Habitat PointNav episode file (`.json.gz` or `.json`): scene id,
-/// start position and start rotation (quaternion `[x, y, z, w]`) per episode.
-pub fn load_pointnav(path: &Path) -> Result<Vec<PointNavStart>, SceneError> {
-    let bytes = std::fs::read(path).map_err(|cause| SceneError::Io {
-        path: path.to_path_buf(),
-        cause,
-    })?;
-    let text = if bytes.starts_with(&[0x1f, 0x8b]) {
-        let mut s = String::new();
-        flate2::read::GzDecoder::new(bytes.as_slice())
-            .read_to_string(&mut s)
-            .map_err(|e| SceneError::parse(path, format!("gzip: {e}")))?;
-        s
-    } else {
-        String::from_utf8(bytes).map_err(|_| SceneError::parse(path, "not UTF-8 JSON"))?
-    };
-    let json: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| SceneError::parse(path, format!("JSON: {e}")))?;
-    let eps = json["episodes"]
-        .as_array()
-        .ok_or_else(|| SceneError::parse(path, "field `episodes` is missing or not a list"))?;
-    eps.iter()
-        .enumerate()
-        .map(|(i, e)| {
-            let nums = |k: &str, n: usize| -> Result<Vec<f32>, SceneError> {
-                let a = e[k].as_array().filter(|a| a.len() == n).ok_or_else(|| {
-                    SceneError::parse(
-                        path,
-                        format!("episodes[{i}].{k} must be a list of {n} numbers"),
-                    )
-                })?;
-                a.iter()
-                    .map(|v| v.as_f64().filter(|x| x.is_finite()).map(|x| x as f32))
-                    .collect::<Option<Vec<f32>>>()
-                    .ok_or_else(|| {
-                        SceneError::parse(
-                            path,
-                            format!("episodes[{i}].{k} must be a list of {n} finite numbers"),
-                        )
-                    })
-            };
-            let p = nums("start_position", 3)?;
-            let q = nums("start_rotation", 4)?;
-            let scene_id = e["scene_id"].as_str().ok_or_else(|| {
-                SceneError::parse(path, format!("episodes[{i}].scene_id is missing"))
-            })?;
-            let rot = Quat::from_xyzw(q[0], q[1], q[2], q[3]).normalize();
-            // Heading of the rotated forward axis (-Z), projected on the floor.
-            let f = rot * Vec3::NEG_Z;
-            let yaw = (-f.x).atan2(-f.z).rem_euclid(TAU);
-            let episode_id = match &e["episode_id"] {
-                serde_json::Value::String(s) => s.clone(),
-                serde_json::Value::Null => i.to_string(),
-                v => v.to_string(),
-            };
-            Ok(PointNavStart {
-                episode_id,
-                scene_id: scene_id.into(),
-                position: Vec3::new(p[0], p[1], p[2]),
-                pose: AgentPose {
-                    x: p[0],
-                    z: p[2],
-                    yaw,
-                },
-            })
-        })
-        .collect()
 }

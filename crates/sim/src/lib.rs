@@ -9,8 +9,9 @@
 //!   kinematic cylinder moved by the atomic actions with wall sliding.
 //! - [`Raycaster`]: the RGB-D renderer, 4 x 4 ray packets through our own
 //!   BVH; [`ParryCaster`] is the parry-based reference it is tested against.
-//! - [`dataset`]: datasets with splits, deterministic start poses, Habitat
-//!   PointNav episode files.
+//! - [`dataset`]: datasets with splits, deterministic start poses.
+//! - [`pointnav`]: Habitat PointNav episode files as episode lists, their
+//!   scenes resolved under a folder, the up axis from Habitat's configs.
 
 mod agent_spec;
 mod body;
@@ -20,6 +21,7 @@ pub mod explorable;
 pub mod floorplan;
 mod load;
 pub mod mesh;
+pub mod pointnav;
 pub mod procgen;
 pub mod render;
 mod scene;

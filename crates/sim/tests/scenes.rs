@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use glam::Vec3;
 use mapping::synthetic::BoxRoom;
 use mapping::{CameraPose, GridGeometry};
-use sim::dataset::{load_pointnav, Dataset, SceneAsset, Split};
+use sim::dataset::{Dataset, SceneAsset, Split};
 use sim::floorplan::{extrude, FloorPlanOptions, OccupancyGrid};
+use sim::pointnav::load_pointnav;
 use sim::procgen::{generate, Family};
 use sim::{
     Action, ActionConfig, AgentPose, AgentSpec, Camera, Footprint, Frame, MeshBuilder, Raycaster,

@@ -17,7 +17,9 @@ use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 use rayon::prelude::*;
-use sim::{AgentPose, AgentSpec, Dataset, Footprint, LoadOptions, SceneAsset, SceneError, Split};
+use sim::{
+    AgentPose, AgentSpec, Dataset, Footprint, LoadOptions, SceneAsset, SceneError, Split, UpAxis,
+};
 
 use slot::{MacroOut, ObsOut, ObsSpec, Slot, Start, StepOut};
 
@@ -665,11 +667,15 @@ impl<'py> Batch<'py> {
 
 /// Runs the evaluation protocol of `cargo xtask eval`: `method` (a
 /// scripted agent) or `checkpoint` (a trained policy), on a dataset split,
-/// `episodes_per_scene` starts per scene drawn with `seed`, `steps` each.
-/// Returns `results.json`'s text; with `out` it also writes `results.json`
-/// and `episodes/SCENE-III.json` there, as the command line does.
+/// `episodes_per_scene` starts per scene (default 5) drawn with `seed`,
+/// `steps` each. With `episodes` (a Habitat PointNav episode file), the
+/// starts are the file's in the scenes it names under the folder
+/// `dataset` (`eval --scenes DIR --episodes FILE`), `episodes_per_scene`
+/// capping them. Returns `results.json`'s text; with `out` it also writes
+/// `results.json` and `episodes/SCENE-III.json` there, as the command line
+/// does.
 #[pyfunction]
-#[pyo3(signature = (dataset, split, data_dir, method=None, checkpoint=None, episodes_per_scene=5, steps=1000, seed=0, label=None, out=None))]
+#[pyo3(signature = (dataset, split, data_dir, method=None, checkpoint=None, episodes_per_scene=None, steps=1000, seed=0, label=None, out=None, episodes=None, up=None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate(
     py: Python<'_>,
@@ -678,11 +684,13 @@ fn evaluate(
     data_dir: PathBuf,
     method: Option<&str>,
     checkpoint: Option<PathBuf>,
-    episodes_per_scene: usize,
+    episodes_per_scene: Option<usize>,
     steps: usize,
     seed: u64,
     label: Option<String>,
     out: Option<PathBuf>,
+    episodes: Option<PathBuf>,
+    up: Option<&str>,
 ) -> PyResult<String> {
     let agent = match (method, &checkpoint) {
         (Some(m), None) => EvalAgent::scripted(m).map_err(|e| value_err(e.to_string()))?,
@@ -701,18 +709,43 @@ fn evaluate(
         (None, None) => EvalAgent::scripted("frontier").map_err(|e| value_err(e.to_string()))?,
         (Some(_), Some(_)) => return Err(value_err("give method or checkpoint, not both")),
     };
-    if steps == 0 || episodes_per_scene == 0 {
+    if steps == 0 || episodes_per_scene == Some(0) {
         return Err(value_err("steps and episodes_per_scene must be at least 1"));
     }
-    let split = parse_split(split)?;
-    let ds = open_dataset(dataset, &data_dir)?;
     let spec = agent_spec()?;
     let env_cfg = EnvConfig {
         max_steps: steps,
         ..agent.env()
     };
-    let assets = load_assets(&ds, split, &spec, &env_cfg)?;
-    let jobs = protocol::jobs(&assets, seed, episodes_per_scene);
+    let (ds, split, jobs) = match &episodes {
+        Some(file) => {
+            let opts = LoadOptions {
+                up: up
+                    .map(|u| u.parse::<UpAxis>().map_err(value_err))
+                    .transpose()?,
+                ..LoadOptions::default()
+            };
+            let set =
+                sim::pointnav::pointnav_set(file, Path::new(dataset), &opts, episodes_per_scene)
+                    .map_err(scene_err)?;
+            let assets = load_assets(&set.dataset, Split::All, &spec, &env_cfg)?;
+            let jobs = protocol::pointnav_jobs(&set, &assets, seed, &file.display().to_string())
+                .map_err(|e| value_err(e.to_string()))?;
+            (set.dataset, Split::All, jobs)
+        }
+        None => {
+            if up.is_some() {
+                return Err(value_err(
+                    "up applies to an episode file's scenes (episodes=...)",
+                ));
+            }
+            let split = parse_split(split)?;
+            let ds = open_dataset(dataset, &data_dir)?;
+            let assets = load_assets(&ds, split, &spec, &env_cfg)?;
+            let jobs = protocol::jobs(&assets, seed, episodes_per_scene.unwrap_or(5));
+            (ds, split, jobs)
+        }
+    };
     let mut results = py
         .detach(|| {
             on_own_pool(|| protocol::evaluate(&agent, &ds.name, split, &jobs, env_cfg, &spec))

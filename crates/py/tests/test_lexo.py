@@ -223,6 +223,38 @@ def test_evaluate_writes_what_the_command_line_writes(tmp_path):
     assert all(len(e["coverage"]) == 30 for e in res["episodes"])
 
 
+def test_evaluate_runs_a_habitat_episode_file(tmp_path):
+    import gzip
+    import math
+
+    seeded = lexo.evaluate("frontier", dataset="meshes", split="test",
+                           episodes_per_scene=1, steps=1)
+    start = next(e["start"] for e in seeded["episodes"] if e["scene"] == "habitat-stage-floor1")
+    half = start["yaw"] / 2
+    ep = {"episode_id": "7", "scene_id": "data/scene_datasets/meshes/stage_floor1.glb",
+          "start_position": [start["x"], 0.0, start["z"]],
+          "start_rotation": [0.0, math.sin(half), 0.0, math.cos(half)]}
+    file = tmp_path / "val.json.gz"
+    file.write_bytes(gzip.compress(json.dumps({"episodes": [ep, ep]}).encode()))
+    res = lexo.evaluate("frontier", dataset=lexo.data_dir() / "scenes", episodes=file, steps=30)
+    assert res["dataset"] == "scenes-val"
+    assert [(e["scene"], e["index"]) for e in res["episodes"]] == [("stage_floor1", 0),
+                                                                   ("stage_floor1", 1)]
+    got = res["episodes"][0]["start"]
+    assert abs(got["x"] - start["x"]) < 1e-6 and abs(got["z"] - start["z"]) < 1e-6
+    assert abs(math.remainder(got["yaw"] - start["yaw"], math.tau)) < 1e-5
+    assert res["episodes"][0]["coverage"] == res["episodes"][1]["coverage"]
+    capped = lexo.evaluate("frontier", dataset=lexo.data_dir() / "scenes", episodes=file, steps=5,
+                           episodes_per_scene=1)
+    assert len(capped["episodes"]) == 1
+    missing = tmp_path / "missing.json"
+    missing.write_text(json.dumps({"episodes": [dict(ep, scene_id="gibson/Nowhere.glb")]}))
+    with pytest.raises(ValueError, match=r"episodes\[0\]\.scene_id `gibson/Nowhere.glb`"):
+        lexo.evaluate("frontier", dataset=lexo.data_dir() / "scenes", episodes=missing, steps=5)
+    with pytest.raises(FileNotFoundError, match="nope.json.gz"):
+        lexo.evaluate("frontier", dataset=lexo.data_dir() / "scenes", episodes=tmp_path / "nope.json.gz")
+
+
 def test_a_policy_gradient_loop_runs_end_to_end_on_the_vector_env():
     """A numpy actor-critic with GAE over pooled map features: the API
     gives what PPO needs (batched observations, rewards, done flags and

@@ -55,16 +55,25 @@ def evaluate(
     method: str | None = None,
     *,
     checkpoint: str | Path | None = None,
-    dataset: str = "procgen-small",
+    dataset: str | Path = "procgen-small",
     split: str = "test",
-    episodes_per_scene: int = 5,
+    episodes_per_scene: int | None = None,
     steps: int = 1000,
     seed: int = 0,
     label: str | None = None,
     out: str | Path | None = None,
+    episodes: str | Path | None = None,
+    up: str | None = None,
 ) -> dict:
     """The evaluation protocol of ``cargo xtask eval``: the same episodes
-    (start poses drawn with ``seed``) and the same ``results.json``.
+    (start poses drawn with ``seed``, ``episodes_per_scene`` per scene,
+    default 5) and the same ``results.json``.
+
+    With ``episodes``, a Habitat PointNav episode file (``.json.gz``), the
+    starts are the file's, in the scenes it names under the folder
+    ``dataset`` (as ``cargo xtask eval --scenes DIR --episodes FILE``);
+    ``episodes_per_scene`` then caps the starts per scene, and ``up``
+    (``"y"`` or ``"z"``) overrides the up axis Habitat's configs give.
 
     Give a scripted ``method`` (``frontier``, ``frontier-nosweep``) or the
     ``checkpoint`` of a trained policy (its folder or its
@@ -77,7 +86,7 @@ def evaluate(
             p = p / "checkpoint.safetensors"
         checkpoint = str(p)
     text = _lexo.evaluate(
-        dataset,
+        str(dataset),
         split,
         str(data_dir()),
         method=method,
@@ -87,6 +96,8 @@ def evaluate(
         seed=seed,
         label=label,
         out=None if out is None else str(out),
+        episodes=None if episodes is None else str(episodes),
+        up=up,
     )
     return json.loads(text)
 

@@ -23,6 +23,12 @@ fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
     ]
 }
 
+/// The `results.json` an evaluation wrote to `dir`.
+fn results_json(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(dir.join("results.json")).expect("results"))
+        .expect("JSON")
+}
+
 #[test]
 fn eval_and_report_on_the_bundled_floor_plans() {
     let out = tmp("eval-floorplans");
@@ -364,13 +370,9 @@ fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
         );
     }
     let shard = |i: usize| out.join(format!("shard-{i}"));
-    let read = |p: &std::path::Path| -> serde_json::Value {
-        serde_json::from_slice(&std::fs::read(p.join("results.json")).expect("results"))
-            .expect("JSON")
-    };
     let sizes: Vec<usize> = (0..3)
         .map(|i| {
-            read(&shard(i))["episodes"]
+            results_json(&shard(i))["episodes"]
                 .as_array()
                 .expect("episodes")
                 .len()
@@ -387,7 +389,7 @@ fn three_shards_through_the_array_script_merge_to_the_unsharded_run() {
         s(&merged),
     ]);
     assert!(ok, "{err}");
-    assert_eq!(read(&merged), read(&whole));
+    assert_eq!(results_json(&merged), results_json(&whole));
     assert_eq!(
         std::fs::read(merged.join("results.json")).expect("merged"),
         std::fs::read(whole.join("results.json")).expect("whole"),
@@ -521,9 +523,7 @@ fn a_habitat_episode_file_gives_the_episodes_and_their_starts() {
         s(&seeded),
     ]);
     assert!(ok, "{err}");
-    let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(seeded.join("results.json")).expect("results"))
-            .expect("JSON");
+    let r = results_json(&seeded);
     let start_of = |scene: &str| -> Vec<(f64, f64, f64)> {
         r["episodes"]
             .as_array()
@@ -600,9 +600,7 @@ fn a_habitat_episode_file_gives_the_episodes_and_their_starts() {
     };
     let (ok, err, o) = eval(&file, "all", &[]);
     assert!(ok, "{err}");
-    let got: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(o.join("results.json")).expect("results"))
-            .expect("JSON");
+    let got = results_json(&o);
     assert_eq!(got["dataset"], "scene_datasets-val");
     let eps_out = got["episodes"].as_array().expect("episodes");
     assert_eq!(eps_out.len(), 4);
@@ -632,9 +630,7 @@ fn a_habitat_episode_file_gives_the_episodes_and_their_starts() {
     // --episodes-per-scene takes the first starts of each scene.
     let (ok, err, o) = eval(&file, "one", &["--episodes-per-scene", "1"]);
     assert!(ok, "{err}");
-    let one: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(o.join("results.json")).expect("results"))
-            .expect("JSON");
+    let one = results_json(&o);
     let idx: Vec<(String, u64)> = one["episodes"]
         .as_array()
         .expect("episodes")

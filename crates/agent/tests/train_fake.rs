@@ -548,3 +548,33 @@ fn rewrite_run(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u
     out.extend_from_slice(&bytes[8 + n..]);
     out
 }
+
+/// `discount = "time"` reaches the targets: the same first rollout (same
+/// seed, same parameters) gives another value loss than per-decision
+/// discounting, since the fake room's macro-steps are shorter than the cap;
+/// and the same config twice gives the same loss.
+#[test]
+fn time_discounting_changes_the_targets_of_the_same_rollout() {
+    use agent::oc::Discount;
+    let probe = env();
+    let ep = episode(&probe);
+    let stop = AtomicBool::new(false);
+    let first = |discount: Discount| {
+        let c = TrainConfig {
+            discount,
+            ..config()
+        };
+        let mut t = Trainer::new(c, Method::Full, vec![env(), env()]).expect("trainer");
+        t.start(&ep).expect("start");
+        let m = t
+            .iterate(&ep, &stop)
+            .expect("iterate")
+            .expect("not stopped");
+        (m.value_loss, m.mean_reward)
+    };
+    let (v_dec, r_dec) = first(Discount::Decision);
+    let (v_time, r_time) = first(Discount::Time);
+    assert_eq!(r_dec, r_time, "same rollout");
+    assert_ne!(v_dec, v_time, "the discount did not reach the targets");
+    assert_eq!(first(Discount::Time).0, v_time);
+}

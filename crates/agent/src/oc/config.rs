@@ -24,8 +24,14 @@ pub struct TrainConfig {
     pub envs: usize,
     /// Macro-actions per environment between updates.
     pub macro_steps_per_update: usize,
-    /// Discount per macro-step.
+    /// Discount per macro-step (see [`TrainConfig::discount`]).
     pub gamma: f32,
+    /// What `gamma` discounts: every decision alike (`decision`, the
+    /// paper's form, whose macro-actions all take 50 steps) or time, a
+    /// macro-step of k atomic steps by `gamma^(k / macros.max_steps)`
+    /// (`time`, the semi-Markov discount of options; a full-length
+    /// macro-action still discounts by `gamma`).
+    pub discount: Discount,
     /// GAE's lambda over macro-steps of one option (0 = the paper's one-step
     /// advantage).
     pub gae_tau: f32,
@@ -101,6 +107,7 @@ impl Default for TrainConfig {
             envs: 8,
             macro_steps_per_update: 20,
             gamma: 0.99,
+            discount: Discount::Decision,
             gae_tau: 0.95,
             clip: 0.2,
             epochs: 4,
@@ -136,6 +143,28 @@ pub enum NormStats {
     Rollout,
     /// Never updated.
     Frozen,
+}
+
+/// What the discount applies to ([`TrainConfig::discount`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Discount {
+    /// Each macro-step by `gamma`, however many atomic steps it took.
+    Decision,
+    /// Each macro-step by `gamma` to the power of its share of
+    /// `macros.max_steps`.
+    Time,
+}
+
+impl Discount {
+    /// The exponent of `gamma` for a macro-step of `steps` atomic steps
+    /// with macro-actions of at most `max_steps`: 1 for `Decision`.
+    pub fn duration(self, steps: usize, max_steps: usize) -> f32 {
+        match self {
+            Discount::Decision => 1.0,
+            Discount::Time => steps as f32 / max_steps.max(1) as f32,
+        }
+    }
 }
 
 /// A configuration value out of range: the dotted key and why.

@@ -11,6 +11,21 @@ pub struct Transition {
     pub reward: f32,
     /// The episode ended with this macro-step.
     pub done: bool,
+    /// The exponent of `gamma` over this macro-step (1 when every
+    /// decision is discounted alike; [`crate::oc::Discount`]).
+    pub duration: f32,
+}
+
+impl Transition {
+    /// `gamma` over this macro-step: `gamma^duration` (exactly `gamma`
+    /// for a duration of 1).
+    pub fn discount(&self, gamma: f32) -> f32 {
+        if self.duration == 1.0 {
+            gamma
+        } else {
+            gamma.powf(self.duration)
+        }
+    }
 }
 
 /// The largest of `v` over the options `allowed` permits (the policy over
@@ -61,7 +76,8 @@ fn check_lengths(values: &[[f32; 2]], betas: &[[f32; 2]], rollout: &[Transition]
 /// The option-value regression target of the paper:
 /// `U_t = r_t + gamma ((1 - beta(s', w)) V(s', w) + beta(s', w) max V(s', .))`
 /// with `s' = s_{t+1}`, the max over the options `allowed` permits, and
-/// `U_t = r_t` when the episode ended.
+/// `U_t = r_t` when the episode ended; `gamma` is raised to the
+/// transition's duration ([`Transition::discount`]).
 ///
 /// # Panics
 /// `values` or `betas` not of length `rollout.len() + 1`, or an option
@@ -82,7 +98,7 @@ pub fn value_targets(
                 return tr.reward;
             }
             let (vw, vmax, beta) = next(values, betas, tr, t, allowed);
-            tr.reward + gamma * ((1.0 - beta) * vw + beta * vmax)
+            tr.reward + tr.discount(gamma) * ((1.0 - beta) * vw + beta * vmax)
         })
         .collect()
 }
@@ -107,10 +123,11 @@ pub fn advantages(
     let mut carry = 0.0f32;
     for (t, tr) in rollout.iter().enumerate().rev() {
         let vw = values[t + 1][tr.option];
-        let boot = if tr.done { 0.0 } else { gamma * vw };
+        let g = tr.discount(gamma);
+        let boot = if tr.done { 0.0 } else { g * vw };
         let delta = tr.reward + boot - values[t][tr.option];
         let chained = !tr.done && rollout.get(t + 1).is_some_and(|n| n.option == tr.option);
-        carry = delta + if chained { gamma * tau * carry } else { 0.0 };
+        carry = delta + if chained { g * tau * carry } else { 0.0 };
         out[t] = carry;
     }
     out
@@ -331,6 +348,7 @@ mod tests {
             option,
             reward,
             done,
+            duration: 1.0,
         }
     }
 
@@ -392,6 +410,35 @@ mod tests {
         let s = advantages(&values, &betas, &switched, 0.99, 0.95);
         close(s[0], 0.1 + 0.99 * 2.0 - 1.5);
         close(s[1], 0.3 + 0.99 * 0.5 - 3.0 + k * s[2]);
+    }
+
+    /// With time discounting a macro-step of k of 50 steps discounts by
+    /// gamma^(k / 50): a 5-step navigation almost not at all, a full-length
+    /// one by gamma, a 0-step one not at all; GAE's chain carries the same
+    /// factor.
+    #[test]
+    fn time_discount_raises_gamma_to_the_share_of_the_step_cap() {
+        use crate::oc::Discount;
+        assert_eq!(Discount::Decision.duration(5, 50), 1.0);
+        assert_eq!(Discount::Time.duration(5, 50), 0.1);
+        assert_eq!(Discount::Time.duration(50, 50), 1.0);
+        let timed = |option, reward, steps| Transition {
+            duration: Discount::Time.duration(steps, 50),
+            ..tr(option, reward, false)
+        };
+        let values = [[1.0, 0.5], [2.0, 3.0], [4.0, 1.0], [8.0, 8.0]];
+        let betas = [[0.0; 2]; 4];
+        let rollout = [timed(0, 0.1, 5), timed(0, 0.2, 50), timed(0, 0.3, 0)];
+        let gamma = 0.5f32;
+        let u = value_targets(&values, &betas, &rollout, gamma, [true, true]);
+        close(u[0], 0.1 + 0.5f32.powf(0.1) * 2.0);
+        close(u[1], 0.2 + 0.5 * 4.0);
+        close(u[2], 0.3 + 8.0);
+        let a = advantages(&values, &betas, &rollout, gamma, 1.0);
+        let d = [u[0] - 1.0, u[1] - 2.0, u[2] - 4.0];
+        close(a[2], d[2]);
+        close(a[1], d[1] + 0.5 * d[2]);
+        close(a[0], d[0] + 0.5f32.powf(0.1) * (d[1] + 0.5 * d[2]));
     }
 
     /// Loss value and its gradient with respect to the `[B]` input.

@@ -28,7 +28,7 @@ pub use act::{
     terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
 pub use checkpoint::{read_checkpoint_meta, verify as verify_checkpoint, CheckpointMeta, Counters};
-pub use config::{ConfigError, NormStats, TrainConfig, PRESETS};
+pub use config::{ConfigError, Discount, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::PolicyAgent;
 pub use loss::{

@@ -110,6 +110,8 @@ struct Step {
     done: bool,
     /// Log-probability of the action under the rollout's policy.
     logp: f32,
+    /// The exponent of `gamma` over it ([`crate::oc::Discount::duration`]).
+    duration: f32,
 }
 
 impl Step {
@@ -124,6 +126,7 @@ impl Step {
             option,
             reward: self.reward,
             done: self.done,
+            duration: self.duration,
         }
     }
 
@@ -561,6 +564,10 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                     reward: reward as f32,
                     done,
                     logp: d.logp,
+                    duration: tr
+                        .config
+                        .discount
+                        .duration(n_steps, tr.config.macros.max_steps),
                 });
                 tr.after_step(i, n_steps, done, coverage, &mut r, episode)?;
             }
@@ -726,6 +733,8 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
                     reward: reward as f32,
                     done,
                     logp,
+                    // Every atomic step is a decision: `gamma` per step.
+                    duration: 1.0,
                 });
                 tr.after_step(i, 1, done, coverage, &mut r, episode)?;
             }

@@ -274,14 +274,14 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         ..Default::default()
     };
     let data = workspace_root().join("data");
-    let episode_file = episode_file(a)?;
-    let (ds, split, set) = match (&episode_file, &a.dataset, &a.scenes) {
+    let (ds, split, set) = match (episode_file(a)?, &a.dataset, &a.scenes) {
         (Some((file, dir, cap, paper)), None, Some(_)) => {
-            let set = pointnav_set(file, dir, &opts, *cap)?;
+            let set = pointnav_set(&file, &dir, &opts, cap)?;
             if let Some(p) = paper {
-                check_paper_split(p, cap.unwrap_or(p.per_scene), &set, file)?;
+                check_paper_split(&p, cap.unwrap_or(p.per_scene), &set, &file)?;
             }
-            (set.dataset.clone(), Split::All, Some(set))
+            let file = file.display().to_string();
+            (set.dataset.clone(), Split::All, Some((set, file)))
         }
         (None, Some(name), None) => (Dataset::open(name, &data, &opts)?, a.split, None),
         (None, None, Some(dir)) => (Dataset::from_dir(dir, &opts)?, a.split, None),
@@ -297,11 +297,9 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         ..env_base
     };
     let assets = load_assets(&ds, split, &spec, &env_cfg)?;
-    let jobs = match (&set, &episode_file) {
-        (Some(set), Some((file, ..))) => {
-            protocol::pointnav_jobs(set, &assets, a.seed, &file.display().to_string())?
-        }
-        _ => protocol::jobs(&assets, a.seed, a.episodes_per_scene.unwrap_or(5)),
+    let jobs = match &set {
+        Some((set, file)) => protocol::pointnav_jobs(set, &assets, a.seed, file)?,
+        None => protocol::jobs(&assets, a.seed, a.episodes_per_scene.unwrap_or(5)),
     };
     let (shard, jobs) = match a.shard {
         Some((i, n)) => {

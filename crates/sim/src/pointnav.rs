@@ -201,6 +201,16 @@ fn resolve_scene(dir: &Path, scene_id: &str) -> Result<PathBuf, Vec<PathBuf>> {
     Err(tried)
 }
 
+/// A scene file's name up to its first dot (`A.basis.glb` gives `A`): its
+/// id, and the stem of its `<stem>.stage_config.json`.
+fn scene_stem(path: &Path) -> String {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    name.split('.').next().unwrap_or_default().to_string()
+}
+
 /// Reads the `up` vector at `field` of a Habitat config (`[0, 1, 0]` or
 /// `[0, 0, 1]`); `None` when the config has no such field.
 fn config_up(path: &Path, field: &[&str]) -> Result<Option<UpAxis>, SceneError> {
@@ -239,11 +249,7 @@ fn habitat_up(
     cache: &mut HashMap<PathBuf, Option<UpAxis>>,
 ) -> Result<Option<UpAxis>, SceneError> {
     let file = dir.join(rel);
-    let stem = file
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let stem = stem.split('.').next().unwrap_or_default();
+    let stem = scene_stem(&file);
     let stage = file.with_file_name(format!("{stem}.stage_config.json"));
     if stage.is_file() {
         if let Some(up) = config_up(&stage, &["up"])? {
@@ -333,11 +339,7 @@ pub fn pointnav_set(
                     Some(up) => Some(up),
                     None => habitat_up(dir, &rel, &mut cache)?,
                 };
-                let stem = rel
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                let mut id = stem.split('.').next().unwrap_or_default().to_string();
+                let mut id = scene_stem(&rel);
                 if scenes.iter().any(|e| e.id == id) {
                     // Two folders with a scene of one name: the path names it.
                     id = rel

@@ -5,7 +5,7 @@
 use std::sync::atomic::AtomicBool;
 
 use agent::fake::{FakeEnv, FakeWorld};
-use agent::oc::{Method, NetConfig, TrainConfig, Trainer, UpdateMetrics};
+use agent::oc::{Method, NetConfig, ThreadRanks, TrainConfig, Trainer, UpdateMetrics};
 use agent::{Env, EnvConfig};
 use sim::AgentPose;
 
@@ -577,4 +577,108 @@ fn time_discounting_changes_the_targets_of_the_same_rollout() {
     assert_eq!(r_dec, r_time, "same rollout");
     assert_ne!(v_dec, v_time, "the discount did not reach the targets");
     assert_eq!(first(Discount::Time).0, v_time);
+}
+
+/// What one rank of a data-parallel run ends with.
+struct RankRun {
+    metrics: Vec<UpdateMetrics>,
+    params: Vec<u8>,
+    checkpoint: Vec<u8>,
+}
+
+/// `updates` updates of `full` on `size` ranks, each a thread with its
+/// own two fake environments.
+fn run_on_ranks(size: usize, updates: usize) -> Vec<RankRun> {
+    let hs: Vec<_> = ThreadRanks::group(size)
+        .into_iter()
+        .map(|c| {
+            std::thread::spawn(move || {
+                let probe = env();
+                let ep = episode(&probe);
+                let mut t = trainer(Method::Full);
+                t.distribute(Box::new(c));
+                t.start(&ep).expect("start");
+                let stop = AtomicBool::new(false);
+                let metrics = (0..updates)
+                    .map(|_| {
+                        t.iterate(&ep, &stop)
+                            .expect("iterate")
+                            .expect("not stopped")
+                    })
+                    .collect();
+                RankRun {
+                    metrics,
+                    params: t.store.to_safetensors(None).expect("bytes"),
+                    checkpoint: t.checkpoint().expect("checkpoint"),
+                }
+            })
+        })
+        .collect();
+    hs.into_iter().map(|h| h.join().expect("rank")).collect()
+}
+
+#[test]
+fn data_parallel_ranks_keep_one_network_and_count_the_whole_run() {
+    // One rank is the plain run, bit for bit.
+    let (m1, p1) = run(Method::Full, 3);
+    let one = run_on_ranks(1, 3);
+    assert_eq!(one[0].metrics, m1);
+    assert!(one[0].params == p1, "one rank is not the plain run");
+    // Two ranks: the same parameters on both after every update's Adam
+    // steps, trained on both ranks' episodes (so not the one-rank run's).
+    let two = run_on_ranks(2, 3);
+    assert!(
+        two[0].params == two[1].params,
+        "the ranks' networks diverged"
+    );
+    assert!(two[0].params != p1, "rank 1's episodes changed nothing");
+    assert_eq!(two[0].metrics, two[1].metrics);
+    assert!(
+        two[0].checkpoint == two[1].checkpoint,
+        "the ranks' checkpoints differ"
+    );
+    let last = two[0].metrics.last().expect("metrics");
+    let single = m1.last().expect("metrics");
+    assert_eq!(last.counters.updates, 3);
+    assert_eq!(last.counters.macro_steps, 2 * single.counters.macro_steps);
+    let finished: usize = two[0]
+        .metrics
+        .iter()
+        .map(|u| u.finished_coverage.len())
+        .sum();
+    assert_eq!(finished as u64, last.counters.episodes);
+    assert_eq!(last.counters.started, last.counters.episodes + 2 * 2);
+    // Epsilon follows the run's decisions, both ranks' together.
+    for u in &two[0].metrics {
+        assert_eq!(u.epsilon, config().epsilon.at(u.counters.macro_steps));
+    }
+    // The checkpoint carries each rank's place: it resumes on two ranks,
+    // writing the same checkpoint again, and is refused on one.
+    let meta = agent::oc::read_checkpoint_meta(&two[0].checkpoint).expect("meta");
+    assert_eq!(meta.ranks.len(), 2);
+    assert_eq!(meta.counters, last.counters);
+    let bytes = two[0].checkpoint.clone();
+    let again: Vec<Vec<u8>> = ThreadRanks::group(2)
+        .into_iter()
+        .map(|c| {
+            let b = bytes.clone();
+            std::thread::spawn(move || {
+                let mut t = trainer(Method::Full);
+                t.distribute(Box::new(c));
+                t.restore(&b).expect("restore on two ranks");
+                t.checkpoint().expect("checkpoint")
+            })
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|h| h.join().expect("rank"))
+        .collect();
+    assert!(
+        again.iter().all(|b| *b == bytes),
+        "a resumed rank wrote another checkpoint"
+    );
+    let e = trainer(Method::Full)
+        .restore(&bytes)
+        .expect_err("two ranks' checkpoint on one process");
+    assert!(e.to_string().contains("2 ranks"), "{e}");
 }

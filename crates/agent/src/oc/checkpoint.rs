@@ -44,11 +44,66 @@ pub struct CheckpointMeta {
     pub rng_seed: String,
     /// ChaCha word position.
     pub rng_pos: String,
+    /// Every rank's own counters and sampling state, in rank order, when a
+    /// data-parallel run wrote it (`counters` are then the run's totals);
+    /// empty for one process.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub ranks: Vec<RankState>,
     /// FNV-1a (hex) of this description without the checksum and of every
     /// tensor ([`verify`]); absent in checkpoints written before it was
     /// recorded.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub checksum: Option<String>,
+}
+
+/// One rank's place in a data-parallel run: its counters and its
+/// sampling stream.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RankState {
+    /// The rank's own counters.
+    pub counters: Counters,
+    /// ChaCha seed, hex.
+    pub rng_seed: String,
+    /// ChaCha word position.
+    pub rng_pos: String,
+}
+
+impl RankState {
+    /// The state of a rank with `counters` sampling from `rng`.
+    pub fn of(counters: Counters, rng: &Rng) -> RankState {
+        let (seed, pos) = rng.state();
+        RankState {
+            counters,
+            rng_seed: hex(&seed),
+            rng_pos: pos.to_string(),
+        }
+    }
+
+    /// Its sampling stream.
+    ///
+    /// # Errors
+    /// A malformed seed or position.
+    pub fn rng(&self) -> Result<Rng, TrainError> {
+        rng_of(&self.rng_seed, &self.rng_pos)
+    }
+}
+
+fn hex(b: &[u8]) -> String {
+    b.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// The generator of a seed (64 hex digits) and a word position.
+fn rng_of(seed_hex: &str, pos: &str) -> Result<Rng, TrainError> {
+    let seed_bytes: Vec<u8> = (0..seed_hex.len() / 2)
+        .filter_map(|i| u8::from_str_radix(seed_hex.get(2 * i..2 * i + 2)?, 16).ok())
+        .collect();
+    let seed: [u8; 32] = seed_bytes
+        .try_into()
+        .map_err(|_| TrainError::Checkpoint("rng_seed is not 32 hex bytes".into()))?;
+    let pos: u128 = pos
+        .parse()
+        .map_err(|_| TrainError::Checkpoint("rng_pos is not a number".into()))?;
+    Ok(Rng::from_state(seed, pos))
 }
 
 /// Reads the run description of checkpoint bytes, once [`verify`] has
@@ -75,6 +130,7 @@ pub(crate) fn write(
     method: Method,
     config: TrainConfig,
     counters: Counters,
+    ranks: Vec<RankState>,
 ) -> Result<Vec<u8>, TrainError> {
     let mut all = store.clone();
     let names: Vec<String> = store.ids().map(|id| store.name(id).to_string()).collect();
@@ -89,8 +145,9 @@ pub(crate) fn write(
         config,
         counters,
         adam_t: opt.t,
-        rng_seed: seed.iter().map(|b| format!("{b:02x}")).collect(),
+        rng_seed: hex(&seed),
         rng_pos: pos.to_string(),
+        ranks,
         checksum: None,
     };
     let header = |meta: &CheckpointMeta| -> Result<_, TrainError> {
@@ -207,6 +264,8 @@ pub(crate) struct Restored {
     pub rng: Rng,
     /// The counters when it was written.
     pub counters: Counters,
+    /// Every rank's state, for a data-parallel run's checkpoint.
+    pub ranks: Vec<RankState>,
 }
 
 /// Loads a [`write`] of the same method and configuration into `store`.
@@ -259,19 +318,10 @@ pub(crate) fn restore(
         }
     }
     opt.t = meta.adam_t;
-    let seed_bytes: Vec<u8> = (0..meta.rng_seed.len() / 2)
-        .filter_map(|i| u8::from_str_radix(meta.rng_seed.get(2 * i..2 * i + 2)?, 16).ok())
-        .collect();
-    let seed: [u8; 32] = seed_bytes
-        .try_into()
-        .map_err(|_| TrainError::Checkpoint("rng_seed is not 32 hex bytes".into()))?;
-    let pos: u128 = meta
-        .rng_pos
-        .parse()
-        .map_err(|_| TrainError::Checkpoint("rng_pos is not a number".into()))?;
     Ok(Restored {
         opt,
-        rng: Rng::from_state(seed, pos),
+        rng: rng_of(&meta.rng_seed, &meta.rng_pos)?,
         counters: meta.counters,
+        ranks: meta.ranks,
     })
 }

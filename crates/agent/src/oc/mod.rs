@@ -12,6 +12,7 @@
 
 pub mod act;
 pub mod checkpoint;
+pub mod collective;
 pub mod config;
 pub mod error;
 pub mod eval;
@@ -27,7 +28,10 @@ pub use act::{
     choose_option, goal_cell, look_angle, sample_categorical, sample_squashed, snap_to_frontier,
     terminates, EpsilonSchedule, LOOK, NAVIGATE,
 };
-pub use checkpoint::{read_checkpoint_meta, verify as verify_checkpoint, CheckpointMeta, Counters};
+pub use checkpoint::{
+    read_checkpoint_meta, verify as verify_checkpoint, CheckpointMeta, Counters, RankState,
+};
+pub use collective::{Collective, Single, ThreadRanks};
 pub use config::{ConfigError, Discount, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::PolicyAgent;

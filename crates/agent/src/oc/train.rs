@@ -19,6 +19,14 @@
 //! encoder's statistics are set to those of the rollout's states
 //! (`TrainConfig::norm_stats`), so the next rollout and its update share
 //! them and the encoder's output follows the map.
+//!
+//! Data-parallel training ([`Trainer::distribute`]): each rank runs its
+//! own environments on its own episodes and sampling stream; the
+//! mini-batch gradients and the batch-norm statistics are averaged over
+//! the ranks ([`crate::oc::collective`]), so every rank applies the same
+//! Adam step to the same parameters. The episode budget, epsilon's decay
+//! and the metrics count all ranks' episodes and decisions; a checkpoint
+//! carries every rank's counters and sampling state.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -28,12 +36,13 @@ use serde::{Deserialize, Serialize};
 
 use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK, NAVIGATE};
-use crate::oc::checkpoint::{self, Counters};
+use crate::oc::checkpoint::{self, Counters, RankState};
+use crate::oc::collective::{self, Collective, Single};
 use crate::oc::config::{NormStats, TrainConfig};
 use crate::oc::error::TrainError;
 use crate::oc::loss::{
-    advantages, gae, normalise_advantages, ppo_clip_loss, squashed_log_prob, termination_coefs,
-    termination_loss, value_loss, value_targets, Transition,
+    advantages, gae, ppo_clip_loss, squashed_log_prob, termination_coefs, termination_loss,
+    value_loss, value_targets, Transition,
 };
 use crate::oc::method::{Acting, Method, ATOMIC};
 use crate::oc::net::OptionCriticNet;
@@ -217,8 +226,12 @@ pub struct Trainer<E: PolicyEnv> {
     pub opt: Adam,
     /// Sampling and episode order.
     pub rng: Rng,
-    /// Progress.
+    /// Progress of this rank (of the run, on one process).
     pub counters: Counters,
+    /// Progress of the run over all ranks ([`Trainer::run_counters`]).
+    run: Counters,
+    /// The ranks of a data-parallel run ([`Single`] alone).
+    comm: Box<dyn Collective>,
     slots: Vec<Slot<E>>,
     /// Buffers of the heads' passes, the RGB passes and the updates (one
     /// workspace per graph shape, so each reuses its own).
@@ -276,6 +289,8 @@ impl<E: PolicyEnv> Trainer<E> {
             opt,
             rng,
             counters: Counters::default(),
+            run: Counters::default(),
+            comm: Box::new(Single),
             slots,
             ws: Workspace::new(),
             ws_rgb: Workspace::new(),
@@ -284,15 +299,74 @@ impl<E: PolicyEnv> Trainer<E> {
         })
     }
 
+    /// Makes this trainer one rank of a data-parallel run over `comm`:
+    /// the parameters become rank 0's, and a rank other than 0 samples
+    /// from a stream of its own. Every rank calls it right after
+    /// [`Trainer::new`], before [`Trainer::restore`] and
+    /// [`Trainer::start`]; a run of one rank is the run without it, bit
+    /// for bit.
+    pub fn distribute(&mut self, comm: Box<dyn Collective>) {
+        collective::broadcast_store(&*comm, &mut self.store);
+        let rank = comm.rank() as u64;
+        if rank > 0 {
+            self.rng = Rng::new(self.config.seed ^ rank.wrapping_mul(0x9e37_79b9_7f4a_7c15));
+        }
+        self.comm = comm;
+    }
+
+    /// The ranks this trainer runs on.
+    pub fn collective(&self) -> &dyn Collective {
+        &*self.comm
+    }
+
+    /// The run's progress over all ranks, as of the last update (episodes
+    /// and steps summed; equal to [`Trainer::counters`] on one process).
+    pub fn run_counters(&self) -> Counters {
+        if self.comm.size() == 1 {
+            self.counters
+        } else {
+            self.run
+        }
+    }
+
+    /// Whether `stop` is raised on any rank (every rank calls it at the
+    /// same point, so all stop together).
+    pub fn stopping(&self, stop: &AtomicBool) -> bool {
+        let mine = stop.load(Ordering::SeqCst);
+        if self.comm.size() == 1 {
+            return mine;
+        }
+        let mut any = [f32::from(u8::from(mine))];
+        self.comm.sum(&mut any);
+        any[0] > 0.0
+    }
+
+    /// The index of the next episode to start: rank `r` of `n` takes
+    /// `r, r + n, r + 2n, ...`, so the ranks' episodes are disjoint.
+    fn next_episode(&mut self) -> u64 {
+        let i = self.counters.started * self.comm.size() as u64 + self.comm.rank() as u64;
+        self.counters.started += 1;
+        i
+    }
+
+    /// Epsilon at the run's decision count (all ranks' decisions: each
+    /// rank makes as many as the others).
+    fn epsilon(&self) -> f32 {
+        self.config
+            .epsilon
+            .at(self.counters.macro_steps * self.comm.size() as u64)
+    }
+
     /// Starts an episode in every environment (episode indices from the
     /// counters, so a resumed run goes on with new episodes).
     ///
     /// # Errors
     /// A reset failed.
     pub fn start(&mut self, episode: &dyn Fn(u64) -> E::Episode) -> Result<(), TrainError> {
-        for s in &mut self.slots {
-            s.env.reset(&episode(self.counters.started))?;
-            self.counters.started += 1;
+        for k in 0..self.slots.len() {
+            let i = self.next_episode();
+            let s = &mut self.slots[k];
+            s.env.reset(&episode(i))?;
             s.option = None;
         }
         Ok(())
@@ -343,8 +417,8 @@ impl<E: PolicyEnv> Trainer<E> {
         if done {
             r.finished.push(coverage);
             self.counters.episodes += 1;
-            self.slots[i].env.reset(&episode(self.counters.started))?;
-            self.counters.started += 1;
+            let next = self.next_episode();
+            self.slots[i].env.reset(&episode(next))?;
             self.slots[i].option = None;
         }
         Ok(())
@@ -382,12 +456,14 @@ impl<E: PolicyEnv> Trainer<E> {
         }
         self.counters.updates += 1;
         let (mean_reward, look_fraction) = rollout_figures(&r.steps);
+        let (finished, [mean_reward, look_fraction, goal_mean_abs]) =
+            self.gather_run(r.finished, [mean_reward, look_fraction, r.goal_mean_abs])?;
         Ok(Some(UpdateMetrics {
-            counters: self.counters,
-            finished_coverage: r.finished,
+            counters: self.run_counters(),
+            finished_coverage: finished,
             mean_reward,
             look_fraction,
-            goal_mean_abs: r.goal_mean_abs,
+            goal_mean_abs,
             epsilon: r.epsilon,
             ..m
         }))
@@ -400,7 +476,8 @@ impl<E: PolicyEnv> Trainer<E> {
     ) -> Result<UpdateMetrics, TrainError> {
         let cfg = self.config;
         let e_n = r.states.len();
-        let adv_sd = normalise_advantages(&mut r.advs, cfg.adv_min_sd);
+        let adv_sd =
+            collective::normalise_advantages_over(&*self.comm, &mut r.advs, cfg.adv_min_sd);
         let mut order: Vec<usize> = (0..e_n).collect();
         let mut sums = [0.0f32; 5];
         let mut count = 0usize;
@@ -413,7 +490,8 @@ impl<E: PolicyEnv> Trainer<E> {
             let per = e_n.div_ceil(cfg.minibatches);
             for group in order.chunks(per) {
                 grads.zero();
-                let parts = learner.minibatch_loss(self, group, r, &mut grads)?;
+                let mut parts = learner.minibatch_loss(self, group, r, &mut grads)?;
+                collective::mean_gradients(&*self.comm, &mut grads, &mut parts)?;
                 let norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 if !norm.is_finite() {
                     return Err(TrainError::NonFinite {
@@ -450,8 +528,9 @@ impl<E: PolicyEnv> Trainer<E> {
         g.set_train(true).set_bn_momentum(1.0);
         let mv = g.input(maps);
         self.net.map_features(&mut g, mv)?;
-        let updates = g.take_buffer_updates();
+        let mut updates = g.take_buffer_updates();
         self.ws_norm = g.into_workspace();
+        collective::pool_norm_stats(&*self.comm, &self.store, &mut updates);
         self.store.apply_updates(updates);
         Ok(())
     }
@@ -463,14 +542,39 @@ impl<E: PolicyEnv> Trainer<E> {
     ///
     /// # Errors
     /// Serialisation failed.
+    ///
+    /// In a data-parallel run every rank calls it at the same update; the
+    /// counters are the run's, and every rank's own counters and sampling
+    /// state go into the header beside them (all ranks get the same
+    /// bytes, rank 0 writes them).
     pub fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
+        let ranks: Vec<RankState> = if self.comm.size() == 1 {
+            Vec::new()
+        } else {
+            let mine = RankState::of(self.counters, &self.rng);
+            let json =
+                serde_json::to_vec(&mine).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
+            self.comm
+                .all_gather(&json)
+                .iter()
+                .map(|b| {
+                    serde_json::from_slice(b).map_err(|e| TrainError::Checkpoint(e.to_string()))
+                })
+                .collect::<Result<_, _>>()?
+        };
+        // The header's own stream is rank 0's, the same on every rank.
+        let rng = match ranks.first() {
+            Some(r0) => r0.rng()?,
+            None => self.rng.clone(),
+        };
         checkpoint::write(
             &self.store,
             &self.opt,
-            &self.rng,
+            &rng,
             self.method,
             self.config,
-            self.counters,
+            self.run_counters(),
+            ranks,
         )
     }
 
@@ -489,10 +593,66 @@ impl<E: PolicyEnv> Trainer<E> {
             &mut self.store,
             self.opt.config,
         )?;
+        let (size, rank) = (self.comm.size(), self.comm.rank());
+        match (r.ranks.len(), size) {
+            (0, 1) => {
+                self.rng = r.rng;
+                self.counters = r.counters;
+            }
+            (0, _) => {
+                return Err(TrainError::Checkpoint(format!(
+                    "it was written by one process; resume it without --distributed, \
+                     not on {size} ranks"
+                )))
+            }
+            (n, _) if n != size => {
+                return Err(TrainError::Checkpoint(format!(
+                    "it was written by {n} ranks; resume it on {n} (mpirun -np {n}), not {size}"
+                )))
+            }
+            _ => {
+                let own = &r.ranks[rank];
+                self.rng = own.rng()?;
+                self.counters = own.counters;
+            }
+        }
         self.opt = r.opt;
-        self.rng = r.rng;
-        self.counters = r.counters;
+        self.run = r.counters;
         Ok(())
+    }
+
+    /// All ranks' finished coverages (in rank order) and the mean over
+    /// the ranks of each of `figures` (every rank made as many decisions);
+    /// the run's counters, summed over the ranks, go into `run`.
+    fn gather_run(
+        &mut self,
+        finished: Vec<f64>,
+        mut figures: [f32; 3],
+    ) -> Result<(Vec<f64>, [f32; 3]), TrainError> {
+        if self.comm.size() == 1 {
+            return Ok((finished, figures));
+        }
+        self.comm.sum(&mut figures);
+        let inv = 1.0 / self.comm.size() as f32;
+        figures.iter_mut().for_each(|f| *f *= inv);
+        let bad = |e: serde_json::Error| TrainError::Mismatch(format!("a rank's figures: {e}"));
+        let mine = serde_json::to_vec(&(self.counters, &finished)).map_err(bad)?;
+        let mut run = Counters {
+            updates: self.counters.updates,
+            ..Counters::default()
+        };
+        let mut all = Vec::new();
+        for b in self.comm.all_gather(&mine) {
+            let (c, f): (Counters, Vec<f64>) = serde_json::from_slice(&b).map_err(bad)?;
+            run.episodes += c.episodes;
+            run.started += c.started;
+            run.decisions += c.decisions;
+            run.macro_steps += c.macro_steps;
+            run.atomic_steps += c.atomic_steps;
+            all.extend(f);
+        }
+        self.run = run;
+        Ok((all, figures))
     }
 
     /// The environments (for evaluation and tests).
@@ -529,13 +689,13 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
             if t == t_max {
                 break;
             }
-            if stop.load(Ordering::SeqCst) {
+            if tr.stopping(stop) {
                 return Ok(None);
             }
             // Decisions (Algorithm 1), in environment order for determinism.
             let mut actions = Vec::with_capacity(e_n);
             for (i, hv) in h.iter().enumerate() {
-                let eps = tr.config.epsilon.at(tr.counters.macro_steps);
+                let eps = tr.epsilon();
                 let d = decide(hv, tr.slots[i].option, allowed, eps, false, &mut tr.rng);
                 tr.counters.decisions += u64::from(d.chose);
                 tr.slots[i].option = Some(d.option);
@@ -585,7 +745,7 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                 .push(termination_coefs(&values, &trs, cfg.xi, allowed));
         }
         r.goal_mean_abs = goal_mean_abs(&heads, &r.steps);
-        r.epsilon = cfg.epsilon.at(tr.counters.macro_steps);
+        r.epsilon = tr.epsilon();
         Ok(Some(r))
     }
 
@@ -708,7 +868,7 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
             if t == t_max {
                 break;
             }
-            if stop.load(Ordering::SeqCst) {
+            if tr.stopping(stop) {
                 return Ok(None);
             }
             // Sampled in environment order for determinism.

@@ -80,6 +80,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             print_config: false,
             quiet: a.quiet,
             threads: 0,
+            distributed: false,
         })?;
         if !run_dir.join("done").exists() {
             println!("training of {m} was interrupted; rerun with --resume");

@@ -5,6 +5,7 @@
 pub mod bench;
 pub mod bench_nn;
 pub mod bench_record;
+pub mod distributed;
 pub mod eval_cmd;
 pub mod experiment_cmd;
 pub mod fmm_cmd;

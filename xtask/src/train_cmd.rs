@@ -6,6 +6,13 @@
 //! `metrics.jsonl` (one JSON line per update), `checkpoint.safetensors`
 //! (see [`agent::oc::Trainer::checkpoint`]), and `done` once the episode
 //! budget is reached.
+//!
+//! With `--distributed` the process is one rank of a data-parallel run
+//! under `mpirun` ([`crate::distributed`]): every rank trains on its own
+//! episodes, rank 0 writes the files, and the episode budget counts all
+//! ranks' episodes. `distributed.json` then gives the number of ranks and
+//! each rank's parameter digest at the last checkpoint (they must be
+//! equal; a run whose ranks disagree stops with an error).
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -60,6 +67,12 @@ pub struct TrainArgs {
     /// makes a run reproducible bit for bit.
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Run as one rank of a data-parallel run under `mpirun` (a runner
+    /// built with `--features mpi`): gradients are averaged over the ranks
+    /// before every Adam step, rank 0 writes the run folder. Resume with
+    /// the same number of ranks.
+    #[arg(long)]
+    pub distributed: bool,
 }
 
 /// Restores `t` from the first of `files` that exists and is whole,
@@ -183,6 +196,23 @@ fn trim_metrics(path: &Path, updates: u64) -> Result<f64> {
 
 /// Runs the command.
 pub fn run(a: &TrainArgs) -> Result<()> {
+    if !a.distributed || a.print_config {
+        return run_rank(a, None);
+    }
+    let session = crate::distributed::Session::start()?;
+    let (rank, size) = session.rank_size();
+    match run_rank(a, Some(&session)) {
+        Err(e) if size > 1 => {
+            // The other ranks wait in an exchange: end them all.
+            eprintln!("error: rank {rank} of {size}: {e:#}");
+            session.abort(1)
+        }
+        r => r,
+    }
+}
+
+/// Trains, alone or as one rank of `session`'s run.
+fn run_rank(a: &TrainArgs, session: Option<&crate::distributed::Session>) -> Result<()> {
     let Some(method) = Method::parse(&a.method) else {
         bail!(
             "unknown --method {:?} (known: {})",
@@ -225,13 +255,26 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         .map(|_| ExploreEnv::new(env_cfg, spec.clone()))
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let mut t = Trainer::new(cfg, method, envs)?;
-    let seconds_before = if a.resume && (ckpt.exists() || prev.exists()) {
+    if let Some(s) = session {
+        t.distribute(s.collective());
+    }
+    let (rank, ranks) = (t.collective().rank(), t.collective().size());
+    // Rank 0 keeps the run folder; the others read it only to resume.
+    let writer = rank == 0;
+    let resuming = a.resume && (ckpt.exists() || prev.exists());
+    if resuming {
         restore_latest(&mut t, &[&ckpt, &prev])?;
+    }
+    let seconds_before = if !writer {
+        0.0
+    } else if resuming {
         trim_metrics(&out.join("metrics.jsonl"), t.counters.updates)?
     } else {
         trim_metrics(&out.join("metrics.jsonl"), 0)?
     };
-    write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    if writer {
+        write_atomic(&out.join("config.toml"), toml::to_string(&cfg)?.as_bytes())?;
+    }
 
     // Episode i: scene i mod n, its (i / n)-th seeded start pose.
     let n = assets.len() as u64;
@@ -254,18 +297,36 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     }
     let bar = crate::progress::Progress::new(
         cfg.episodes,
-        format!("train {} on {}", method.name(), ds.name),
-        a.quiet,
+        if ranks > 1 {
+            format!("train {} on {} ({ranks} ranks)", method.name(), ds.name)
+        } else {
+            format!("train {} on {}", method.name(), ds.name)
+        },
+        a.quiet || !writer,
     );
-    bar.set_position(t.counters.episodes.min(cfg.episodes));
+    bar.set_position(t.run_counters().episodes.min(cfg.episodes));
     let started = Instant::now();
-    let mut metrics = std::fs::OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(out.join("metrics.jsonl"))
-        .with_context(|| format!("opening {}", out.join("metrics.jsonl").display()))?;
+    let mut metrics = if writer {
+        Some(
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(out.join("metrics.jsonl"))
+                .with_context(|| format!("opening {}", out.join("metrics.jsonl").display()))?,
+        )
+    } else {
+        None
+    };
+    // Every rank takes part in a checkpoint; rank 0 writes it, once the
+    // ranks' parameters are found equal.
     let save = |t: &Trainer<ExploreEnv>| -> Result<()> {
         let bytes = t.checkpoint()?;
+        if ranks > 1 {
+            check_ranks_agree(t, &out)?;
+        }
+        if !writer {
+            return Ok(());
+        }
         if ckpt.exists() {
             std::fs::rename(&ckpt, &prev)
                 .with_context(|| format!("renaming {} to {}", ckpt.display(), prev.display()))?;
@@ -277,15 +338,17 @@ pub fn run(a: &TrainArgs) -> Result<()> {
     let interrupted = |t: &Trainer<ExploreEnv>| -> Result<()> {
         save(t)?;
         bar.abandon_with_message("interrupted; checkpoint saved");
-        println!(
-            "stopped at {} episodes ({} updates); `--resume` continues from {}",
-            t.counters.episodes,
-            t.counters.updates,
-            ckpt.display()
-        );
+        if writer {
+            println!(
+                "stopped at {} episodes ({} updates); `--resume` continues from {}",
+                t.run_counters().episodes,
+                t.counters.updates,
+                ckpt.display()
+            );
+        }
         Ok(())
     };
-    while t.counters.episodes < cfg.episodes {
+    while t.run_counters().episodes < cfg.episodes {
         let m = match t.iterate(&episode, &stop) {
             Ok(Some(m)) => m,
             Ok(None) => return interrupted(&t),
@@ -305,9 +368,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             mean_finished_coverage: mean,
             seconds: seconds_before + started.elapsed().as_secs_f64(),
         };
-        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
-        metrics.flush()?;
-        bar.set_position(t.counters.episodes.min(cfg.episodes));
+        if let Some(f) = metrics.as_mut() {
+            writeln!(f, "{}", serde_json::to_string(&line)?)?;
+            f.flush()?;
+        }
+        bar.set_position(t.run_counters().episodes.min(cfg.episodes));
         let coverage = mean.map_or("-".into(), |c| format!("{c:.3}"));
         bar.set_message(if method.acting() == Acting::Atomic {
             format!(
@@ -324,7 +389,7 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 m.epsilon
             )
         });
-        if stop.load(Ordering::SeqCst) {
+        if t.stopping(&stop) {
             return interrupted(&t);
         }
         if t.counters.updates % cfg.checkpoint_every as u64 == 0 {
@@ -332,15 +397,59 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
     }
     save(&t)?;
+    if !writer {
+        return Ok(());
+    }
     write_atomic(&out.join("done"), b"")?;
     bar.finish_with_message("done");
     println!(
         "trained {} for {} episodes ({} updates) in {:.0} s; checkpoint {}",
         method.name(),
-        t.counters.episodes,
+        t.run_counters().episodes,
         t.counters.updates,
         started.elapsed().as_secs_f64(),
         ckpt.display()
     );
+    Ok(())
+}
+
+/// Compares the ranks' parameter digests; rank 0 records them in
+/// `distributed.json`.
+///
+/// # Errors
+/// The ranks' networks differ (naming the first that does), or the file
+/// could not be written.
+fn check_ranks_agree(t: &Trainer<ExploreEnv>, out: &Path) -> Result<()> {
+    let c = t.collective();
+    let mine = agent::oc::collective::store_digest(&t.store);
+    let digests: Vec<String> = c
+        .all_gather(&mine.to_le_bytes())
+        .iter()
+        .map(|b| {
+            let mut w = [0u8; 8];
+            w.copy_from_slice(&b[..8.min(b.len())]);
+            format!("{:016x}", u64::from_le_bytes(w))
+        })
+        .collect();
+    if let Some(r) = digests.iter().position(|d| *d != digests[0]) {
+        bail!(
+            "the parameters of rank {r} differ from rank 0's after update {} \
+             (digests {} and {}): the ranks no longer train one network",
+            t.counters.updates,
+            digests[r],
+            digests[0]
+        );
+    }
+    if c.rank() == 0 {
+        let doc = serde_json::json!({
+            "ranks": c.size(),
+            "updates": t.counters.updates,
+            "parameter_digests": digests,
+        });
+        write_atomic(
+            &out.join("distributed.json"),
+            serde_json::to_string_pretty(&doc)?.as_bytes(),
+        )?;
+    }
     Ok(())
 }

@@ -11,24 +11,13 @@ use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{s, tmp, xtask};
+use common::{s, tmp, xtask, TINY};
 
-const TINY: &str = r#"
-episodes = 8
-episode_steps = 60
-envs = 2
-macro_steps_per_update = 3
-epochs = 1
-minibatches = 2
-checkpoint_every = 1
-
-[net]
-map_input = 128
-map_channels = [4, 4, 8, 8, 8, 8, 8]
-map_hidden = 16
-trunk = 16
-rgb = false
-"#;
+/// [`TINY`] with `episodes` episodes and two mini-batches an epoch.
+fn tiny(episodes: u32) -> String {
+    TINY.replace("episodes = 6", &format!("episodes = {episodes}"))
+        .replace("minibatches = 1", "minibatches = 2")
+}
 
 /// `mpirun -np 2` with what a root shell in a container needs, and
 /// oversubscription allowed (CI machines may count fewer slots).
@@ -85,7 +74,7 @@ fn metrics(out: &Path) -> Vec<serde_json::Value> {
 fn two_ranks_train_one_network_on_both_ranks_episodes() {
     let d = tmp("mpi-train");
     let cfg = d.join("tiny.toml");
-    std::fs::write(&cfg, TINY).expect("config");
+    std::fs::write(&cfg, tiny(8)).expect("config");
     let out = d.join("run");
     let o = mpirun()
         .args(train_args(&cfg, &out))
@@ -231,7 +220,7 @@ fn rank_pids(out: &Path, rank: usize) -> Vec<u32> {
 fn a_killed_rank_fails_the_run_and_the_last_checkpoint_resumes() {
     let d = tmp("mpi-kill");
     let cfg = d.join("tiny.toml");
-    std::fs::write(&cfg, TINY.replace("episodes = 8", "episodes = 12")).expect("config");
+    std::fs::write(&cfg, tiny(40)).expect("config");
     let out = d.join("run");
     let mut child = mpirun()
         .args(train_args(&cfg, &out))

@@ -8,24 +8,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{run, s, tmp, xtask};
-
-const TINY: &str = r#"
-episodes = 6
-episode_steps = 60
-envs = 2
-macro_steps_per_update = 3
-epochs = 1
-minibatches = 1
-checkpoint_every = 1
-
-[net]
-map_input = 128
-map_channels = [4, 4, 8, 8, 8, 8, 8]
-map_hidden = 16
-trunk = 16
-rgb = false
-"#;
+use common::{run, s, tmp, xtask, TINY};
 
 /// `eval --checkpoint RUN` on one start per test house, 40 steps, into
 /// `ev`, with `extra` arguments; its results.json.

@@ -28,3 +28,23 @@ pub use testkit::tmp;
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
+
+/// A training configuration small enough for a debug build: 6 episodes of
+/// 60 steps on 2 environments, a narrow network without RGB, a checkpoint
+/// after every update.
+pub const TINY: &str = r#"
+episodes = 6
+episode_steps = 60
+envs = 2
+macro_steps_per_update = 3
+epochs = 1
+minibatches = 1
+checkpoint_every = 1
+
+[net]
+map_input = 128
+map_channels = [4, 4, 8, 8, 8, 8, 8]
+map_hidden = 16
+trunk = 16
+rgb = false
+"#;

@@ -97,6 +97,12 @@ fn two_ranks_train_one_network_on_both_ranks_episodes() {
         let c = &line["counters"];
         assert_eq!(c["updates"].as_u64(), Some(k as u64 + 1));
         assert_eq!(c["macro_steps"].as_u64(), Some(12 * (k as u64 + 1)));
+        // Every update exchanged its gradients (and timed it).
+        assert!(
+            line["grad_sync_floats"].as_u64().expect("floats") > 1000,
+            "{line}"
+        );
+        assert!(line["grad_sync_seconds"].as_f64().expect("seconds") >= 0.0);
     }
     let last = &m[m.len() - 1]["counters"];
     assert!(last["episodes"].as_u64().expect("episodes") >= 8);
@@ -164,7 +170,8 @@ fn rank_of_the_gradient_test() {
     let r = c.rank();
     let mut mine = grad_of(r * n..(r + 1) * n);
     let mut extra = [r as f32];
-    agent::oc::collective::mean_gradients(&*c, &mut mine, &mut extra).expect("mean");
+    let floats = agent::oc::collective::mean_gradients(&*c, &mut mine, &mut extra).expect("mean");
+    assert_eq!(floats, 2 * d + 2 + 1, "w, b and the one extra figure");
     assert_eq!(extra[0], 0.5);
     let union = grad_of(0..2 * n);
     let mut worst = 0.0f32;

@@ -125,7 +125,8 @@ impl Collective for ThreadRanks {
 /// Replaces every gradient in `grads`, and the figures in `extra`, by
 /// their mean over the ranks. With equal mini-batches on every rank and a
 /// loss that averages over its samples, that is the gradient of the loss
-/// over the union of the ranks' mini-batches.
+/// over the union of the ranks' mini-batches. Returns the number of
+/// floats exchanged (0 on one process).
 ///
 /// # Errors
 /// The ranks hold gradients of different parameters (another network or
@@ -134,9 +135,9 @@ pub fn mean_gradients(
     c: &dyn Collective,
     grads: &mut Grads,
     extra: &mut [f32],
-) -> Result<(), TrainError> {
+) -> Result<usize, TrainError> {
     if c.size() == 1 {
-        return Ok(());
+        return Ok(0);
     }
     let layout: Vec<u8> = grads
         .iter_mut()
@@ -168,7 +169,7 @@ pub fn mean_gradients(
     for (d, &s) in extra.iter_mut().zip(rest) {
         *d = s * inv;
     }
-    Ok(())
+    Ok(flat.len())
 }
 
 /// [`crate::oc::normalise_advantages`] over all ranks' rollouts: the

@@ -86,6 +86,16 @@ pub struct UpdateMetrics {
     pub goal_mean_abs: f32,
     /// Epsilon at the end of the rollout.
     pub epsilon: f32,
+    /// Seconds this update spent averaging gradients over the ranks of a
+    /// data-parallel run, waiting for the slowest included (0 on one
+    /// process; absent, read as 0, in metrics written before it was
+    /// logged).
+    #[serde(default)]
+    pub grad_sync_seconds: f64,
+    /// Floats in one gradient exchange (0 on one process; absent, read as
+    /// 0, in metrics written before it was logged).
+    #[serde(default)]
+    pub grad_sync_floats: usize,
 }
 
 struct Slot<E> {
@@ -481,6 +491,8 @@ impl<E: PolicyEnv> Trainer<E> {
         let mut order: Vec<usize> = (0..e_n).collect();
         let mut sums = [0.0f32; 5];
         let mut count = 0usize;
+        let mut sync = std::time::Duration::ZERO;
+        let mut floats = 0;
         let mut grads = Grads::new();
         for _ in 0..cfg.epochs {
             // A seeded shuffle of the environments into mini-batches.
@@ -491,7 +503,11 @@ impl<E: PolicyEnv> Trainer<E> {
             for group in order.chunks(per) {
                 grads.zero();
                 let mut parts = learner.minibatch_loss(self, group, r, &mut grads)?;
-                collective::mean_gradients(&*self.comm, &mut grads, &mut parts)?;
+                if self.comm.size() > 1 {
+                    let t0 = std::time::Instant::now();
+                    floats = collective::mean_gradients(&*self.comm, &mut grads, &mut parts)?;
+                    sync += t0.elapsed();
+                }
                 let norm = clip_grad_norm(&mut grads, cfg.max_grad_norm);
                 if !norm.is_finite() {
                     return Err(TrainError::NonFinite {
@@ -514,6 +530,8 @@ impl<E: PolicyEnv> Trainer<E> {
             entropy: sums[3] / n,
             grad_norm: sums[4] / n,
             adv_sd,
+            grad_sync_seconds: sync.as_secs_f64(),
+            grad_sync_floats: floats,
             ..Default::default()
         })
     }

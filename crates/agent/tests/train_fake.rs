@@ -632,7 +632,17 @@ fn data_parallel_ranks_keep_one_network_and_count_the_whole_run() {
         "the ranks' networks diverged"
     );
     assert!(two[0].params != p1, "rank 1's episodes changed nothing");
-    assert_eq!(two[0].metrics, two[1].metrics);
+    // The same figures on both ranks, but for the time each waited.
+    let untimed = |m: &[UpdateMetrics]| -> Vec<UpdateMetrics> {
+        m.iter()
+            .map(|u| UpdateMetrics {
+                grad_sync_seconds: 0.0,
+                ..u.clone()
+            })
+            .collect()
+    };
+    assert_eq!(untimed(&two[0].metrics), untimed(&two[1].metrics));
+    assert!(two[0].metrics.iter().all(|u| u.grad_sync_floats > 0));
     assert!(
         two[0].checkpoint == two[1].checkpoint,
         "the ranks' checkpoints differ"

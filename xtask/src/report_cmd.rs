@@ -85,6 +85,24 @@ fn table(groups: &[Group]) -> String {
         );
     }
     s += "\nCoverage = explored part of the explorable area (navigable floor reachable from the start); mean ± 95 % confidence half-width over episodes.\n";
+    s += "\n| Method | Dataset | Episodes | Coverage @ 200 forward moves | Coverage @ 400 forward moves |\n|---|---|---|---|---|\n";
+    for g in groups {
+        let at_len = |k: usize| -> Vec<f64> {
+            g.episodes
+                .iter()
+                .map(|e| coverage_at_length(e, k))
+                .collect()
+        };
+        s += &format!(
+            "| {} | {} | {} | {} | {} |\n",
+            g.method,
+            g.dataset,
+            g.episodes.len(),
+            cell(at_len(200), 3),
+            cell(at_len(400), 3)
+        );
+    }
+    s += "\nThe paper's second metric: coverage against trajectory length, counted in forward moves only (50 m and 100 m at the default 0.25 m a move); an episode that ended, its step budget spent, before that many moves counts with its final coverage.\n";
     s
 }
 

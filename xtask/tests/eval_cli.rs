@@ -94,6 +94,23 @@ fn eval_and_report_on_the_bundled_floor_plans() {
     assert!(stdout.contains("| frontier | floorplans |"), "{stdout}");
     let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
     assert!(table.contains("Coverage @ 500"));
+    // The trajectory-length table: 150 steps hold fewer than 200 forward
+    // moves, so every episode counts there with its final coverage.
+    let finals: Vec<f64> = eps
+        .iter()
+        .map(|e| e["coverage"][149].as_f64().expect("coverage"))
+        .collect();
+    let mean = finals.iter().sum::<f64>() / finals.len() as f64;
+    let row = table
+        .lines()
+        .filter(|l| l.starts_with("| frontier | floorplans |"))
+        .find(|l| l.matches('|').count() == 6)
+        .expect("a row of the length table");
+    let at_200 = row.split('|').nth(4).expect("cell").trim();
+    assert!(
+        at_200.starts_with(&format!("{mean:.3} ±")),
+        "{row} vs {mean}"
+    );
     for f in [
         "coverage_vs_steps",
         "coverage_vs_length",

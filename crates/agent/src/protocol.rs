@@ -176,10 +176,15 @@ impl EpisodeJob {
     /// The seed of a learned policy's terminations and sampled actions in
     /// this episode: the same episode gives the same run.
     pub fn policy_seed(&self) -> u64 {
-        self.seed
-            ^ (self.index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-            ^ name_hash(self.asset.scene.name())
+        policy_seed(self.seed, self.index, self.asset.scene.name())
     }
+}
+
+/// The seed of a learned policy in the episode of start pose `index` of
+/// scene `scene`, its start poses drawn with `seed` (what
+/// [`EpisodeJob::policy_seed`] gives that episode).
+pub fn policy_seed(seed: u64, index: usize, scene: &str) -> u64 {
+    seed ^ (index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ name_hash(scene)
 }
 
 /// The episodes of an evaluation: `per_scene` start poses (drawn with

@@ -10,6 +10,7 @@ mod slot;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use agent::oc::{PolicyAgent, PolicyState};
 use agent::protocol::{self, EvalAgent};
 use agent::EnvConfig;
 use numpy::{PyReadonlyArray1, PyReadwriteArrayDyn, PyUntypedArrayMethods};
@@ -161,6 +162,18 @@ fn slice_mut<'a, T: numpy::Element>(
     Ok(s)
 }
 
+/// A file's bytes; a missing one is `FileNotFoundError`, naming it.
+fn read_file(p: &Path) -> PyResult<Vec<u8>> {
+    std::fs::read(p).map_err(|e| {
+        let msg = format!("{}: {e}", p.display());
+        if e.kind() == std::io::ErrorKind::NotFound {
+            PyFileNotFoundError::new_err(msg)
+        } else {
+            value_err(msg)
+        }
+    })
+}
+
 /// Settings every environment constructor takes.
 struct Made {
     cfg: EnvConfig,
@@ -291,6 +304,25 @@ impl Env {
         Ok(d)
     }
 
+    /// One decision of `policy` (its option and macro-actions, or one
+    /// atomic step for the atomic method). Its status also has
+    /// `atomic_steps`, `choice` (the option, or the atomic action) and
+    /// `values` (the option values it chose on).
+    fn policy_step<'py>(
+        &mut self,
+        py: Python<'py>,
+        policy: &mut Policy,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let (s, a) = py
+            .detach(|| self.slot.policy_step(&mut policy.agent, &mut policy.state))
+            .map_err(value_err)?;
+        let d = status_dict(py, &s)?;
+        d.set_item("atomic_steps", a.steps)?;
+        d.set_item("choice", a.choice)?;
+        d.set_item("values", a.values.to_vec())?;
+        Ok(d)
+    }
+
     /// Writes the observation into the arrays: depth `float32 [H, W]`, rgb
     /// `uint8 [H, W, 3]` (or None without RGB), map `uint8 [5, S, S]`,
     /// pose `float32 [3]` and heading `float32 [2]`.
@@ -321,6 +353,54 @@ impl Env {
             heading: slice_mut(&mut heading, 2, "heading")?,
         };
         self.slot.write_obs(out).map_err(value_err)
+    }
+}
+
+/// A trained policy acting on single environments: a checkpoint's
+/// network, with the macro-actions and sampling of its evaluation.
+#[pyclass(module = "lexo._lexo")]
+struct Policy {
+    agent: PolicyAgent,
+    state: PolicyState,
+}
+
+#[pymethods]
+impl Policy {
+    #[new]
+    #[pyo3(signature = (checkpoint, seed=0, deterministic=false))]
+    fn new(checkpoint: PathBuf, seed: u64, deterministic: bool) -> PyResult<Policy> {
+        let bytes = read_file(&checkpoint)?;
+        let mut agent = PolicyAgent::from_checkpoint(&bytes)
+            .map_err(|e| value_err(format!("{}: {e}", checkpoint.display())))?;
+        agent.deterministic = deterministic;
+        let state = agent.start(seed);
+        Ok(Policy { agent, state })
+    }
+
+    /// The method it was trained as (`full`, `disabled`, `arbitrary`,
+    /// `atomic`).
+    #[getter]
+    fn method(&self) -> &str {
+        self.agent.method.name()
+    }
+
+    /// The environment it was trained in, as JSON (`[env]` of
+    /// `configs/train.toml`).
+    fn env_json(&self) -> PyResult<String> {
+        serde_json::to_string(&self.agent.env).map_err(|e| value_err(e.to_string()))
+    }
+
+    /// Starts a new episode of the policy: no option under way, and its
+    /// sampling stream from `seed`.
+    fn reset(&mut self, seed: u64) {
+        self.state = self.agent.start(seed);
+    }
+
+    /// Starts a new episode of the policy with the sampling stream
+    /// `cargo xtask eval --seed SEED` gives the policy in the episode of
+    /// start pose `start` of `scene`.
+    fn reset_for(&mut self, seed: u64, start: usize, scene: &str) {
+        self.state = self.agent.start(protocol::policy_seed(seed, start, scene));
     }
 }
 
@@ -695,14 +775,7 @@ fn evaluate(
     let agent = match (method, &checkpoint) {
         (Some(m), None) => EvalAgent::scripted(m).map_err(|e| value_err(e.to_string()))?,
         (None, Some(p)) => {
-            let bytes = std::fs::read(p).map_err(|e| {
-                let msg = format!("{}: {e}", p.display());
-                if e.kind() == std::io::ErrorKind::NotFound {
-                    PyFileNotFoundError::new_err(msg)
-                } else {
-                    value_err(msg)
-                }
-            })?;
+            let bytes = read_file(p)?;
             EvalAgent::learned(&bytes, 0.0)
                 .map_err(|e| value_err(format!("{}: {e}", p.display())))?
         }
@@ -839,6 +912,7 @@ fn default_env_json() -> PyResult<String> {
 fn _lexo(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Env>()?;
     m.add_class::<VecEnv>()?;
+    m.add_class::<Policy>()?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(scene_ids, m)?)?;
     m.add_function(wrap_pyfunction!(rust_rollout, m)?)?;

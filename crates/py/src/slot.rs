@@ -5,7 +5,8 @@
 
 use std::sync::Arc;
 
-use agent::oc::{Method, OptionRunner, Snap};
+use agent::episode::Recorder;
+use agent::oc::{Acted, Method, OptionRunner, PolicyAgent, PolicyState, Snap};
 use agent::{Env, EnvConfig, Episode, ExploreEnv, MacroConfig};
 use mapping::Pool;
 use sim::procgen::SplitMix64;
@@ -291,6 +292,24 @@ impl Slot {
             atomic_steps: o.steps(),
             status: format!("{:?}", o.outcome.status).to_lowercase(),
         })
+    }
+
+    /// One decision of a trained policy, with its own macro-actions (one
+    /// atomic step for the atomic method).
+    pub fn policy_step(
+        &mut self,
+        agent: &mut PolicyAgent,
+        state: &mut PolicyState,
+    ) -> Result<(StepOut, Acted), String> {
+        self.check_started()?;
+        if self.env.done() {
+            return Err("the episode's step budget is spent: call reset() first".into());
+        }
+        let mut rec = Recorder::default();
+        let a = agent
+            .act(&mut self.env, state, &mut rec)
+            .map_err(|e| e.to_string())?;
+        Ok((self.status(a.reward, a.collided), a))
     }
 
     fn check_started(&self) -> Result<(), String> {

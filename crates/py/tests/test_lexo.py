@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -362,3 +363,53 @@ def test_a_forked_process_can_use_lexo_after_the_parent_did():
         p.kill()
     assert not alive, "the forked child hung"
     assert p.exitcode == 0 and q.get(timeout=5) >= 0.0
+
+
+# A `full` policy of the tiny test network (no RGB), trained for 3 updates:
+# `cargo xtask train --preset quick` with `TINY` of xtask/tests/common/mod.rs
+# at `episodes = 2`.
+TINY_FULL = Path(__file__).parent / "data" / "tiny-full.safetensors"
+
+
+def test_a_checkpoint_acts_from_python_as_in_the_evaluation():
+    res = lexo.evaluate(checkpoint=TINY_FULL, dataset="floorplans", split="test",
+                        episodes_per_scene=1, steps=60, seed=3)
+    policy = lexo.Policy(TINY_FULL)
+    assert policy.method == "full"
+    env = lexo.ExploreMacroEnv(dataset="floorplans", split="test", max_steps=60,
+                               env_config=policy.env_config)
+    for e in res["episodes"][:3]:
+        obs, info = env.reset(seed=3, options={"scene": e["scene"], "start": e["index"]})
+        policy.reset(info)
+        steps, coverage, done = [], [], False
+        while not done:
+            obs, r, te, tr, info = env.policy_step(policy)
+            assert env.observation_space.contains(obs)
+            assert len(info["values"]) == 2 and info["choice"] in (0, 1)
+            steps.append(info["steps"])
+            coverage.append(info["coverage"])
+            done = te or tr
+        # The evaluation's episode, decision by decision: the same coverage
+        # after each decision's steps.
+        assert 0 < steps[-1] <= e["steps_taken"]
+        want = [e["coverage"][s - 1] for s in steps if s > 0]
+        got = [c for s, c in zip(steps, coverage) if s > 0]
+        assert got == pytest.approx(want, abs=1e-6)
+    # The same seeds, the same run.
+    runs = []
+    for _ in range(2):
+        obs, info = env.reset(seed=5, options={"start": 0})
+        policy.reset(info)
+        trace = []
+        while True:
+            obs, r, te, tr, info = env.policy_step(policy)
+            trace.append((info["steps"], info["coverage"], info["choice"]))
+            if te or tr:
+                break
+        runs.append(trace)
+    assert runs[0] == runs[1]
+    if tr and not te:
+        with pytest.raises(ValueError, match="reset"):
+            env.policy_step(policy)
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        lexo.Policy("/nonexistent/missing.safetensors")

@@ -20,6 +20,29 @@ use crate::oc::policy::{
 };
 use crate::oc::probe::{probe, Observed, Probe};
 
+/// Where a policy is within an episode ([`PolicyAgent::start`]).
+pub struct PolicyState {
+    rng: Rng,
+    option: Option<usize>,
+    runner: OptionRunner,
+}
+
+/// What one decision of [`PolicyAgent::act`] did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Acted {
+    /// The option taken (0 navigate, 1 look around), or for the atomic
+    /// method the index of its atomic action in [`ATOMIC`].
+    pub choice: usize,
+    /// The option values it was chosen on (zeros for the atomic method).
+    pub values: [f32; 2],
+    /// Atomic steps it ran.
+    pub steps: usize,
+    /// Coverage gained.
+    pub reward: f64,
+    /// A forward move collided on the way.
+    pub collided: bool,
+}
+
 /// A trained policy.
 pub struct PolicyAgent {
     /// The method it was trained as.
@@ -105,70 +128,100 @@ impl PolicyAgent {
         rec: &mut Recorder,
         seed: u64,
     ) -> Result<(), TrainError> {
-        let mut rng = Rng::new(seed);
-        if self.method.acting() == Acting::Atomic {
-            return self.run_atomic(env, rec, &mut rng);
-        }
-        let nc = self.net.config;
-        let mut runner = OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at);
-        let mut option = None;
+        let mut st = self.start(seed);
         // Every macro-action takes at least one step or ends the episode,
         // but a policy may choose one that does neither (a goal it stands
-        // on); the cap bounds such a run.
-        for _ in 0..4 * env.config().max_steps.max(1) {
+        // on); the cap bounds such a run (the atomic policy steps every
+        // time).
+        let cap = match self.method.acting() {
+            Acting::Atomic => usize::MAX,
+            Acting::Options => 4 * env.config().max_steps.max(1),
+        };
+        for _ in 0..cap {
             if env.done() {
                 break;
             }
-            let s = observe_env(env, &nc)?;
-            let states = [s];
-            let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
-            let h = heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
-            let d = decide(
-                &h[0],
-                option,
-                self.method.allowed(),
-                self.epsilon,
-                self.deterministic,
-                &mut rng,
-            );
-            option = Some(d.option);
-            let start = env.steps();
-            let done = runner.run(env, d.option, &d.a, |_, r| rec.step(r));
-            // What ran after the option's macro-action (a charged turn, or the
-            // rest of a fixed-length decision) is recorded after it.
-            let mut at = 0;
-            let parts =
-                std::iter::once((done.action, done.outcome)).chain(done.then.iter().copied());
-            for (m, o) in parts {
-                if self.method.allowed()[LOOK] {
-                    rec.macro_action_valued(start + at, d.option as u8, m, &o, h[0].values);
-                } else {
-                    // One option only: its values decide nothing.
-                    rec.macro_action(start + at, Some(d.option as u8), m, &o);
-                }
-                at += o.steps;
-            }
+            self.act(env, &mut st, rec)?;
         }
         Ok(())
     }
 
-    /// The atomic policy: one action per step until the budget is used.
-    fn run_atomic<E: PolicyEnv>(
+    /// A new episode's state of this policy: its sampling stream from
+    /// `seed`, no option under way, and its training's macro-actions.
+    pub fn start(&self, seed: u64) -> PolicyState {
+        let nc = self.net.config;
+        PolicyState {
+            rng: Rng::new(seed),
+            option: None,
+            runner: OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at),
+        }
+    }
+
+    /// One decision on `env` (not done): the option (kept or chosen anew,
+    /// as in training) and its macro-action, with what ran after it; for
+    /// the atomic method, one atomic step. Every step and macro-action goes
+    /// to `rec`.
+    ///
+    /// # Errors
+    /// The environment does not fit the network (map size, camera).
+    pub fn act<E: PolicyEnv>(
         &mut self,
         env: &mut E,
+        st: &mut PolicyState,
         rec: &mut Recorder,
-        rng: &mut Rng,
-    ) -> Result<(), TrainError> {
+    ) -> Result<Acted, TrainError> {
         let nc = self.net.config;
-        while !env.done() {
-            let states = [observe_env(env, &nc)?];
-            let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
+        let states = [observe_env(env, &nc)?];
+        let f = rgb_features_of(&self.net, &self.store, &mut self.ws, &states)?;
+        if self.method.acting() == Acting::Atomic {
             let h = atomic_heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
-            let (a, _) = sample_categorical(&h[0].1, self.deterministic, rng);
+            let (a, _) = sample_categorical(&h[0].1, self.deterministic, &mut st.rng);
             let r = env.step(ATOMIC[a]);
             rec.step(&r);
+            return Ok(Acted {
+                choice: a,
+                values: [0.0; 2],
+                steps: 1,
+                reward: r.reward,
+                collided: r.info.collided,
+            });
         }
-        Ok(())
+        let h = heads_of(&self.net, &self.store, &mut self.ws, &states, &f)?;
+        let d = decide(
+            &h[0],
+            st.option,
+            self.method.allowed(),
+            self.epsilon,
+            self.deterministic,
+            &mut st.rng,
+        );
+        st.option = Some(d.option);
+        let start = env.steps();
+        let mut collided = false;
+        let done = st.runner.run(env, d.option, &d.a, |_, r| {
+            collided |= r.info.collided;
+            rec.step(r)
+        });
+        // What ran after the option's macro-action (a charged turn, or the
+        // rest of a fixed-length decision) is recorded after it.
+        let mut at = 0;
+        let parts = std::iter::once((done.action, done.outcome)).chain(done.then.iter().copied());
+        for (m, o) in parts {
+            if self.method.allowed()[LOOK] {
+                rec.macro_action_valued(start + at, d.option as u8, m, &o, h[0].values);
+            } else {
+                // One option only: its values decide nothing.
+                rec.macro_action(start + at, Some(d.option as u8), m, &o);
+            }
+            at += o.steps;
+        }
+        Ok(Acted {
+            choice: d.option,
+            values: h[0].values,
+            steps: done.steps(),
+            reward: done.reward(),
+            collided,
+        })
     }
 
     /// The network's view of `env`'s current state, for [`PolicyAgent::probe`].

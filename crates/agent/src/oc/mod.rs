@@ -34,7 +34,7 @@ pub use checkpoint::{
 pub use collective::{Collective, Single, ThreadRanks};
 pub use config::{ConfigError, Discount, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
-pub use eval::PolicyAgent;
+pub use eval::{Acted, PolicyAgent, PolicyState};
 pub use loss::{
     advantages, gae, max_allowed, normalise_advantages, ppo_clip_loss, squashed_log_prob,
     squashed_log_prob_of, termination_coefs, termination_loss, value_loss, value_targets,

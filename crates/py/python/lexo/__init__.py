@@ -12,7 +12,8 @@ Gymnasium environments over lexo's Rust simulator, map and planner:
 ``gymnasium.make_vec("lexo/Explore-v0", num_envs=8,
 vectorization_mode="vector_entry_point")`` steps the environments on Rust
 threads. :func:`evaluate` runs the evaluation protocol of
-``cargo xtask eval``.
+``cargo xtask eval``; :class:`Policy` loads a trained checkpoint to act
+on an environment (``env.unwrapped.policy_step(policy)``).
 """
 
 from __future__ import annotations
@@ -25,12 +26,14 @@ import gymnasium
 
 from . import _lexo
 from .envs import ExploreEnv, ExploreMacroEnv
+from .policy import Policy
 from .vector import ExploreVectorEnv
 
 __all__ = [
     "ExploreEnv",
     "ExploreMacroEnv",
     "ExploreVectorEnv",
+    "Policy",
     "evaluate",
     "scene_ids",
     "data_dir",

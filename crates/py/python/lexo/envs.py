@@ -121,6 +121,21 @@ class _Base(gymnasium.Env):
         return self._observe(), self._info(status)
 
 
+    def policy_step(self, policy):
+        """One decision of a trained :class:`lexo.Policy` on this
+        environment, with the macro-actions it was trained with (for the
+        ``atomic`` method, one atomic step). Returns ``(obs, reward,
+        terminated, truncated, info)`` as ``step``; ``info`` also has
+        ``atomic_steps``, ``choice`` (the option, 0 navigate and 1 look
+        around, or the atomic action) and ``values`` (the two option values
+        it chose on)."""
+        s = self._env.policy_step(policy._policy)
+        info = self._info(s)
+        for k in ("atomic_steps", "choice", "values"):
+            info[k] = s[k]
+        return self._observe(), s["reward"], s["terminated"], s["truncated"], info
+
+
 class ExploreEnv(_Base):
     """Exploration with atomic actions: 0 forward (0.25 m), 1 turn left,
     2 turn right (10 degrees). The reward is the coverage gained;

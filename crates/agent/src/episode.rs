@@ -335,30 +335,78 @@ pub fn run_frontier_with<E: Env>(
     rec: &mut Recorder,
     mut on_step: impl FnMut(&mut E, &StepResult, &MacroAction),
 ) {
-    let mut driver = FrontierDriver::new(*cfg, fcfg.chooser);
-    let mut rotator = MacroRunner::new(MacroConfig {
-        max_steps: cfg.max_steps.max(36),
-        ..*cfg
-    });
-    let mut last_sweep: Option<(f32, f32)> = None;
-    let mut stuck_on: Option<(usize, usize)> = None;
+    let mut agent = FrontierAgent::new(cfg, fcfg);
     // Every decision either takes a step or blacklists frontier cells, so
     // this ends; the cap guards against a bug only.
     for _ in 0..100_000 {
-        if env.done() {
+        if env.done() || agent.act(env, rec, &mut on_step).is_none() {
             return;
         }
+    }
+}
+
+/// The frontier agent one decision at a time: navigate to the nearest
+/// reachable frontier, then (with sweeps) turn a full circle on arrival,
+/// or face the frontier. Its state is what it remembers between
+/// decisions: where it last swept, and a frontier it could not clear.
+pub struct FrontierAgent {
+    cfg: MacroConfig,
+    fcfg: FrontierConfig,
+    driver: FrontierDriver,
+    rotator: MacroRunner,
+    last_sweep: Option<(f32, f32)>,
+    stuck_on: Option<(usize, usize)>,
+}
+
+/// What one decision of [`FrontierAgent::act`] did.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FrontierDecision {
+    /// Atomic steps it ran (the navigation and the turn after it).
+    pub steps: usize,
+    /// Coverage gained.
+    pub reward: f64,
+    /// How the navigation ended.
+    pub status: MacroStatus,
+}
+
+impl FrontierAgent {
+    /// An agent with the macro-actions `cfg` and the parameters `fcfg`, at
+    /// the start of an episode.
+    pub fn new(cfg: &MacroConfig, fcfg: &FrontierConfig) -> FrontierAgent {
+        FrontierAgent {
+            cfg: *cfg,
+            fcfg: *fcfg,
+            driver: FrontierDriver::new(*cfg, fcfg.chooser),
+            rotator: MacroRunner::new(MacroConfig {
+                max_steps: cfg.max_steps.max(36),
+                ..*cfg
+            }),
+            last_sweep: None,
+            stuck_on: None,
+        }
+    }
+
+    /// One decision on `env` (not done): a navigation to the nearest
+    /// reachable frontier and the turn after it. `None` when no reachable
+    /// frontier is left (or the agent is off the map): the agent has
+    /// nothing more to do in this episode.
+    pub fn act<E: Env>(
+        &mut self,
+        env: &mut E,
+        rec: &mut Recorder,
+        on_step: &mut impl FnMut(&mut E, &StepResult, &MacroAction),
+    ) -> Option<FrontierDecision> {
+        let (cfg, fcfg) = (self.cfg, self.fcfg);
         let g = *env.map().geometry();
         let pose = env.pose();
         let (r, c) = g.cell_of(pose.x, pose.z);
         if !g.contains(r, c) {
-            return;
+            return None;
         }
         let agent = (r as usize, c as usize);
-        let Some((goal, runner)) = driver.choose(env.map(), |ch, map, c| ch.nearest(map, agent, c))
-        else {
-            return;
-        };
+        let (goal, runner) = self
+            .driver
+            .choose(env.map(), |ch, map, c| ch.nearest(map, agent, c))?;
         let nav = MacroAction::Navigate {
             goal: goal.approach,
         };
@@ -368,6 +416,11 @@ pub fn run_frontier_with<E: Env>(
             on_step(e, s, &nav);
         });
         rec.macro_action(start, None, nav, &o);
+        let mut done = FrontierDecision {
+            steps: o.steps,
+            reward: o.reward,
+            status: o.status,
+        };
         if !matches!(o.status, MacroStatus::Done | MacroStatus::Explored) {
             if matches!(o.status, MacroStatus::Unreachable | MacroStatus::Stalled) {
                 // The macro layer blacklisted the approach cell; the frontier
@@ -378,13 +431,15 @@ pub fn run_frontier_with<E: Env>(
                     cfg.blacklist_radius_cells,
                 );
             }
-            continue;
+            return Some(done);
         }
         let p = env.pose();
         let far = fcfg.sweeps
-            && last_sweep.is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
+            && self
+                .last_sweep
+                .is_none_or(|(x, z)| (x - p.x).hypot(z - p.z) >= fcfg.min_sweep_spacing_m);
         let turn = if far {
-            last_sweep = Some((p.x, p.z));
+            self.last_sweep = Some((p.x, p.z));
             std::f32::consts::TAU
         } else if o.steps > 0 {
             // Arrived by moving, which faced the goal on the way.
@@ -398,13 +453,15 @@ pub fn run_frontier_with<E: Env>(
         };
         let rot = MacroAction::Rotate { angle_rad: turn };
         let start = env.steps();
-        let r = rotator.run(env, rot, |e, s| {
+        let r = self.rotator.run(env, rot, |e, s| {
             rec.step(s);
             on_step(e, s, &rot);
         });
         if r.steps > 0 {
             rec.macro_action(start, None, rot, &r);
         }
+        done.steps += r.steps;
+        done.reward += r.reward;
         // Arrived without a step and still a frontier after looking at it:
         // it cannot be cleared from here (seen too obliquely, or a sliver
         // behind an edge). Only this frontier goes, not its neighbourhood.
@@ -412,20 +469,21 @@ pub fn run_frontier_with<E: Env>(
             .map()
             .layer(Layer::Frontier)
             .get(goal.frontier.0, goal.frontier.1);
-        if o.steps == 0 && still && stuck_on == Some(goal.frontier) {
+        if o.steps == 0 && still && self.stuck_on == Some(goal.frontier) {
             env.map_mut().blacklist_disk(
                 goal.frontier.0,
                 goal.frontier.1,
                 cfg.blacklist_radius_cells,
             );
         }
-        stuck_on = (o.steps == 0 && still).then_some(goal.frontier);
+        self.stuck_on = (o.steps == 0 && still).then_some(goal.frontier);
         if far {
             // After a full sweep, frontier cells this close that are still
             // frontiers (slivers behind furniture, corners seen edge-on)
             // cannot be cleared from here.
             clear_near(env.map_mut(), (p.x, p.z), fcfg.clear_radius_m);
         }
+        Some(done)
     }
 }
 

@@ -18,8 +18,8 @@ pub use env::{
     StepResult,
 };
 pub use episode::{
-    run_frontier, run_frontier_with, EpisodeInfo, EpisodeRecord, FinalMap, FrontierConfig,
-    MacroRecord, Recorder,
+    run_frontier, run_frontier_with, EpisodeInfo, EpisodeRecord, FinalMap, FrontierAgent,
+    FrontierConfig, FrontierDecision, MacroRecord, Recorder,
 };
 pub use frontier::{ChooserConfig, FrontierChooser, FrontierGoal};
 pub use macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};

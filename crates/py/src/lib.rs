@@ -13,6 +13,7 @@ use std::sync::Arc;
 use agent::oc::{PolicyAgent, PolicyState};
 use agent::protocol::{self, EvalAgent};
 use agent::EnvConfig;
+use agent::{FrontierAgent, FrontierConfig, MacroConfig};
 use numpy::{PyReadonlyArray1, PyReadwriteArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
@@ -305,22 +306,38 @@ impl Env {
     }
 
     /// One decision of `policy` (its option and macro-actions, or one
-    /// atomic step for the atomic method). Its status also has
-    /// `atomic_steps`, `choice` (the option, or the atomic action) and
-    /// `values` (the option values it chose on).
+    /// atomic step for the atomic method; for the frontier agent a
+    /// navigation and the turn after it). Its status also has
+    /// `atomic_steps`, `choice` (the option, or the atomic action),
+    /// `values` (the option values it chose on; learned policies) and
+    /// `stopped` (the frontier agent found no reachable frontier left).
     fn policy_step<'py>(
         &mut self,
         py: Python<'py>,
         policy: &mut Policy,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let (s, a) = py
-            .detach(|| self.slot.policy_step(&mut policy.agent, &mut policy.state))
-            .map_err(value_err)?;
-        let d = status_dict(py, &s)?;
-        d.set_item("atomic_steps", a.steps)?;
-        d.set_item("choice", a.choice)?;
-        d.set_item("values", a.values.to_vec())?;
-        Ok(d)
+        let slot = &mut self.slot;
+        match &mut policy.acting {
+            Acting::Learned { agent, state } => {
+                let (s, a) = py
+                    .detach(|| slot.policy_step(agent, state))
+                    .map_err(value_err)?;
+                let d = status_dict(py, &s)?;
+                d.set_item("atomic_steps", a.steps)?;
+                d.set_item("choice", a.choice)?;
+                d.set_item("values", a.values.to_vec())?;
+                d.set_item("stopped", false)?;
+                Ok(d)
+            }
+            Acting::Frontier { agent, .. } => {
+                let (s, a) = py.detach(|| slot.frontier_step(agent)).map_err(value_err)?;
+                let d = status_dict(py, &s)?;
+                d.set_item("atomic_steps", a.map_or(0, |a| a.steps))?;
+                d.set_item("choice", 0)?;
+                d.set_item("stopped", a.is_none())?;
+                Ok(d)
+            }
+        }
     }
 
     /// Writes the observation into the arrays: depth `float32 [H, W]`, rgb
@@ -356,51 +373,119 @@ impl Env {
     }
 }
 
-/// A trained policy acting on single environments: a checkpoint's
-/// network, with the macro-actions and sampling of its evaluation.
+/// What a [`Policy`] runs.
+enum Acting {
+    /// A trained checkpoint and its place in the episode.
+    Learned {
+        agent: Box<PolicyAgent>,
+        state: PolicyState,
+    },
+    /// The scripted frontier agent (with or without its sweeps).
+    Frontier {
+        fcfg: FrontierConfig,
+        agent: Box<FrontierAgent>,
+    },
+}
+
+/// A policy acting on single environments: a checkpoint's network, with
+/// the macro-actions and sampling of its evaluation, or the scripted
+/// frontier agent.
 #[pyclass(module = "lexo._lexo")]
 struct Policy {
-    agent: PolicyAgent,
-    state: PolicyState,
+    acting: Acting,
+    name: String,
+}
+
+impl Policy {
+    fn frontier_config(method: &str) -> PyResult<FrontierConfig> {
+        match method {
+            "frontier" => Ok(FrontierConfig::default()),
+            "frontier-nosweep" => Ok(FrontierConfig {
+                sweeps: false,
+                ..FrontierConfig::default()
+            }),
+            other => Err(value_err(format!(
+                "method {other:?}: a scripted policy is frontier or frontier-nosweep \
+                 (a learned one comes from its checkpoint)"
+            ))),
+        }
+    }
 }
 
 #[pymethods]
 impl Policy {
     #[new]
-    #[pyo3(signature = (checkpoint, seed=0, deterministic=false))]
-    fn new(checkpoint: PathBuf, seed: u64, deterministic: bool) -> PyResult<Policy> {
-        let bytes = read_file(&checkpoint)?;
-        let mut agent = PolicyAgent::from_checkpoint(&bytes)
-            .map_err(|e| value_err(format!("{}: {e}", checkpoint.display())))?;
-        agent.deterministic = deterministic;
-        let state = agent.start(seed);
-        Ok(Policy { agent, state })
+    #[pyo3(signature = (checkpoint=None, method=None, seed=0, deterministic=false))]
+    fn new(
+        checkpoint: Option<PathBuf>,
+        method: Option<&str>,
+        seed: u64,
+        deterministic: bool,
+    ) -> PyResult<Policy> {
+        match (checkpoint, method) {
+            (Some(p), None) => {
+                let bytes = read_file(&p)?;
+                let mut agent = PolicyAgent::from_checkpoint(&bytes)
+                    .map_err(|e| value_err(format!("{}: {e}", p.display())))?;
+                agent.deterministic = deterministic;
+                let state = agent.start(seed);
+                Ok(Policy {
+                    name: agent.method.name().to_string(),
+                    acting: Acting::Learned {
+                        agent: Box::new(agent),
+                        state,
+                    },
+                })
+            }
+            (None, Some(m)) => {
+                let fcfg = Policy::frontier_config(m)?;
+                Ok(Policy {
+                    name: m.to_string(),
+                    acting: Acting::Frontier {
+                        fcfg,
+                        agent: Box::new(FrontierAgent::new(&MacroConfig::default(), &fcfg)),
+                    },
+                })
+            }
+            _ => Err(value_err(
+                "give a checkpoint or a scripted method, not both",
+            )),
+        }
     }
 
-    /// The method it was trained as (`full`, `disabled`, `arbitrary`,
-    /// `atomic`).
+    /// The method: `full`, `disabled`, `arbitrary` or `atomic` for a
+    /// checkpoint, `frontier` or `frontier-nosweep` for the scripted agent.
     #[getter]
     fn method(&self) -> &str {
-        self.agent.method.name()
+        &self.name
     }
 
     /// The environment it was trained in, as JSON (`[env]` of
-    /// `configs/train.toml`).
+    /// `configs/train.toml`; the defaults for the scripted agent).
     fn env_json(&self) -> PyResult<String> {
-        serde_json::to_string(&self.agent.env).map_err(|e| value_err(e.to_string()))
+        let env = match &self.acting {
+            Acting::Learned { agent, .. } => agent.env,
+            Acting::Frontier { .. } => EnvConfig::default(),
+        };
+        serde_json::to_string(&env).map_err(|e| value_err(e.to_string()))
     }
 
     /// Starts a new episode of the policy: no option under way, and its
-    /// sampling stream from `seed`.
+    /// sampling stream from `seed` (the scripted agent forgets its sweeps).
     fn reset(&mut self, seed: u64) {
-        self.state = self.agent.start(seed);
+        match &mut self.acting {
+            Acting::Learned { agent, state } => *state = agent.start(seed),
+            Acting::Frontier { fcfg, agent } => {
+                **agent = FrontierAgent::new(&MacroConfig::default(), fcfg);
+            }
+        }
     }
 
     /// Starts a new episode of the policy with the sampling stream
     /// `cargo xtask eval --seed SEED` gives the policy in the episode of
     /// start pose `start` of `scene`.
     fn reset_for(&mut self, seed: u64, start: usize, scene: &str) {
-        self.state = self.agent.start(protocol::policy_seed(seed, start, scene));
+        self.reset(protocol::policy_seed(seed, start, scene));
     }
 }
 

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use agent::episode::Recorder;
 use agent::oc::{Acted, Method, OptionRunner, PolicyAgent, PolicyState, Snap};
-use agent::{Env, EnvConfig, Episode, ExploreEnv, MacroConfig};
+use agent::{Env, EnvConfig, Episode, ExploreEnv, FrontierAgent, FrontierDecision, MacroConfig};
 use mapping::Pool;
 use sim::procgen::SplitMix64;
 use sim::{Action, AgentPose, SceneAsset};
@@ -310,6 +310,25 @@ impl Slot {
             .act(&mut self.env, state, &mut rec)
             .map_err(|e| e.to_string())?;
         Ok((self.status(a.reward, a.collided), a))
+    }
+
+    /// One decision of the frontier agent: a navigation and the turn after
+    /// it; `None` when it has no reachable frontier left.
+    pub fn frontier_step(
+        &mut self,
+        agent: &mut FrontierAgent,
+    ) -> Result<(StepOut, Option<FrontierDecision>), String> {
+        self.check_started()?;
+        if self.env.done() {
+            return Err("the episode's step budget is spent: call reset() first".into());
+        }
+        let mut rec = Recorder::default();
+        let mut collided = false;
+        let d = agent.act(&mut self.env, &mut rec, &mut |_, r, _| {
+            collided |= r.info.collided
+        });
+        let reward = d.map_or(0.0, |d| d.reward);
+        Ok((self.status(reward, collided), d))
     }
 
     fn check_started(&self) -> Result<(), String> {

@@ -413,3 +413,32 @@ def test_a_checkpoint_acts_from_python_as_in_the_evaluation():
             env.policy_step(policy)
     with pytest.raises(FileNotFoundError, match="missing.safetensors"):
         lexo.Policy("/nonexistent/missing.safetensors")
+
+
+def test_the_frontier_agent_acts_from_python_as_in_the_evaluation():
+    for method in ("frontier", "frontier-nosweep"):
+        res = lexo.evaluate(method, dataset="floorplans", split="test",
+                            episodes_per_scene=1, steps=200, seed=1)
+        policy = lexo.Policy(method=method)
+        assert policy.method == method
+        env = lexo.ExploreMacroEnv(dataset="floorplans", split="test", max_steps=200)
+        for e in res["episodes"][:2]:
+            obs, info = env.reset(seed=1, options={"scene": e["scene"], "start": e["index"]})
+            policy.reset(info)
+            steps, coverage = [], []
+            while True:
+                obs, r, te, tr, info = env.policy_step(policy)
+                steps.append(info["steps"])
+                coverage.append(info["coverage"])
+                if te or tr or info["stopped"]:
+                    break
+            # (The evaluation goes on after `terminated`, until the budget or
+            # the frontiers run out.)
+            assert 0 < steps[-1] <= e["steps_taken"]
+            if info["stopped"] or tr:
+                assert steps[-1] == e["steps_taken"]
+            want = [e["coverage"][s - 1] for s in steps if s > 0]
+            got = [c for s, c in zip(steps, coverage) if s > 0]
+            assert got == pytest.approx(want, abs=1e-6)
+    with pytest.raises(ValueError, match="frontier-nosweep"):
+        lexo.Policy(method="random")

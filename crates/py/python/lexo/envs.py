@@ -122,17 +122,20 @@ class _Base(gymnasium.Env):
 
 
     def policy_step(self, policy):
-        """One decision of a trained :class:`lexo.Policy` on this
-        environment, with the macro-actions it was trained with (for the
-        ``atomic`` method, one atomic step). Returns ``(obs, reward,
+        """One decision of a :class:`lexo.Policy` on this environment, with
+        the macro-actions it was trained with (for the ``atomic`` method,
+        one atomic step; for the frontier agent, a navigation and the turn
+        after it). Returns ``(obs, reward,
         terminated, truncated, info)`` as ``step``; ``info`` also has
         ``atomic_steps``, ``choice`` (the option, 0 navigate and 1 look
         around, or the atomic action) and ``values`` (the two option values
-        it chose on)."""
+        it chose on, learned policies), ``stopped`` (the frontier agent
+        has no reachable frontier left and will take no more steps)."""
         s = self._env.policy_step(policy._policy)
         info = self._info(s)
-        for k in ("atomic_steps", "choice", "values"):
-            info[k] = s[k]
+        for k in ("atomic_steps", "choice", "values", "stopped"):
+            if k in s:
+                info[k] = s[k]
         return self._observe(), s["reward"], s["terminated"], s["truncated"], info
 
 

@@ -1,4 +1,5 @@
-"""Trained policies acting on the single environments."""
+"""Policies acting on the single environments: trained checkpoints and
+the scripted frontier agent."""
 
 from __future__ import annotations
 
@@ -14,6 +15,11 @@ class Policy:
     option kept or chosen anew at every decision, the macro-actions and
     goal snapping it was trained with, terminations and intra-option
     actions sampled from ``seed`` (their means with ``deterministic``).
+    Or, with ``method="frontier"`` (or ``"frontier-nosweep"``), the
+    scripted frontier agent: each decision navigates to the nearest
+    reachable frontier and turns on arrival, as in ``cargo xtask eval
+    --method frontier``; ``info["stopped"]`` says when no reachable
+    frontier is left.
 
     ``env.unwrapped.policy_step(policy)`` runs one of its decisions on an
     environment; build the environment with ``env_config=policy.env_config``
@@ -21,16 +27,25 @@ class Policy:
     :meth:`reset` at the start of every episode.
     """
 
-    def __init__(self, checkpoint: str | Path, *, seed: int = 0, deterministic: bool = False):
-        p = Path(checkpoint)
-        if p.is_dir():
-            p = p / "checkpoint.safetensors"
-        self._policy = _lexo.Policy(str(p), seed, deterministic)
+    def __init__(
+        self,
+        checkpoint: str | Path | None = None,
+        *,
+        method: str | None = None,
+        seed: int = 0,
+        deterministic: bool = False,
+    ):
+        if checkpoint is not None:
+            p = Path(checkpoint)
+            if p.is_dir():
+                p = p / "checkpoint.safetensors"
+            checkpoint = str(p)
+        self._policy = _lexo.Policy(checkpoint, method, seed, deterministic)
 
     @property
     def method(self) -> str:
-        """The method it was trained as: ``full``, ``disabled``,
-        ``arbitrary`` or ``atomic``."""
+        """The method: ``full``, ``disabled``, ``arbitrary`` or ``atomic``
+        for a checkpoint, ``frontier`` or ``frontier-nosweep``."""
         return self._policy.method
 
     @property

@@ -1,13 +1,16 @@
-//! `cargo xtask record`: one episode as an MCAP file with Foxglove's
-//! well-known schemas in JSON encoding: RGB and depth images
-//! (`foxglove.RawImage`), the five map layers as one grid with five fields
-//! (`foxglove.Grid`), the agent pose (`foxglove.PoseInFrame`) and path
-//! (`foxglove.PosesInFrame`), the current goal (`foxglove.PoseInFrame`) and
-//! the current macro-action / option (`lexo.Decision`).
+//! `cargo xtask record`: one episode of any method (the frontier agents or
+//! a trained checkpoint) as an MCAP file with Foxglove's well-known
+//! schemas in JSON encoding: RGB as JPEG and depth as 16-bit PNG in
+//! millimetres (`foxglove.CompressedImage`; 0 = nothing within range), the
+//! five map layers as one grid with five fields (`foxglove.Grid`), the
+//! agent pose (`foxglove.PoseInFrame`) and path (`foxglove.PosesInFrame`),
+//! the current goal (`foxglove.PoseInFrame`) and each decision
+//! (`lexo.Decision`: the macro-action, the option and the option values it
+//! was chosen on).
 //!
-//! Every step's messages are closed into their own chunk, so a run cut
-//! short (Ctrl-C finishes the file properly; a kill leaves every completed
-//! step readable by streaming readers).
+//! Chunks are zstd-compressed, and every step's messages are closed into
+//! their own chunk, so a run cut short (Ctrl-C finishes the file properly;
+//! a kill leaves every completed step readable by streaming readers).
 
 use std::collections::BTreeMap;
 use std::io::BufWriter;
@@ -15,11 +18,14 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+use agent::oc::{PolicyAgent, PolicyState};
 use agent::{
-    run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroAction, MacroConfig, Recorder,
+    Env, EnvConfig, Episode, ExploreEnv, FrontierAgent, FrontierConfig, MacroAction, MacroConfig,
+    Recorder,
 };
 use anyhow::{bail, Context, Result};
 use base64::Engine;
+use image::ImageEncoder;
 use mapping::Layer;
 use serde_json::{json, Value};
 use sim::dataset::{Dataset, SceneAsset};
@@ -31,9 +37,15 @@ use crate::workspace_root;
 /// Arguments of `cargo xtask record`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct RecordArgs {
-    /// Method: frontier.
+    /// Scripted method: frontier or frontier-nosweep (without
+    /// `--checkpoint`).
     #[arg(long, default_value = "frontier")]
     pub method: String,
+    /// A trained policy to record instead: a `train --out` folder or its
+    /// `checkpoint.safetensors` (it runs in the environment it was trained
+    /// in, with the policy seed `eval` gives this episode).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// A scene file, or DATASET:SCENE_ID of a built-in dataset (e.g.
     /// procgen-small:small-0048).
     #[arg(long)]
@@ -65,9 +77,8 @@ fn schema(name: &str) -> Value {
     let quat = json!({"type": "object", "properties": {"x": num, "y": num, "z": num, "w": num}});
     let pose = json!({"type": "object", "properties": {"position": vec3, "orientation": quat}});
     let props = match name {
-        "foxglove.RawImage" => json!({
-            "timestamp": time, "frame_id": {"type": "string"}, "width": {"type": "integer"}, "height": {"type": "integer"},
-            "encoding": {"type": "string"}, "step": {"type": "integer"},
+        "foxglove.CompressedImage" => json!({
+            "timestamp": time, "frame_id": {"type": "string"}, "format": {"type": "string"},
             "data": {"type": "string", "contentEncoding": "base64"}
         }),
         "foxglove.Grid" => json!({
@@ -84,7 +95,7 @@ fn schema(name: &str) -> Value {
             json!({"timestamp": time, "frame_id": {"type": "string"}, "poses": {"type": "array", "items": pose}})
         }
         _ => {
-            json!({"step": {"type": "integer"}, "option": {"type": ["integer", "null"]}, "macro_action": {"type": "string"}, "goal": {}})
+            json!({"step": {"type": "integer"}, "option": {"type": ["integer", "null"]}, "macro_action": {"type": "string"}, "goal": {}, "angle_rad": {"type": ["number", "null"]}, "values": {"type": ["array", "null"], "items": num}})
         }
     };
     json!({"title": name, "type": "object", "properties": props})
@@ -171,20 +182,96 @@ fn load_scene(a: &RecordArgs) -> Result<Arc<SceneAsset>> {
     )?))
 }
 
+/// Who acts in the recorded episode.
+enum Actor {
+    Frontier(Box<FrontierAgent>),
+    Learned(Box<PolicyAgent>, PolicyState),
+}
+
+/// A JPEG of an RGB frame.
+fn jpeg(f: &sim::Frame) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 85).encode(
+        &f.rgb,
+        f.width as u32,
+        f.height as u32,
+        image::ExtendedColorType::Rgb8,
+    )?;
+    Ok(out)
+}
+
+/// A 16-bit greyscale PNG of planar depth in millimetres (0 = nothing
+/// within range; 65.535 m at most).
+fn depth_png(d: &sim::Frame) -> Result<Vec<u8>> {
+    let mm: Vec<u8> = d
+        .depth
+        .iter()
+        .flat_map(|&v| ((v * 1000.0).round().clamp(0.0, 65535.0) as u16).to_ne_bytes())
+        .collect();
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out).write_image(
+        &mm,
+        d.width as u32,
+        d.height as u32,
+        image::ExtendedColorType::L16,
+    )?;
+    Ok(out)
+}
+
 /// Runs the command.
 pub fn run(a: &RecordArgs) -> Result<()> {
-    if a.method != "frontier" {
-        bail!("unknown --method {:?} (known: frontier)", a.method);
-    }
+    let (mut actor, label, env_cfg) = match &a.checkpoint {
+        Some(p) => {
+            let file = if p.is_dir() {
+                p.join("checkpoint.safetensors")
+            } else {
+                p.clone()
+            };
+            let bytes =
+                std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+            let agent = PolicyAgent::from_checkpoint(&bytes)
+                .with_context(|| format!("reading {}", file.display()))?;
+            let env = agent.env;
+            let label = agent.method.name().to_string();
+            let st = agent.start(0);
+            (Actor::Learned(Box::new(agent), st), label, env)
+        }
+        None => {
+            let fcfg = match a.method.as_str() {
+                "frontier" => FrontierConfig::default(),
+                "frontier-nosweep" => FrontierConfig {
+                    sweeps: false,
+                    ..FrontierConfig::default()
+                },
+                m => bail!(
+                    "unknown --method {m:?} (known: frontier, frontier-nosweep; \
+                     a learned policy is recorded with --checkpoint)"
+                ),
+            };
+            let agent = FrontierAgent::new(&MacroConfig::default(), &fcfg);
+            (
+                Actor::Frontier(Box::new(agent)),
+                a.method.clone(),
+                EnvConfig::default(),
+            )
+        }
+    };
     let asset = load_scene(a)?;
     let spec = bundled_agent()?;
     let start = *asset
         .start_poses(a.seed, a.episode + 1)
         .last()
         .context("no start pose")?;
+    if let Actor::Learned(p, st) = &mut actor {
+        *st = p.start(agent::protocol::policy_seed(
+            a.seed,
+            a.episode,
+            asset.scene.name(),
+        ));
+    }
     let cfg = EnvConfig {
         max_steps: a.steps,
-        ..Default::default()
+        ..env_cfg
     };
     let mut env = ExploreEnv::new(cfg, spec)?;
     env.reset(&Episode {
@@ -194,13 +281,13 @@ pub fn run(a: &RecordArgs) -> Result<()> {
     let file =
         std::fs::File::create(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let mut w = mcap::WriteOptions::new()
-        .compression(None)
+        .compression(Some(mcap::Compression::Zstd))
         .profile("")
         .create(BufWriter::new(file))?;
     let mut channels = BTreeMap::new();
     for (topic, ty) in [
-        ("/camera/rgb", "foxglove.RawImage"),
-        ("/camera/depth", "foxglove.RawImage"),
+        ("/camera/rgb", "foxglove.CompressedImage"),
+        ("/camera/depth", "foxglove.CompressedImage"),
         ("/map", "foxglove.Grid"),
         ("/agent/pose", "foxglove.PoseInFrame"),
         ("/agent/path", "foxglove.PosesInFrame"),
@@ -226,80 +313,126 @@ pub fn run(a: &RecordArgs) -> Result<()> {
     let b64 = base64::engine::general_purpose::STANDARD;
     let mut path: Vec<Value> = Vec::new();
     let mut error: Option<anyhow::Error> = None;
-    let mut write_step =
-        |e: &mut ExploreEnv, step: usize, decision: &MacroAction, out: &mut Out| -> Result<()> {
-            let (ts, _) = stamp(step);
-            let p = e.pose();
-            let rgb = e.rgb().clone();
-            out.write(
-                "/camera/rgb",
-                step,
-                &json!({
-                    "timestamp": ts, "frame_id": "camera", "width": rgb.width, "height": rgb.height,
-                    "encoding": "rgb8", "step": 3 * rgb.width, "data": b64.encode(&rgb.rgb)
-                }),
-            )?;
-            let d = e.depth();
-            let bytes: Vec<u8> = d.depth.iter().flat_map(|v| v.to_le_bytes()).collect();
-            out.write(
-                "/camera/depth",
-                step,
-                &json!({
-                    "timestamp": ts, "frame_id": "camera", "width": d.width, "height": d.height,
-                    "encoding": "32FC1", "step": 4 * d.width, "data": b64.encode(&bytes)
-                }),
-            )?;
-            out.write(
+    let map_every = a.map_every.max(1);
+    // The images, pose, path and map of one step.
+    let mut write_step = |e: &mut ExploreEnv, step: usize, out: &mut Out| -> Result<()> {
+        let (ts, _) = stamp(step);
+        let p = e.pose();
+        let rgb = jpeg(e.rgb())?;
+        out.write(
+            "/camera/rgb",
+            step,
+            &json!({"timestamp": ts, "frame_id": "camera", "format": "jpeg", "data": b64.encode(&rgb)}),
+        )?;
+        let depth = depth_png(e.depth())?;
+        out.write(
+            "/camera/depth",
+            step,
+            &json!({"timestamp": ts, "frame_id": "camera", "format": "png", "data": b64.encode(&depth)}),
+        )?;
+        out.write(
             "/agent/pose",
             step,
             &json!({"timestamp": ts, "frame_id": "world", "pose": pose_json(p.x, 0.0, p.z, p.yaw)}),
         )?;
-            path.push(pose_json(p.x, 0.0, p.z, p.yaw));
-            let (kind, goal) = match decision {
-                MacroAction::Navigate { goal } => ("navigate", Some(*goal)),
-                MacroAction::Rotate { .. } => ("look_around", None),
-            };
+        path.push(pose_json(p.x, 0.0, p.z, p.yaw));
+        if step.is_multiple_of(map_every) || e.done() {
             out.write(
-                "/agent/decision",
+                "/agent/path",
                 step,
-                &json!({"step": step, "option": Value::Null, "macro_action": kind, "goal": goal}),
+                &json!({"timestamp": ts, "frame_id": "world", "poses": path}),
             )?;
-            if let Some((r, c)) = goal {
-                let (gx, gz) = e.map().geometry().cell_centre(r, c);
-                out.write(
+            out.write("/map", step, &map_grid(e, &ts))?;
+        }
+        out.w.flush()?;
+        Ok(())
+    };
+    // A decision, stamped at its first step, and its goal.
+    let write_decision = |e: &ExploreEnv,
+                          step: usize,
+                          option: Option<usize>,
+                          m: &MacroAction,
+                          values: Option<[f32; 2]>,
+                          out: &mut Out|
+     -> Result<()> {
+        let (ts, _) = stamp(step);
+        let (kind, goal, angle) = match m {
+            MacroAction::Navigate { goal } => ("navigate", Some(*goal), None),
+            MacroAction::Rotate { angle_rad } => ("look_around", None, Some(*angle_rad)),
+        };
+        out.write(
+            "/agent/decision",
+            step,
+            &json!({"step": step, "option": option, "macro_action": kind, "goal": goal,
+                    "angle_rad": angle, "values": values}),
+        )?;
+        if let Some((r, c)) = goal {
+            let (gx, gz) = e.map().geometry().cell_centre(r, c);
+            out.write(
                 "/agent/goal",
                 step,
                 &json!({"timestamp": ts, "frame_id": "world", "pose": pose_json(gx, 0.0, gz, 0.0)}),
             )?;
-            }
-            if step.is_multiple_of(a.map_every.max(1)) || e.done() {
-                out.write(
-                    "/agent/path",
-                    step,
-                    &json!({"timestamp": ts, "frame_id": "world", "poses": path}),
-                )?;
-                out.write("/map", step, &map_grid(e, &ts))?;
-            }
-            out.w.flush()?;
-            Ok(())
-        };
+        }
+        Ok(())
+    };
     let mut rec = Recorder::default();
-    run_frontier(&mut env, &MacroConfig::default(), &mut rec, |e, s, m| {
-        if error.is_some() || stop.load(Ordering::SeqCst) {
-            return;
+    let mut last: Option<MacroAction> = None;
+    while !env.done() && error.is_none() && !stop.load(Ordering::SeqCst) {
+        let first = env.steps();
+        match &mut actor {
+            Actor::Frontier(agent) => {
+                // Each macro-action of the decision is written as it starts.
+                let acted = agent.act(&mut env, &mut rec, &mut |e, s, m| {
+                    if error.is_some() || stop.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    let r = if last != Some(*m) {
+                        last = Some(*m);
+                        write_decision(e, s.obs.step, None, m, None, &mut out)
+                    } else {
+                        Ok(())
+                    }
+                    .and_then(|()| write_step(e, s.obs.step, &mut out));
+                    if let Err(err) = r {
+                        error = Some(err);
+                    }
+                });
+                last = None;
+                if acted.is_none() {
+                    break;
+                }
+            }
+            Actor::Learned(p, st) => {
+                let acted = p.act(&mut env, st, &mut rec, &mut |e, s| {
+                    if error.is_some() || stop.load(Ordering::SeqCst) {
+                        return;
+                    }
+                    if let Err(err) = write_step(e, s.obs.step, &mut out) {
+                        error = Some(err);
+                    }
+                })?;
+                if let Some(m) = acted.action {
+                    // Stamped as the decision's first step.
+                    write_decision(
+                        &env,
+                        first + 1,
+                        Some(acted.choice),
+                        &m,
+                        Some(acted.values),
+                        &mut out,
+                    )?;
+                }
+            }
         }
-        if let Err(err) = write_step(e, s.obs.step, m, &mut out) {
-            error = Some(err);
-        }
-    });
+    }
     out.w.finish()?;
     if let Some(e) = error {
         return Err(e);
     }
     eprintln!(
-        "recorded {} steps of {} on {} ({} messages) to {}",
+        "recorded {} steps of {label} on {} ({} messages) to {}",
         env.steps(),
-        a.method,
         asset.scene.name(),
         out.seq,
         a.out.display()

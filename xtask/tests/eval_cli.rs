@@ -23,6 +23,13 @@ fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
     ]
 }
 
+/// The bytes of a message's base64 `data` field.
+fn b64(v: &serde_json::Value) -> Vec<u8> {
+    base64::engine::general_purpose::STANDARD
+        .decode(v["data"].as_str().expect("data"))
+        .expect("base64")
+}
+
 /// The `results.json` an evaluation wrote to `dir`.
 fn results_json(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_slice(&std::fs::read(dir.join("results.json")).expect("results"))
@@ -153,16 +160,28 @@ fn record_writes_readable_mcap_even_when_cut_short() {
         assert_eq!(m.channel.message_encoding, "json");
         let v: serde_json::Value = serde_json::from_slice(&m.data).expect("JSON message");
         if m.channel.topic == "/camera/rgb" && !checked_image {
-            assert_eq!(schema.name, "foxglove.RawImage");
-            let data = base64::engine::general_purpose::STANDARD
-                .decode(v["data"].as_str().expect("data"))
-                .expect("base64");
-            let (w, h) = (
-                v["width"].as_u64().expect("w"),
-                v["height"].as_u64().expect("h"),
-            );
-            assert_eq!(data.len() as u64, w * h * 3);
+            // RGB as JPEG, depth as 16-bit PNG in millimetres.
+            assert_eq!(schema.name, "foxglove.CompressedImage");
+            assert_eq!(v["format"], "jpeg");
+            let rgb = image::load_from_memory(&b64(&v)).expect("a JPEG");
+            assert_eq!((rgb.width(), rgb.height()), (128, 128));
             checked_image = true;
+        }
+        if m.channel.topic == "/camera/depth" {
+            assert_eq!(v["format"], "png");
+            let d = image::load_from_memory(&b64(&v))
+                .expect("a PNG")
+                .into_luma16();
+            assert_eq!(d.dimensions(), (128, 128));
+            // Millimetres: indoors, within the sensor's 10 m, mostly hit.
+            let hit: Vec<u16> = d.pixels().map(|p| p.0[0]).filter(|&v| v > 0).collect();
+            assert!(hit.len() > 128 * 128 / 2, "{} pixels hit", hit.len());
+            assert!(hit.iter().all(|&v| v <= 10_000), "beyond the range");
+            assert!(hit.iter().any(|&v| v > 500), "no depth beyond 0.5 m");
+        }
+        if m.channel.topic == "/agent/decision" {
+            let kind = v["macro_action"].as_str().expect("macro_action");
+            assert!(kind == "navigate" || kind == "look_around", "{v}");
         }
         if m.channel.topic == "/map" {
             assert_eq!(schema.name, "foxglove.Grid");
@@ -170,6 +189,16 @@ fn record_writes_readable_mcap_even_when_cut_short() {
         }
     }
     assert!(checked_image);
+    assert!(topics["/agent/decision"] >= 1);
+    // Every chunk is zstd-compressed.
+    let mut chunks = 0;
+    for r in mcap::read::LinearReader::new(&bytes).expect("records") {
+        if let mcap::records::Record::Chunk { header, .. } = r.expect("record") {
+            assert_eq!(header.compression, "zstd");
+            chunks += 1;
+        }
+    }
+    assert!(chunks >= 25, "{chunks} chunks");
     assert_eq!(topics["/camera/rgb"], 25);
     assert_eq!(topics["/camera/depth"], 25);
     assert_eq!(topics["/agent/pose"], 25);
@@ -191,6 +220,99 @@ fn record_writes_readable_mcap_even_when_cut_short() {
         "only {n} messages readable from the truncated file"
     );
     let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_trained_policy_records_the_episode_its_evaluation_runs() {
+    let ckpt = testkit::workspace_path("crates/py/tests/data/tiny-full.safetensors");
+    let ev = tmp("record-policy-eval");
+    let (ok, _, err) = run(&[
+        "eval",
+        "--checkpoint",
+        s(&ckpt),
+        "--dataset",
+        "floorplans",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "40",
+        "--quiet",
+        "--out",
+        s(&ev),
+    ]);
+    assert!(ok, "{err}");
+    let r = results_json(&ev);
+    let e = &r["episodes"][0];
+    let scene = format!("floorplans:{}", e["scene"].as_str().expect("scene"));
+    let file = ev.join("ep.mcap");
+    let (ok, _, err) = run(&[
+        "record",
+        "--checkpoint",
+        s(&ckpt),
+        "--scene",
+        &scene,
+        "--steps",
+        "40",
+        "--out",
+        s(&file),
+    ]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&file).expect("mcap");
+    let (mut poses, mut decisions) = (Vec::new(), 0);
+    for m in mcap::MessageStream::new(&bytes).expect("mcap header") {
+        let m = m.expect("valid message");
+        let v: serde_json::Value = serde_json::from_slice(&m.data).expect("JSON");
+        match m.channel.topic.as_str() {
+            "/agent/pose" => {
+                let p = &v["pose"]["position"];
+                poses.push([p["x"].as_f64().expect("x"), p["z"].as_f64().expect("z")]);
+            }
+            "/agent/decision" => {
+                // A learned decision carries its option and the values it
+                // was chosen on.
+                assert!(v["option"].as_u64().is_some_and(|o| o < 2), "{v}");
+                assert_eq!(v["values"].as_array().map(Vec::len), Some(2), "{v}");
+                decisions += 1;
+            }
+            _ => {}
+        }
+    }
+    assert!(decisions >= 1);
+    // Step for step the trajectory of the evaluation's episode: the same
+    // start, the same policy seed.
+    let want: Vec<[f64; 2]> = e["trajectory"]
+        .as_array()
+        .expect("trajectory")
+        .iter()
+        .map(|p| [p[0].as_f64().expect("x"), p[1].as_f64().expect("z")])
+        .collect();
+    assert_eq!(
+        poses.len(),
+        e["steps_taken"].as_u64().expect("steps") as usize
+    );
+    for (k, (a, b)) in poses
+        .iter()
+        .zip(want.iter().skip(want.len() - poses.len()))
+        .enumerate()
+    {
+        assert!(
+            (a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4,
+            "step {k}: {a:?} vs {b:?}"
+        );
+    }
+    let (ok, _, err) = run(&[
+        "record",
+        "--method",
+        "magic",
+        "--scene",
+        &scene,
+        "--out",
+        s(&file),
+    ]);
+    assert!(!ok && err.contains("--checkpoint"), "{err}");
+    let _ = std::fs::remove_dir_all(&ev);
 }
 
 #[test]

@@ -307,7 +307,7 @@ impl Slot {
         }
         let mut rec = Recorder::default();
         let a = agent
-            .act(&mut self.env, state, &mut rec)
+            .act(&mut self.env, state, &mut rec, &mut |_, _| {})
             .map_err(|e| e.to_string())?;
         Ok((self.status(a.reward, a.collided), a))
     }

@@ -6,9 +6,9 @@
 
 use nn::{ParamStore, Rng, Workspace};
 
-use crate::env::EnvConfig;
+use crate::env::{EnvConfig, StepResult};
 use crate::episode::Recorder;
-use crate::macros::MacroConfig;
+use crate::macros::{MacroAction, MacroConfig};
 use crate::oc::act::{sample_categorical, LOOK};
 use crate::oc::checkpoint::read_checkpoint_meta;
 use crate::oc::error::TrainError;
@@ -33,6 +33,8 @@ pub struct Acted {
     /// The option taken (0 navigate, 1 look around), or for the atomic
     /// method the index of its atomic action in [`ATOMIC`].
     pub choice: usize,
+    /// The option's macro-action (`None` for the atomic method).
+    pub action: Option<MacroAction>,
     /// The option values it was chosen on (zeros for the atomic method).
     pub values: [f32; 2],
     /// Atomic steps it ran.
@@ -141,7 +143,7 @@ impl PolicyAgent {
             if env.done() {
                 break;
             }
-            self.act(env, &mut st, rec)?;
+            self.act(env, &mut st, rec, &mut |_, _| {})?;
         }
         Ok(())
     }
@@ -160,7 +162,7 @@ impl PolicyAgent {
     /// One decision on `env` (not done): the option (kept or chosen anew,
     /// as in training) and its macro-action, with what ran after it; for
     /// the atomic method, one atomic step. Every step and macro-action goes
-    /// to `rec`.
+    /// to `rec`, and every step to `on_step` as well.
     ///
     /// # Errors
     /// The environment does not fit the network (map size, camera).
@@ -169,6 +171,7 @@ impl PolicyAgent {
         env: &mut E,
         st: &mut PolicyState,
         rec: &mut Recorder,
+        on_step: &mut impl FnMut(&mut E, &StepResult),
     ) -> Result<Acted, TrainError> {
         let nc = self.net.config;
         let states = [observe_env(env, &nc)?];
@@ -178,8 +181,10 @@ impl PolicyAgent {
             let (a, _) = sample_categorical(&h[0].1, self.deterministic, &mut st.rng);
             let r = env.step(ATOMIC[a]);
             rec.step(&r);
+            on_step(env, &r);
             return Ok(Acted {
                 choice: a,
+                action: None,
                 values: [0.0; 2],
                 steps: 1,
                 reward: r.reward,
@@ -198,9 +203,10 @@ impl PolicyAgent {
         st.option = Some(d.option);
         let start = env.steps();
         let mut collided = false;
-        let done = st.runner.run(env, d.option, &d.a, |_, r| {
+        let done = st.runner.run(env, d.option, &d.a, |e, r| {
             collided |= r.info.collided;
-            rec.step(r)
+            rec.step(r);
+            on_step(e, r);
         });
         // What ran after the option's macro-action (a charged turn, or the
         // rest of a fixed-length decision) is recorded after it.
@@ -217,6 +223,7 @@ impl PolicyAgent {
         }
         Ok(Acted {
             choice: d.option,
+            action: Some(done.action),
             values: h[0].values,
             steps: done.steps(),
             reward: done.reward(),

@@ -159,12 +159,13 @@ where
     Ok(())
 }
 
-const CLASS_RGB: [RGBColor; 5] = [
-    RGBColor(255, 255, 255), // unexplored
+const CLASS_RGB: [RGBColor; 6] = [
+    RGBColor(255, 255, 255), // unexplored, not explorable
     RGBColor(180, 215, 240), // free, explored
     RGBColor(60, 60, 60),    // obstacle
     RGBColor(250, 160, 40),  // frontier
     RGBColor(120, 190, 120), // visited
+    RGBColor(236, 226, 240), // explorable, not explored
 ];
 
 /// Final maps with the trajectory, one panel per episode, cropped to the
@@ -227,7 +228,8 @@ where
                     let (x0, y0) = ((c - cs) as f64, (r - rs) as f64);
                     rects.push(Rectangle::new(
                         [(x0, y0), ((c2 - cs) as f64, y0 + 1.0)],
-                        CLASS_RGB[k as usize].filled(),
+                        // A class this build does not know is drawn as unexplored.
+                        CLASS_RGB.get(k as usize).copied().unwrap_or(WHITE).filled(),
                     ));
                 }
                 c = c2;
@@ -283,7 +285,7 @@ where
         ("explored free", CLASS_RGB[class::FREE as usize]),
         ("obstacle", CLASS_RGB[class::OBSTACLE as usize]),
         ("frontier", CLASS_RGB[class::FRONTIER as usize]),
-        ("unexplored (white)", RGBColor(255, 255, 255)),
+        ("explorable, missed", CLASS_RGB[class::UNSEEN as usize]),
         ("path", PATH_RGB),
     ];
     for (name, c) in items {

@@ -8,7 +8,7 @@ use sim::AgentPose;
 use crate::env::{Env, StepResult};
 use crate::frontier::{ChooserConfig, FrontierDriver};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroRunner, MacroStatus};
-use mapping::{Layer, MapState};
+use mapping::{BitGrid, Layer, MapState};
 
 /// One macro-action of an episode.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,7 +47,9 @@ pub struct FinalMap {
     /// World z of row 0's top edge, metres.
     pub origin_z: f32,
     /// `[class, run length]` pairs; classes: 0 unexplored, 1 explored free,
-    /// 2 obstacle, 3 frontier, 4 visited by the agent.
+    /// 2 obstacle, 3 frontier, 4 visited by the agent, 5 explorable but
+    /// not explored (in records written before it existed, such cells
+    /// read 0).
     pub rle: Vec<[u32; 2]>,
 }
 
@@ -63,11 +65,16 @@ pub mod class {
     pub const FRONTIER: u8 = 3;
     /// On the agent's trajectory.
     pub const VISITED: u8 = 4;
+    /// Not seen, but explorable (the ground truth coverage counts): what
+    /// the agent left out.
+    pub const UNSEEN: u8 = 5;
 }
 
 impl FinalMap {
-    /// Encodes a map.
-    pub fn of(map: &MapState) -> FinalMap {
+    /// Encodes a map, with the cells of `explorable` (the scene's
+    /// explorable area, on the map's grid) it did not explore as
+    /// [`class::UNSEEN`].
+    pub fn of(map: &MapState, explorable: Option<&BitGrid>) -> FinalMap {
         let g = *map.geometry();
         let mut rle: Vec<[u32; 2]> = Vec::new();
         let (explored, frontier, traj) = (
@@ -85,6 +92,8 @@ impl FinalMap {
                     class::FRONTIER
                 } else if explored.get(r, c) {
                     class::FREE
+                } else if explorable.is_some_and(|x| x.get(r, c)) {
+                    class::UNSEEN
                 } else {
                     class::UNEXPLORED
                 };
@@ -221,6 +230,7 @@ impl Recorder {
         mut self,
         info: &EpisodeInfo<'_>,
         map: &MapState,
+        explorable: Option<&BitGrid>,
         budget: usize,
     ) -> EpisodeRecord {
         let start = info.start;
@@ -261,7 +271,7 @@ impl Recorder {
             macros: self.macros,
             ended: ended.into(),
             steps_taken: taken,
-            final_map: FinalMap::of(map),
+            final_map: FinalMap::of(map, explorable),
         }
     }
 }

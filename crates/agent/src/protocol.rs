@@ -462,7 +462,7 @@ pub fn run_episode(
         start: job.start,
         explorable_m2: area,
     };
-    Ok(rec.finish(&info, env.map(), env_cfg.max_steps))
+    Ok(rec.finish(&info, env.map(), Some(env.explorable()), env_cfg.max_steps))
 }
 
 /// The file an evaluation writes an episode's record to, under its

@@ -147,6 +147,7 @@ fn the_episode_budget_is_exact() {
             explorable_m2: 0.0,
         },
         env.map(),
+        None,
         37,
     );
     assert_eq!(r.steps_taken, 37);
@@ -226,6 +227,7 @@ fn frontier_agent_explores_the_fake_house_completely() {
     let r = rec.finish(
         &agent::fake::episode_info("frontier", "two-rooms", start, 0.0, 0),
         env.map(),
+        None,
         3000,
     );
     let last = *r.coverage.last().expect("steps");
@@ -263,6 +265,7 @@ fn frontier_agent_without_sweeps_turns_only_to_face_goals_and_still_finishes() {
         rec.finish(
             &agent::fake::episode_info("frontier", "two-rooms", start, 0.0, 0),
             env.map(),
+            None,
             3000,
         )
     };
@@ -342,7 +345,7 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     env.reset(&ep).expect("reset");
     let mut rec = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec, |_, _, _| {});
-    let r = rec.finish(&info, env.map(), 1000);
+    let r = rec.finish(&info, env.map(), Some(env.explorable()), 1000);
     let last = *r.coverage.last().expect("steps");
     assert!(
         last > 0.95,
@@ -354,8 +357,34 @@ fn frontier_agent_finishes_a_small_simulated_house() {
     env.reset(&ep).expect("reset");
     let mut rec2 = Recorder::default();
     run_frontier(&mut env, &MacroConfig::default(), &mut rec2, |_, _, _| {});
-    let r2 = rec2.finish(&info, env.map(), 1000);
+    let r2 = rec2.finish(&info, env.map(), Some(env.explorable()), 1000);
     assert_eq!(r, r2);
+    // The final map marks what was explorable and left unexplored: the
+    // explorable cells that are neither explored nor another class.
+    let cells = r.final_map.decode();
+    let map = env.map();
+    let cols = r.final_map.cols;
+    let mut unseen = 0;
+    for (i, &k) in cells.iter().enumerate() {
+        let (row, col) = (i / cols, i % cols);
+        let explored = map.layer(mapping::Layer::Explored).get(row, col);
+        if k == agent::episode::class::UNSEEN {
+            assert!(
+                env.explorable().get(row, col) && !explored,
+                "cell {row},{col}"
+            );
+            unseen += 1;
+        }
+        if k == agent::episode::class::UNEXPLORED {
+            assert!(!env.explorable().get(row, col), "cell {row},{col}");
+        }
+    }
+    let covered = r.coverage.last().copied().unwrap_or(0.0);
+    assert_eq!(
+        unseen > 0,
+        covered < 1.0,
+        "{unseen} unseen at coverage {covered}"
+    );
 }
 
 /// Navigations to `points` (one each, until 400 steps) by `method` with

@@ -373,6 +373,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             trajectories: 4,
             runs: Vec::new(),
             baseline: Vec::new(),
+            html: false,
         })?;
     }
     Ok(results)

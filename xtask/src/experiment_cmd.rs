@@ -126,6 +126,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
         // Every learned method against the frontier agent on the same
         // episodes.
         baseline: vec!["frontier".to_string()],
+        html: true,
     })?;
     Ok(())
 }

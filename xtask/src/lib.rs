@@ -20,6 +20,7 @@ pub mod record_cmd;
 pub mod render_cmd;
 pub mod report_cmd;
 pub mod report_data;
+pub mod report_html;
 pub mod report_plot;
 pub mod scenes_cmd;
 pub mod train_cmd;

@@ -46,6 +46,11 @@ pub struct ReportArgs {
     /// each side won. Tighter than comparing the two means' intervals.
     #[arg(long, value_delimiter = ',')]
     pub baseline: Vec<String>,
+    /// Also write `index.html`: the tables, the figures inline and an
+    /// episode viewer replaying trajectories over their final maps, in
+    /// one file that needs no network.
+    #[arg(long)]
+    pub html: bool,
 }
 
 fn table(groups: &[Group]) -> String {
@@ -329,6 +334,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             )
         })
         .collect();
+    let mut figures = vec!["coverage_vs_steps".to_string()];
     figure!(out, "coverage_vs_steps", (800, 520), |root| {
         line_chart(
         &root,
@@ -358,6 +364,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             )
         })
         .collect();
+    figures.push("coverage_vs_length".into());
     figure!(out, "coverage_vs_length", (800, 520), |root| {
         line_chart(
         &root,
@@ -375,6 +382,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             figure!(out, name, (300 * eps.len() as u32, 340), |root| {
                 trajectories(&root, &title, &eps)
             });
+            figures.push(name);
         }
         if g.episodes
             .iter()
@@ -383,6 +391,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
             let name = format!("options_{}_{}", g.method, g.dataset);
             let title = format!("{} on {}: options per macro-step", g.method, g.dataset);
             figure!(out, name, (900, 360), |root| options(&root, &title, g));
+            figures.push(name);
         }
     }
     if !a.runs.is_empty() {
@@ -397,6 +406,7 @@ pub fn run(a: &ReportArgs) -> Result<()> {
         } else {
             format!("Training: final coverage, mean of all {most} episodes so far")
         };
+        figures.push("training_curves".into());
         figure!(out, "training_curves", (800, 520), |root| {
             line_chart(
             &root,
@@ -407,7 +417,15 @@ pub fn run(a: &ReportArgs) -> Result<()> {
         )
         });
     }
-    eprintln!("wrote table.md and figures (PNG, SVG) to {}", out.display());
+    if a.html {
+        crate::report_html::write(&out, &t, &groups, &figures, a.trajectories)?;
+        eprintln!(
+            "wrote table.md, figures (PNG, SVG) and index.html to {}",
+            out.display()
+        );
+    } else {
+        eprintln!("wrote table.md and figures (PNG, SVG) to {}", out.display());
+    }
     Ok(())
 }
 

@@ -23,6 +23,73 @@ fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
     ]
 }
 
+/// `report --html`'s page holds the tables, the figures and the episode
+/// data inline (nothing from the network); in headless Chromium (where
+/// installed; required with `LEXO_REQUIRE_CHROMIUM`, as CI sets it) it
+/// renders the table and its replay moves the agent.
+fn html_report_renders(page: &std::path::Path, episodes: usize) {
+    let html = std::fs::read_to_string(page).expect("index.html");
+    assert!(
+        html.contains("<td>frontier</td><td>floorplans</td>"),
+        "the table"
+    );
+    assert!(html.matches("<svg").count() >= 3, "the figures inline");
+    assert!(!html.contains("<script src"), "no external scripts");
+    let chromium = ["chromium", "chromium-browser", "google-chrome"]
+        .into_iter()
+        .find(|c| {
+            std::process::Command::new(c)
+                .arg("--version")
+                .output()
+                .is_ok_and(|o| o.status.success())
+        });
+    let Some(chromium) = chromium else {
+        assert!(
+            std::env::var_os("LEXO_REQUIRE_CHROMIUM").is_none(),
+            "LEXO_REQUIRE_CHROMIUM is set but no chromium was found"
+        );
+        eprintln!("no chromium: the HTML report was checked as text only");
+        return;
+    };
+    let profile = tmp("chromium-profile");
+    let o = std::process::Command::new(chromium)
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--disable-background-networking",
+            "--disable-component-update",
+            "--disable-sync",
+            "--no-first-run",
+            "--virtual-time-budget=5000",
+            "--dump-dom",
+        ])
+        .arg(format!("--user-data-dir={}", profile.display()))
+        .arg(format!("file://{}#selftest", page.display()))
+        .output()
+        .expect("chromium");
+    let dom = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(
+        dom.contains("<td>frontier</td><td>floorplans</td>"),
+        "rendered table"
+    );
+    let needle = "<pre id=\"selftest\">";
+    let start = dom.find(needle).expect("the self-test output") + needle.len();
+    let end = start
+        + dom[start..]
+            .find("</pre>")
+            .expect("end of the self-test output");
+    let v: serde_json::Value = serde_json::from_str(&dom[start..end]).expect("self-test JSON");
+    assert_eq!(v["moved"], true, "{v}");
+    assert_eq!(v["episodes"].as_u64(), Some(4.min(episodes) as u64), "{v}");
+    assert!(
+        v["last"].as_str().is_some_and(|t| t.contains("coverage")),
+        "{v}"
+    );
+    let _ = std::fs::remove_dir_all(&profile);
+}
+
 /// The bytes of a message's base64 `data` field.
 fn b64(v: &serde_json::Value) -> Vec<u8> {
     base64::engine::general_purpose::STANDARD
@@ -96,9 +163,10 @@ fn eval_and_report_on_the_bundled_floor_plans() {
         bytes.len()
     );
 
-    let (ok, stdout, err) = run(&["report", s(&out)]);
+    let (ok, stdout, err) = run(&["report", s(&out), "--html"]);
     assert!(ok, "{err}");
     assert!(stdout.contains("| frontier | floorplans |"), "{stdout}");
+    html_report_renders(&out.join("index.html"), eps.len());
     let table = std::fs::read_to_string(out.join("table.md")).expect("table.md");
     assert!(table.contains("Coverage @ 500"));
     // The trajectory-length table: 150 steps hold fewer than 200 forward

@@ -33,7 +33,7 @@ pub struct EvalArgs {
     /// arbitrary, atomic).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Built-in dataset (procgen-small, procgen-large, procgen-furnished, floorplans, meshes) or
+    /// Built-in dataset (procgen-small, procgen-large, procgen-furnished, procgen-wide, floorplans, meshes) or
     /// a manifest .json.
     #[arg(long, conflicts_with = "scenes")]
     pub dataset: Option<String>,

@@ -13,7 +13,7 @@ use crate::workspace_root;
 /// Arguments of `cargo xtask scenes`.
 #[derive(clap::Args, Debug, Clone)]
 pub struct ScenesArgs {
-    /// Built-in dataset (procgen-small, procgen-large, procgen-furnished, floorplans, meshes), a
+    /// Built-in dataset (procgen-small, procgen-large, procgen-furnished, procgen-wide, floorplans, meshes), a
     /// manifest .json, or a folder of scene files.
     #[arg(long, default_value = "procgen-small")]
     pub dataset: String,

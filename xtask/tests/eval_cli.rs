@@ -383,6 +383,67 @@ fn a_trained_policy_records_the_episode_its_evaluation_runs() {
     let _ = std::fs::remove_dir_all(&ev);
 }
 
+/// Buildings wider than the default map get a map that covers them:
+/// coverage counts the whole building (more floor than a 25.6 m window
+/// holds), and the frontier agent explores past the first window.
+#[test]
+fn an_evaluation_in_wide_buildings_reaches_past_the_first_window() {
+    let out = tmp("eval-wide");
+    let (ok, _, err) = run(&[
+        "eval",
+        "--method",
+        "frontier",
+        "--dataset",
+        "procgen-wide",
+        "--split",
+        "test",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        "1000",
+        "--quiet",
+        "--out",
+        s(&out),
+    ]);
+    assert!(ok, "{err}");
+    let r = results_json(&out);
+    let window_m2 = 25.6 * 25.6;
+    let mut beyond = 0;
+    for e in r["episodes"].as_array().expect("episodes") {
+        let area = e["explorable_m2"].as_f64().expect("area");
+        assert!(area > window_m2, "{}: {area} m2 explorable", e["scene"]);
+        let m = &e["final_map"];
+        let (rows, cols) = (
+            m["rows"].as_u64().expect("rows") as usize,
+            m["cols"].as_u64().expect("cols") as usize,
+        );
+        assert!(rows > 512 && rows == cols, "{rows} x {cols}");
+        // Explored cells (free, frontier, visited) outside the central
+        // 512 x 512 window.
+        let (lo, hi) = ((rows - 512) / 2, (rows - 512) / 2 + 512);
+        let mut i = 0usize;
+        let mut outside = 0usize;
+        for run in m["rle"].as_array().expect("rle") {
+            let (k, n) = (
+                run[0].as_u64().expect("k"),
+                run[1].as_u64().expect("n") as usize,
+            );
+            if matches!(k, 1 | 3 | 4) {
+                for j in i..i + n {
+                    let (r, c) = (j / cols, j % cols);
+                    if !(lo..hi).contains(&r) || !(lo..hi).contains(&c) {
+                        outside += 1;
+                    }
+                }
+            }
+            i += n;
+        }
+        beyond += usize::from(outside > 0);
+    }
+    assert!(beyond >= 1, "no episode explored past the first window");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
 #[test]
 fn bad_arguments_fail_cleanly() {
     for (args, needle) in [

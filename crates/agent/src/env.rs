@@ -555,6 +555,33 @@ impl Env for ExploreEnv {
         if let Some(w) = &mut self.world {
             w.reset(ep.start);
         }
+        // A scene that fits the configured map (its larger side within
+        // it) keeps it, as the results so far were measured; a wider one
+        // gets a map that reaches its far walls from the start (up to
+        // `map.max_size`), so coverage counts the whole building.
+        let b = ep.scene.scene.bounds();
+        let side = (b.max.x - b.min.x).max(b.max.z - b.min.z);
+        let m = &self.cfg.map;
+        let n = if side <= m.size as f32 * m.cell_m {
+            m.size
+        } else {
+            let half = (ep.start.x - b.min.x)
+                .max(b.max.x - ep.start.x)
+                .max(ep.start.z - b.min.z)
+                .max(b.max.z - ep.start.z);
+            // A cell of margin beyond the outer walls.
+            m.size_for(half + m.cell_m)
+        };
+        if n != self.map.config().size {
+            self.map = MapState::new(
+                MapConfig {
+                    size: n,
+                    ..self.cfg.map
+                },
+                ep.start.x,
+                ep.start.z,
+            )?;
+        }
         self.map.reset(ep.start.x, ep.start.z);
         let (mask, _) = ep.scene.explorable_in(&ep.start, self.map.geometry());
         self.explorable = mask;

@@ -7,13 +7,18 @@ use crate::bitgrid::{dilate_row3, BitGrid};
 use crate::geometry::{CameraPose, GridGeometry, Intrinsics};
 use crate::MapError;
 
-/// Map parameters. Defaults: 512 x 512 cells of 5 cm (25.6 m square), obstacles
-/// between 0.2 m above the floor and 1.5 m, depth used up to 3.2 m.
+/// Map parameters. Defaults: 512 x 512 cells of 5 cm (25.6 m square), growing
+/// in steps of 512 up to 2048 (102.4 m) for a larger scene, obstacles between
+/// 0.2 m above the floor and 1.5 m, depth used up to 3.2 m.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MapConfig {
     /// Cells per side (the map is square).
     pub size: usize,
+    /// Cells per side a map may grow to, in multiples of `size`, for a
+    /// scene wider than `size` cells around its start ([`MapConfig::size_for`]);
+    /// `size` itself: the map never grows.
+    pub max_size: usize,
     /// Cell edge, metres.
     pub cell_m: f32,
     /// Points at least this high above the floor are obstacles, metres.
@@ -31,6 +36,7 @@ impl Default for MapConfig {
     fn default() -> Self {
         Self {
             size: 512,
+            max_size: 2048,
             cell_m: 0.05,
             obstacle_min_height_m: 0.2,
             obstacle_max_height_m: 1.5,
@@ -46,6 +52,18 @@ impl MapConfig {
         let bad = |field: &'static str, why: String| Err(MapError::Config { field, why });
         if self.size == 0 || self.size > 16384 {
             return bad("size", format!("{} cells, expected 1..=16384", self.size));
+        }
+        if self.max_size < self.size
+            || !self.max_size.is_multiple_of(self.size)
+            || self.max_size > 16384
+        {
+            return bad(
+                "max_size",
+                format!(
+                    "{} cells, expected a multiple of size ({}) up to 16384",
+                    self.max_size, self.size
+                ),
+            );
         }
         if !(self.cell_m.is_finite() && self.cell_m > 0.0) {
             return bad(
@@ -71,6 +89,24 @@ impl MapConfig {
             );
         }
         Ok(())
+    }
+}
+
+impl MapConfig {
+    /// Cells per side of a map centred on the start that reaches
+    /// `half_extent_m` in every direction: `size`, or the smallest multiple
+    /// of it that covers that far, up to `max_size` (beyond which the map
+    /// is the window around the start).
+    pub fn size_for(&self, half_extent_m: f32) -> usize {
+        let need = if half_extent_m.is_finite() {
+            (2.0 * half_extent_m.max(0.0) / self.cell_m).ceil() as usize
+        } else {
+            usize::MAX
+        };
+        let steps = need.div_ceil(self.size.max(1)).max(1);
+        steps
+            .saturating_mul(self.size)
+            .min(self.max_size.max(self.size))
     }
 }
 
@@ -593,6 +629,26 @@ fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_map_grows_in_steps_of_its_size_up_to_its_cap() {
+        let c = MapConfig::default();
+        // 512 cells of 5 cm reach 12.8 m each way.
+        assert_eq!(c.size_for(3.0), 512);
+        assert_eq!(c.size_for(12.8), 512);
+        assert_eq!(c.size_for(12.9), 1024);
+        assert_eq!(c.size_for(30.0), 1536);
+        assert_eq!(c.size_for(1e6), 2048);
+        assert_eq!(c.size_for(f32::NAN), 2048);
+        let fixed = MapConfig { max_size: 512, ..c };
+        assert_eq!(fixed.size_for(30.0), 512);
+        for bad in [256, 1000, 20480] {
+            let e = MapConfig { max_size: bad, ..c }
+                .validate()
+                .expect_err("bad max_size");
+            assert!(e.to_string().contains("max_size"), "{e}");
+        }
+    }
 
     #[test]
     fn segment_is_connected_and_ends_right() {

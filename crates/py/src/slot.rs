@@ -144,6 +144,9 @@ impl Slot {
         }
         let mut cfg = cfg;
         cfg.sensor.rgb_every_step = spec.rgb.is_some();
+        // The observation's map has one size: the map does not grow here
+        // (a wider scene is seen through the window around the start).
+        cfg.map.max_size = cfg.map.size;
         let env = ExploreEnv::new(cfg, agent).map_err(|e| e.to_string())?;
         // The paper's action space: the options' macro-actions, as the
         // full method runs them (a goal snaps to the nearest frontier).

@@ -126,6 +126,7 @@ pub const BUILTIN: &[&str] = &[
     "procgen-small",
     "procgen-large",
     "procgen-furnished",
+    "procgen-wide",
     "floorplans",
     "meshes",
 ];
@@ -176,6 +177,8 @@ impl Dataset {
     /// - `procgen-large`: 30 large houses (train 20, val 4, test 6);
     /// - `procgen-furnished`: 60 small houses furnished through the
     ///   interiors, with partitioned rooms (train 40, val 8, test 12);
+    /// - `procgen-wide`: 14 buildings 45-80 m long, wider than the default
+    ///   map (train 8, val 2, test 4);
     /// - `floorplans`: the bundled HouseExpo layouts and ROS maps;
     /// - `meshes`: the bundled glTF scenes (all in every split's test).
     pub fn builtin(name: &str, data: &Path) -> Result<Dataset, SceneError> {
@@ -183,6 +186,7 @@ impl Dataset {
             "procgen-small" => Ok(procgen_dataset(name, Family::Small, 40, 8, 12)),
             "procgen-large" => Ok(procgen_dataset(name, Family::Large, 20, 4, 6)),
             "procgen-furnished" => Ok(procgen_dataset(name, Family::Furnished, 40, 8, 12)),
+            "procgen-wide" => Ok(procgen_dataset(name, Family::Wide, 8, 2, 4)),
             "floorplans" => {
                 let mut a =
                     Dataset::from_dir(&data.join("scenes/houseexpo"), &LoadOptions::default())?;
@@ -433,12 +437,13 @@ impl Dataset {
                     "small" => Family::Small,
                     "large" => Family::Large,
                     "furnished" => Family::Furnished,
+                    "wide" => Family::Wide,
                     other => {
                         return Err(SceneError::parse(
                             Path::new(&entry.id),
                             format!(
-                                "field `family`: unknown `{other}` (small, large or furnished)"
-                            ),
+                            "field `family`: unknown `{other}` (small, large, furnished or wide)"
+                        ),
                         ))
                     }
                 };

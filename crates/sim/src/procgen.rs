@@ -78,6 +78,10 @@ pub enum Family {
     Small,
     /// MP3D-like: about 150-600 m2, a corridor and many rooms.
     Large,
+    /// Buildings wider than the default 25.6 m map, as MP3D's large
+    /// floors: about 700-1400 m2, 45-80 m long, a corridor along the long
+    /// side and rooms on both sides of it.
+    Wide,
     /// Gibson-like as `Small` (40-150 m2), furnished through the
     /// interiors: islands, tables, sofas and shelves away from the walls,
     /// and partitions that turn rooms into L shapes with occluded pockets,
@@ -92,6 +96,7 @@ impl Family {
             Family::Small => "small",
             Family::Large => "large",
             Family::Furnished => "furnished",
+            Family::Wide => "wide",
         }
     }
 }
@@ -221,6 +226,7 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
             Family::Large => 0x5EED_1A46E,
             Family::Small => 0x5EED_5A11,
             Family::Furnished => 0x5EED_F0F0,
+            Family::Wide => 0x5EED_01DE,
         },
     );
     let m = |x: f32| (x / CELL).round() as i64;
@@ -228,8 +234,13 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
         Family::Small => (rng.range(35.0, 140.0), rng.range(9.0, 20.0), m(2.2)),
         Family::Large => (rng.range(170.0, 560.0), rng.range(14.0, 32.0), m(2.6)),
         Family::Furnished => (rng.range(40.0, 150.0), rng.range(10.0, 22.0), m(2.6)),
+        Family::Wide => (rng.range(700.0, 1400.0), rng.range(20.0, 48.0), m(3.0)),
     };
-    let aspect = rng.range(1.0, 1.8);
+    let aspect = if family == Family::Wide {
+        rng.range(3.0, 4.5)
+    } else {
+        rng.range(1.0, 1.8)
+    };
     // w = sqrt(area * aspect) without libm: Newton's method, fixed steps.
     let target = area * aspect;
     let mut w = target.max(1.0);
@@ -245,7 +256,8 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
     };
     let max_area_cells = (max_room / (CELL * CELL)) as i64;
     let mut rooms = Vec::new();
-    if family == Family::Large {
+    let corridor_family = matches!(family, Family::Large | Family::Wide);
+    if corridor_family {
         // A corridor across the long side, rooms on both sides of it.
         let cw = m(rng.range(1.4, 1.9));
         let horizontal = fw >= fd;
@@ -299,7 +311,7 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
     }
     let n = rooms.len();
     // Doors: spanning tree over the adjacency graph, plus some loops.
-    let door_w = m(if family == Family::Large { 1.0 } else { 0.9 });
+    let door_w = m(if corridor_family { 1.0 } else { 0.9 });
     let mut edges = Vec::new();
     for a in 0..n {
         for b in a + 1..n {
@@ -386,7 +398,7 @@ pub fn generate(family: Family, seed: u64) -> Result<House, SceneError> {
     let mut furniture: Vec<(Rect, f32, [u8; 3])> = Vec::new();
     let mut blocked = solid.clone();
     for (k, room) in rooms.iter().enumerate() {
-        if family == Family::Large && k == 0 {
+        if corridor_family && k == 0 {
             continue;
         }
         let inner = interior(room);

@@ -391,6 +391,33 @@ fn procedural_houses_are_walkable_from_their_starts() {
     check_dataset("procgen-small", 12);
     check_dataset("procgen-large", 4);
     check_dataset("procgen-furnished", 12);
+    check_dataset("procgen-wide", 4);
+}
+
+/// The wide family is what it is for: every building is longer than the
+/// default 25.6 m map, and their explorable floors are large.
+#[test]
+fn wide_buildings_exceed_the_default_map() {
+    let ds = Dataset::builtin("procgen-wide", &data()).expect("dataset");
+    let spec = agent();
+    let fp = Footprint {
+        radius_m: spec.radius_m,
+        height_m: spec.height_m,
+        step_m: 0.1,
+    };
+    for entry in ds.split(Split::All) {
+        let scene = ds.load(entry).expect("scene");
+        let b = scene.bounds();
+        let side = (b.max.x - b.min.x).max(b.max.z - b.min.z);
+        assert!(side > 25.6 + 10.0, "{}: {side} m", entry.id);
+        let asset = SceneAsset::new(scene, &fp, 0.05).expect("asset");
+        assert!(
+            asset.component.area_m2 > 300.0,
+            "{}: {} m2",
+            entry.id,
+            asset.component.area_m2
+        );
+    }
 }
 
 /// Rooms with an obstacle 1.2 m or more inside their walls: none in the

@@ -264,6 +264,7 @@ fn a_trained_atomic_policy_runs_from_its_checkpoint_one_step_per_action() {
         let r = rec.finish(
             &agent::fake::episode_info("atomic", "room", ep(0), 1.0, 5),
             e.map(),
+            None,
             120,
         );
         assert_eq!(r.steps_taken, 120, "one record per atomic step");
@@ -289,6 +290,7 @@ fn greedy_episode(
     rec.finish(
         &agent::fake::episode_info(name, "room", ep(0), 1.0, 5),
         e.map(),
+        None,
         120,
     )
 }
@@ -691,4 +693,40 @@ fn data_parallel_ranks_keep_one_network_and_count_the_whole_run() {
         .restore(&bytes)
         .expect_err("two ranks' checkpoint on one process");
     assert!(e.to_string().contains("2 ranks"), "{e}");
+}
+
+#[test]
+fn a_step_cost_charges_every_step_of_the_first_rollout() {
+    // Before any update both runs decide alike, so the first rollout is
+    // the same one: its mean reward drops by the cost times the steps per
+    // decision, exactly as charged.
+    let first = |cost: f32| {
+        let probe = env();
+        let ep = episode(&probe);
+        let cfg = TrainConfig {
+            step_cost: cost,
+            ..config()
+        };
+        let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+        t.start(&ep).expect("start");
+        t.iterate(&ep, &AtomicBool::new(false))
+            .expect("iterate")
+            .expect("not stopped")
+    };
+    let (free, charged) = (first(0.0), first(1e-3));
+    assert_eq!(free.counters, charged.counters, "the same rollout");
+    let per_decision = free.counters.atomic_steps as f32 / free.counters.macro_steps as f32;
+    let want = free.mean_reward - 1e-3 * per_decision;
+    assert!(
+        (charged.mean_reward - want).abs() < 1e-6,
+        "{} vs {want}",
+        charged.mean_reward
+    );
+    assert_ne!(free.policy_loss, charged.policy_loss);
+    let bad = TrainConfig {
+        step_cost: -1.0,
+        ..config()
+    };
+    let e = bad.validate().expect_err("a negative cost");
+    assert!(e.to_string().contains("step_cost"), "{e}");
 }

@@ -15,9 +15,10 @@ use crate::MapError;
 pub struct MapConfig {
     /// Cells per side (the map is square).
     pub size: usize,
-    /// Cells per side a map may grow to, in multiples of `size`, for a
-    /// scene wider than `size` cells around its start ([`MapConfig::size_for`]);
-    /// `size` itself: the map never grows.
+    /// Cells per side a map may grow to, in multiples of `size` (the
+    /// largest that is at most this), for a scene wider than `size` cells
+    /// around its start ([`MapConfig::size_for`]); `size` itself: the map
+    /// never grows.
     pub max_size: usize,
     /// Cell edge, metres.
     pub cell_m: f32,
@@ -53,14 +54,11 @@ impl MapConfig {
         if self.size == 0 || self.size > 16384 {
             return bad("size", format!("{} cells, expected 1..=16384", self.size));
         }
-        if self.max_size < self.size
-            || !self.max_size.is_multiple_of(self.size)
-            || self.max_size > 16384
-        {
+        if self.max_size < self.size || self.max_size > 16384 {
             return bad(
                 "max_size",
                 format!(
-                    "{} cells, expected a multiple of size ({}) up to 16384",
+                    "{} cells, expected at least size ({}) and at most 16384",
                     self.max_size, self.size
                 ),
             );
@@ -103,10 +101,9 @@ impl MapConfig {
         } else {
             usize::MAX
         };
-        let steps = need.div_ceil(self.size.max(1)).max(1);
-        steps
-            .saturating_mul(self.size)
-            .min(self.max_size.max(self.size))
+        let size = self.size.max(1);
+        let most = (self.max_size / size).max(1);
+        need.div_ceil(size).clamp(1, most) * size
     }
 }
 
@@ -642,7 +639,13 @@ mod tests {
         assert_eq!(c.size_for(f32::NAN), 2048);
         let fixed = MapConfig { max_size: 512, ..c };
         assert_eq!(fixed.size_for(30.0), 512);
-        for bad in [256, 1000, 20480] {
+        // Multiples of 512 up to 1000: 512 only.
+        let odd = MapConfig {
+            max_size: 1000,
+            ..c
+        };
+        assert_eq!(odd.size_for(30.0), 512);
+        for bad in [256, 20480] {
             let e = MapConfig { max_size: bad, ..c }
                 .validate()
                 .expect_err("bad max_size");

@@ -66,6 +66,12 @@ pub struct TrainConfig {
     /// around the mean all give nearly the same goal and the policy
     /// gradient on the mean is noise.
     pub goal_mean_reg: f32,
+    /// Coverage charged per atomic step in the reward the learner sees
+    /// (0, the default, is none): time priced in the reward itself, so
+    /// that a decision that spends steps and sees nothing new (a turn in
+    /// place) loses value in proportion to its length, whatever the
+    /// discount. Evaluation reports coverage, never this reward.
+    pub step_cost: f32,
     /// Where the map encoder's batch-norm statistics come from: `rollout`
     /// (the default: after every update they are set to those of the
     /// rollout's states, so the next rollout and its update normalise with
@@ -121,6 +127,7 @@ impl Default for TrainConfig {
             max_grad_norm: 0.5,
             adv_min_sd: 0.0,
             goal_mean_reg: 0.0,
+            step_cost: 0.0,
             norm_stats: NormStats::Rollout,
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
@@ -230,6 +237,7 @@ impl TrainConfig {
             ("xi", self.xi),
             ("adv_min_sd", self.adv_min_sd),
             ("goal_mean_reg", self.goal_mean_reg),
+            ("step_cost", self.step_cost),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(k, "must be finite and at least 0");

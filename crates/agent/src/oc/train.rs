@@ -59,7 +59,8 @@ pub struct UpdateMetrics {
     pub counters: Counters,
     /// Final coverage of the episodes that finished during this rollout.
     pub finished_coverage: Vec<f64>,
-    /// Mean reward per macro-step.
+    /// Mean reward per macro-step (the learner's: coverage gained less
+    /// `step_cost` per step).
     pub mean_reward: f32,
     /// Fraction of macro-steps that looked around.
     pub look_fraction: f32,
@@ -739,7 +740,7 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                         option: d.option,
                         u: d.u,
                     },
-                    reward: reward as f32,
+                    reward: reward as f32 - tr.config.step_cost * n_steps as f32,
                     done,
                     logp: d.logp,
                     duration: tr
@@ -908,7 +909,7 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
             {
                 r.steps[i].push(Step {
                     action: Action::Atomic(a),
-                    reward: reward as f32,
+                    reward: reward as f32 - tr.config.step_cost,
                     done,
                     logp,
                     // Every atomic step is a decision: `gamma` per step.

@@ -123,9 +123,13 @@ fn eval_and_report_on_the_bundled_floor_plans() {
             .collect();
         assert_eq!(cov.len(), 150);
         assert!(cov.windows(2).all(|w| w[1] >= w[0]), "coverage never drops");
+        // 150 steps explore some of every plan: a share of the small ones,
+        // at least a few square metres of the large ones (whose maps grow
+        // to cover them, so the share is small).
+        let m2 = e["coverage_m2"][149].as_f64().expect("covered m2");
         assert!(
-            cov[149] > 0.05 && cov[149] <= 1.0,
-            "{}: coverage {}",
+            cov[149] <= 1.0 && (cov[149] > 0.05 || m2 > 10.0),
+            "{}: coverage {} ({m2} m2)",
             e["scene"],
             cov[149]
         );

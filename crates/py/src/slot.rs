@@ -144,9 +144,6 @@ impl Slot {
         }
         let mut cfg = cfg;
         cfg.sensor.rgb_every_step = spec.rgb.is_some();
-        // The observation's map has one size: the map does not grow here
-        // (a wider scene is seen through the window around the start).
-        cfg.map.max_size = cfg.map.size;
         let env = ExploreEnv::new(cfg, agent).map_err(|e| e.to_string())?;
         // The paper's action space: the options' macro-actions, as the
         // full method runs them (a goal snaps to the nearest frontier).
@@ -362,9 +359,12 @@ impl Slot {
             let f = self.env.rgb();
             out.rgb.copy_from_slice(&f.rgb);
         }
+        // A scene wider than the configured map has a larger one: pooled
+        // more, to the observation's one size.
+        let pool = self.env.map().config().size / spec.map.max(1);
         self.env
             .map()
-            .export_channels(spec.map_pool, Pool::Max, &mut self.pool)
+            .export_channels(pool.max(1), Pool::Max, &mut self.pool)
             .map_err(|e| e.to_string())?;
         for (o, &v) in out.map.iter_mut().zip(&self.pool) {
             *o = u8::from(v > 0.5);

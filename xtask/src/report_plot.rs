@@ -14,7 +14,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use crate::report_data::{Group, Series};
 
-static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSansMono.ttf");
+static FONT: &[u8] = include_bytes!("../../data/fonts/DejaVuSans.ttf");
 
 pub(crate) fn register_font() {
     // Registering twice is harmless; a bad font only loses the labels.
@@ -96,6 +96,20 @@ pub(crate) const CAPTION_PX: u32 = 24;
 
 /// Coverage curves (mean with a 95 % band, clipped to [0, 1]) with a
 /// legend, and `caption` under the chart.
+/// The y axis' name, written level in the area's top-left corner (the
+/// bitmap backend spaces rotated glyphs unevenly: "cov erage").
+fn y_name<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, name: &str) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    area.draw(&Text::new(
+        name.to_string(),
+        (6, 4),
+        ("sans-serif", 13).into_font(),
+    ))
+    .map_err(|e| anyhow::anyhow!("{e:?}"))
+}
+
 pub(crate) fn line_chart<DB: DrawingBackend>(
     root: &DrawingArea<DB, Shift>,
     title: &str,
@@ -122,12 +136,12 @@ where
     chart
         .configure_mesh()
         .x_desc(xlabel)
-        .y_desc("coverage")
         // Every x axis here counts (steps, actions, episodes).
         .x_label_formatter(&|v| count_label(*v))
         .label_style(("sans-serif", 14))
         .draw()
         .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    y_name(root, "coverage")?;
     for (i, (name, pts)) in series.iter().enumerate() {
         let c = colour(i);
         let band: Vec<(f64, f64)> = pts
@@ -359,7 +373,6 @@ where
         .configure_mesh()
         .disable_y_mesh()
         .x_desc("macro-step")
-        .y_desc(format!("episode (first {})", seqs.len()))
         .y_labels(seqs.len().max(2))
         // Episodes are whole numbers: blank the axis' in-between ticks.
         .y_label_formatter(&|v| {
@@ -372,6 +385,7 @@ where
         .label_style(("sans-serif", 12))
         .draw()
         .map_err(err)?;
+    y_name(&left, &format!("episode (first {})", seqs.len()))?;
     for (i, s) in seqs.iter().enumerate() {
         chart
             .draw_series(s.iter().enumerate().map(|(k, &o)| {
@@ -394,7 +408,6 @@ where
     hist.configure_mesh()
         .disable_x_mesh()
         .x_desc(format!("option, all {} episodes", g.episodes.len()))
-        .y_desc("macro-steps")
         .x_label_formatter(&|v| match v {
             SegmentValue::CenterOf(0) => "navigate".into(),
             SegmentValue::CenterOf(1) => "look around".into(),
@@ -403,6 +416,7 @@ where
         .label_style(("sans-serif", 12))
         .draw()
         .map_err(err)?;
+    y_name(&right, "macro-steps")?;
     hist.draw_series(counts.iter().enumerate().map(|(o, &c)| {
         let mut bar = Rectangle::new(
             [(SegmentValue::Exact(o), 0), (SegmentValue::Exact(o + 1), c)],

@@ -25,7 +25,7 @@ fn floorplan_eval(steps: &'static str) -> Vec<&'static str> {
 
 /// `report --html`'s page holds the tables, the figures and the episode
 /// data inline (nothing from the network); in headless Chromium (where
-/// installed; required with `LEXO_REQUIRE_CHROMIUM`, as CI sets it) it
+/// installed; required with `LEXO_REQUIRE_CHROMIUM`, as `scripts/test` sets it) it
 /// renders the table and its replay moves the agent.
 fn html_report_renders(page: &std::path::Path, episodes: usize) {
     let html = std::fs::read_to_string(page).expect("index.html");

@@ -151,7 +151,8 @@ pub fn mean_gradients(
             c.rank()
         )));
     }
-    let mut flat: Vec<f32> = Vec::with_capacity(layout.len() / 8 * 64 + extra.len());
+    let floats: usize = grads.iter_mut().map(|t| t.numel()).sum();
+    let mut flat: Vec<f32> = Vec::with_capacity(floats + extra.len());
     for t in grads.iter_mut() {
         flat.extend_from_slice(t.data());
     }

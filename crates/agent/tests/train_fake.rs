@@ -730,3 +730,34 @@ fn a_step_cost_charges_every_step_of_the_first_rollout() {
     let e = bad.validate().expect_err("a negative cost");
     assert!(e.to_string().contains("step_cost"), "{e}");
 }
+
+#[test]
+fn value_lambda_changes_the_value_targets_and_only_them_on_the_first_rollout() {
+    // The first rollout is the same one whatever lambda is (nothing has
+    // been learned yet); lambda moves the value targets, so the value
+    // loss of the first update differs, and 0 is the default's bits.
+    let first = |lambda: f32| {
+        let probe = env();
+        let ep = episode(&probe);
+        let cfg = TrainConfig {
+            value_lambda: lambda,
+            ..config()
+        };
+        let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+        t.start(&ep).expect("start");
+        t.iterate(&ep, &AtomicBool::new(false))
+            .expect("iterate")
+            .expect("not stopped")
+    };
+    let (zero, default, mixed) = (first(0.0), first(config().value_lambda), first(0.95));
+    assert_eq!(zero.value_loss.to_bits(), default.value_loss.to_bits());
+    assert_eq!(zero.counters, mixed.counters, "the same rollout");
+    assert_eq!(zero.mean_reward, mixed.mean_reward);
+    assert_ne!(zero.value_loss, mixed.value_loss);
+    let bad = TrainConfig {
+        value_lambda: 1.5,
+        ..config()
+    };
+    let e = bad.validate().expect_err("lambda above 1");
+    assert!(e.to_string().contains("value_lambda"), "{e}");
+}

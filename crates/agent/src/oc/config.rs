@@ -35,6 +35,11 @@ pub struct TrainConfig {
     /// GAE's lambda over macro-steps of one option (0 = the paper's one-step
     /// advantage).
     pub gae_tau: f32,
+    /// Lambda of the option-value targets ([`crate::oc::loss::lambda_targets`]):
+    /// 0 (the default) is the paper's one-step target
+    /// `r + gamma U(s')`; larger values weigh the rewards the rollout
+    /// received over the bootstrap through `max V(s')`.
+    pub value_lambda: f32,
     /// PPO clip range.
     pub clip: f32,
     /// Passes over each rollout.
@@ -115,6 +120,7 @@ impl Default for TrainConfig {
             gamma: 0.99,
             discount: Discount::Decision,
             gae_tau: 0.95,
+            value_lambda: 0.0,
             clip: 0.2,
             epochs: 4,
             minibatches: 4,
@@ -214,6 +220,9 @@ impl TrainConfig {
         }
         if !unit(self.gae_tau) {
             return bad("gae_tau", "must be in [0, 1]");
+        }
+        if !unit(self.value_lambda) {
+            return bad("value_lambda", "must be in [0, 1]");
         }
         if !(self.clip > 0.0 && self.clip < 1.0) {
             return bad("clip", "must be in (0, 1)");

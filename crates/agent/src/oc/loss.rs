@@ -103,6 +103,52 @@ pub fn value_targets(
         .collect()
 }
 
+/// The option-value targets as lambda-returns over the rollout:
+/// `G_t = r_t + g_t ((1 - lambda) U_{t+1} + lambda G_{t+1})`, where
+/// `U_{t+1}` is the one-step bootstrap of [`value_targets`]
+/// (`(1 - beta) V(s', w_t) + beta max V(s', .)`), `g_t` the transition's
+/// discount, `G_t = r_t` when the episode ended, and the rollout's last
+/// transition bootstraps from `U_T` alone. `lambda = 0` is
+/// [`value_targets`] (the paper's one-step target, bit for bit);
+/// `lambda = 1` is the rollout's discounted return plus the discounted
+/// bootstrap at its end. A larger lambda puts the weight on rewards the
+/// rollout actually received and less on `max V` at the next state, so an
+/// option whose value is overestimated (a short look-around that
+/// bootstraps from nearly the state it left, through a max that includes
+/// itself) is pulled down by what followed it.
+///
+/// # Panics
+/// As [`value_targets`], or `lambda` outside `[0, 1]`.
+pub fn lambda_targets(
+    values: &[[f32; 2]],
+    betas: &[[f32; 2]],
+    rollout: &[Transition],
+    gamma: f32,
+    lambda: f32,
+    allowed: [bool; 2],
+) -> Vec<f32> {
+    assert!((0.0..=1.0).contains(&lambda), "lambda must be in [0, 1]");
+    if lambda == 0.0 {
+        return value_targets(values, betas, rollout, gamma, allowed);
+    }
+    check_lengths(values, betas, rollout);
+    let mut out = vec![0.0f32; rollout.len()];
+    for (t, tr) in rollout.iter().enumerate().rev() {
+        if tr.done {
+            out[t] = tr.reward;
+            continue;
+        }
+        let (vw, vmax, beta) = next(values, betas, tr, t, allowed);
+        let u = (1.0 - beta) * vw + beta * vmax;
+        let cont = match out.get(t + 1) {
+            Some(&g_next) => (1.0 - lambda) * u + lambda * g_next,
+            None => u,
+        };
+        out[t] = tr.reward + tr.discount(gamma) * cont;
+    }
+    out
+}
+
 /// Advantages of the intra-option policies: the paper's one-step
 /// `delta_t = r_t + gamma V(s_{t+1}, w_t) - V(s_t, w_t)` (no bootstrap
 /// after `done`), accumulated as GAE, `A_t = delta_t + gamma tau A_{t+1}`,
@@ -354,6 +400,61 @@ mod tests {
 
     fn close(a: f32, b: f32) {
         assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+    }
+
+    #[test]
+    fn lambda_targets_at_zero_are_the_one_step_targets_bit_for_bit() {
+        let values = [[0.3, 0.7], [0.2, 0.9], [0.4, 0.1], [0.6, 0.5]];
+        let betas = [[0.1, 0.2], [0.3, 0.6], [0.8, 0.05], [0.5, 0.5]];
+        let rollout = [tr(1, 0.01, false), tr(0, 0.02, false), tr(0, 0.03, false)];
+        for allowed in [[true, true], [true, false]] {
+            let one = value_targets(&values, &betas, &rollout, 0.97, allowed);
+            let lam = lambda_targets(&values, &betas, &rollout, 0.97, 0.0, allowed);
+            assert_eq!(one, lam);
+        }
+    }
+
+    #[test]
+    fn lambda_targets_mix_the_received_return_with_the_bootstrap() {
+        // s0 -(look, r 0.0)-> s1 -(look, r 0.0)-> s2 -(nav, r 0.5)-> s3.
+        let values = [[0.2, 0.9], [0.1, 0.8], [0.6, 0.7], [0.4, 0.3]];
+        let betas = [[0.0, 0.0], [0.5, 0.0], [0.0, 1.0], [0.25, 0.5]];
+        let rollout = [tr(1, 0.0, false), tr(1, 0.0, false), tr(0, 0.5, false)];
+        let (g, l) = (0.9f32, 0.5f32);
+        let t = lambda_targets(&values, &betas, &rollout, g, l, [true, true]);
+        // Last: one-step, U_3 = 0.75 * 0.4 + 0.25 * 0.4.
+        let g2 = 0.5 + g * 0.4;
+        // U_2 for option look: beta(s2, look) = 1, max V(s2) = 0.7.
+        let g1 = 0.0 + g * ((1.0 - l) * 0.7 + l * g2);
+        // U_1 for option look: beta(s1, look) = 0, V(s1, look) = 0.8.
+        let g0 = 0.0 + g * ((1.0 - l) * 0.8 + l * g1);
+        close(t[2], g2);
+        close(t[1], g1);
+        close(t[0], g0);
+        // lambda = 1: the discounted return plus the discounted bootstrap.
+        let mc = lambda_targets(&values, &betas, &rollout, g, 1.0, [true, true]);
+        close(mc[0], g * g * (0.5 + g * 0.4));
+        // The look self-loop's overestimate (V(s1, look) = 0.8) weighs
+        // less in the target once lambda is above 0.
+        let one = value_targets(&values, &betas, &rollout, g, [true, true]);
+        assert!(
+            t[0] < one[0] && mc[0] < one[0],
+            "{} {} {}",
+            one[0],
+            t[0],
+            mc[0]
+        );
+    }
+
+    #[test]
+    fn lambda_targets_do_not_cross_an_episode_end() {
+        let values = [[0.2, 0.9], [0.1, 0.8], [5.0, 5.0], [0.4, 0.3]];
+        let betas = [[0.0; 2]; 4];
+        let rollout = [tr(0, 0.1, false), tr(0, 0.2, true), tr(0, 0.3, false)];
+        let t = lambda_targets(&values, &betas, &rollout, 0.9, 0.8, [true, true]);
+        close(t[1], 0.2);
+        close(t[0], 0.1 + 0.9 * (0.2 * 0.1 + 0.8 * 0.2));
+        close(t[2], 0.3 + 0.9 * 0.4);
     }
 
     #[test]

@@ -36,9 +36,9 @@ pub use config::{ConfigError, Discount, NormStats, TrainConfig, PRESETS};
 pub use error::TrainError;
 pub use eval::{Acted, PolicyAgent, PolicyState};
 pub use loss::{
-    advantages, gae, max_allowed, normalise_advantages, ppo_clip_loss, squashed_log_prob,
-    squashed_log_prob_of, termination_coefs, termination_loss, value_loss, value_targets,
-    Transition,
+    advantages, gae, lambda_targets, max_allowed, normalise_advantages, ppo_clip_loss,
+    squashed_log_prob, squashed_log_prob_of, termination_coefs, termination_loss, value_loss,
+    value_targets, Transition,
 };
 pub use method::{Acting, Method, Snap, ATOMIC};
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};

@@ -41,8 +41,8 @@ use crate::oc::collective::{self, Collective, Single};
 use crate::oc::config::{NormStats, TrainConfig};
 use crate::oc::error::TrainError;
 use crate::oc::loss::{
-    advantages, gae, ppo_clip_loss, squashed_log_prob, termination_coefs, termination_loss,
-    value_loss, value_targets, Transition,
+    advantages, gae, lambda_targets, ppo_clip_loss, squashed_log_prob, termination_coefs,
+    termination_loss, value_loss, Transition,
 };
 use crate::oc::method::{Acting, Method, ATOMIC};
 use crate::oc::net::OptionCriticNet;
@@ -756,8 +756,14 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
             let values: Vec<[f32; 2]> = h.iter().map(|h| h.values).collect();
             let betas: Vec<[f32; 2]> = h.iter().map(|h| h.betas).collect();
             let trs: Vec<Transition> = steps.iter().map(Step::transition).collect();
-            r.targets
-                .push(value_targets(&values, &betas, &trs, cfg.gamma, allowed));
+            r.targets.push(lambda_targets(
+                &values,
+                &betas,
+                &trs,
+                cfg.gamma,
+                cfg.value_lambda,
+                allowed,
+            ));
             r.advs
                 .push(advantages(&values, &betas, &trs, cfg.gamma, cfg.gae_tau));
             r.coefs

@@ -23,6 +23,7 @@ pub mod report_data;
 pub mod report_html;
 pub mod report_plot;
 pub mod scenes_cmd;
+pub mod soak;
 pub mod train_cmd;
 
 use std::io::Write;

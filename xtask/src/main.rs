@@ -55,6 +55,10 @@ enum Command {
     /// Feeds every loader mutated inputs (seeded from the bundled files);
     /// a panic, a slow input or an oversized allocation is a finding.
     Fuzz(xtask::fuzz::FuzzArgs),
+    /// Runs environments over every dataset with the frontier and learned
+    /// agents and recordings for hours, sampling memory and open files;
+    /// fails on growth after warm-up.
+    Soak(xtask::soak::SoakArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -73,6 +77,7 @@ fn main() -> std::process::ExitCode {
         Command::Probe(a) => xtask::probe_cmd::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
         Command::Fuzz(a) => xtask::fuzz::run(a),
+        Command::Soak(a) => xtask::soak::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

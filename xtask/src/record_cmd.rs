@@ -68,6 +68,9 @@ pub struct RecordArgs {
     /// Output .mcap file.
     #[arg(long)]
     pub out: PathBuf,
+    /// No summary line at the end.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 fn schema(name: &str) -> Value {
@@ -429,6 +432,9 @@ pub fn run(a: &RecordArgs) -> Result<()> {
     out.w.finish()?;
     if let Some(e) = error {
         return Err(e);
+    }
+    if a.quiet {
+        return Ok(());
     }
     eprintln!(
         "recorded {} steps of {label} on {} ({} messages) to {}",

@@ -1,0 +1,563 @@
+//! `cargo xtask soak --hours H`: the system run for hours the way users
+//! run it, watched for growth. Each cycle goes through every built-in
+//! dataset: one scene of it (the next one each cycle) is loaded from disk,
+//! and the frontier agent, the frontier agent without sweeps and a learned
+//! policy each run an episode there through the evaluation's own path
+//! ([`agent::protocol::run_episode`]); every few episodes one is recorded
+//! to MCAP (`record`'s path) and the file deleted. Every `--sample-s` the
+//! process's resident memory and open file descriptors are appended to
+//! `DIR/soak.jsonl` (flushed at once, so an interrupted soak keeps its
+//! samples); at the end `DIR/soak.png` draws them and `DIR/summary.json`
+//! gives the growth over the window after warm-up (the last 30 minutes,
+//! or the last half of a shorter run). Growth above `--max-growth`, or
+//! more descriptors at the window's end than at its start, fails the run.
+
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use agent::oc::{Method, TrainConfig, Trainer};
+use agent::protocol::{run_episode, EpisodeJob, EvalAgent};
+use agent::{EnvConfig, ExploreEnv};
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use serde::{Deserialize, Serialize};
+use sim::dataset::{Dataset, SceneAsset, BUILTIN};
+use sim::{AgentSpec, Footprint, LoadOptions};
+
+use crate::record_cmd::RecordArgs;
+use crate::{bundled_agent, workspace_root, write_atomic};
+
+/// Arguments of `cargo xtask soak`.
+#[derive(clap::Args, Debug, Clone)]
+pub struct SoakArgs {
+    /// Length of the soak, hours.
+    #[arg(long, conflicts_with = "minutes")]
+    pub hours: Option<f64>,
+    /// Length of the soak, minutes (the default is one hour).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Seconds between samples of memory and file descriptors.
+    #[arg(long, default_value_t = 60.0)]
+    pub sample_s: f64,
+    /// Atomic steps per episode.
+    #[arg(long, default_value_t = 300)]
+    pub steps: usize,
+    /// Record one episode in this many (written to DIR, then deleted).
+    #[arg(long, default_value_t = 10)]
+    pub record_every: u64,
+    /// The learned policy: a `train --out` folder or its checkpoint
+    /// [default: an untrained `quick` policy of `full`].
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Largest growth of resident memory over the window allowed, as a
+    /// fraction (0.02 = 2 %).
+    #[arg(long, default_value_t = 0.02)]
+    pub max_growth: f64,
+    /// Seed of the start poses.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder.
+    #[arg(long, default_value = "target/soak")]
+    pub out: PathBuf,
+    /// Kilobytes kept (leaked on purpose) per episode: a self-check that
+    /// the growth test catches a leak.
+    #[arg(long, default_value_t = 0, hide = true)]
+    pub leak_kb_per_episode: usize,
+}
+
+/// One sample of the process: memory is read after every episode, and a
+/// sample carries the lowest and highest reading since the one before
+/// (a scene's own memory comes and goes with it; what stays is the floor).
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Sample {
+    /// Seconds since the soak began.
+    pub t_s: f64,
+    /// Resident memory now, KiB (`VmRSS`).
+    pub rss_kb: u64,
+    /// Lowest resident memory read since the previous sample, KiB.
+    pub rss_min_kb: u64,
+    /// Highest resident memory read since the previous sample, KiB.
+    pub rss_max_kb: u64,
+    /// Open file descriptors.
+    pub fds: u64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Atomic steps run so far.
+    pub steps: u64,
+    /// Recordings written (and deleted) so far.
+    pub recordings: u64,
+}
+
+/// What a soak found.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Summary {
+    /// Seconds the soak ran.
+    pub seconds: f64,
+    /// Episodes run.
+    pub episodes: u64,
+    /// Atomic steps run.
+    pub steps: u64,
+    /// Recordings written (and deleted).
+    pub recordings: u64,
+    /// Scenes loaded from disk.
+    pub scenes_loaded: u64,
+    /// The window after warm-up, seconds from the start.
+    pub window_s: [f64; 2],
+    /// Floor of resident memory (lowest reading) over the window's first
+    /// quarter, KiB.
+    pub rss_start_kb: f64,
+    /// Floor of resident memory over the window's last quarter, KiB.
+    pub rss_end_kb: f64,
+    /// `rss_end_kb / rss_start_kb - 1`: what stays grew by this much.
+    pub growth: f64,
+    /// Growth of the highest reading, last quarter against first (which
+    /// scenes fall in each quarter moves it; reported, not judged).
+    pub peak_growth: f64,
+    /// Largest open-descriptor count in the window's first quarter.
+    pub fds_start: u64,
+    /// Largest open-descriptor count in the window's last quarter.
+    pub fds_end: u64,
+    /// Peak resident memory over the whole soak, KiB.
+    pub peak_rss_kb: u64,
+    /// The growth allowed.
+    pub max_growth: f64,
+    /// Growth within the allowance and no descriptor growth.
+    pub flat: bool,
+}
+
+/// Resident memory (KiB) and open file descriptors of this process
+/// (Linux's `/proc/self`).
+///
+/// # Errors
+/// `/proc` is not there (another system).
+pub fn process_usage() -> Result<(u64, u64)> {
+    let status = std::fs::read_to_string("/proc/self/status")
+        .context("reading /proc/self/status (the soak samples Linux's /proc)")?;
+    let rss = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.split_whitespace().next()?.parse().ok())
+        .context("/proc/self/status has no VmRSS")?;
+    let fds = std::fs::read_dir("/proc/self/fd")
+        .context("reading /proc/self/fd")?
+        .count() as u64;
+    Ok((rss, fds))
+}
+
+/// The growth over the window after warm-up: the last 30 minutes, or the
+/// last half of a shorter run. Resident memory is compared as the floor
+/// (lowest reading) of the window's first and last quarter of samples: a
+/// leak raises the floor, while a large scene's memory, freed when the
+/// next is loaded, only lifts the peaks. Descriptors are compared as the
+/// largest count of each quarter.
+///
+/// # Errors
+/// Fewer than 8 samples in the window.
+pub fn summarise(samples: &[Sample], max_growth: f64) -> Result<Summary> {
+    let Some(last) = samples.last() else {
+        bail!("no samples");
+    };
+    let end = last.t_s;
+    let from = (end - 1800.0).max(0.5 * end);
+    let window: Vec<&Sample> = samples.iter().filter(|s| s.t_s >= from).collect();
+    if window.len() < 8 {
+        bail!(
+            "{} samples after warm-up (from {from:.0} s of {end:.0} s); at least 8 are needed: \
+             run longer or sample more often (--sample-s)",
+            window.len()
+        );
+    }
+    let q = window.len() / 4;
+    let (head, tail) = (&window[..q], &window[window.len() - q..]);
+    let floor = |s: &[&Sample]| s.iter().map(|s| s.rss_min_kb).min().unwrap_or(0) as f64;
+    let peak = |s: &[&Sample]| s.iter().map(|s| s.rss_max_kb).max().unwrap_or(0) as f64;
+    let most = |s: &[&Sample]| s.iter().map(|s| s.fds).max().unwrap_or(0);
+    let (rss_start_kb, rss_end_kb) = (floor(head), floor(tail));
+    let growth = rss_end_kb / rss_start_kb - 1.0;
+    let peak_growth = peak(tail) / peak(head) - 1.0;
+    let (fds_start, fds_end) = (most(head), most(tail));
+    Ok(Summary {
+        seconds: end,
+        episodes: last.episodes,
+        steps: last.steps,
+        recordings: last.recordings,
+        scenes_loaded: 0,
+        window_s: [from, end],
+        rss_start_kb,
+        rss_end_kb,
+        growth,
+        peak_growth,
+        fds_start,
+        fds_end,
+        peak_rss_kb: samples.iter().map(|s| s.rss_max_kb).max().unwrap_or(0),
+        max_growth,
+        flat: growth <= max_growth && fds_end <= fds_start,
+    })
+}
+
+/// A fresh `full` policy at the `quick` preset, as checkpoint bytes.
+fn untrained_policy(spec: &AgentSpec) -> Result<Vec<u8>> {
+    let cfg = TrainConfig {
+        envs: 1,
+        minibatches: 1,
+        ..TrainConfig::preset("quick", Method::Full)
+    };
+    let env = ExploreEnv::new(cfg.env, spec.clone())?;
+    let t = Trainer::new(cfg, Method::Full, vec![env])?;
+    Ok(t.checkpoint()?)
+}
+
+/// The soak's running totals.
+#[derive(Default)]
+struct Totals {
+    episodes: u64,
+    steps: u64,
+    recordings: u64,
+    scenes: u64,
+}
+
+/// Runs the soak; `stop` ends it early (the samples so far are kept and
+/// summarised).
+///
+/// # Errors
+/// A dataset, scene or checkpoint that cannot be read, an episode that
+/// fails, or (after the summary is written) growth beyond the allowance.
+pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
+    let seconds = match (a.hours, a.minutes) {
+        (Some(h), _) => h * 3600.0,
+        (None, Some(m)) => m * 60.0,
+        (None, None) => 3600.0,
+    };
+    if !(seconds > 0.0 && seconds.is_finite()) {
+        bail!("--hours / --minutes must be positive");
+    }
+    if !(a.sample_s > 0.0 && a.sample_s.is_finite()) {
+        bail!("--sample-s must be positive");
+    }
+    if a.steps == 0 || a.record_every == 0 {
+        bail!("--steps and --record-every must be at least 1");
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let spec = bundled_agent()?;
+    let data = workspace_root().join("data");
+    let datasets = BUILTIN
+        .iter()
+        .map(|n| Dataset::open(n, &data, &LoadOptions::default()))
+        .collect::<std::result::Result<Vec<_>, _>>()?;
+    let ckpt = match &a.checkpoint {
+        Some(p) if p.is_dir() => p.join("checkpoint.safetensors"),
+        Some(p) => p.clone(),
+        None => {
+            let p = a.out.join("untrained-full.safetensors");
+            write_atomic(&p, &untrained_policy(&spec)?)?;
+            p
+        }
+    };
+    let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+    let learned =
+        EvalAgent::learned(&bytes, 0.0).with_context(|| format!("reading {}", ckpt.display()))?;
+    drop(bytes);
+    let agents = [EvalAgent::Frontier, EvalAgent::FrontierNoSweep, learned];
+    let log_path = a.out.join("soak.jsonl");
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("creating {}", log_path.display()))?;
+    let t0 = Instant::now();
+    let deadline = t0 + Duration::from_secs_f64(seconds);
+    let every = Duration::from_secs_f64(a.sample_s);
+    let mut next_sample = t0;
+    let mut samples = Vec::new();
+    let mut tot = Totals::default();
+    let mut leak: Vec<Vec<u8>> = Vec::new();
+    let (mut lo, mut hi) = (u64::MAX, 0u64);
+    let mut sample =
+        |tot: &Totals, samples: &mut Vec<Sample>, lo: &mut u64, hi: &mut u64| -> Result<()> {
+            let (rss_kb, fds) = process_usage()?;
+            let s = Sample {
+                t_s: t0.elapsed().as_secs_f64(),
+                rss_kb,
+                rss_min_kb: (*lo).min(rss_kb),
+                rss_max_kb: (*hi).max(rss_kb),
+                fds,
+                episodes: tot.episodes,
+                steps: tot.steps,
+                recordings: tot.recordings,
+            };
+            writeln!(log, "{}", serde_json::to_string(&s)?)?;
+            log.flush()?;
+            samples.push(s);
+            (*lo, *hi) = (u64::MAX, 0);
+            Ok(())
+        };
+    let mut cycle = 0u64;
+    'soak: loop {
+        for ds in &datasets {
+            if ds.scenes.is_empty() {
+                continue;
+            }
+            let entry = &ds.scenes[(cycle % ds.scenes.len() as u64) as usize];
+            for agent in &agents {
+                if Instant::now() >= deadline || stop.load(Ordering::SeqCst) {
+                    break 'soak;
+                }
+                if Instant::now() >= next_sample {
+                    sample(&tot, &mut samples, &mut lo, &mut hi)?;
+                    // A sample missed while an episode ran is not made up.
+                    next_sample += every;
+                    if next_sample <= Instant::now() {
+                        next_sample = Instant::now() + every;
+                    }
+                }
+                let env_cfg = EnvConfig {
+                    max_steps: a.steps,
+                    ..agent.env()
+                };
+                let fp = Footprint {
+                    radius_m: spec.radius_m,
+                    height_m: spec.height_m,
+                    step_m: env_cfg.step_m,
+                };
+                let scene = ds
+                    .load(entry)
+                    .with_context(|| format!("{}: scene {}", ds.name, entry.id))?;
+                let asset = Arc::new(SceneAsset::new(scene, &fp, env_cfg.map.cell_m)?);
+                tot.scenes += 1;
+                let index = (cycle % 5) as usize;
+                let Some(&start) = asset.start_poses(a.seed, index + 1).last() else {
+                    bail!("{}: scene {} has no start pose", ds.name, entry.id);
+                };
+                let job = EpisodeJob {
+                    asset,
+                    index,
+                    seed: a.seed,
+                    start,
+                };
+                let rec = run_episode(agent, &ds.name, &job, env_cfg, &spec)
+                    .with_context(|| format!("{} on {} {}", agent.name(), ds.name, entry.id))?;
+                tot.episodes += 1;
+                tot.steps += rec.coverage.len() as u64;
+                // The record goes where an evaluation writes it, and is read back.
+                let f = a.out.join("episode.json");
+                write_atomic(&f, &serde_json::to_vec(&rec)?)?;
+                let back: agent::EpisodeRecord = serde_json::from_slice(&std::fs::read(&f)?)?;
+                if back.coverage.len() != rec.coverage.len() {
+                    bail!(
+                        "{}: the episode record did not read back whole",
+                        f.display()
+                    );
+                }
+                if a.leak_kb_per_episode > 0 {
+                    leak.push(vec![1u8; a.leak_kb_per_episode * 1024]);
+                }
+                let (rss, _) = process_usage()?;
+                (lo, hi) = (lo.min(rss), hi.max(rss));
+                if tot.episodes.is_multiple_of(a.record_every) {
+                    record_one(a, ds, &entry.id, agent, &ckpt, index)?;
+                    tot.recordings += 1;
+                }
+            }
+        }
+        cycle += 1;
+    }
+    sample(&tot, &mut samples, &mut lo, &mut hi)?;
+    std::hint::black_box(&leak);
+    let mut s = summarise(&samples, a.max_growth)?;
+    s.scenes_loaded = tot.scenes;
+    write_atomic(&a.out.join("summary.json"), &serde_json::to_vec_pretty(&s)?)?;
+    plot(&a.out.join("soak.png"), &samples, &s)?;
+    Ok(s)
+}
+
+/// Records one short episode of `agent` and deletes the file.
+fn record_one(
+    a: &SoakArgs,
+    ds: &Dataset,
+    id: &str,
+    agent: &EvalAgent,
+    ckpt: &Path,
+    index: usize,
+) -> Result<()> {
+    let out = a.out.join("recording.mcap");
+    let (method, checkpoint) = match agent {
+        EvalAgent::Frontier => ("frontier", None),
+        EvalAgent::FrontierNoSweep => ("frontier-nosweep", None),
+        EvalAgent::Learned(_) => ("frontier", Some(ckpt.to_path_buf())),
+    };
+    crate::record_cmd::run(&RecordArgs {
+        method: method.into(),
+        checkpoint,
+        scene: format!("{}:{id}", ds.name),
+        up: None,
+        episode: index,
+        seed: a.seed,
+        steps: a.steps.min(100),
+        map_every: 5,
+        out: out.clone(),
+        quiet: true,
+    })?;
+    std::fs::remove_file(&out).with_context(|| format!("removing {}", out.display()))?;
+    Ok(())
+}
+
+/// Resident memory and descriptors against minutes, the window shaded.
+fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
+    crate::report_plot::register_font();
+    let (w, h) = (900u32, 600u32);
+    let mut buf = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let (top, bottom) = root.split_vertically(400);
+        let minutes = |t: f64| t / 60.0;
+        let xmax = minutes(s.seconds).max(1e-3);
+        let rss_max = samples.iter().map(|s| s.rss_max_kb).max().unwrap_or(1) as f64 / 1024.0;
+        let mut c = ChartBuilder::on(&top)
+            .caption(
+                format!(
+                    "Soak: resident memory, floor (line) and range ({:+.2} % over the window, allowed {:.1} %)",
+                    100.0 * s.growth,
+                    100.0 * s.max_growth
+                ),
+                ("sans-serif", 20),
+            )
+            .margin(12)
+            .x_label_area_size(30)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..xmax, 0.0..rss_max * 1.1)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        c.configure_mesh()
+            .y_desc("RSS, MiB")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let [w0, w1] = s.window_s;
+        c.draw_series(std::iter::once(Rectangle::new(
+            [(minutes(w0), 0.0), (minutes(w1), rss_max * 1.1)],
+            RGBColor(230, 240, 250).filled(),
+        )))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let mib = |kb: u64| kb as f64 / 1024.0;
+        let band: Vec<(f64, f64)> = samples
+            .iter()
+            .map(|p| (minutes(p.t_s), mib(p.rss_max_kb)))
+            .chain(
+                samples
+                    .iter()
+                    .rev()
+                    .map(|p| (minutes(p.t_s), mib(p.rss_min_kb))),
+            )
+            .collect();
+        c.draw_series(std::iter::once(Polygon::new(band, BLUE.mix(0.2))))
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        c.draw_series(LineSeries::new(
+            samples.iter().map(|p| (minutes(p.t_s), mib(p.rss_min_kb))),
+            BLUE.stroke_width(2),
+        ))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let fd_max = samples.iter().map(|s| s.fds).max().unwrap_or(1) as f64;
+        let mut c = ChartBuilder::on(&bottom)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..xmax, 0.0..fd_max * 1.5 + 1.0)
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        c.configure_mesh()
+            .x_desc("minutes")
+            .y_desc("open descriptors")
+            .label_style(("sans-serif", 14))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        c.draw_series(LineSeries::new(
+            samples.iter().map(|p| (minutes(p.t_s), p.fds as f64)),
+            RED.stroke_width(2),
+        ))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        root.present().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    }
+    crate::report_plot::save_png(path, w, h, buf)
+}
+
+/// Runs the command: Ctrl-C ends the soak early with its summary.
+pub fn run(a: &SoakArgs) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
+    }
+    let s = soak(a, &stop)?;
+    println!(
+        "soak: {:.1} min, {} episodes, {} steps, {} recordings, {} scene loads; \
+         RSS floor {:.0} -> {:.0} MiB over the window ({:+.2} %; peaks {:+.2} %), \
+         peak {:.0} MiB; descriptors {} -> {}; {}",
+        s.seconds / 60.0,
+        s.episodes,
+        s.steps,
+        s.recordings,
+        s.scenes_loaded,
+        s.rss_start_kb / 1024.0,
+        s.rss_end_kb / 1024.0,
+        100.0 * s.growth,
+        100.0 * s.peak_growth,
+        s.peak_rss_kb as f64 / 1024.0,
+        s.fds_start,
+        s.fds_end,
+        a.out.join("soak.png").display()
+    );
+    if !s.flat {
+        bail!(
+            "memory or descriptors grew: RSS {:+.2} % (allowed {:.1} %), descriptors {} -> {}",
+            100.0 * s.growth,
+            100.0 * s.max_growth,
+            s.fds_start,
+            s.fds_end
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A minute of samples a second: a sawtooth of scenes' memory over a
+    /// floor that rises by `leak_kb` a sample, and `fds(i)` descriptors.
+    fn series(leak_kb: u64, fds: impl Fn(usize) -> u64) -> Vec<Sample> {
+        (0..60)
+            .map(|i| {
+                let floor = 30_000 + leak_kb * i as u64;
+                let peak = floor + [0, 35_000, 12_000, 20_000][i % 4];
+                Sample {
+                    t_s: i as f64,
+                    rss_kb: peak,
+                    rss_min_kb: floor,
+                    rss_max_kb: peak,
+                    fds: fds(i),
+                    episodes: i as u64,
+                    steps: 100 * i as u64,
+                    recordings: 0,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn scenes_coming_and_going_are_flat_and_a_rising_floor_is_not() {
+        let s = summarise(&series(0, |_| 7), 0.02).expect("summary");
+        assert!(s.flat && s.growth == 0.0, "{s:?}");
+        assert_eq!(s.window_s, [29.5, 59.0]);
+        // 100 KiB a second over a 30 MiB floor: +8 % across the window.
+        let s = summarise(&series(100, |_| 7), 0.02).expect("summary");
+        assert!(!s.flat && s.growth > 0.05, "{s:?}");
+        let s = summarise(&series(0, |i| 7 + (i / 50) as u64), 0.02).expect("summary");
+        assert!(!s.flat && s.fds_end == 8 && s.fds_start == 7, "{s:?}");
+    }
+
+    #[test]
+    fn a_window_too_short_to_judge_is_an_error() {
+        let e = summarise(&series(0, |_| 7)[..12], 0.02).expect_err("6 samples");
+        assert!(e.to_string().contains("at least 8"), "{e}");
+        assert!(summarise(&[], 0.02).is_err());
+    }
+}

@@ -1,0 +1,25 @@
+//! The soak's growth test catches a leak: 4 MiB kept per episode.
+
+use std::sync::atomic::AtomicBool;
+
+use xtask::soak::{soak, SoakArgs};
+
+#[test]
+fn a_leak_of_a_few_mebibytes_an_episode_fails_the_soak() {
+    let out = testkit::tmp("soak-leak");
+    let a = SoakArgs {
+        hours: None,
+        minutes: Some(0.4),
+        sample_s: 1.0,
+        steps: 50,
+        record_every: 1000,
+        checkpoint: None,
+        max_growth: 0.02,
+        seed: 0,
+        out: out.clone(),
+        leak_kb_per_episode: 4096,
+    };
+    let s = soak(&a, &AtomicBool::new(false)).expect("soak");
+    assert!(!s.flat && s.growth > 0.1, "{s:?}");
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -1,6 +1,6 @@
 //! `cargo xtask train` end to end on a tiny configuration: a run killed
-//! with SIGKILL mid-way resumes from its checkpoint and finishes with the
-//! configured episode count; bad configurations fail naming the key; a
+//! with SIGKILL mid-way resumes from its checkpoint and finishes as the
+//! run never killed does, bit for bit; bad configurations fail naming the key; a
 //! trained run evaluates with `eval --checkpoint`.
 
 use std::path::Path;
@@ -110,6 +110,37 @@ fn killed_run_resumes_and_finishes() {
         })
         .collect();
     assert!(seconds.windows(2).all(|w| w[0] <= w[1]), "{seconds:?}");
+    // The resumed run is the run never killed, bit for bit: the same
+    // checkpoint and the same metrics but for their wall-clock fields.
+    let whole = d.join("whole");
+    let mut uninterrupted = args.to_vec();
+    let i = uninterrupted
+        .iter()
+        .position(|a| *a == s(&out))
+        .expect("--out");
+    uninterrupted[i] = s(&whole);
+    let (ok, _, err) = run(&uninterrupted);
+    assert!(ok, "{err}");
+    assert!(
+        std::fs::read(whole.join("checkpoint.safetensors")).expect("checkpoint") == bytes,
+        "the resumed run's final checkpoint differs from the uninterrupted run's"
+    );
+    let timeless = |p: &Path| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(p)
+            .expect("metrics")
+            .lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).expect("JSON");
+                v["seconds"] = 0.into();
+                v["grad_sync_seconds"] = 0.into();
+                v
+            })
+            .collect()
+    };
+    assert_eq!(
+        timeless(&out.join("metrics.jsonl")),
+        timeless(&whole.join("metrics.jsonl"))
+    );
     // Resuming a finished run does nothing.
     let (ok, stdout, _) = run(&resumed);
     assert!(ok && stdout.contains("complete"), "{stdout}");

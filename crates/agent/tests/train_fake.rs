@@ -2,7 +2,8 @@
 //! the loop runs, episodes finish and restart, losses are finite, the
 //! parameters move, and the same seed gives the same run bit for bit.
 
-use std::sync::atomic::AtomicBool;
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::Arc;
 
 use agent::fake::{FakeEnv, FakeWorld};
 use agent::oc::{Method, NetConfig, ThreadRanks, TrainConfig, Trainer, UpdateMetrics};
@@ -760,4 +761,144 @@ fn value_lambda_changes_the_value_targets_and_only_them_on_the_first_rollout() {
     };
     let e = bad.validate().expect_err("lambda above 1");
     assert!(e.to_string().contains("value_lambda"), "{e}");
+}
+
+/// A fake environment that raises a stop flag once the shared countdown of
+/// atomic steps runs out: a stop at a chosen point inside a rollout.
+struct StopAt {
+    inner: FakeEnv,
+    countdown: Arc<AtomicI64>,
+    flag: Arc<AtomicBool>,
+}
+
+impl Env for StopAt {
+    type Episode = AgentPose;
+    fn reset(&mut self, e: &AgentPose) -> Result<agent::Obs, agent::EnvError> {
+        self.inner.reset(e)
+    }
+    fn step(&mut self, a: sim::Action) -> agent::StepResult {
+        if self.countdown.fetch_sub(1, Ordering::SeqCst) == 1 {
+            self.flag.store(true, Ordering::SeqCst);
+        }
+        self.inner.step(a)
+    }
+    fn map(&self) -> &mapping::MapState {
+        self.inner.map()
+    }
+    fn map_mut(&mut self) -> &mut mapping::MapState {
+        self.inner.map_mut()
+    }
+    fn pose(&self) -> AgentPose {
+        self.inner.pose()
+    }
+    fn steps(&self) -> usize {
+        self.inner.steps()
+    }
+    fn config(&self) -> &EnvConfig {
+        self.inner.config()
+    }
+}
+
+impl agent::oc::PolicyEnv for StopAt {
+    fn rgb_chw(&mut self, side: usize, out: &mut [f32]) -> bool {
+        self.inner.rgb_chw(side, out)
+    }
+}
+
+/// A `full` trainer over two [`StopAt`] environments sharing `countdown`
+/// and `flag`.
+fn stoppable(countdown: &Arc<AtomicI64>, flag: &Arc<AtomicBool>) -> Trainer<StopAt> {
+    let envs = (0..2)
+        .map(|_| StopAt {
+            inner: env(),
+            countdown: countdown.clone(),
+            flag: flag.clone(),
+        })
+        .collect();
+    Trainer::new(config(), Method::Full, envs).expect("trainer")
+}
+
+/// The metrics without the wall-clock field.
+fn timeless(mut m: UpdateMetrics) -> UpdateMetrics {
+    m.grad_sync_seconds = 0.0;
+    m
+}
+
+#[test]
+fn a_run_stopped_anywhere_and_resumed_is_the_uninterrupted_run_bit_for_bit() {
+    const N: usize = 9;
+    let probe = env();
+    let ep = episode(&probe);
+    let never = || Arc::new(AtomicI64::new(i64::MAX));
+    let go = |t: &mut Trainer<StopAt>, flag: &AtomicBool, k: usize| -> Vec<UpdateMetrics> {
+        (0..k)
+            .map(|_| timeless(t.iterate(&ep, flag).expect("iterate").expect("not stopped")))
+            .collect()
+    };
+    // The run never stopped.
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut a = stoppable(&never(), &flag);
+    a.start(&ep).expect("start");
+    let whole = go(&mut a, &flag, N);
+    let end = a.checkpoint().expect("checkpoint");
+    assert!(
+        whole[N - 1].counters.episodes >= 2,
+        "episodes end and restart inside the run: {:?}",
+        whole[N - 1].counters
+    );
+    // Resumes `bytes` (written after `done` updates) and runs to N.
+    let resume = |bytes: &[u8], done: usize| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let mut r = stoppable(&never(), &flag);
+        r.restore(bytes).expect("restore");
+        r.start(&ep).expect("start");
+        let rest = go(&mut r, &flag, N - done);
+        assert_eq!(
+            rest,
+            whole[done..],
+            "metrics after resuming at update {done}"
+        );
+        assert!(
+            r.checkpoint().expect("checkpoint") == end,
+            "final checkpoint after resuming at update {done}"
+        );
+    };
+    // 1. Just after a checkpoint (update 5).
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut b = stoppable(&never(), &flag);
+    b.start(&ep).expect("start");
+    go(&mut b, &flag, 5);
+    resume(&b.checkpoint().expect("checkpoint"), 5);
+    // 2. Killed mid-update: the work after the last checkpoint (update 3)
+    // is lost, and the run goes on from that checkpoint.
+    let flag = Arc::new(AtomicBool::new(false));
+    let mut c = stoppable(&never(), &flag);
+    c.start(&ep).expect("start");
+    go(&mut c, &flag, 3);
+    let at3 = c.checkpoint().expect("checkpoint");
+    go(&mut c, &flag, 2);
+    drop(c);
+    resume(&at3, 3);
+    // 3. Stopped mid-rollout: 30 atomic steps into update 7 the flag is
+    // raised, the rollout is abandoned, and its checkpoint is the place
+    // where the rollout began.
+    let (countdown, flag) = (never(), Arc::new(AtomicBool::new(false)));
+    let mut d = stoppable(&countdown, &flag);
+    d.start(&ep).expect("start");
+    go(&mut d, &flag, 6);
+    let before = d.counters;
+    countdown.store(30, Ordering::SeqCst);
+    assert!(d.iterate(&ep, &flag).expect("iterate").is_none(), "stopped");
+    assert!(
+        d.counters.macro_steps > before.macro_steps,
+        "the stop came after some decisions of the rollout"
+    );
+    let mid = d.checkpoint().expect("checkpoint");
+    assert_eq!(
+        agent::oc::read_checkpoint_meta(&mid)
+            .expect("meta")
+            .counters,
+        before
+    );
+    resume(&mid, 6);
 }

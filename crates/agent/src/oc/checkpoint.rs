@@ -49,6 +49,13 @@ pub struct CheckpointMeta {
     /// empty for one process.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub ranks: Vec<RankState>,
+    /// Every environment's place in its episode when it was written (one
+    /// process; a data-parallel run keeps each rank's in its
+    /// [`RankState`]): a resumed run rebuilds them and goes on as if never
+    /// stopped. Empty in checkpoints written before it was recorded, whose
+    /// episodes under way then start afresh.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub slots: Vec<SlotState>,
     /// FNV-1a (hex) of this description without the checksum and of every
     /// tensor ([`verify`]); absent in checkpoints written before it was
     /// recorded.
@@ -66,16 +73,49 @@ pub struct RankState {
     pub rng_seed: String,
     /// ChaCha word position.
     pub rng_pos: String,
+    /// The rank's environments ([`CheckpointMeta::slots`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub slots: Vec<SlotState>,
+}
+
+/// One training environment's place: the episode it runs and every
+/// decision applied since that episode's reset. The simulator, the map and
+/// the macro-actions are deterministic, so replaying the decisions on a
+/// fresh reset gives back the environment bit for bit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SlotState {
+    /// The episode's index (what the episode source was asked for).
+    pub episode: u64,
+    /// The option under way (none at an episode's start).
+    pub option: Option<usize>,
+    /// The decisions since the reset, in order.
+    pub actions: Vec<SlotAction>,
+}
+
+/// A decision as the environment received it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum SlotAction {
+    /// Option `option` run with the squashed action `a`.
+    Option {
+        /// 0 navigate, 1 look around.
+        option: usize,
+        /// The squashed action (JSON keeps every f32 exactly).
+        a: Vec<f32>,
+    },
+    /// The atomic action of this index.
+    Atomic(usize),
 }
 
 impl RankState {
-    /// The state of a rank with `counters` sampling from `rng`.
-    pub fn of(counters: Counters, rng: &Rng) -> RankState {
+    /// The state of a rank with `counters` sampling from `rng`, its
+    /// environments at `slots`.
+    pub fn of(counters: Counters, rng: &Rng, slots: Vec<SlotState>) -> RankState {
         let (seed, pos) = rng.state();
         RankState {
             counters,
             rng_seed: hex(&seed),
             rng_pos: pos.to_string(),
+            slots,
         }
     }
 
@@ -131,6 +171,7 @@ pub(crate) fn write(
     config: TrainConfig,
     counters: Counters,
     ranks: Vec<RankState>,
+    slots: Vec<SlotState>,
 ) -> Result<Vec<u8>, TrainError> {
     let mut all = store.clone();
     let names: Vec<String> = store.ids().map(|id| store.name(id).to_string()).collect();
@@ -148,6 +189,7 @@ pub(crate) fn write(
         rng_seed: hex(&seed),
         rng_pos: pos.to_string(),
         ranks,
+        slots,
         checksum: None,
     };
     let header = |meta: &CheckpointMeta| -> Result<_, TrainError> {
@@ -266,6 +308,8 @@ pub(crate) struct Restored {
     pub counters: Counters,
     /// Every rank's state, for a data-parallel run's checkpoint.
     pub ranks: Vec<RankState>,
+    /// The environments' places (one process).
+    pub slots: Vec<SlotState>,
 }
 
 /// Loads a [`write`] of the same method and configuration into `store`.
@@ -323,5 +367,6 @@ pub(crate) fn restore(
         rng: rng_of(&meta.rng_seed, &meta.rng_pos)?,
         counters: meta.counters,
         ranks: meta.ranks,
+        slots: meta.slots,
     })
 }

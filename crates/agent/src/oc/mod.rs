@@ -30,6 +30,7 @@ pub use act::{
 };
 pub use checkpoint::{
     read_checkpoint_meta, verify as verify_checkpoint, CheckpointMeta, Counters, RankState,
+    SlotAction, SlotState,
 };
 pub use collective::{Collective, Single, ThreadRanks};
 pub use config::{ConfigError, Discount, NormStats, TrainConfig, PRESETS};

@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::macros::MacroConfig;
 use crate::oc::act::{sample_categorical, LOOK, NAVIGATE};
-use crate::oc::checkpoint::{self, Counters, RankState};
+use crate::oc::checkpoint::{self, Counters, RankState, SlotAction, SlotState};
 use crate::oc::collective::{self, Collective, Single};
 use crate::oc::config::{NormStats, TrainConfig};
 use crate::oc::error::TrainError;
@@ -45,7 +45,7 @@ use crate::oc::loss::{
     termination_loss, value_loss, Transition,
 };
 use crate::oc::method::{Acting, Method, ATOMIC};
-use crate::oc::net::OptionCriticNet;
+use crate::oc::net::{OptionCriticNet, ATOMIC_ACTIONS};
 use crate::oc::options::OptionRunner;
 use crate::oc::policy::{
     atomic_heads_of, batch_inputs, decide, heads_of, observe_env, rgb_features_of, state_input,
@@ -103,6 +103,64 @@ struct Slot<E> {
     env: E,
     runner: OptionRunner,
     option: Option<usize>,
+    /// The episode it runs and the decisions applied since its reset
+    /// (what a checkpoint needs to rebuild it).
+    episode: u64,
+    log: Vec<SlotAction>,
+}
+
+impl<E: PolicyEnv> Slot<E> {
+    /// Resets to episode `i`.
+    fn reset(&mut self, i: u64, episode: &dyn Fn(u64) -> E::Episode) -> Result<(), TrainError> {
+        self.env.reset(&episode(i))?;
+        self.option = None;
+        self.episode = i;
+        self.log.clear();
+        Ok(())
+    }
+
+    /// Its place, for a checkpoint.
+    fn state(&self) -> SlotState {
+        SlotState {
+            episode: self.episode,
+            option: self.option,
+            actions: self.log.clone(),
+        }
+    }
+
+    /// Rebuilds `st`: a reset to its episode and its decisions replayed.
+    fn rebuild(
+        &mut self,
+        st: &SlotState,
+        episode: &dyn Fn(u64) -> E::Episode,
+    ) -> Result<(), TrainError> {
+        self.reset(st.episode, episode)?;
+        for a in &st.actions {
+            match a {
+                SlotAction::Option { option, a } if *option < 2 => {
+                    self.runner.run(&mut self.env, *option, a, |_, _| {});
+                }
+                SlotAction::Atomic(i) if *i < ATOMIC_ACTIONS => {
+                    self.env.step(ATOMIC[*i]);
+                }
+                _ => {
+                    return Err(TrainError::Checkpoint(format!(
+                        "slots: a decision out of range ({a:?})"
+                    )))
+                }
+            }
+        }
+        self.option = st.option;
+        self.log = st.actions.clone();
+        Ok(())
+    }
+}
+
+/// A trainer's place between two updates.
+struct Boundary {
+    counters: Counters,
+    rng: Rng,
+    slots: Vec<SlotState>,
 }
 
 /// What a stored decision did.
@@ -244,6 +302,13 @@ pub struct Trainer<E: PolicyEnv> {
     /// The ranks of a data-parallel run ([`Single`] alone).
     comm: Box<dyn Collective>,
     slots: Vec<Slot<E>>,
+    /// The environments a restored checkpoint recorded, rebuilt by the
+    /// next [`Trainer::start`].
+    resumed: Vec<SlotState>,
+    /// The run's place when the rollout under way began (none between
+    /// updates): a checkpoint taken mid-rollout (a stop) records it, so
+    /// that the resumed run redoes the interrupted update from its start.
+    boundary: Option<Boundary>,
     /// Buffers of the heads' passes, the RGB passes and the updates (one
     /// workspace per graph shape, so each reuses its own).
     ws: Workspace,
@@ -290,6 +355,8 @@ impl<E: PolicyEnv> Trainer<E> {
                     config.net.look_full_at,
                 ),
                 option: None,
+                episode: 0,
+                log: Vec::new(),
             })
             .collect();
         Ok(Trainer {
@@ -307,6 +374,8 @@ impl<E: PolicyEnv> Trainer<E> {
             ws_rgb: Workspace::new(),
             ws_update: Workspace::new(),
             ws_norm: Workspace::new(),
+            resumed: Vec::new(),
+            boundary: None,
         })
     }
 
@@ -369,16 +438,32 @@ impl<E: PolicyEnv> Trainer<E> {
     }
 
     /// Starts an episode in every environment (episode indices from the
-    /// counters, so a resumed run goes on with new episodes).
+    /// counters). After [`Trainer::restore`] of a checkpoint that recorded
+    /// the environments, each is rebuilt where it was instead (its episode
+    /// reset and its decisions replayed), so the run goes on exactly as if
+    /// never stopped; an older checkpoint's episodes start afresh.
     ///
     /// # Errors
-    /// A reset failed.
+    /// A reset failed, or the recorded environments do not fit.
     pub fn start(&mut self, episode: &dyn Fn(u64) -> E::Episode) -> Result<(), TrainError> {
+        let resumed = std::mem::take(&mut self.resumed);
+        if !resumed.is_empty() {
+            if resumed.len() != self.slots.len() {
+                return Err(TrainError::Checkpoint(format!(
+                    "it recorded {} environments, envs = {}",
+                    resumed.len(),
+                    self.slots.len()
+                )));
+            }
+            return self
+                .slots
+                .iter_mut()
+                .zip(&resumed)
+                .try_for_each(|(s, st)| s.rebuild(st, episode));
+        }
         for k in 0..self.slots.len() {
             let i = self.next_episode();
-            let s = &mut self.slots[k];
-            s.env.reset(&episode(i))?;
-            s.option = None;
+            self.slots[k].reset(i, episode)?;
         }
         Ok(())
     }
@@ -429,8 +514,7 @@ impl<E: PolicyEnv> Trainer<E> {
             r.finished.push(coverage);
             self.counters.episodes += 1;
             let next = self.next_episode();
-            self.slots[i].env.reset(&episode(next))?;
-            self.slots[i].option = None;
+            self.slots[i].reset(next, episode)?;
         }
         Ok(())
     }
@@ -458,6 +542,11 @@ impl<E: PolicyEnv> Trainer<E> {
         episode: &dyn Fn(u64) -> E::Episode,
         stop: &AtomicBool,
     ) -> Result<Option<UpdateMetrics>, TrainError> {
+        self.boundary = Some(Boundary {
+            counters: self.counters,
+            rng: self.rng.clone(),
+            slots: self.slot_states(),
+        });
         let Some(mut r) = learner.rollout(self, episode, stop)? else {
             return Ok(None);
         };
@@ -466,6 +555,7 @@ impl<E: PolicyEnv> Trainer<E> {
             self.refresh_norm(&r)?;
         }
         self.counters.updates += 1;
+        self.boundary = None;
         let (mean_reward, look_fraction) = rollout_figures(&r.steps);
         let (finished, [mean_reward, look_fraction, goal_mean_abs]) =
             self.gather_run(r.finished, [mean_reward, look_fraction, r.goal_mean_abs])?;
@@ -567,10 +657,19 @@ impl<E: PolicyEnv> Trainer<E> {
     /// state go into the header beside them (all ranks get the same
     /// bytes, rank 0 writes them).
     pub fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
+        // Mid-rollout (after a stop) the place is the rollout's start.
+        // Restored but not yet started, the place is the restored one.
+        let (counters, own_rng, slots) = match &self.boundary {
+            Some(b) => (b.counters, b.rng.clone(), b.slots.clone()),
+            None if !self.resumed.is_empty() => {
+                (self.counters, self.rng.clone(), self.resumed.clone())
+            }
+            None => (self.counters, self.rng.clone(), self.slot_states()),
+        };
         let ranks: Vec<RankState> = if self.comm.size() == 1 {
             Vec::new()
         } else {
-            let mine = RankState::of(self.counters, &self.rng);
+            let mine = RankState::of(counters, &own_rng, slots.clone());
             let json =
                 serde_json::to_vec(&mine).map_err(|e| TrainError::Checkpoint(e.to_string()))?;
             self.comm
@@ -582,9 +681,9 @@ impl<E: PolicyEnv> Trainer<E> {
                 .collect::<Result<_, _>>()?
         };
         // The header's own stream is rank 0's, the same on every rank.
-        let rng = match ranks.first() {
-            Some(r0) => r0.rng()?,
-            None => self.rng.clone(),
+        let (rng, run, slots) = match ranks.first() {
+            Some(r0) => (r0.rng()?, self.run, Vec::new()),
+            None => (own_rng, counters, slots),
         };
         checkpoint::write(
             &self.store,
@@ -592,14 +691,21 @@ impl<E: PolicyEnv> Trainer<E> {
             &rng,
             self.method,
             self.config,
-            self.run_counters(),
+            run,
             ranks,
+            slots,
         )
     }
 
+    /// Every environment's place ([`SlotState`]).
+    fn slot_states(&self) -> Vec<SlotState> {
+        self.slots.iter().map(Slot::state).collect()
+    }
+
     /// Restores a [`Trainer::checkpoint`] of the same method and
-    /// configuration; episodes that were under way when it was written
-    /// start afresh (they were not counted).
+    /// configuration; the next [`Trainer::start`] rebuilds the
+    /// environments where it left them (a checkpoint without them starts
+    /// new episodes; those under way were not counted).
     ///
     /// # Errors
     /// Unreadable bytes (naming the tensor), another method or
@@ -617,6 +723,7 @@ impl<E: PolicyEnv> Trainer<E> {
             (0, 1) => {
                 self.rng = r.rng;
                 self.counters = r.counters;
+                self.resumed = r.slots;
             }
             (0, _) => {
                 return Err(TrainError::Checkpoint(format!(
@@ -633,6 +740,7 @@ impl<E: PolicyEnv> Trainer<E> {
                 let own = &r.ranks[rank];
                 self.rng = own.rng()?;
                 self.counters = own.counters;
+                self.resumed = own.slots.clone();
             }
         }
         self.opt = r.opt;
@@ -728,6 +836,10 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                     let mut coverage = 0.0;
                     let o = s.runner.run(&mut s.env, d.option, &d.a, |_, r| {
                         coverage = r.obs.coverage.ratio
+                    });
+                    s.log.push(SlotAction::Option {
+                        option: d.option,
+                        a: d.a.clone(),
                     });
                     (o.reward(), o.steps(), s.env.done(), coverage)
                 })
@@ -907,6 +1019,7 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
                 .zip(&actions)
                 .map(|(s, &(a, _))| {
                     let res = s.env.step(ATOMIC[a]);
+                    s.log.push(SlotAction::Atomic(a));
                     (res.reward, s.env.done(), res.obs.coverage.ratio)
                 })
                 .collect();

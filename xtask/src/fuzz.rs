@@ -346,6 +346,21 @@ fn load(target: &str, dir: &Path, input: &[u8]) -> Result<()> {
     Ok(())
 }
 
+/// Where the inputs are written: memory-backed `/dev/shm` where there is
+/// one (the loaders take paths, and a disk's metadata writes cost more than
+/// most loads), else the system's temporary folder. `TMPDIR` chooses.
+fn scratch_dir() -> PathBuf {
+    let shm = Path::new("/dev/shm");
+    if std::env::var_os("TMPDIR").is_none() && shm.is_dir() {
+        let probe = shm.join(format!("lexo-fuzz-probe-{}", std::process::id()));
+        if std::fs::write(&probe, b"").is_ok() {
+            let _ = std::fs::remove_file(&probe);
+            return shm.to_path_buf();
+        }
+    }
+    std::env::temp_dir()
+}
+
 /// Runs `iterations` inputs through `target`'s loader; `alloc_cap` (bytes
 /// asked for by this thread during one input, read with `allocated`) makes
 /// an input over it a finding, where the caller can count allocations.
@@ -361,7 +376,7 @@ pub fn fuzz(
     allocated: Option<(&dyn Fn() -> u64, u64)>,
 ) -> Result<FuzzReport> {
     let (seeds, text) = seeds(target)?;
-    let dir = std::env::temp_dir().join(format!("lexo-fuzz-{target}-{}", std::process::id()));
+    let dir = scratch_dir().join(format!("lexo-fuzz-{target}-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     for (name, bytes) in companions(target)? {
         std::fs::write(dir.join(name), bytes)?;

@@ -696,23 +696,27 @@ fn data_parallel_ranks_keep_one_network_and_count_the_whole_run() {
     assert!(e.to_string().contains("2 ranks"), "{e}");
 }
 
+/// The first update of `full` with `cfg` over two fake environments.
+fn first_update(cfg: TrainConfig) -> UpdateMetrics {
+    let probe = env();
+    let ep = episode(&probe);
+    let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+    t.start(&ep).expect("start");
+    t.iterate(&ep, &AtomicBool::new(false))
+        .expect("iterate")
+        .expect("not stopped")
+}
+
 #[test]
 fn a_step_cost_charges_every_step_of_the_first_rollout() {
     // Before any update both runs decide alike, so the first rollout is
     // the same one: its mean reward drops by the cost times the steps per
     // decision, exactly as charged.
     let first = |cost: f32| {
-        let probe = env();
-        let ep = episode(&probe);
-        let cfg = TrainConfig {
+        first_update(TrainConfig {
             step_cost: cost,
             ..config()
-        };
-        let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
-        t.start(&ep).expect("start");
-        t.iterate(&ep, &AtomicBool::new(false))
-            .expect("iterate")
-            .expect("not stopped")
+        })
     };
     let (free, charged) = (first(0.0), first(1e-3));
     assert_eq!(free.counters, charged.counters, "the same rollout");
@@ -738,17 +742,10 @@ fn value_lambda_changes_the_value_targets_and_only_them_on_the_first_rollout() {
     // been learned yet); lambda moves the value targets, so the value
     // loss of the first update differs, and 0 is the default's bits.
     let first = |lambda: f32| {
-        let probe = env();
-        let ep = episode(&probe);
-        let cfg = TrainConfig {
+        first_update(TrainConfig {
             value_lambda: lambda,
             ..config()
-        };
-        let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
-        t.start(&ep).expect("start");
-        t.iterate(&ep, &AtomicBool::new(false))
-            .expect("iterate")
-            .expect("not stopped")
+        })
     };
     let (zero, default, mixed) = (first(0.0), first(config().value_lambda), first(0.95));
     assert_eq!(zero.value_loss.to_bits(), default.value_loss.to_bits());

@@ -1,10 +1,14 @@
 //! `cargo xtask fuzz TARGET --iterations N`: every loader fed mutated
-//! inputs on the stable toolchain. Seeds are the bundled files (and small
-//! ones written here for formats the repository bundles none of); each
-//! input is a seed put through one to four mutations, byte-level (bit
-//! flips, special bytes, insertions, deletions, duplicated ranges, cuts,
-//! splices with another seed) or, for the text formats, structure-aware
-//! (a number replaced by an extreme one, a line dropped or repeated). Every
+//! and generated inputs on the stable toolchain. Seeds are the bundled
+//! files (and small ones written here for formats the repository bundles
+//! none of). Half the inputs are a seed put through one to four
+//! mutations, byte-level (bit flips, special bytes, insertions, deletions,
+//! duplicated ranges, cuts, splices with another seed) or, for the text
+//! formats, line- and token-level (a number replaced by an extreme one, a
+//! line dropped or repeated); the other half are structure-aware, built
+//! from arbitrary bytes by [`crate::fuzz_gen`] (trees of the formats with
+//! nodes replaced and retyped, meshes and images generated whole, framed
+//! correctly). Every
 //! input is written to a file with the format's extension and loaded. A
 //! panic, an input that takes more than the time limit, or one that
 //! allocates more than the cap is a finding; the input is kept.
@@ -61,6 +65,9 @@ pub struct FuzzReport {
     pub target: String,
     /// Inputs tried.
     pub inputs: u64,
+    /// Inputs built by the structure-aware generator (the rest are
+    /// mutated seeds).
+    pub generated: u64,
     /// Inputs the loader accepted.
     pub accepted: u64,
     /// Inputs it refused with an error.
@@ -78,7 +85,7 @@ fn below(rng: &mut SplitMix64, n: usize) -> usize {
     (rng.next_u64() % n.max(1) as u64) as usize
 }
 
-const NUMBERS: &[&str] = &[
+pub(crate) const NUMBERS: &[&str] = &[
     "0",
     "-1",
     "1e308",
@@ -394,11 +401,29 @@ pub fn fuzz(
         std::fs::write(&p, input)?;
         Ok(p)
     };
+    let mut raw = vec![0u8; 8192];
     for _ in 0..iterations {
-        let mut input = seeds[below(&mut rng, seeds.len())].clone();
-        for _ in 0..1 + below(&mut rng, 4) {
-            mutate(&mut rng, &mut input, &seeds, text);
-        }
+        let built = if below(&mut rng, 2) == 0 {
+            for b in raw.chunks_mut(8) {
+                b.copy_from_slice(&rng.next_u64().to_le_bytes());
+            }
+            let n = 64 + below(&mut rng, raw.len() - 64);
+            crate::fuzz_gen::generate(target, &mut arbitrary::Unstructured::new(&raw[..n]), &seeds)
+                .ok()
+        } else {
+            None
+        };
+        r.generated += u64::from(built.is_some());
+        let input = match built {
+            Some(b) => b,
+            None => {
+                let mut input = seeds[below(&mut rng, seeds.len())].clone();
+                for _ in 0..1 + below(&mut rng, 4) {
+                    mutate(&mut rng, &mut input, &seeds, text);
+                }
+                input
+            }
+        };
         let before = allocated.map(|(f, _)| f());
         let t = Instant::now();
         let res = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input)));
@@ -450,10 +475,10 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
     };
     let mut bad = 0;
     println!(
-        "| loader | inputs | accepted | refused | panics | over {} s | slowest s |",
+        "| loader | inputs | generated | accepted | refused | panics | over {} s | slowest s |",
         a.time_limit
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for t in targets {
         let r = fuzz(
             t,
@@ -464,9 +489,10 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
             None,
         )?;
         println!(
-            "| {} | {} | {} | {} | {} | {} | {:.3} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {:.3} |",
             r.target,
             r.inputs,
+            r.generated,
             r.accepted,
             r.refused,
             r.panics.len(),

@@ -10,6 +10,7 @@ pub mod eval_cmd;
 pub mod experiment_cmd;
 pub mod fmm_cmd;
 pub mod fuzz;
+pub mod fuzz_gen;
 pub mod grid;
 pub mod merge_cmd;
 pub mod nn_check;

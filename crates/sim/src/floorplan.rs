@@ -488,12 +488,28 @@ pub fn load_houseexpo(path: &Path, opts: &FloorPlanOptions) -> Result<Scene, Sce
     }
     let (cols, rows) = (w.ceil() as usize, d.ceil() as usize);
     let mut solid = vec![true; rows * cols];
+    // Row by row (scanlines): each polygon's edge crossings once a row, so
+    // the time is rows x vertices + cells, not cells x vertices.
+    let xs: Vec<f64> = (0..cols).map(|c| x0 + (c as f64 + 0.5) * cell).collect();
+    let (mut crossings, mut row_in, mut row_free) =
+        (Vec::new(), vec![false; cols], vec![false; cols]);
     for r in 0..rows {
-        for c in 0..cols {
-            let p = [x0 + (c as f64 + 0.5) * cell, z0 + (r as f64 + 0.5) * cell];
-            let free = (inside(&outline, p) || extra.iter().any(|e| inside(e, p)))
-                && !holes.iter().any(|h| inside(h, p));
-            solid[r * cols + c] = !free;
+        let z = z0 + (r as f64 + 0.5) * cell;
+        row_free.fill(false);
+        for poly in std::iter::once(&outline).chain(extra.iter()) {
+            inside_row(poly, z, &xs, &mut crossings, &mut row_in);
+            for (f, &i) in row_free.iter_mut().zip(&row_in) {
+                *f |= i;
+            }
+        }
+        for h in &holes {
+            inside_row(h, z, &xs, &mut crossings, &mut row_in);
+            for (f, &i) in row_free.iter_mut().zip(&row_in) {
+                *f &= !i;
+            }
+        }
+        for (s, &f) in solid[r * cols..(r + 1) * cols].iter_mut().zip(&row_free) {
+            *s = !f;
         }
     }
     let grid = OccupancyGrid {
@@ -508,10 +524,42 @@ pub fn load_houseexpo(path: &Path, opts: &FloorPlanOptions) -> Result<Scene, Sce
     extrude(&grid, path, opts)
 }
 
-/// Even-odd point-in-polygon test.
+/// [`inside`] for the points `(x, z)` of one row, `xs` ascending: the
+/// edges crossing the row are found once, and a point is inside where an
+/// odd number of crossings lie to its right (the same expression and
+/// comparison as [`inside`], so the same answer bit for bit).
+fn inside_row(poly: &[[f64; 2]], z: f64, xs: &[f64], crossings: &mut Vec<f64>, out: &mut [bool]) {
+    crossings.clear();
+    // An empty polygon (a `holes` entry of no points) encloses nothing.
+    let Some(mut j) = poly.len().checked_sub(1) else {
+        out.fill(false);
+        return;
+    };
+    for i in 0..poly.len() {
+        let (a, b) = (poly[i], poly[j]);
+        if (a[1] > z) != (b[1] > z) {
+            crossings.push((b[0] - a[0]) * (z - a[1]) / (b[1] - a[1]) + a[0]);
+        }
+        j = i;
+    }
+    crossings.sort_by(f64::total_cmp);
+    // `left`: crossings at or left of x (x < crossing fails for them).
+    let mut left = 0;
+    for (o, &x) in out.iter_mut().zip(xs) {
+        while left < crossings.len() && !(x < crossings[left]) {
+            left += 1;
+        }
+        *o = (crossings.len() - left) % 2 == 1;
+    }
+}
+
+/// Even-odd point-in-polygon test (the reference of [`inside_row`]).
+#[cfg(test)]
 fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
     let mut odd = false;
-    let mut j = poly.len() - 1;
+    let Some(mut j) = poly.len().checked_sub(1) else {
+        return false;
+    };
     for i in 0..poly.len() {
         let (a, b) = (poly[i], poly[j]);
         if (a[1] > p[1]) != (b[1] > p[1])
@@ -522,4 +570,41 @@ fn inside(poly: &[[f64; 2]], p: [f64; 2]) -> bool {
         j = i;
     }
     odd
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn scanline_rows_agree_with_the_point_test_on_every_cell() {
+        // A jagged polygon with collinear, repeated and far-flung vertices.
+        let mut rng = crate::procgen::SplitMix64::new(7);
+        for trial in 0..40 {
+            let n = 3 + (rng.next_u64() % 40) as usize;
+            let poly: Vec<[f64; 2]> = (0..n)
+                .map(|i| {
+                    let a = i as f64 / n as f64 * std::f64::consts::TAU;
+                    let r = 1.0 + (rng.next_u64() % 1000) as f64 / 250.0;
+                    let snap = |v: f64| {
+                        if trial % 3 == 0 {
+                            (v * 4.0).round() / 4.0
+                        } else {
+                            v
+                        }
+                    };
+                    [snap(r * a.cos()), snap(r * a.sin())]
+                })
+                .collect();
+            let xs: Vec<f64> = (0..200).map(|c| -5.0 + (c as f64 + 0.5) * 0.05).collect();
+            let (mut buf, mut row) = (Vec::new(), vec![false; xs.len()]);
+            for r in 0..200 {
+                let z = -5.0 + (r as f64 + 0.5) * 0.05;
+                inside_row(&poly, z, &xs, &mut buf, &mut row);
+                for (c, &x) in xs.iter().enumerate() {
+                    assert_eq!(row[c], inside(&poly, [x, z]), "trial {trial}, ({x}, {z})");
+                }
+            }
+        }
+    }
 }

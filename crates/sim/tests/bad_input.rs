@@ -141,6 +141,55 @@ fn houseexpo_fields_are_checked() {
 }
 
 #[test]
+fn a_houseexpo_hole_of_no_points_encloses_nothing() {
+    // An empty `holes` entry used to underflow the point-in-polygon loop.
+    let p = write(
+        "empty_hole.json",
+        br#"{"verts": [[0, 0], [4, 0], [4, 3], [0, 3]], "holes": [[]], "extra_components": [[]]}"#,
+    );
+    let r = std::panic::catch_unwind(|| load_scene(&p, &LoadOptions::default()));
+    let scene = r.expect("no panic").expect("an empty hole is no hole");
+    let plain = write(
+        "no_hole.json",
+        br#"{"verts": [[0, 0], [4, 0], [4, 3], [0, 3]]}"#,
+    );
+    let plain = load_scene(&plain, &LoadOptions::default()).expect("plan");
+    assert_eq!(scene.triangles().len(), plain.triangles().len());
+}
+
+/// From `cargo xtask fuzz houseexpo` (structure-aware): a plan whose one
+/// far vertex made it 1.4 km wide took 0.8 s, each cell testing every
+/// vertex. Rasterised by rows, a plan of 8 000 vertices over 200 x 20 m
+/// (1.6 M cells; about 13 G vertex tests the old way) loads well inside
+/// the fuzzer's hang limit.
+#[test]
+fn a_plan_of_many_vertices_rasterises_by_rows_not_by_cells() {
+    let n = 8000;
+    let verts: Vec<String> = (0..n)
+        .map(|i| {
+            let a = i as f64 / n as f64 * std::f64::consts::TAU;
+            format!(
+                "[{:.4}, {:.4}]",
+                100.0 + 99.0 * a.cos(),
+                10.0 + 9.0 * a.sin()
+            )
+        })
+        .collect();
+    let p = write(
+        "many_vertices.json",
+        format!("{{\"verts\": [{}]}}", verts.join(", ")).as_bytes(),
+    );
+    let t = std::time::Instant::now();
+    let scene = load_scene(&p, &LoadOptions::default()).expect("plan");
+    assert!(!scene.triangles().is_empty());
+    assert!(
+        t.elapsed() < std::time::Duration::from_secs(10),
+        "{:?}: the fuzzer's hang limit",
+        t.elapsed()
+    );
+}
+
+#[test]
 fn unknown_up_axis() {
     assert!("w".parse::<UpAxis>().expect_err("unknown").contains("`w`"));
     // In a manifest, the scene's `up` field is named.

@@ -185,6 +185,14 @@ impl Node {
                     let n = u.int_in_range(0..=a.len() - 1)?;
                     a.truncate(n);
                 }
+                if u.ratio(1, 12)? {
+                    // Empty lists get members too (an empty polygon among them).
+                    let extra = match a.first() {
+                        Some(Node::Arr(_)) | None if u.ratio(1, 2)? => Node::Arr(Vec::new()),
+                        _ => Node::arbitrary(u, 2)?,
+                    };
+                    a.push(extra);
+                }
                 if !a.is_empty() && u.ratio(1, 12)? {
                     let i = u.choose_index(a.len())?;
                     let k = u.int_in_range(1..=64usize)?;

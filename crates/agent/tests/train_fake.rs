@@ -698,9 +698,14 @@ fn data_parallel_ranks_keep_one_network_and_count_the_whole_run() {
 
 /// The first update of `full` with `cfg` over two fake environments.
 fn first_update(cfg: TrainConfig) -> UpdateMetrics {
+    first_update_of(Method::Full, cfg)
+}
+
+/// The first update of `method` with `cfg` over two fake environments.
+fn first_update_of(method: Method, cfg: TrainConfig) -> UpdateMetrics {
     let probe = env();
     let ep = episode(&probe);
-    let mut t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+    let mut t = Trainer::new(cfg, method, vec![env(), env()]).expect("trainer");
     t.start(&ep).expect("start");
     t.iterate(&ep, &AtomicBool::new(false))
         .expect("iterate")
@@ -751,6 +756,19 @@ fn value_lambda_changes_the_value_targets_and_only_them_on_the_first_rollout() {
     assert_eq!(zero.value_loss.to_bits(), default.value_loss.to_bits());
     assert_eq!(zero.counters, mixed.counters, "the same rollout");
     assert_eq!(zero.mean_reward, mixed.mean_reward);
+    assert_ne!(zero.value_loss, mixed.value_loss);
+    // The atomic baseline's targets too.
+    let atomic = |lambda: f32| {
+        first_update_of(
+            Method::Atomic,
+            TrainConfig {
+                value_lambda: lambda,
+                ..config()
+            },
+        )
+    };
+    let (zero, mixed) = (atomic(0.0), atomic(0.95));
+    assert_eq!(zero.counters, mixed.counters, "the same rollout");
     assert_ne!(zero.value_loss, mixed.value_loss);
     let bad = TrainConfig {
         value_lambda: 1.5,

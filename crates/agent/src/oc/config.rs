@@ -35,10 +35,10 @@ pub struct TrainConfig {
     /// GAE's lambda over macro-steps of one option (0 = the paper's one-step
     /// advantage).
     pub gae_tau: f32,
-    /// Lambda of the option-value targets ([`crate::oc::loss::lambda_targets`]):
-    /// 0 (the default) is the paper's one-step target
-    /// `r + gamma U(s')`; larger values weigh the rewards the rollout
-    /// received over the bootstrap through `max V(s')`.
+    /// Lambda of the value targets ([`crate::oc::loss::lambda_targets`];
+    /// the atomic method's state values alike): 0 (the default) is the
+    /// paper's one-step target `r + gamma U(s')`; larger values weigh the
+    /// rewards the rollout received over the bootstrap through `max V(s')`.
     pub value_lambda: f32,
     /// PPO clip range.
     pub clip: f32,

@@ -1040,7 +1040,29 @@ impl<E: PolicyEnv> Learner<E> for AtomicLearner {
         let cfg = tr.config;
         for (v, steps) in values.iter().zip(&r.steps) {
             let rewards: Vec<(f32, bool)> = steps.iter().map(|s| (s.reward, s.done)).collect();
-            let (targets, advs) = gae(v, &rewards, cfg.gamma, cfg.gae_tau);
+            let (mut targets, advs) = gae(v, &rewards, cfg.gamma, cfg.gae_tau);
+            if cfg.value_lambda > 0.0 {
+                // The same lambda-returns as the options', over one option
+                // that never terminates.
+                let vs: Vec<[f32; 2]> = v.iter().map(|&x| [x, x]).collect();
+                let trs: Vec<Transition> = rewards
+                    .iter()
+                    .map(|&(reward, done)| Transition {
+                        option: 0,
+                        reward,
+                        done,
+                        duration: 1.0,
+                    })
+                    .collect();
+                targets = lambda_targets(
+                    &vs,
+                    &vec![[0.0; 2]; vs.len()],
+                    &trs,
+                    cfg.gamma,
+                    cfg.value_lambda,
+                    [true, false],
+                );
+            }
             r.targets.push(targets);
             r.advs.push(advs);
         }

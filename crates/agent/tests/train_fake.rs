@@ -733,6 +733,25 @@ fn a_step_cost_charges_every_step_of_the_first_rollout() {
         charged.mean_reward
     );
     assert_ne!(free.policy_loss, charged.policy_loss);
+    // A cost per decision: the same rollout, its mean reward less the cost.
+    let per_decision = first_update(TrainConfig {
+        decision_cost: 2e-3,
+        ..config()
+    });
+    assert_eq!(free.counters, per_decision.counters, "the same rollout");
+    assert!(
+        (per_decision.mean_reward - (free.mean_reward - 2e-3)).abs() < 1e-6,
+        "{} vs {}",
+        per_decision.mean_reward,
+        free.mean_reward - 2e-3
+    );
+    let e = TrainConfig {
+        decision_cost: f32::NAN,
+        ..config()
+    }
+    .validate()
+    .expect_err("NaN");
+    assert!(e.to_string().contains("decision_cost"), "{e}");
     let bad = TrainConfig {
         step_cost: -1.0,
         ..config()

@@ -77,6 +77,13 @@ pub struct TrainConfig {
     /// place) loses value in proportion to its length, whatever the
     /// discount. Evaluation reports coverage, never this reward.
     pub step_cost: f32,
+    /// Coverage charged per decision in the learner's reward (option
+    /// methods; 0, the default, is none): the deliberation cost of Harb et
+    /// al. (2018, "When waiting is not an option"). In an episode of fixed
+    /// length a cost per step is the same total for every policy, so it
+    /// cannot tell a run of short turns in place from one long navigation;
+    /// a cost per decision charges the run of turns for every turn.
+    pub decision_cost: f32,
     /// Where the map encoder's batch-norm statistics come from: `rollout`
     /// (the default: after every update they are set to those of the
     /// rollout's states, so the next rollout and its update normalise with
@@ -134,6 +141,7 @@ impl Default for TrainConfig {
             adv_min_sd: 0.0,
             goal_mean_reg: 0.0,
             step_cost: 0.0,
+            decision_cost: 0.0,
             norm_stats: NormStats::Rollout,
             epsilon: EpsilonSchedule::default(),
             checkpoint_every: 5,
@@ -247,6 +255,7 @@ impl TrainConfig {
             ("adv_min_sd", self.adv_min_sd),
             ("goal_mean_reg", self.goal_mean_reg),
             ("step_cost", self.step_cost),
+            ("decision_cost", self.decision_cost),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 return bad(k, "must be finite and at least 0");

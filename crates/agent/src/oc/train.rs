@@ -60,7 +60,7 @@ pub struct UpdateMetrics {
     /// Final coverage of the episodes that finished during this rollout.
     pub finished_coverage: Vec<f64>,
     /// Mean reward per macro-step (the learner's: coverage gained less
-    /// `step_cost` per step).
+    /// `step_cost` per step and `decision_cost` per decision).
     pub mean_reward: f32,
     /// Fraction of macro-steps that looked around.
     pub look_fraction: f32,
@@ -852,7 +852,9 @@ impl<E: PolicyEnv> Learner<E> for OptionLearner {
                         option: d.option,
                         u: d.u,
                     },
-                    reward: reward as f32 - tr.config.step_cost * n_steps as f32,
+                    reward: reward as f32
+                        - tr.config.step_cost * n_steps as f32
+                        - tr.config.decision_cost,
                     done,
                     logp: d.logp,
                     duration: tr

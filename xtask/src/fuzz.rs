@@ -23,6 +23,7 @@ use sim::floorplan::FloorPlanOptions;
 use sim::procgen::SplitMix64;
 use sim::LoadOptions;
 
+use crate::fuzz_gen::NUMBERS;
 use crate::workspace_root;
 
 /// The loaders, by name.
@@ -84,21 +85,6 @@ pub struct FuzzReport {
 fn below(rng: &mut SplitMix64, n: usize) -> usize {
     (rng.next_u64() % n.max(1) as u64) as usize
 }
-
-pub(crate) const NUMBERS: &[&str] = &[
-    "0",
-    "-1",
-    "1e308",
-    "-1e308",
-    "1e-320",
-    "NaN",
-    "inf",
-    "99999999999",
-    "4294967296",
-    "-2147483649",
-    "0.0000001",
-    "184467440737095516150",
-];
 
 /// One mutation of `data` (`text`: the format is text, so structure-aware
 /// mutations apply too).

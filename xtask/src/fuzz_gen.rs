@@ -11,7 +11,21 @@
 
 use arbitrary::{Result, Unstructured};
 
-use crate::fuzz::NUMBERS;
+/// Extreme numbers, as text.
+pub(crate) const NUMBERS: &[&str] = &[
+    "0",
+    "-1",
+    "1e308",
+    "-1e308",
+    "1e-320",
+    "NaN",
+    "inf",
+    "99999999999",
+    "4294967296",
+    "-2147483649",
+    "0.0000001",
+    "184467440737095516150",
+];
 
 /// A structure-aware input for `target` from `u`'s bytes, its tree
 /// formats derived from one of `seeds`.

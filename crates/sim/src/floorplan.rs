@@ -579,13 +579,20 @@ mod tests {
     #[test]
     fn scanline_rows_agree_with_the_point_test_on_every_cell() {
         // A jagged polygon with collinear, repeated and far-flung vertices.
-        let mut rng = crate::procgen::SplitMix64::new(7);
+        // A small LCG (Knuth's MMIX constants), so the test needs no other module.
+        let mut state = 7u64;
+        let mut next = move || {
+            state = state
+                .wrapping_mul(6_364_136_223_846_793_005)
+                .wrapping_add(1_442_695_040_888_963_407);
+            state >> 33
+        };
         for trial in 0..40 {
-            let n = 3 + (rng.next_u64() % 40) as usize;
+            let n = 3 + (next() % 40) as usize;
             let poly: Vec<[f64; 2]> = (0..n)
                 .map(|i| {
                     let a = i as f64 / n as f64 * std::f64::consts::TAU;
-                    let r = 1.0 + (rng.next_u64() % 1000) as f64 / 250.0;
+                    let r = 1.0 + (next() % 1000) as f64 / 250.0;
                     let snap = |v: f64| {
                         if trial % 3 == 0 {
                             (v * 4.0).round() / 4.0

@@ -120,7 +120,9 @@ pub struct Summary {
     pub fds_start: u64,
     /// Largest open-descriptor count in the window's last quarter.
     pub fds_end: u64,
-    /// Peak resident memory over the whole soak, KiB.
+    /// Peak resident memory over the whole soak, KiB (the kernel's
+    /// high-water mark where there is one: it includes what episodes held
+    /// between two readings).
     pub peak_rss_kb: u64,
     /// The growth allowed.
     pub max_growth: f64,
@@ -365,6 +367,18 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
     std::hint::black_box(&leak);
     let mut s = summarise(&samples, a.max_growth)?;
     s.scenes_loaded = tot.scenes;
+    // The samples are read between episodes; the kernel's high-water mark
+    // also has what an episode held at its height (a large mesh's BVH).
+    if let Some(hwm) = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find_map(|l| l.strip_prefix("VmHWM:"))
+                .and_then(|v| v.split_whitespace().next()?.parse::<u64>().ok())
+        })
+    {
+        s.peak_rss_kb = s.peak_rss_kb.max(hwm);
+    }
     write_atomic(&a.out.join("summary.json"), &serde_json::to_vec_pretty(&s)?)?;
     plot(&a.out.join("soak.png"), &samples, &s)?;
     Ok(s)

@@ -341,8 +341,8 @@ fn run_rank(a: &TrainArgs, session: Option<&crate::distributed::Session>) -> Res
         if writer {
             println!(
                 "stopped at {} episodes ({} updates); `--resume` continues from {}",
-                t.run_counters().episodes,
-                t.counters.updates,
+                t.checkpoint_counters().episodes,
+                t.checkpoint_counters().updates,
                 ckpt.display()
             );
         }

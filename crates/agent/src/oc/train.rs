@@ -697,6 +697,16 @@ impl<E: PolicyEnv> Trainer<E> {
         )
     }
 
+    /// The run's counters as a checkpoint taken now records them: those
+    /// of the rollout's start while one is under way (after a stop), where
+    /// a resumed run goes on from.
+    pub fn checkpoint_counters(&self) -> Counters {
+        match &self.boundary {
+            Some(b) if self.comm.size() == 1 => b.counters,
+            _ => self.run_counters(),
+        }
+    }
+
     /// Every environment's place ([`SlotState`]).
     fn slot_states(&self) -> Vec<SlotState> {
         self.slots.iter().map(Slot::state).collect()

@@ -53,9 +53,9 @@ pub fn generate(target: &str, u: &mut Unstructured<'_>, seeds: &[Vec<u8>]) -> Re
 fn number(u: &mut Unstructured<'_>) -> Result<String> {
     Ok(match u.int_in_range(0..=4)? {
         0 => (*u.choose(NUMBERS)?).to_string(),
-        1 => i64::arbitrary_of(u)?.to_string(),
+        1 => u.arbitrary::<i64>()?.to_string(),
         2 => {
-            let f = f64::arbitrary_of(u)?;
+            let f = u.arbitrary::<f64>()?;
             if f.is_finite() {
                 format!("{f:e}")
             } else {
@@ -69,17 +69,6 @@ fn number(u: &mut Unstructured<'_>) -> Result<String> {
             u.int_in_range(0..=99u32)?
         ),
     })
-}
-
-/// `arbitrary` for a primitive (a helper that reads as a call).
-trait ArbitraryOf: Sized {
-    fn arbitrary_of(u: &mut Unstructured<'_>) -> Result<Self>;
-}
-
-impl<T: for<'a> arbitrary::Arbitrary<'a>> ArbitraryOf for T {
-    fn arbitrary_of(u: &mut Unstructured<'_>) -> Result<Self> {
-        u.arbitrary()
-    }
 }
 
 /// A short arbitrary string (any characters) or a long run of one.

@@ -157,6 +157,7 @@ impl<E: PolicyEnv> Slot<E> {
 }
 
 /// A trainer's place between two updates.
+#[derive(Clone)]
 struct Boundary {
     counters: Counters,
     rng: Rng,
@@ -657,15 +658,11 @@ impl<E: PolicyEnv> Trainer<E> {
     /// state go into the header beside them (all ranks get the same
     /// bytes, rank 0 writes them).
     pub fn checkpoint(&self) -> Result<Vec<u8>, TrainError> {
-        // Mid-rollout (after a stop) the place is the rollout's start.
-        // Restored but not yet started, the place is the restored one.
-        let (counters, own_rng, slots) = match &self.boundary {
-            Some(b) => (b.counters, b.rng.clone(), b.slots.clone()),
-            None if !self.resumed.is_empty() => {
-                (self.counters, self.rng.clone(), self.resumed.clone())
-            }
-            None => (self.counters, self.rng.clone(), self.slot_states()),
-        };
+        let Boundary {
+            counters,
+            rng: own_rng,
+            slots,
+        } = self.place();
         let ranks: Vec<RankState> = if self.comm.size() == 1 {
             Vec::new()
         } else {
@@ -701,9 +698,28 @@ impl<E: PolicyEnv> Trainer<E> {
     /// of the rollout's start while one is under way (after a stop), where
     /// a resumed run goes on from.
     pub fn checkpoint_counters(&self) -> Counters {
+        if self.comm.size() == 1 {
+            self.place().counters
+        } else {
+            self.run
+        }
+    }
+
+    /// This rank's place as a checkpoint records it: mid-rollout (after a
+    /// stop) the rollout's start; restored but not yet started, the
+    /// restored one; otherwise the present.
+    fn place(&self) -> Boundary {
         match &self.boundary {
-            Some(b) if self.comm.size() == 1 => b.counters,
-            _ => self.run_counters(),
+            Some(b) => b.clone(),
+            None => Boundary {
+                counters: self.counters,
+                rng: self.rng.clone(),
+                slots: if self.resumed.is_empty() {
+                    self.slot_states()
+                } else {
+                    self.resumed.clone()
+                },
+            },
         }
     }
 

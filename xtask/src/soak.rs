@@ -149,6 +149,24 @@ pub fn process_usage() -> Result<(u64, u64)> {
     Ok((rss, fds))
 }
 
+/// Hands the allocator's free pages back to the system, so resident memory
+/// reads what is live rather than what glibc's malloc keeps cached (its
+/// trim threshold grows with the largest block freed: after a large
+/// scene, tens of MiB can stay resident without being in use).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[allow(unsafe_code)]
+fn release_free_memory() {
+    // SAFETY: `malloc_trim` takes no pointers and only returns free pages
+    // of glibc's own arenas to the kernel.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}
+
+/// Elsewhere the allocator is left as it is.
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn release_free_memory() {}
+
 /// The growth over the window after warm-up: the last 30 minutes, or the
 /// last half of a shorter run. Resident memory is compared as the floor
 /// (lowest reading) of the window's first and last quarter of samples: a
@@ -338,6 +356,8 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
                 };
                 let rec = run_episode(agent, &ds.name, &job, env_cfg, &spec)
                     .with_context(|| format!("{} on {} {}", agent.name(), ds.name, entry.id))?;
+                // The scene goes before memory is read: what is read is what stays.
+                drop(job);
                 tot.episodes += 1;
                 tot.steps += rec.coverage.len() as u64;
                 // The record goes where an evaluation writes it, and is read back.
@@ -353,6 +373,7 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
                 if a.leak_kb_per_episode > 0 {
                     leak.push(vec![1u8; a.leak_kb_per_episode * 1024]);
                 }
+                release_free_memory();
                 let (rss, _) = process_usage()?;
                 (lo, hi) = (lo.min(rss), hi.max(rss));
                 if tot.episodes.is_multiple_of(a.record_every) {

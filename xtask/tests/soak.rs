@@ -23,6 +23,7 @@ fn two_minutes_over_every_dataset_hold_memory_and_descriptors_flat() {
         leak_kb_per_episode: 0,
     };
     let s = soak(&a, &AtomicBool::new(false)).expect("soak");
+    eprintln!("{s:?}");
     // Six datasets x three agents a cycle: at least two whole cycles.
     assert!(s.episodes >= 36, "{s:?}");
     assert!(s.recordings >= 3, "{s:?}");

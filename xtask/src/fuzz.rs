@@ -57,6 +57,14 @@ pub struct FuzzArgs {
     /// Folder for the findings' inputs.
     #[arg(long, default_value = "target/fuzz")]
     pub out: PathBuf,
+    /// Worker threads, each with its own input stream (worker 0's is the
+    /// one-worker run's) and scratch folder; the inputs are split among them.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
+    /// Bytes one input may ask the allocator for, in all, MiB (counted by
+    /// `cargo xtask`'s allocator on the worker's thread).
+    #[arg(long, default_value_t = 1024)]
+    pub alloc_cap_mib: u64,
 }
 
 /// What one loader's run found.
@@ -77,6 +85,9 @@ pub struct FuzzReport {
     pub panics: Vec<(String, PathBuf)>,
     /// Inputs over the time limit, with their time and file.
     pub slow: Vec<(Duration, PathBuf)>,
+    /// Inputs that asked the allocator for more than the cap, with the
+    /// bytes and the file (empty when allocations are not counted).
+    pub over_cap: Vec<(u64, PathBuf)>,
     /// The slowest input, seconds.
     pub slowest: f64,
 }
@@ -354,9 +365,13 @@ fn scratch_dir() -> PathBuf {
     std::env::temp_dir()
 }
 
-/// Runs `iterations` inputs through `target`'s loader; `alloc_cap` (bytes
-/// asked for by this thread during one input, read with `allocated`) makes
-/// an input over it a finding, where the caller can count allocations.
+/// Reads the bytes the calling thread has asked the allocator for so far.
+pub type AllocMeter = fn() -> u64;
+
+/// Runs `iterations` inputs through `target`'s loader; `allocated` (a
+/// meter of this thread's allocations and a cap in bytes) makes an input
+/// that asks for more than the cap a finding, where the caller can count
+/// allocations.
 ///
 /// # Errors
 /// An unknown target or unreadable seeds.
@@ -366,24 +381,47 @@ pub fn fuzz(
     seed: u64,
     time_limit: Duration,
     out: &Path,
-    allocated: Option<(&dyn Fn() -> u64, u64)>,
+    allocated: Option<(AllocMeter, u64)>,
+) -> Result<FuzzReport> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let r = worker(target, iterations, seed, 0, time_limit, out, allocated);
+    std::panic::set_hook(hook);
+    r
+}
+
+/// Worker `w`'s share of a run: its own input stream (worker 0's is
+/// [`fuzz`]'s) and scratch folder. Panics are caught; the caller silences
+/// the panic hook.
+fn worker(
+    target: &str,
+    iterations: u64,
+    seed: u64,
+    w: usize,
+    time_limit: Duration,
+    out: &Path,
+    allocated: Option<(AllocMeter, u64)>,
 ) -> Result<FuzzReport> {
     let (seeds, text) = seeds(target)?;
-    let dir = scratch_dir().join(format!("lexo-fuzz-{target}-{}", std::process::id()));
+    let dir = scratch_dir().join(format!("lexo-fuzz-{target}-{}-{w}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     for (name, bytes) in companions(target)? {
         std::fs::write(dir.join(name), bytes)?;
     }
-    let mut rng = SplitMix64::new(seed ^ 0xF022_u64.wrapping_mul(target.len() as u64 + 1));
+    let stream = seed ^ 0xF022_u64.wrapping_mul(target.len() as u64 + 1);
+    let mut rng = SplitMix64::new(stream ^ (w as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
     let mut r = FuzzReport {
         target: target.into(),
         ..Default::default()
     };
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
     let keep = |r: &FuzzReport, input: &[u8], kind: &str| -> Result<PathBuf> {
         std::fs::create_dir_all(out)?;
-        let p = out.join(format!("{target}-{kind}-{}", r.inputs));
+        let name = if w == 0 {
+            format!("{target}-{kind}-{}", r.inputs)
+        } else {
+            format!("{target}-{kind}-w{w}-{}", r.inputs)
+        };
+        let p = out.join(name);
         std::fs::write(&p, input)?;
         Ok(p)
     };
@@ -437,18 +475,72 @@ pub fn fuzz(
             let used = f().saturating_sub(b);
             if used > cap {
                 let f = keep(&r, &input, "alloc")?;
-                r.panics
-                    .push((format!("allocated {used} bytes (cap {cap})"), f));
+                r.over_cap.push((used, f));
             }
         }
     }
-    std::panic::set_hook(hook);
     let _ = std::fs::remove_dir_all(&dir);
     Ok(r)
 }
 
-/// Runs the command.
-pub fn run(a: &FuzzArgs) -> Result<()> {
+/// `jobs` workers share `iterations` inputs of `target` (the first ones
+/// take one more each where they do not divide); their reports are summed.
+///
+/// # Errors
+/// As [`fuzz`].
+pub fn fuzz_parallel(
+    target: &str,
+    iterations: u64,
+    seed: u64,
+    jobs: usize,
+    time_limit: Duration,
+    out: &Path,
+    allocated: Option<(AllocMeter, u64)>,
+) -> Result<FuzzReport> {
+    let jobs = jobs.max(1);
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let reports: Vec<Result<FuzzReport>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..jobs)
+            .map(|w| {
+                let share =
+                    iterations / jobs as u64 + u64::from((w as u64) < iterations % jobs as u64);
+                s.spawn(move || worker(target, share, seed, w, time_limit, out, allocated))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(anyhow::anyhow!("a fuzz worker panicked")))
+            })
+            .collect()
+    });
+    std::panic::set_hook(hook);
+    let mut total = FuzzReport {
+        target: target.into(),
+        ..Default::default()
+    };
+    for r in reports {
+        let r = r?;
+        total.inputs += r.inputs;
+        total.generated += r.generated;
+        total.accepted += r.accepted;
+        total.refused += r.refused;
+        total.panics.extend(r.panics);
+        total.slow.extend(r.slow);
+        total.over_cap.extend(r.over_cap);
+        total.slowest = total.slowest.max(r.slowest);
+    }
+    Ok(total)
+}
+
+/// Runs the command; `meter` reads the calling thread's allocations
+/// (`cargo xtask`'s allocator), without which the cap is not checked.
+///
+/// # Errors
+/// Findings, an unknown target, unreadable seeds.
+pub fn run(a: &FuzzArgs, meter: Option<AllocMeter>) -> Result<()> {
     let targets: Vec<&str> = if a.target == "all" {
         TARGETS.to_vec()
     } else {
@@ -460,22 +552,29 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
         workspace_root().join(&a.out)
     };
     let mut bad = 0;
+    let cap = match meter {
+        Some(_) => format!("over {} MiB", a.alloc_cap_mib),
+        None => "over the cap (not counted)".into(),
+    };
     println!(
-        "| loader | inputs | generated | accepted | refused | panics | over {} s | slowest s |",
+        "| loader | inputs | generated | accepted | refused | panics | over {} s | {cap} | slowest s | inputs/s |",
         a.time_limit
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for t in targets {
-        let r = fuzz(
+        let t0 = Instant::now();
+        let r = fuzz_parallel(
             t,
             a.iterations,
             a.seed,
+            a.jobs,
             Duration::from_secs_f64(a.time_limit),
             &out,
-            None,
+            meter.map(|m| (m, a.alloc_cap_mib << 20)),
         )?;
+        let secs = t0.elapsed().as_secs_f64();
         println!(
-            "| {} | {} | {} | {} | {} | {} | {} | {:.3} |",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {:.3} | {:.0} |",
             r.target,
             r.inputs,
             r.generated,
@@ -483,12 +582,17 @@ pub fn run(a: &FuzzArgs) -> Result<()> {
             r.refused,
             r.panics.len(),
             r.slow.len(),
-            r.slowest
+            r.over_cap.len(),
+            r.slowest,
+            r.inputs as f64 / secs.max(1e-9)
         );
         for (m, f) in r.panics.iter().take(5) {
             eprintln!("  panic: {m} ({})", f.display());
         }
-        bad += r.panics.len() + r.slow.len();
+        for (b, f) in r.over_cap.iter().take(5) {
+            eprintln!("  allocated {b} bytes ({})", f.display());
+        }
+        bad += r.panics.len() + r.slow.len() + r.over_cap.len();
     }
     if bad > 0 {
         bail!("{bad} findings, inputs kept in {}", out.display());

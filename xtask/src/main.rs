@@ -1,6 +1,62 @@
 //! `cargo xtask <command>`: see `cargo xtask --help`.
 
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use clap::{Parser, Subcommand};
+
+/// The system allocator, metered on demand: once [`METERING`] is on (only
+/// `fuzz` turns it on), each thread adds up the bytes it asks for, so the
+/// fuzzer can hold every input to an allocation cap. Off, it costs one
+/// relaxed load a call.
+struct Metered;
+
+static METERING: AtomicBool = AtomicBool::new(false);
+
+thread_local! {
+    // Const-initialised and without destructor: reading it never allocates.
+    static ASKED: Cell<u64> = const { Cell::new(0) };
+}
+
+fn meter(bytes: usize) {
+    if METERING.load(Ordering::Relaxed) {
+        let _ = ASKED.try_with(|c| c.set(c.get() + bytes as u64));
+    }
+}
+
+/// Bytes the calling thread has asked for while metering was on.
+fn asked() -> u64 {
+    ASKED.try_with(Cell::get).unwrap_or(0)
+}
+
+// SAFETY: every call forwards to the system allocator with the caller's
+// arguments; the meter only adds to a thread-local counter.
+#[allow(unsafe_code)]
+unsafe impl GlobalAlloc for Metered {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        meter(layout.size());
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        meter(layout.size());
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        meter(new_size.saturating_sub(layout.size()));
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Metered = Metered;
 
 #[derive(Parser)]
 #[command(
@@ -76,7 +132,10 @@ fn main() -> std::process::ExitCode {
         Command::NnCheck(a) => xtask::nn_check::run(a),
         Command::Probe(a) => xtask::probe_cmd::run(a),
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
-        Command::Fuzz(a) => xtask::fuzz::run(a),
+        Command::Fuzz(a) => {
+            METERING.store(true, Ordering::Relaxed);
+            xtask::fuzz::run(a, Some(asked))
+        }
         Command::Soak(a) => xtask::soak::run(a),
     };
     match result {

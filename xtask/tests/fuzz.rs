@@ -5,6 +5,8 @@
 
 use std::time::Duration;
 
+mod common;
+
 #[global_allocator]
 static A: testkit::Counting = testkit::Counting;
 
@@ -15,7 +17,9 @@ const ALLOC_CAP: u64 = 1 << 30;
 
 fn fuzz(target: &str) {
     let out = testkit::tmp(&format!("fuzz-{target}"));
-    let bytes = || testkit::thread_allocations().1;
+    fn bytes() -> u64 {
+        testkit::thread_allocations().1
+    }
     // A hang detector, not a speed test: far above any input's time.
     let r = xtask::fuzz::fuzz(
         target,
@@ -23,15 +27,17 @@ fn fuzz(target: &str) {
         1,
         Duration::from_secs(10),
         &out,
-        Some((&bytes, ALLOC_CAP)),
+        Some((bytes, ALLOC_CAP)),
     )
     .expect("fuzz run");
     assert_eq!(r.inputs, INPUTS);
     assert!(
-        r.panics.is_empty() && r.slow.is_empty(),
-        "{target}: {} panics or oversized allocations ({:?}), {} inputs over 10 s",
+        r.panics.is_empty() && r.over_cap.is_empty() && r.slow.is_empty(),
+        "{target}: {} panics ({:?}), {} oversized allocations ({:?}), {} inputs over 10 s",
         r.panics.len(),
         r.panics.first(),
+        r.over_cap.len(),
+        r.over_cap.first(),
         r.slow.len()
     );
     assert!(r.accepted > 0 && r.refused > 0, "{target}: {r:?}");
@@ -81,4 +87,50 @@ fn checkpoint() {
 #[test]
 fn toml_config() {
     fuzz("toml");
+}
+
+/// `cargo xtask fuzz` meters every input with its own allocator: with a
+/// 0 MiB cap each input is over it (a finding, the run fails, the input is
+/// kept), with the default cap none is; two workers share the inputs.
+#[test]
+fn the_command_holds_inputs_to_the_allocation_cap_over_two_workers() {
+    let out = testkit::tmp("fuzz-cli-cap");
+    let dir = out.to_str().expect("utf-8");
+    let args = |cap: &'static str| {
+        [
+            "fuzz",
+            "toml",
+            "--iterations",
+            "40",
+            "--seed",
+            "3",
+            "--jobs",
+            "2",
+            "--alloc-cap-mib",
+            cap,
+            "--out",
+            dir,
+        ]
+    };
+    let (ok, table, err) = common::run(&args("1024"));
+    assert!(ok, "{err}");
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("| toml |"))
+        .expect("a row");
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert_eq!(cells[2], "40", "{row}");
+    assert_eq!(cells[8], "0", "{row}");
+    let (ok, table, err) = common::run(&args("0"));
+    assert!(!ok && err.contains("findings"), "{table}\n{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    let row = table
+        .lines()
+        .find(|l| l.starts_with("| toml |"))
+        .expect("a row");
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert_eq!(cells[8], "40", "every input allocates: {row}");
+    let kept = std::fs::read_dir(&out).expect("findings kept").count();
+    assert_eq!(kept, 40, "one file a finding");
+    let _ = std::fs::remove_dir_all(&out);
 }

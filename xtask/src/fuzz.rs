@@ -368,31 +368,9 @@ fn scratch_dir() -> PathBuf {
 /// Reads the bytes the calling thread has asked the allocator for so far.
 pub type AllocMeter = fn() -> u64;
 
-/// Runs `iterations` inputs through `target`'s loader; `allocated` (a
-/// meter of this thread's allocations and a cap in bytes) makes an input
-/// that asks for more than the cap a finding, where the caller can count
-/// allocations.
-///
-/// # Errors
-/// An unknown target or unreadable seeds.
-pub fn fuzz(
-    target: &str,
-    iterations: u64,
-    seed: u64,
-    time_limit: Duration,
-    out: &Path,
-    allocated: Option<(AllocMeter, u64)>,
-) -> Result<FuzzReport> {
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let r = worker(target, iterations, seed, 0, time_limit, out, allocated);
-    std::panic::set_hook(hook);
-    r
-}
-
-/// Worker `w`'s share of a run: its own input stream (worker 0's is
-/// [`fuzz`]'s) and scratch folder. Panics are caught; the caller silences
-/// the panic hook.
+/// Worker `w`'s share of a run: its own input stream (worker 0's is a
+/// one-worker run's) and scratch folder. Panics are caught; the caller
+/// silences the panic hook.
 fn worker(
     target: &str,
     iterations: u64,
@@ -483,12 +461,15 @@ fn worker(
     Ok(r)
 }
 
-/// `jobs` workers share `iterations` inputs of `target` (the first ones
-/// take one more each where they do not divide); their reports are summed.
+/// Runs `iterations` inputs through `target`'s loader, shared by `jobs`
+/// workers (the first ones take one more each where they do not divide),
+/// and sums their reports. `allocated` (a meter of the calling thread's
+/// allocations and a cap in bytes) makes an input that asks for more than
+/// the cap a finding, where the caller can count allocations.
 ///
 /// # Errors
-/// As [`fuzz`].
-pub fn fuzz_parallel(
+/// An unknown target or unreadable seeds.
+pub fn fuzz(
     target: &str,
     iterations: u64,
     seed: u64,
@@ -563,7 +544,7 @@ pub fn run(a: &FuzzArgs, meter: Option<AllocMeter>) -> Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for t in targets {
         let t0 = Instant::now();
-        let r = fuzz_parallel(
+        let r = fuzz(
             t,
             a.iterations,
             a.seed,

@@ -25,6 +25,7 @@ fn fuzz(target: &str) {
         target,
         INPUTS,
         1,
+        1,
         Duration::from_secs(10),
         &out,
         Some((bytes, ALLOC_CAP)),
@@ -112,24 +113,22 @@ fn the_command_holds_inputs_to_the_allocation_cap_over_two_workers() {
             dir,
         ]
     };
+    // The row's cells: loader, inputs, ..., over the cap (8th).
+    let cells = |table: &str| -> Vec<String> {
+        let row = table.lines().find(|l| l.starts_with("| toml |"));
+        row.expect("a row")
+            .split('|')
+            .map(|c| c.trim().to_string())
+            .collect()
+    };
     let (ok, table, err) = common::run(&args("1024"));
     assert!(ok, "{err}");
-    let row = table
-        .lines()
-        .find(|l| l.starts_with("| toml |"))
-        .expect("a row");
-    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-    assert_eq!(cells[2], "40", "{row}");
-    assert_eq!(cells[8], "0", "{row}");
+    let row = cells(&table);
+    assert_eq!((row[2].as_str(), row[8].as_str()), ("40", "0"), "{table}");
     let (ok, table, err) = common::run(&args("0"));
     assert!(!ok && err.contains("findings"), "{table}\n{err}");
     assert!(!err.contains("panicked"), "{err}");
-    let row = table
-        .lines()
-        .find(|l| l.starts_with("| toml |"))
-        .expect("a row");
-    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
-    assert_eq!(cells[8], "40", "every input allocates: {row}");
+    assert_eq!(cells(&table)[8], "40", "every input allocates: {table}");
     let kept = std::fs::read_dir(&out).expect("findings kept").count();
     assert_eq!(kept, 40, "one file a finding");
     let _ = std::fs::remove_dir_all(&out);

@@ -10,8 +10,9 @@
 //! nodes replaced and retyped, meshes and images generated whole, framed
 //! correctly). Every
 //! input is written to a file with the format's extension and loaded. A
-//! panic, an input that takes more than the time limit, or one that
-//! allocates more than the cap is a finding; the input is kept.
+//! panic, an input that takes more than the time limit (twice: an input
+//! over it is timed again), or one that allocates more than the cap is a
+//! finding; the input is kept.
 
 use std::io::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -429,7 +430,17 @@ fn worker(
         let before = allocated.map(|(f, _)| f());
         let t = Instant::now();
         let res = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input)));
-        let dt = t.elapsed();
+        let mut dt = t.elapsed();
+        let used = before
+            .zip(allocated)
+            .map(|(b, (f, _))| f().saturating_sub(b));
+        if dt > time_limit {
+            // Timed again before it counts: on a loaded machine one
+            // descheduling can outlast the limit; a slow input is slow twice.
+            let t = Instant::now();
+            let _ = catch_unwind(AssertUnwindSafe(|| load(target, &dir, &input)));
+            dt = dt.min(t.elapsed());
+        }
         r.inputs += 1;
         r.slowest = r.slowest.max(dt.as_secs_f64());
         match res {
@@ -449,8 +460,7 @@ fn worker(
             let f = keep(&r, &input, "slow")?;
             r.slow.push((dt, f));
         }
-        if let (Some(b), Some((f, cap))) = (before, allocated) {
-            let used = f().saturating_sub(b);
+        if let (Some(used), Some((_, cap))) = (used, allocated) {
             if used > cap {
                 let f = keep(&r, &input, "alloc")?;
                 r.over_cap.push((used, f));

@@ -92,7 +92,8 @@ fn toml_config() {
 
 /// `cargo xtask fuzz` meters every input with its own allocator: with a
 /// 0 MiB cap each input is over it (a finding, the run fails, the input is
-/// kept), with the default cap none is; two workers share the inputs.
+/// kept), with the default cap none is; two workers share the inputs. A
+/// 0 s time limit makes every input a slow one.
 #[test]
 fn the_command_holds_inputs_to_the_allocation_cap_over_two_workers() {
     let out = testkit::tmp("fuzz-cli-cap");
@@ -131,5 +132,11 @@ fn the_command_holds_inputs_to_the_allocation_cap_over_two_workers() {
     assert_eq!(cells(&table)[8], "40", "every input allocates: {table}");
     let kept = std::fs::read_dir(&out).expect("findings kept").count();
     assert_eq!(kept, 40, "one file a finding");
+    // A time limit of 0 s: every input is over it, timed again or not.
+    let mut slow: Vec<&str> = args("1024").to_vec();
+    slow.extend(["--time-limit", "0"]);
+    let (ok, table, err) = common::run(&slow);
+    assert!(!ok && err.contains("findings"), "{table}\n{err}");
+    assert_eq!(cells(&table)[7], "40", "every input is slow: {table}");
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -527,11 +527,11 @@ pub fn fuzz(
 }
 
 /// Runs the command; `meter` reads the calling thread's allocations
-/// (`cargo xtask`'s allocator), without which the cap is not checked.
+/// (`cargo xtask`'s allocator).
 ///
 /// # Errors
 /// Findings, an unknown target, unreadable seeds.
-pub fn run(a: &FuzzArgs, meter: Option<AllocMeter>) -> Result<()> {
+pub fn run(a: &FuzzArgs, meter: AllocMeter) -> Result<()> {
     let targets: Vec<&str> = if a.target == "all" {
         TARGETS.to_vec()
     } else {
@@ -543,13 +543,9 @@ pub fn run(a: &FuzzArgs, meter: Option<AllocMeter>) -> Result<()> {
         workspace_root().join(&a.out)
     };
     let mut bad = 0;
-    let cap = match meter {
-        Some(_) => format!("over {} MiB", a.alloc_cap_mib),
-        None => "over the cap (not counted)".into(),
-    };
     println!(
-        "| loader | inputs | generated | accepted | refused | panics | over {} s | {cap} | slowest s | inputs/s |",
-        a.time_limit
+        "| loader | inputs | generated | accepted | refused | panics | over {} s | over {} MiB | slowest s | inputs/s |",
+        a.time_limit, a.alloc_cap_mib
     );
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for t in targets {
@@ -561,7 +557,7 @@ pub fn run(a: &FuzzArgs, meter: Option<AllocMeter>) -> Result<()> {
             a.jobs,
             Duration::from_secs_f64(a.time_limit),
             &out,
-            meter.map(|m| (m, a.alloc_cap_mib << 20)),
+            Some((meter, a.alloc_cap_mib << 20)),
         )?;
         let secs = t0.elapsed().as_secs_f64();
         println!(

@@ -134,7 +134,7 @@ fn main() -> std::process::ExitCode {
         Command::Scenes(a) => xtask::scenes_cmd::run(a),
         Command::Fuzz(a) => {
             METERING.store(true, Ordering::Relaxed);
-            xtask::fuzz::run(a, Some(asked))
+            xtask::fuzz::run(a, asked)
         }
         Command::Soak(a) => xtask::soak::run(a),
     };

@@ -2,17 +2,20 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 
 use clap::{Parser, Subcommand};
 
 /// The system allocator, metered on demand: once [`METERING`] is on (only
 /// `fuzz` turns it on), each thread adds up the bytes it asks for, so the
-/// fuzzer can hold every input to an allocation cap. Off, it costs one
+/// fuzzer can hold every input to an allocation cap; once [`LIVE`] is on
+/// (only `soak`), the process's live bytes are kept. Off, each costs one
 /// relaxed load a call.
 struct Metered;
 
 static METERING: AtomicBool = AtomicBool::new(false);
+static LIVE: AtomicBool = AtomicBool::new(false);
+static LIVE_BYTES: AtomicI64 = AtomicI64::new(0);
 
 thread_local! {
     // Const-initialised and without destructor: reading it never allocates.
@@ -30,6 +33,18 @@ fn asked() -> u64 {
     ASKED.try_with(Cell::get).unwrap_or(0)
 }
 
+fn live(delta: i64) {
+    if LIVE.load(Ordering::Relaxed) {
+        LIVE_BYTES.fetch_add(delta, Ordering::Relaxed);
+    }
+}
+
+/// Bytes allocated and not freed since [`LIVE`] was turned on (frees of
+/// older blocks count against it; it is read as a difference).
+fn live_bytes() -> u64 {
+    LIVE_BYTES.load(Ordering::Relaxed).max(0) as u64
+}
+
 // SAFETY: every call forwards to the system allocator with the caller's
 // arguments; the meter only adds to a thread-local counter.
 #[allow(unsafe_code)]
@@ -37,21 +52,34 @@ unsafe impl GlobalAlloc for Metered {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         meter(layout.size());
         // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            live(layout.size() as i64);
+        }
+        p
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         meter(layout.size());
         // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
+        let p = unsafe { System.alloc_zeroed(layout) };
+        if !p.is_null() {
+            live(layout.size() as i64);
+        }
+        p
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        live(-(layout.size() as i64));
         // SAFETY: same contract as the caller's.
         unsafe { System.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         meter(new_size.saturating_sub(layout.size()));
         // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
+        let p = unsafe { System.realloc(ptr, layout, new_size) };
+        if !p.is_null() {
+            live(new_size as i64 - layout.size() as i64);
+        }
+        p
     }
 }
 
@@ -136,7 +164,10 @@ fn main() -> std::process::ExitCode {
             METERING.store(true, Ordering::Relaxed);
             xtask::fuzz::run(a, asked)
         }
-        Command::Soak(a) => xtask::soak::run(a),
+        Command::Soak(a) => {
+            LIVE.store(true, Ordering::Relaxed);
+            xtask::soak::run(a, Some(live_bytes))
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -11,6 +11,14 @@
 //! gives the growth over the window after warm-up (the last 30 minutes,
 //! or the last half of a shorter run). Growth above `--max-growth`, or
 //! more descriptors at the window's end than at its start, fails the run.
+//!
+//! What is judged is the live heap (bytes allocated and not freed, kept by
+//! the caller's global allocator) where the caller has a meter, as the
+//! command and the tests do; resident memory is reported beside it. The
+//! resident floor also moves with how the allocator's free pages lie
+//! (fragmentation: +5 % over a one-minute window on one machine, +0.06 %
+//! on another, with the same code), so it is judged only where nothing
+//! counts the heap.
 
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
@@ -52,7 +60,7 @@ pub struct SoakArgs {
     /// [default: an untrained `quick` policy of `full`].
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Largest growth of resident memory over the window allowed, as a
+    /// Largest growth of the live heap over the window allowed, as a
     /// fraction (0.02 = 2 %).
     #[arg(long, default_value_t = 0.02)]
     pub max_growth: f64,
@@ -81,6 +89,10 @@ pub struct Sample {
     pub rss_min_kb: u64,
     /// Highest resident memory read since the previous sample, KiB.
     pub rss_max_kb: u64,
+    /// Lowest live heap read since the previous sample, KiB (where the
+    /// caller has a meter).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub live_min_kb: Option<u64>,
     /// Open file descriptors.
     pub fds: u64,
     /// Episodes finished so far.
@@ -111,8 +123,19 @@ pub struct Summary {
     pub rss_start_kb: f64,
     /// Floor of resident memory over the window's last quarter, KiB.
     pub rss_end_kb: f64,
-    /// `rss_end_kb / rss_start_kb - 1`: what stays grew by this much.
+    /// `rss_end_kb / rss_start_kb - 1`: what stays resident grew by this
+    /// much (judged only without a heap meter).
     pub growth: f64,
+    /// Floor of the live heap over the window's first quarter, KiB.
+    #[serde(default)]
+    pub live_start_kb: Option<f64>,
+    /// Floor of the live heap over the window's last quarter, KiB.
+    #[serde(default)]
+    pub live_end_kb: Option<f64>,
+    /// `live_end_kb / live_start_kb - 1`: what the program holds grew by
+    /// this much (judged where measured).
+    #[serde(default)]
+    pub live_growth: Option<f64>,
     /// Growth of the highest reading, last quarter against first (which
     /// scenes fall in each quarter moves it; reported, not judged).
     pub peak_growth: f64,
@@ -128,6 +151,14 @@ pub struct Summary {
     pub max_growth: f64,
     /// Growth within the allowance and no descriptor growth.
     pub flat: bool,
+}
+
+impl Summary {
+    /// The growth judged: the live heap's where measured, else resident
+    /// memory's.
+    pub fn judged_growth(&self) -> f64 {
+        self.live_growth.unwrap_or(self.growth)
+    }
 }
 
 /// Resident memory (KiB) and open file descriptors of this process
@@ -168,11 +199,12 @@ fn release_free_memory() {
 fn release_free_memory() {}
 
 /// The growth over the window after warm-up: the last 30 minutes, or the
-/// last half of a shorter run. Resident memory is compared as the floor
-/// (lowest reading) of the window's first and last quarter of samples: a
-/// leak raises the floor, while a large scene's memory, freed when the
-/// next is loaded, only lifts the peaks. Descriptors are compared as the
-/// largest count of each quarter.
+/// last half of a shorter run. Memory (the live heap where the samples
+/// have it, and resident memory) is compared as the floor (lowest reading)
+/// of the window's first and last quarter of samples: a leak raises the
+/// floor, while a large scene's memory, freed when the next is loaded,
+/// only lifts the peaks. Descriptors are compared as the largest count of
+/// each quarter.
 ///
 /// # Errors
 /// Fewer than 8 samples in the window.
@@ -195,10 +227,22 @@ pub fn summarise(samples: &[Sample], max_growth: f64) -> Result<Summary> {
     let floor = |s: &[&Sample]| s.iter().map(|s| s.rss_min_kb).min().unwrap_or(0) as f64;
     let peak = |s: &[&Sample]| s.iter().map(|s| s.rss_max_kb).max().unwrap_or(0) as f64;
     let most = |s: &[&Sample]| s.iter().map(|s| s.fds).max().unwrap_or(0);
+    let live_floor = |s: &[&Sample]| {
+        s.iter()
+            .map(|s| s.live_min_kb)
+            .collect::<Option<Vec<u64>>>()
+            .and_then(|v| v.into_iter().min())
+            .map(|kb| kb as f64)
+    };
     let (rss_start_kb, rss_end_kb) = (floor(head), floor(tail));
     let growth = rss_end_kb / rss_start_kb - 1.0;
     let peak_growth = peak(tail) / peak(head) - 1.0;
     let (fds_start, fds_end) = (most(head), most(tail));
+    let (live_start_kb, live_end_kb) = (live_floor(head), live_floor(tail));
+    let live_growth = live_start_kb
+        .zip(live_end_kb)
+        .map(|(a, b)| b / a.max(1.0) - 1.0);
+    let judged = live_growth.unwrap_or(growth);
     Ok(Summary {
         seconds: end,
         episodes: last.episodes,
@@ -209,12 +253,15 @@ pub fn summarise(samples: &[Sample], max_growth: f64) -> Result<Summary> {
         rss_start_kb,
         rss_end_kb,
         growth,
+        live_start_kb,
+        live_end_kb,
+        live_growth,
         peak_growth,
         fds_start,
         fds_end,
         peak_rss_kb: samples.iter().map(|s| s.rss_max_kb).max().unwrap_or(0),
         max_growth,
-        flat: growth <= max_growth && fds_end <= fds_start,
+        flat: judged <= max_growth && fds_end <= fds_start,
     })
 }
 
@@ -240,12 +287,13 @@ struct Totals {
 }
 
 /// Runs the soak; `stop` ends it early (the samples so far are kept and
-/// summarised).
+/// summarised). `live` reads the process's live heap in bytes (from the
+/// caller's global allocator); without it resident memory is judged.
 ///
 /// # Errors
 /// A dataset, scene or checkpoint that cannot be read, an episode that
 /// fails, or (after the summary is written) growth beyond the allowance.
-pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
+pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Result<Summary> {
     let seconds = match (a.hours, a.minutes) {
         (Some(h), _) => h * 3600.0,
         (None, Some(m)) => m * 60.0,
@@ -291,26 +339,33 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
     let mut samples = Vec::new();
     let mut tot = Totals::default();
     let mut leak: Vec<Vec<u8>> = Vec::new();
-    let (mut lo, mut hi) = (u64::MAX, 0u64);
-    let mut sample =
-        |tot: &Totals, samples: &mut Vec<Sample>, lo: &mut u64, hi: &mut u64| -> Result<()> {
-            let (rss_kb, fds) = process_usage()?;
-            let s = Sample {
-                t_s: t0.elapsed().as_secs_f64(),
-                rss_kb,
-                rss_min_kb: (*lo).min(rss_kb),
-                rss_max_kb: (*hi).max(rss_kb),
-                fds,
-                episodes: tot.episodes,
-                steps: tot.steps,
-                recordings: tot.recordings,
-            };
-            writeln!(log, "{}", serde_json::to_string(&s)?)?;
-            log.flush()?;
-            samples.push(s);
-            (*lo, *hi) = (u64::MAX, 0);
-            Ok(())
+    // Lowest and highest resident memory and lowest live heap (KiB) since
+    // the last sample.
+    let fresh = || (u64::MAX, 0u64, u64::MAX);
+    let mut since = fresh();
+    let live_kb = || live.map(|f| f() / 1024);
+    let mut sample = |tot: &Totals,
+                      samples: &mut Vec<Sample>,
+                      (lo, hi, live_lo): &mut (u64, u64, u64)|
+     -> Result<()> {
+        let (rss_kb, fds) = process_usage()?;
+        let s = Sample {
+            t_s: t0.elapsed().as_secs_f64(),
+            rss_kb,
+            rss_min_kb: (*lo).min(rss_kb),
+            rss_max_kb: (*hi).max(rss_kb),
+            live_min_kb: live_kb().map(|kb| kb.min(*live_lo)),
+            fds,
+            episodes: tot.episodes,
+            steps: tot.steps,
+            recordings: tot.recordings,
         };
+        writeln!(log, "{}", serde_json::to_string(&s)?)?;
+        log.flush()?;
+        samples.push(s);
+        (*lo, *hi, *live_lo) = fresh();
+        Ok(())
+    };
     let mut cycle = 0u64;
     'soak: loop {
         for ds in &datasets {
@@ -323,7 +378,7 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
                     break 'soak;
                 }
                 if Instant::now() >= next_sample {
-                    sample(&tot, &mut samples, &mut lo, &mut hi)?;
+                    sample(&tot, &mut samples, &mut since)?;
                     // A sample missed while an episode ran is not made up.
                     next_sample += every;
                     if next_sample <= Instant::now() {
@@ -375,7 +430,11 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
                 }
                 release_free_memory();
                 let (rss, _) = process_usage()?;
-                (lo, hi) = (lo.min(rss), hi.max(rss));
+                let (lo, hi, live_lo) = &mut since;
+                (*lo, *hi) = ((*lo).min(rss), (*hi).max(rss));
+                if let Some(kb) = live_kb() {
+                    *live_lo = (*live_lo).min(kb);
+                }
                 if tot.episodes.is_multiple_of(a.record_every) {
                     record_one(a, ds, &entry.id, agent, &ckpt, index)?;
                     tot.recordings += 1;
@@ -384,7 +443,7 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool) -> Result<Summary> {
         }
         cycle += 1;
     }
-    sample(&tot, &mut samples, &mut lo, &mut hi)?;
+    sample(&tot, &mut samples, &mut since)?;
     std::hint::black_box(&leak);
     let mut s = summarise(&samples, a.max_growth)?;
     s.scenes_loaded = tot.scenes;
@@ -451,8 +510,8 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
         let mut c = ChartBuilder::on(&top)
             .caption(
                 format!(
-                    "Soak: resident memory, floor (line) and range ({:+.2} % over the window, allowed {:.1} %)",
-                    100.0 * s.growth,
+                    "Soak: memory floors (lines), resident range ({:+.2} % over the window, allowed {:.1} %)",
+                    100.0 * s.judged_growth(),
                     100.0 * s.max_growth
                 ),
                 ("sans-serif", 20),
@@ -490,7 +549,26 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
             samples.iter().map(|p| (minutes(p.t_s), mib(p.rss_min_kb))),
             BLUE.stroke_width(2),
         ))
-        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+        .label("resident")
+        .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE.stroke_width(2)));
+        let heap = GREEN.mix(0.9).stroke_width(2);
+        c.draw_series(LineSeries::new(
+            samples
+                .iter()
+                .filter_map(|p| Some((minutes(p.t_s), mib(p.live_min_kb?)))),
+            heap,
+        ))
+        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+        .label("live heap")
+        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], heap));
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()
+            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let fd_max = samples.iter().map(|s| s.fds).max().unwrap_or(1) as f64;
         let mut c = ChartBuilder::on(&bottom)
             .margin(12)
@@ -515,15 +593,24 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
 }
 
 /// Runs the command: Ctrl-C ends the soak early with its summary.
-pub fn run(a: &SoakArgs) -> Result<()> {
+pub fn run(a: &SoakArgs, live: Option<fn() -> u64>) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
         let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
     }
-    let s = soak(a, &stop)?;
+    let s = soak(a, &stop, live)?;
+    let heap = match (s.live_start_kb, s.live_end_kb, s.live_growth) {
+        (Some(a), Some(b), Some(g)) => format!(
+            "live heap floor {:.1} -> {:.1} MiB ({:+.2} %); ",
+            a / 1024.0,
+            b / 1024.0,
+            100.0 * g
+        ),
+        _ => String::new(),
+    };
     println!(
-        "soak: {:.1} min, {} episodes, {} steps, {} recordings, {} scene loads; \
+        "soak: {:.1} min, {} episodes, {} steps, {} recordings, {} scene loads; {heap}\
          RSS floor {:.0} -> {:.0} MiB over the window ({:+.2} %; peaks {:+.2} %), \
          peak {:.0} MiB; descriptors {} -> {}; {}",
         s.seconds / 60.0,
@@ -542,8 +629,13 @@ pub fn run(a: &SoakArgs) -> Result<()> {
     );
     if !s.flat {
         bail!(
-            "memory or descriptors grew: RSS {:+.2} % (allowed {:.1} %), descriptors {} -> {}",
-            100.0 * s.growth,
+            "memory or descriptors grew: {} {:+.2} % (allowed {:.1} %), descriptors {} -> {}",
+            if s.live_growth.is_some() {
+                "live heap"
+            } else {
+                "RSS"
+            },
+            100.0 * s.judged_growth(),
             100.0 * s.max_growth,
             s.fds_start,
             s.fds_end
@@ -568,6 +660,7 @@ mod tests {
                     rss_kb: peak,
                     rss_min_kb: floor,
                     rss_max_kb: peak,
+                    live_min_kb: None,
                     fds: fds(i),
                     episodes: i as u64,
                     steps: 100 * i as u64,
@@ -587,6 +680,35 @@ mod tests {
         assert!(!s.flat && s.growth > 0.05, "{s:?}");
         let s = summarise(&series(0, |i| 7 + (i / 50) as u64), 0.02).expect("summary");
         assert!(!s.flat && s.fds_end == 8 && s.fds_start == 7, "{s:?}");
+    }
+
+    #[test]
+    fn with_a_heap_meter_the_live_heap_is_judged_not_resident_memory() {
+        // Resident memory rises (+8 %, as above) over a flat live heap: the
+        // allocator's pages, not the program's.
+        let with_heap = |rss_leak: u64, heap_leak: u64| {
+            let mut v = series(rss_leak, |_| 7);
+            for (i, p) in v.iter_mut().enumerate() {
+                p.live_min_kb = Some(10_000 + heap_leak * i as u64);
+            }
+            summarise(&v, 0.02).expect("summary")
+        };
+        let s = with_heap(100, 0);
+        assert!(s.flat && s.growth > 0.05, "{s:?}");
+        assert_eq!(s.live_growth, Some(0.0));
+        // 20 KiB a second over a 10 MiB heap: +5 % across the window, with
+        // resident memory flat.
+        let s = with_heap(0, 20);
+        assert!(!s.flat && s.growth == 0.0, "{s:?}");
+        let g = s.live_growth.expect("measured");
+        // The window is samples 30-59, its quarters 7 samples: floors at
+        // samples 30 and 53, 10 600 and 11 060 KiB.
+        assert!((g - (11_060.0 / 10_600.0 - 1.0)).abs() < 1e-12, "{g}");
+        // One sample without the meter: the heap is not judged.
+        let mut v = series(100, |_| 7);
+        v[40].live_min_kb = Some(1);
+        let s = summarise(&v, 0.02).expect("summary");
+        assert!(s.live_growth.is_none() && !s.flat, "{s:?}");
     }
 
     #[test]

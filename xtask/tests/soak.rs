@@ -5,6 +5,10 @@
 
 use std::sync::atomic::AtomicBool;
 
+// The live heap is what the soak judges: this allocator keeps it.
+#[global_allocator]
+static A: testkit::Counting = testkit::Counting;
+
 use xtask::soak::{soak, Sample, SoakArgs};
 
 #[test]
@@ -22,7 +26,7 @@ fn two_minutes_over_every_dataset_hold_memory_and_descriptors_flat() {
         out: out.clone(),
         leak_kb_per_episode: 0,
     };
-    let s = soak(&a, &AtomicBool::new(false)).expect("soak");
+    let s = soak(&a, &AtomicBool::new(false), Some(testkit::live_bytes)).expect("soak");
     eprintln!("{s:?}");
     // Six datasets x three agents a cycle: at least two whole cycles.
     assert!(s.episodes >= 36, "{s:?}");

@@ -2,6 +2,10 @@
 
 use std::sync::atomic::AtomicBool;
 
+// The live heap is what the soak judges: this allocator keeps it.
+#[global_allocator]
+static A: testkit::Counting = testkit::Counting;
+
 use xtask::soak::{soak, SoakArgs};
 
 #[test]
@@ -19,7 +23,7 @@ fn a_leak_of_a_few_mebibytes_an_episode_fails_the_soak() {
         out: out.clone(),
         leak_kb_per_episode: 4096,
     };
-    let s = soak(&a, &AtomicBool::new(false)).expect("soak");
-    assert!(!s.flat && s.growth > 0.1, "{s:?}");
+    let s = soak(&a, &AtomicBool::new(false), Some(testkit::live_bytes)).expect("soak");
+    assert!(!s.flat && s.live_growth.is_some_and(|g| g > 0.1), "{s:?}");
     let _ = std::fs::remove_dir_all(&out);
 }

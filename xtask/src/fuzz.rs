@@ -17,6 +17,8 @@
 use std::io::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -25,6 +27,7 @@ use sim::procgen::SplitMix64;
 use sim::LoadOptions;
 
 use crate::fuzz_gen::NUMBERS;
+use crate::progress::Progress;
 use crate::workspace_root;
 
 /// The loaders, by name.
@@ -369,18 +372,40 @@ fn scratch_dir() -> PathBuf {
 /// Reads the bytes the calling thread has asked the allocator for so far.
 pub type AllocMeter = fn() -> u64;
 
+/// How one loader is fuzzed.
+pub struct FuzzRun<'a> {
+    /// Inputs in all.
+    pub iterations: u64,
+    /// Seed of the mutations.
+    pub seed: u64,
+    /// Workers sharing the inputs (at least one).
+    pub jobs: usize,
+    /// An input slower than this (twice) is a finding.
+    pub time_limit: Duration,
+    /// Folder for the findings' inputs.
+    pub out: &'a Path,
+    /// A meter of the calling thread's allocations and a cap in bytes:
+    /// an input that asks for more than the cap is a finding (where the
+    /// caller can count allocations).
+    pub allocated: Option<(AllocMeter, u64)>,
+    /// Set, the workers stop after the input under way (the report has
+    /// what ran).
+    pub stop: &'a AtomicBool,
+    /// Inputs done so far, over all workers (for a progress display).
+    pub done: &'a AtomicU64,
+}
+
 /// Worker `w`'s share of a run: its own input stream (worker 0's is a
 /// one-worker run's) and scratch folder. Panics are caught; the caller
 /// silences the panic hook.
-fn worker(
-    target: &str,
-    iterations: u64,
-    seed: u64,
-    w: usize,
-    time_limit: Duration,
-    out: &Path,
-    allocated: Option<(AllocMeter, u64)>,
-) -> Result<FuzzReport> {
+fn worker(target: &str, run: &FuzzRun, iterations: u64, w: usize) -> Result<FuzzReport> {
+    let FuzzRun {
+        seed,
+        time_limit,
+        out,
+        allocated,
+        ..
+    } = *run;
     let (seeds, text) = seeds(target)?;
     let dir = scratch_dir().join(format!("lexo-fuzz-{target}-{}-{w}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
@@ -406,6 +431,9 @@ fn worker(
     };
     let mut raw = vec![0u8; 8192];
     for _ in 0..iterations {
+        if run.stop.load(Ordering::Relaxed) {
+            break;
+        }
         let built = if below(&mut rng, 2) == 0 {
             for b in raw.chunks_mut(8) {
                 b.copy_from_slice(&rng.next_u64().to_le_bytes());
@@ -442,6 +470,7 @@ fn worker(
             dt = dt.min(t.elapsed());
         }
         r.inputs += 1;
+        run.done.fetch_add(1, Ordering::Relaxed);
         r.slowest = r.slowest.max(dt.as_secs_f64());
         match res {
             Ok(Ok(())) => r.accepted += 1,
@@ -471,24 +500,14 @@ fn worker(
     Ok(r)
 }
 
-/// Runs `iterations` inputs through `target`'s loader, shared by `jobs`
-/// workers (the first ones take one more each where they do not divide),
-/// and sums their reports. `allocated` (a meter of the calling thread's
-/// allocations and a cap in bytes) makes an input that asks for more than
-/// the cap a finding, where the caller can count allocations.
+/// Runs `run.iterations` inputs through `target`'s loader, shared by
+/// `run.jobs` workers (the first ones take one more each where they do not
+/// divide), and sums their reports.
 ///
 /// # Errors
 /// An unknown target or unreadable seeds.
-pub fn fuzz(
-    target: &str,
-    iterations: u64,
-    seed: u64,
-    jobs: usize,
-    time_limit: Duration,
-    out: &Path,
-    allocated: Option<(AllocMeter, u64)>,
-) -> Result<FuzzReport> {
-    let jobs = jobs.max(1);
+pub fn fuzz(target: &str, run: &FuzzRun) -> Result<FuzzReport> {
+    let (iterations, jobs) = (run.iterations, run.jobs.max(1));
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
     let reports: Vec<Result<FuzzReport>> = std::thread::scope(|s| {
@@ -496,7 +515,7 @@ pub fn fuzz(
             .map(|w| {
                 let share =
                     iterations / jobs as u64 + u64::from((w as u64) < iterations % jobs as u64);
-                s.spawn(move || worker(target, share, seed, w, time_limit, out, allocated))
+                s.spawn(move || worker(target, run, share, w))
             })
             .collect();
         handles
@@ -542,6 +561,11 @@ pub fn run(a: &FuzzArgs, meter: AllocMeter) -> Result<()> {
     } else {
         workspace_root().join(&a.out)
     };
+    let stop = Arc::new(AtomicBool::new(false));
+    {
+        let stop = stop.clone();
+        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
+    }
     let mut bad = 0;
     println!(
         "| loader | inputs | generated | accepted | refused | panics | over {} s | over {} MiB | slowest s | inputs/s |",
@@ -550,15 +574,29 @@ pub fn run(a: &FuzzArgs, meter: AllocMeter) -> Result<()> {
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for t in targets {
         let t0 = Instant::now();
-        let r = fuzz(
-            t,
-            a.iterations,
-            a.seed,
-            a.jobs,
-            Duration::from_secs_f64(a.time_limit),
-            &out,
-            Some((meter, a.alloc_cap_mib << 20)),
-        )?;
+        let done = AtomicU64::new(0);
+        let run = FuzzRun {
+            iterations: a.iterations,
+            seed: a.seed,
+            jobs: a.jobs,
+            time_limit: Duration::from_secs_f64(a.time_limit),
+            out: &out,
+            allocated: Some((meter, a.alloc_cap_mib << 20)),
+            stop: &stop,
+            done: &done,
+        };
+        let bar = Progress::counting(a.iterations, format!("fuzz {t}"), "inputs", false);
+        let r = std::thread::scope(|s| {
+            let h = s.spawn(|| fuzz(t, &run));
+            while !h.is_finished() {
+                std::thread::sleep(Duration::from_millis(200));
+                bar.set_position(done.load(Ordering::Relaxed));
+            }
+            h.join()
+                .unwrap_or_else(|_| Err(anyhow::anyhow!("the fuzz run panicked")))
+        });
+        bar.finish_and_clear();
+        let r = r?;
         let secs = t0.elapsed().as_secs_f64();
         println!(
             "| {} | {} | {} | {} | {} | {} | {} | {} | {:.3} | {:.0} |",
@@ -580,6 +618,14 @@ pub fn run(a: &FuzzArgs, meter: AllocMeter) -> Result<()> {
             eprintln!("  allocated {b} bytes ({})", f.display());
         }
         bad += r.panics.len() + r.slow.len() + r.over_cap.len();
+        if stop.load(Ordering::SeqCst) {
+            bail!(
+                "interrupted: {} of {} inputs of {t} ran (the row above), {bad} findings, inputs kept in {}",
+                r.inputs,
+                a.iterations,
+                out.display()
+            );
+        }
     }
     if bad > 0 {
         bail!("{bad} findings, inputs kept in {}", out.display());

@@ -18,19 +18,25 @@ fn plain_every() -> Duration {
         .map_or(Duration::from_secs(10), Duration::from_secs_f64)
 }
 
-/// A progress display over `len` episodes.
+/// A progress display over `len` episodes (or other units).
 pub struct Progress {
     bar: ProgressBar,
     /// When the last plain line was printed (`None`: a terminal, or quiet).
     plain: Option<Mutex<Instant>>,
     every: Duration,
     prefix: String,
+    unit: &'static str,
     start: Instant,
 }
 
 impl Progress {
     /// A display of `len` episodes labelled `prefix`.
     pub fn new(len: u64, prefix: String, quiet: bool) -> Progress {
+        Progress::counting(len, prefix, "episodes", quiet)
+    }
+
+    /// A display of `len` `unit`s labelled `prefix`.
+    pub fn counting(len: u64, prefix: String, unit: &'static str, quiet: bool) -> Progress {
         let terminal = std::io::stderr().is_terminal();
         let bar = if quiet || !terminal {
             ProgressBar::hidden()
@@ -39,9 +45,9 @@ impl Progress {
         };
         bar.set_length(len);
         bar.set_style(
-            ProgressStyle::with_template(
-                "{prefix} [{bar:30}] {pos}/{len} episodes, {elapsed} elapsed, ETA {eta} {msg}",
-            )
+            ProgressStyle::with_template(&format!(
+                "{{prefix}} [{{bar:30}}] {{pos}}/{{len}} {unit}, {{elapsed}} elapsed, ETA {{eta}} {{msg}}"
+            ))
             .unwrap_or_else(|_| ProgressStyle::default_bar())
             .progress_chars("=> "),
         );
@@ -52,6 +58,7 @@ impl Progress {
             plain: (!quiet && !terminal).then(|| Mutex::new(now)),
             every: plain_every(),
             prefix,
+            unit,
             start: now,
         }
     }
@@ -66,10 +73,11 @@ impl Progress {
         *last = Instant::now();
         let msg = self.bar.message();
         eprintln!(
-            "{}: {}/{} episodes, {:.0} s elapsed{}{msg}",
+            "{}: {}/{} {}, {:.0} s elapsed{}{msg}",
             self.prefix,
             self.bar.position(),
             self.bar.length().unwrap_or(0),
+            self.unit,
             self.start.elapsed().as_secs_f64(),
             if msg.is_empty() { "" } else { ", " }
         );

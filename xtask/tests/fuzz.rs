@@ -3,7 +3,10 @@
 //! input) fails CI: 20 000 mutated inputs per loader, fixed seeds. The
 //! long run is `cargo xtask fuzz all --iterations 10000000`.
 
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
+
+use xtask::fuzz::FuzzRun;
 
 mod common;
 
@@ -21,17 +24,20 @@ fn fuzz(target: &str) {
         testkit::thread_allocations().1
     }
     // A hang detector, not a speed test: far above any input's time.
-    let r = xtask::fuzz::fuzz(
-        target,
-        INPUTS,
-        1,
-        1,
-        Duration::from_secs(10),
-        &out,
-        Some((bytes, ALLOC_CAP)),
-    )
-    .expect("fuzz run");
+    let done = AtomicU64::new(0);
+    let run = FuzzRun {
+        iterations: INPUTS,
+        seed: 1,
+        jobs: 1,
+        time_limit: Duration::from_secs(10),
+        out: &out,
+        allocated: Some((bytes, ALLOC_CAP)),
+        stop: &AtomicBool::new(false),
+        done: &done,
+    };
+    let r = xtask::fuzz::fuzz(target, &run).expect("fuzz run");
     assert_eq!(r.inputs, INPUTS);
+    assert_eq!(done.into_inner(), INPUTS);
     assert!(
         r.panics.is_empty() && r.over_cap.is_empty() && r.slow.is_empty(),
         "{target}: {} panics ({:?}), {} oversized allocations ({:?}), {} inputs over 10 s",
@@ -138,5 +144,36 @@ fn the_command_holds_inputs_to_the_allocation_cap_over_two_workers() {
     let (ok, table, err) = common::run(&slow);
     assert!(!ok && err.contains("findings"), "{table}\n{err}");
     assert_eq!(cells(&table)[7], "40", "every input is slow: {table}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// A stop (the command's Ctrl-C) ends every worker after the input under
+/// way: the report counts what ran, each input once.
+#[test]
+fn a_stop_ends_the_run_with_the_inputs_that_ran() {
+    let out = testkit::tmp("fuzz-stop");
+    let (stop, done) = (AtomicBool::new(false), AtomicU64::new(0));
+    let run = FuzzRun {
+        iterations: 1_000_000,
+        seed: 2,
+        jobs: 2,
+        time_limit: Duration::from_secs(10),
+        out: &out,
+        allocated: None,
+        stop: &stop,
+        done: &done,
+    };
+    let r = std::thread::scope(|s| {
+        let h = s.spawn(|| xtask::fuzz::fuzz("toml", &run));
+        while done.load(Ordering::Relaxed) < 200 && !h.is_finished() {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        stop.store(true, Ordering::Relaxed);
+        h.join().expect("no panic")
+    })
+    .expect("fuzz run");
+    assert!((200..1_000_000).contains(&r.inputs), "{r:?}");
+    assert_eq!(r.inputs, done.load(Ordering::Relaxed));
+    assert_eq!(r.accepted + r.refused + r.panics.len() as u64, r.inputs);
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -506,7 +506,12 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
         let (top, bottom) = root.split_vertically(400);
         let minutes = |t: f64| t / 60.0;
         let xmax = minutes(s.seconds).max(1e-3);
-        let rss_max = samples.iter().map(|s| s.rss_max_kb).max().unwrap_or(1) as f64 / 1024.0;
+        let rss_max = samples
+            .iter()
+            .map(|s| s.rss_max_kb.max(s.live_min_kb.unwrap_or(0)))
+            .max()
+            .unwrap_or(1) as f64
+            / 1024.0;
         let mut c = ChartBuilder::on(&top)
             .caption(
                 format!(
@@ -522,7 +527,7 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
             .build_cartesian_2d(0.0..xmax, 0.0..rss_max * 1.1)
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;
         c.configure_mesh()
-            .y_desc("RSS, MiB")
+            .y_desc("MiB")
             .label_style(("sans-serif", 14))
             .draw()
             .map_err(|e| anyhow::anyhow!("{e:?}"))?;

@@ -453,7 +453,7 @@ fn obj(u: &mut Unstructured<'_>) -> Result<String> {
                     });
                 }
             }
-            8 => s.push_str(*u.choose(&[
+            8 => s.push_str(u.choose(&[
                 "usemtl wall",
                 "usemtl nothing",
                 "mtllib box.mtl",

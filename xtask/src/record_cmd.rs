@@ -185,7 +185,9 @@ fn load_scene(a: &RecordArgs) -> Result<Arc<SceneAsset>> {
     )?))
 }
 
-/// Who acts in the recorded episode.
+/// Who acts in the recorded episode (one a run: the size difference costs
+/// nothing).
+#[allow(clippy::large_enum_variant)]
 enum Actor {
     Frontier(Box<FrontierAgent>),
     Learned(Box<PolicyAgent>, PolicyState),

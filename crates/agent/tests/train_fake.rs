@@ -543,7 +543,7 @@ fn rewrite_run(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Value)) -> Vec<u
     edit(&mut run);
     header["__metadata__"]["lexo.run"] = run.to_string().into();
     let mut h = serde_json::to_vec(&header).expect("header");
-    while h.len() % 8 != 0 {
+    while !h.len().is_multiple_of(8) {
         h.push(b' ');
     }
     let mut out = (h.len() as u64).to_le_bytes().to_vec();

@@ -546,7 +546,7 @@ fn inside_row(poly: &[[f64; 2]], z: f64, xs: &[f64], crossings: &mut Vec<f64>, o
     // `left`: crossings at or left of x (x < crossing fails for them).
     let mut left = 0;
     for (o, &x) in out.iter_mut().zip(xs) {
-        while left < crossings.len() && !(x < crossings[left]) {
+        while left < crossings.len() && crossings[left] <= x {
             left += 1;
         }
         *o = (crossings.len() - left) % 2 == 1;

@@ -163,6 +163,7 @@ pub fn read_checkpoint_meta(bytes: &[u8]) -> Result<CheckpointMeta, TrainError> 
 ///
 /// # Errors
 /// Serialisation failed.
+#[allow(clippy::too_many_arguments)] // the checkpoint's parts, each once
 pub(crate) fn write(
     store: &ParamStore,
     opt: &Adam,

@@ -498,3 +498,42 @@ fn the_known_area_reward_counts_obstacles_too() {
     assert!(known.iter().all(|&r| r >= 0.0));
     assert!(sum(&known) <= k.known_cells as f64 / k.explorable_cells as f64 + 1e-9);
 }
+
+/// The macro-actions a runner makes of navigation samples at `points`
+/// (one each, until 400 steps), from the same start.
+fn navigation_macros(mut runner: agent::oc::OptionRunner, points: &[[f32; 2]]) -> Vec<MacroAction> {
+    use agent::oc::NAVIGATE;
+    let mut env = two_rooms(400);
+    env.reset(&at(&env, 64, 30, 0.0)).expect("reset");
+    let mut out = Vec::new();
+    for a in points {
+        if env.done() {
+            break;
+        }
+        out.push(runner.run(&mut env, NAVIGATE, a, |_, _| {}).action);
+    }
+    out
+}
+
+/// `goals = "anywhere"` gives `full` the navigation of `arbitrary`: the
+/// same samples become the same macro-actions, goal for goal, and not the
+/// frontier goals `full` takes by default.
+#[test]
+fn full_with_goals_anywhere_navigates_as_arbitrary_does() {
+    use agent::oc::{Goals, Method, OptionRunner, Snap};
+    let points = spread_points(60);
+    let runner = |m: Method, g: Goals| {
+        OptionRunner::new(m, &MacroConfig::default(), Snap::Reachable, 1.0).with_goals(g)
+    };
+    let arbitrary = navigation_macros(runner(Method::Arbitrary, Goals::Frontier), &points);
+    let anywhere = navigation_macros(runner(Method::Full, Goals::Anywhere), &points);
+    let frontier = navigation_macros(runner(Method::Full, Goals::Frontier), &points);
+    assert!(arbitrary.len() > 5, "{arbitrary:?}");
+    assert_eq!(anywhere, arbitrary);
+    assert_ne!(frontier, arbitrary);
+    assert!(
+        !runner(Method::Full, Goals::Anywhere)
+            .macro_config()
+            .stop_when_explored
+    );
+}

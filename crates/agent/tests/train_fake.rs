@@ -373,6 +373,14 @@ fn a_checkpoint_evaluates_with_the_macro_settings_it_was_trained_with() {
         .expect("policy");
     assert_eq!(policy.macros, cfg.macros);
     assert!(longest(&t) <= 3);
+    // Where goals lie goes into the checkpoint and back out.
+    assert_eq!(policy.goals, agent::oc::Goals::Frontier);
+    let mut cfg = config();
+    cfg.goals = agent::oc::Goals::Anywhere;
+    let t = Trainer::new(cfg, Method::Full, vec![env(), env()]).expect("trainer");
+    let policy = agent::oc::PolicyAgent::from_checkpoint(&t.checkpoint().expect("checkpoint"))
+        .expect("policy");
+    assert_eq!(policy.goals, agent::oc::Goals::Anywhere);
 }
 
 #[test]
@@ -385,7 +393,9 @@ fn configurations_from_before_the_macro_table_keep_the_frontier_seen_stop() {
     let o = v.as_object_mut().expect("object");
     o.remove("macros");
     o.remove("snap");
+    o.remove("goals");
     let old: TrainConfig = serde_json::from_value(v).expect("old config");
+    assert_eq!(old.goals, agent::oc::Goals::Frontier);
     assert_eq!(old.macros, agent::MacroConfig::default());
     assert!(old.macros.stop_when_explored);
     assert_eq!(old.snap, agent::oc::Snap::Cell);

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::EnvConfig;
 use crate::macros::MacroConfig;
 use crate::oc::act::EpsilonSchedule;
-use crate::oc::method::{Method, Snap};
+use crate::oc::method::{Goals, Method, Snap};
 use crate::oc::net::NetConfig;
 
 /// Every training parameter, with the reference defaults (see the
@@ -100,6 +100,12 @@ pub struct TrainConfig {
     /// How a navigation goal is snapped to the frontier (`cell`, the
     /// default, or `reachable`; the presets use [`Method::default_snap`]).
     pub snap: Snap,
+    /// Where a navigation's goal may lie (`frontier`, the default and the
+    /// paper's, or `anywhere`); `arbitrary`'s goals are anywhere whatever
+    /// this says. Checkpoints written before the key existed have
+    /// `frontier`.
+    #[serde(default)]
+    pub goals: Goals,
     /// The macro-actions (navigation step cap, arrival, stall and
     /// "frontier seen" stops); evaluation of the trained policy uses the
     /// same. By default navigations do not stop when the frontier near
@@ -147,6 +153,7 @@ impl Default for TrainConfig {
             checkpoint_every: 5,
             net: NetConfig::default(),
             snap: Snap::Cell,
+            goals: Goals::Frontier,
             macros: MacroConfig {
                 stop_when_explored: false,
                 ..MacroConfig::default()

@@ -12,7 +12,7 @@ use crate::macros::{MacroAction, MacroConfig};
 use crate::oc::act::{sample_categorical, LOOK};
 use crate::oc::checkpoint::read_checkpoint_meta;
 use crate::oc::error::TrainError;
-use crate::oc::method::{Acting, Method, Snap, ATOMIC};
+use crate::oc::method::{Acting, Goals, Method, Snap, ATOMIC};
 use crate::oc::net::OptionCriticNet;
 use crate::oc::options::OptionRunner;
 use crate::oc::policy::{
@@ -53,6 +53,8 @@ pub struct PolicyAgent {
     pub macros: MacroConfig,
     /// The goal snapping it was trained with.
     pub snap: Snap,
+    /// Where its navigation goals lie, as in training.
+    pub goals: Goals,
     /// The environment it was trained in (its `max_steps` is the default:
     /// the evaluation sets the budget).
     pub env: EnvConfig,
@@ -74,6 +76,7 @@ impl Clone for PolicyAgent {
             method: self.method,
             macros: self.macros,
             snap: self.snap,
+            goals: self.goals,
             env: self.env,
             net: self.net.clone(),
             store: self.store.clone(),
@@ -107,6 +110,7 @@ impl PolicyAgent {
             method: meta.method,
             macros: meta.config.macros,
             snap: meta.config.snap,
+            goals: meta.config.goals,
             env: meta.config.env,
             net,
             store,
@@ -155,7 +159,8 @@ impl PolicyAgent {
         PolicyState {
             rng: Rng::new(seed),
             option: None,
-            runner: OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at),
+            runner: OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at)
+                .with_goals(self.goals),
         }
     }
 

@@ -136,6 +136,21 @@ impl Method {
     }
 }
 
+/// Where a navigation's goal may lie.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Goals {
+    /// On the frontier: the sampled point snapped to a frontier cell
+    /// ([`Snap`]), the paper's "navigate to a frontier".
+    #[default]
+    Frontier,
+    /// Anywhere: the sampled point itself (or, with [`Snap::Reachable`],
+    /// the reachable cell nearest to it), driven to until arrival, as
+    /// [`Method::Arbitrary`] always does. With it, [`Method::Full`] is the
+    /// option-critic over `arbitrary`'s navigation.
+    Anywhere,
+}
+
 /// How the navigation option turns its sampled point on the map into a
 /// goal.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -41,7 +41,7 @@ pub use loss::{
     squashed_log_prob, squashed_log_prob_of, termination_coefs, termination_loss, value_loss,
     value_targets, Transition,
 };
-pub use method::{Acting, Method, Snap, ATOMIC};
+pub use method::{Acting, Goals, Method, Snap, ATOMIC};
 pub use net::{AtomicOut, NetConfig, NetOut, OptionCriticNet, ATOMIC_ACTIONS};
 pub use options::{OptionOutcome, OptionRunner};
 pub use policy::PolicyEnv;

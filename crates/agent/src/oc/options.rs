@@ -6,7 +6,7 @@ use crate::env::{Env, StepResult};
 use crate::frontier::{ChooserConfig, FrontierDriver};
 use crate::macros::{MacroAction, MacroConfig, MacroOutcome, MacroStatus};
 use crate::oc::act::{goal_cell, look_angle, snap_to_frontier, LOOK};
-use crate::oc::method::{Method, Snap};
+use crate::oc::method::{Goals, Method, Snap};
 
 /// What an option did: the macro-action it asked for and how that went,
 /// and what the decision ran after it: the one-step turn charged when it
@@ -37,7 +37,8 @@ impl OptionOutcome {
 /// Runs the options' macro-actions on one environment; keeps the planner's
 /// and the frontier search's buffers between calls.
 pub struct OptionRunner {
-    method: Method,
+    /// Goals anywhere ([`Goals::Anywhere`]; always for `arbitrary`).
+    anywhere: bool,
     snap: Snap,
     look_full_at: f32,
     driver: FrontierDriver,
@@ -55,11 +56,23 @@ impl OptionRunner {
         look_full_at: f32,
     ) -> OptionRunner {
         OptionRunner {
-            method,
+            anywhere: method == Method::Arbitrary,
             snap,
             look_full_at,
             driver: FrontierDriver::new(method.macro_config(macros), ChooserConfig::default()),
         }
+    }
+
+    /// The same runner with navigation goals where `goals` says
+    /// (`arbitrary`'s stay anywhere). Goals anywhere are driven to until
+    /// arrival: "the frontier near the goal was seen" would end a
+    /// navigation to a point in the open after one step.
+    pub fn with_goals(mut self, goals: Goals) -> OptionRunner {
+        self.anywhere |= goals == Goals::Anywhere;
+        if self.anywhere {
+            self.driver.runner.config.stop_when_explored = false;
+        }
+        self
     }
 
     /// The macro-action settings it runs with.
@@ -168,7 +181,7 @@ impl OptionRunner {
         }
         let n = env.map().config().size;
         let target = goal_cell([a[0], a[1]], n, n);
-        if self.method == Method::Arbitrary && self.snap == Snap::Cell {
+        if self.anywhere && self.snap == Snap::Cell {
             let m = MacroAction::Navigate { goal: target };
             return (m, self.driver.runner.run(env, m, on_step));
         }
@@ -182,7 +195,7 @@ impl OptionRunner {
         let pose = env.pose();
         let (r, c) = g.cell_of(pose.x, pose.z);
         let agent = g.contains(r, c).then_some((r as usize, c as usize));
-        if self.method == Method::Arbitrary {
+        if self.anywhere {
             let found = agent.and_then(|agent| {
                 self.driver.choose(env.map(), |ch, map, c| {
                     ch.reachable_nearest_to(map, agent, target, c)

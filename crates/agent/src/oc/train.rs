@@ -354,7 +354,8 @@ impl<E: PolicyEnv> Trainer<E> {
                     &config.macros,
                     config.snap,
                     config.net.look_full_at,
-                ),
+                )
+                .with_goals(config.goals),
                 option: None,
                 episode: 0,
                 log: Vec::new(),

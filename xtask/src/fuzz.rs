@@ -18,7 +18,6 @@ use std::io::Write as _;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -561,11 +560,7 @@ pub fn run(a: &FuzzArgs, meter: AllocMeter) -> Result<()> {
     } else {
         workspace_root().join(&a.out)
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
-    }
+    let stop = crate::stop_on_ctrl_c();
     let mut bad = 0;
     println!(
         "| loader | inputs | generated | accepted | refused | panics | over {} s | over {} MiB | slowest s | inputs/s |",

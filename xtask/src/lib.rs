@@ -30,6 +30,7 @@ pub mod train_cmd;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use agent::EnvConfig;
@@ -43,6 +44,17 @@ pub fn workspace_root() -> PathBuf {
         .parent()
         .expect("xtask lives in the workspace")
         .to_path_buf()
+}
+
+/// A flag that Ctrl-C sets, for a long command to stop at its next safe
+/// point. Only one handler can be installed in a process (tests run
+/// commands more than once): after the first, Ctrl-C just kills, and the
+/// flag stays unset.
+pub fn stop_on_ctrl_c() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let _ = ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst));
+    stop
 }
 
 /// Writes `bytes` to `path` atomically: to a temporary file beside it, synced,

@@ -15,7 +15,7 @@
 use std::collections::BTreeMap;
 use std::io::BufWriter;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use agent::oc::{PolicyAgent, PolicyState};
@@ -308,13 +308,8 @@ pub fn run(a: &RecordArgs) -> Result<()> {
         channels,
         seq: 0,
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        // A second handler cannot be installed (tests call run twice); then
-        // Ctrl-C just kills, and the per-step chunks keep the file readable.
-        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
-    }
+    // Where Ctrl-C just kills, the per-step chunks keep the file readable.
+    let stop = crate::stop_on_ctrl_c();
     let b64 = base64::engine::general_purpose::STANDARD;
     let mut path: Vec<Value> = Vec::new();
     let mut error: Option<anyhow::Error> = None;

@@ -599,11 +599,7 @@ fn plot(path: &Path, samples: &[Sample], s: &Summary) -> Result<()> {
 
 /// Runs the command: Ctrl-C ends the soak early with its summary.
 pub fn run(a: &SoakArgs, live: Option<fn() -> u64>) -> Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let stop = stop.clone();
-        let _ = ctrlc::set_handler(move || stop.store(true, Ordering::SeqCst));
-    }
+    let stop = crate::stop_on_ctrl_c();
     let s = soak(a, &stop, live)?;
     let heap = match (s.live_start_kb, s.live_end_kb, s.live_growth) {
         (Some(a), Some(b), Some(g)) => format!(

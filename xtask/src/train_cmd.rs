@@ -16,7 +16,6 @@
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -290,11 +289,7 @@ fn run_rank(a: &TrainArgs, session: Option<&crate::distributed::Session>) -> Res
     };
     t.start(&episode)?;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    {
-        let s = stop.clone();
-        let _ = ctrlc::set_handler(move || s.store(true, Ordering::SeqCst));
-    }
+    let stop = crate::stop_on_ctrl_c();
     let bar = crate::progress::Progress::new(
         cfg.episodes,
         if ranks > 1 {

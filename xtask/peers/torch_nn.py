@@ -9,15 +9,27 @@ medians. Optional: the project itself never needs Python.
     pip install torch torchvision
     MALLOC_MMAP_THRESHOLD_=33554432 python xtask/peers/torch_nn.py > target/bench/torch_nn.jsonl
 
+LEXO_BENCH_NN_ONLY=NAME keeps the cases whose name contains NAME, as it
+does for `cargo xtask bench nn`.
+
 ResNet18 = torchvision resnet18(weights=None); "fwd" = eval mode under
 no_grad; "train" = train-mode forward, backward of the mean output and an
 Adam step. Map encoder = 7 x (conv 3x3 s2 p1, batch norm, ReLU), channels
 5-32-64-128-128-256-256-256, Linear(4096, 256), ReLU, Linear(256, 256);
 "fwd_bwd" = train-mode forward and backward of the mean output; the
 map encoder's convolutions are also timed one by one (batch 1).
+Option-critic = `agent::oc::OptionCriticNet` at its defaults with ResNet18
+trained (`net.rgb_trainable = true`): the map encoder at 128 (Linear(256,
+256) after the convolutions), ResNet18 without its fc (512 features) at
+64 or 128 px, the trunk Linear(256 + 512 + 3, 256) + ReLU over the
+concatenated features and the agent's state, and the heads (values 2,
+terminations 2 through a sigmoid, goal mean 2, angle mean 1); its "train"
+is a PPO update's step on 32 states: eval-mode batch norm (PPO runs on the
+rollout's statistics), backward of the heads' mean output, an Adam step.
 """
 
 import json
+import os
 import sys
 import time
 
@@ -34,6 +46,37 @@ def map_encoder():
     return torch.nn.Sequential(*layers)
 
 
+class OptionCritic(torch.nn.Module):
+    def __init__(self):
+        super().__init__()
+        layers, cin = [], 5
+        for cout in [32, 64, 128, 128, 256, 256, 256]:
+            layers += [torch.nn.Conv2d(cin, cout, 3, 2, 1), torch.nn.BatchNorm2d(cout), torch.nn.ReLU()]
+            cin = cout
+        layers += [torch.nn.Flatten(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256)]
+        self.map = torch.nn.Sequential(*layers)
+        self.rgb = torchvision.models.resnet18(weights=None)
+        self.rgb.fc = torch.nn.Identity()
+        self.trunk = torch.nn.Linear(256 + 512 + 3, 256)
+        self.value = torch.nn.Linear(256, 2)
+        self.beta = torch.nn.Linear(256, 2)
+        self.nav_mean = torch.nn.Linear(256, 2)
+        self.look_mean = torch.nn.Linear(256, 1)
+
+    def forward(self, inputs):
+        maps, rgb, state = inputs
+        t = torch.relu(self.trunk(torch.cat([self.map(maps), self.rgb(rgb), state], 1)))
+        return torch.cat([self.value(t), torch.sigmoid(self.beta(t)), self.nav_mean(t), self.look_mean(t)], 1)
+
+
+def oc_inputs(batch, rgb_side):
+    maps = (torch.rand(batch, 5, 128, 128) < 0.3).float()
+    rgb = torch.rand(batch, 3, rgb_side, rgb_side)
+    yaw = torch.rand(batch) * 6.283185307179586
+    state = torch.stack([torch.cos(yaw), torch.sin(yaw), torch.rand(batch)], 1)
+    return (maps, rgb, state)
+
+
 def time_ms(f, quick):
     samples, min_time = (2, 0.05) if quick else (5, 2.0)
     f()
@@ -48,7 +91,11 @@ def time_ms(f, quick):
     return {"median": median, "min": out[0], "max": out[-1]}
 
 
-def case(name, model, x, threads, adam, quick):
+def case(name, model, x, threads, adam, quick, train_mode=True):
+    # As `cargo xtask bench nn`: LEXO_BENCH_NN_ONLY keeps the cases whose
+    # name contains it.
+    if os.environ.get("LEXO_BENCH_NN_ONLY", "") not in name:
+        return
     model.eval()
 
     def fwd():
@@ -58,7 +105,7 @@ def case(name, model, x, threads, adam, quick):
     opt = torch.optim.Adam(model.parameters()) if adam else None
 
     def train():
-        model.train()
+        model.train(train_mode)
         for p in model.parameters():
             p.grad = None
         model(x).mean().backward()
@@ -90,6 +137,9 @@ def main():
             x = torch.rand(1, cin, side, side)
             case(f"map_conv{k}_{cin}x{cout}_{side}", conv, x, threads, False, quick)
             cin, side = cout, (side + 1) // 2
+        for rgb_side in [64, 128]:
+            net = OptionCritic()
+            case(f"oc_rgb_trainable_{rgb_side}_b32", net, oc_inputs(32, rgb_side), threads, True, quick, False)
 
 
 if __name__ == "__main__":

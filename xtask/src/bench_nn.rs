@@ -1,10 +1,12 @@
 //! `cargo xtask bench nn`: ResNet18 and the map encoder, forward and
-//! training step, beside PyTorch's CPU figures on this kind of machine.
+//! training step, and the option-critic network's PPO step with ResNet18
+//! trained, beside PyTorch's CPU figures on this kind of machine.
 
 use std::collections::HashMap;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use agent::oc::{NetConfig, OptionCriticNet};
 use anyhow::{Context, Result};
 use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
@@ -104,6 +106,17 @@ enum Net {
     Resnet(ResNet18),
     Map(MapEncoder),
     Conv(Conv2d),
+    /// The option-critic network with a trainable ResNet18, as PPO trains
+    /// it (`net.rgb_trainable = true`): the input is the states' maps.
+    Oc(Box<OcCase>),
+}
+
+/// The option-critic case's other inputs: the states' RGB images and
+/// agent states.
+struct OcCase {
+    net: OptionCriticNet,
+    rgb: Tensor,
+    state: Tensor,
 }
 
 impl Net {
@@ -112,13 +125,57 @@ impl Net {
             Net::Resnet(m) => m.forward(g, x)?,
             Net::Map(m) => m.forward(g, x)?,
             Net::Conv(m) => m.forward(g, x)?,
+            Net::Oc(c) => {
+                let rgb = g.input_from(&c.rgb);
+                let features = c.net.rgb_features(g, rgb)?;
+                let state = g.input_from(&c.state);
+                let o = c.net.forward(g, x, Some(features), Some(state))?;
+                g.concat(&[o.values, o.betas, o.nav_mean, o.look_mean])?
+            }
         })
+    }
+
+    /// Whether the training step runs batch norm in train mode. PPO's
+    /// updates run the option-critic in eval mode (statistics of the
+    /// rollout's states, `norm_stats = "rollout"`), so its case does too.
+    fn train_mode(&self) -> bool {
+        !matches!(self, Net::Oc(_))
     }
 }
 
+/// A batch of `batch` rollout-like states for the option-critic case:
+/// maps of 0 / 1 cells, RGB in [0, 1], and (cos, sin, time left).
+fn oc_case(config: NetConfig, batch: usize, rng: &mut Rng) -> Result<(OcCase, Tensor, ParamStore)> {
+    let mut store = ParamStore::new();
+    let net = OptionCriticNet::new(&mut store, config, rng)?;
+    let side = config.map_input;
+    let maps = Tensor::new(
+        &[batch, 5, side, side],
+        (0..batch * 5 * side * side)
+            .map(|_| f32::from(u8::from(rng.uniform() < 0.3)))
+            .collect(),
+    )?;
+    let s = config.rgb_input;
+    let rgb = Tensor::new(
+        &[batch, 3, s, s],
+        (0..batch * 3 * s * s).map(|_| rng.uniform()).collect(),
+    )?;
+    let state = Tensor::new(
+        &[batch, 3],
+        (0..batch)
+            .flat_map(|_| {
+                let yaw = rng.uniform() * std::f32::consts::TAU;
+                [yaw.cos(), yaw.sin(), rng.uniform()]
+            })
+            .collect(),
+    )?;
+    Ok((OcCase { net, rgb, state }, maps, store))
+}
+
 /// One case: forward without a tape (eval), and a training step (train
-/// mode forward, backward of the mean output, and for ResNet an Adam step;
-/// the map encoder's peer figure is forward + backward only).
+/// mode forward, except the option-critic's, backward of the mean output,
+/// and for ResNet and the option-critic an Adam step; the map encoder's
+/// peer figure is forward + backward only).
 #[allow(clippy::too_many_arguments)]
 fn bench_case(
     name: &str,
@@ -157,7 +214,7 @@ fn bench_case(
             grads.zero();
             let updates = {
                 let mut g = Graph::new(store, ws.take().unwrap_or_default());
-                g.set_train(true);
+                g.set_train(net.train_mode());
                 let xv = g.input_from(x);
                 let y = net.forward(&mut g, xv)?;
                 let l = g.mean(y);
@@ -284,6 +341,25 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
             }
             cin = cout;
             side = side.div_ceil(2);
+        }
+        // A PPO update's step with ResNet18 trained (`net.rgb_trainable`):
+        // the whole option-critic network on a minibatch of 32 states,
+        // backward of the mean of its heads' outputs, an Adam step.
+        for rgb_side in [64usize, 128] {
+            let name = format!("oc_rgb_trainable_{rgb_side}_b32");
+            if !wanted(&name) {
+                continue;
+            }
+            let config = NetConfig {
+                rgb_trainable: true,
+                rgb_input: rgb_side,
+                ..NetConfig::default()
+            };
+            let (case, maps, mut store) = oc_case(config, 32, &mut rng)?;
+            let net = Net::Oc(Box::new(case));
+            bench_case(
+                &name, &net, &mut store, &maps, threads, true, quick, peers, &mut out,
+            )?;
         }
     }
     nn::set_threads(1);

@@ -37,24 +37,22 @@ import torch
 import torchvision
 
 
-def map_encoder():
+def map_encoder(side=512):
+    """The map encoder for `side` x `side` maps: seven stride-2 convolutions
+    leave 256 channels of (side / 128)^2 cells."""
     layers, cin = [], 5
     for cout in [32, 64, 128, 128, 256, 256, 256]:
         layers += [torch.nn.Conv2d(cin, cout, 3, 2, 1), torch.nn.BatchNorm2d(cout), torch.nn.ReLU()]
         cin = cout
-    layers += [torch.nn.Flatten(), torch.nn.Linear(4096, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256)]
+    flat = 256 * (side // 128) ** 2
+    layers += [torch.nn.Flatten(), torch.nn.Linear(flat, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256)]
     return torch.nn.Sequential(*layers)
 
 
 class OptionCritic(torch.nn.Module):
     def __init__(self):
         super().__init__()
-        layers, cin = [], 5
-        for cout in [32, 64, 128, 128, 256, 256, 256]:
-            layers += [torch.nn.Conv2d(cin, cout, 3, 2, 1), torch.nn.BatchNorm2d(cout), torch.nn.ReLU()]
-            cin = cout
-        layers += [torch.nn.Flatten(), torch.nn.Linear(256, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256)]
-        self.map = torch.nn.Sequential(*layers)
+        self.map = map_encoder(128)
         self.rgb = torchvision.models.resnet18(weights=None)
         self.rgb.fc = torch.nn.Identity()
         self.trunk = torch.nn.Linear(256 + 512 + 3, 256)

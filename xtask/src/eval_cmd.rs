@@ -9,7 +9,7 @@
 use std::path::{Path, PathBuf};
 
 use agent::protocol::{self, run_episode, EvalAgent, Results};
-use agent::{EnvConfig, EpisodeRecord};
+use agent::{EnvConfig, EpisodeRecord, MacroConfig};
 use anyhow::{bail, Context, Result};
 use rayon::prelude::*;
 use serde::Deserialize;
@@ -92,14 +92,23 @@ pub struct EvalArgs {
     /// `NAME-epsE` in the results.
     #[arg(long, default_value_t = 0.0)]
     pub epsilon: f32,
+    /// A diagnostic for policies with goals anywhere: after K navigations
+    /// in a row that gained no coverage, the next goal goes to the
+    /// reachable frontier nearest it, until one gains again (0 = never,
+    /// the trained behaviour); labels the method `NAME-snapK`.
+    #[arg(long, default_value_t = 0)]
+    pub stall_snap: u32,
     /// Also write the table and figures (`cargo xtask report DIR`) when done.
     #[arg(long)]
     pub report: bool,
     /// A TOML file whose `[env]` table (as in a training config; see
     /// `cargo xtask train --print-config`) sets the environment: map,
-    /// sensors, action sizes. Overrides a checkpoint's own environment;
-    /// the file's other tables are ignored, so a training config will do
-    /// (one without `[env]` means the defaults).
+    /// sensors, action sizes. Overrides a checkpoint's own environment.
+    /// For a scripted agent, its `[macros]` table sets the macro-actions
+    /// (e.g. `stop_when_explored = false`: a navigation goes on to its goal
+    /// when the frontier there has been seen); a trained policy keeps its
+    /// own. The file's other tables are ignored, so a training config will
+    /// do (one without `[env]` means the defaults).
     #[arg(long)]
     pub env_config: Option<PathBuf>,
     /// Run only slice I of N of the episodes (`I/N`, 0-based): job k of
@@ -115,16 +124,21 @@ pub struct EvalArgs {
     pub label: Option<String>,
 }
 
-/// The `[env]` table of a TOML file (other tables ignored; no table: the
-/// defaults).
+/// The `[env]` and `[macros]` tables of a TOML file (other tables
+/// ignored; no `[env]`: the defaults).
 #[derive(Deserialize)]
-struct EnvFile {
+pub struct EnvFile {
+    /// The environment.
     #[serde(default)]
-    env: EnvConfig,
+    pub env: EnvConfig,
+    /// Macro-actions of a scripted agent, when the file has the table.
+    #[serde(default)]
+    pub macros: Option<MacroConfig>,
 }
 
-/// Reads the `[env]` table of `path`; errors name the file and the key.
-pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
+/// Reads the `[env]` and `[macros]` tables of `path`; errors name the file
+/// and the key.
+pub fn read_env_config(path: &Path) -> Result<EnvFile> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let f: EnvFile =
@@ -133,7 +147,10 @@ pub fn read_env_config(path: &Path) -> Result<EnvConfig> {
         Some((key, what)) => anyhow::anyhow!("{}: {key}: {what}", path.display()),
         None => anyhow::anyhow!("{}: [env] {e}", path.display()),
     })?;
-    Ok(f.env)
+    if let Some(Err((key, what))) = f.macros.map(|m| m.check()) {
+        bail!("{}: macros.{key}: {what}", path.display());
+    }
+    Ok(f)
 }
 
 fn episode_path(out: &Path, scene: &str, index: usize) -> PathBuf {
@@ -245,12 +262,27 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let agent = match &a.checkpoint {
         Some(p) => {
             let (file, bytes) = read_checkpoint(p)?;
-            EvalAgent::learned(&bytes, a.epsilon)
-                .with_context(|| format!("reading {}", file.display()))?
+            let mut agent = EvalAgent::learned(&bytes, a.epsilon)
+                .with_context(|| format!("reading {}", file.display()))?;
+            if let EvalAgent::Learned(p) = &mut agent {
+                let anywhere = p.goals == agent::oc::Goals::Anywhere
+                    || p.method == agent::oc::Method::Arbitrary;
+                if a.stall_snap > 0 && !anywhere {
+                    bail!(
+                        "--stall-snap applies to policies with goals anywhere; {} has frontier goals",
+                        file.display()
+                    );
+                }
+                p.stall_snap = a.stall_snap;
+            }
+            agent
         }
         None => {
             if a.epsilon != 0.0 {
                 bail!("--epsilon applies to learned option policies (--checkpoint)");
+            }
+            if a.stall_snap != 0 {
+                bail!("--stall-snap applies to learned option policies (--checkpoint)");
             }
             EvalAgent::scripted(&a.method)?
         }
@@ -288,9 +320,11 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
         _ => bail!("give --dataset NAME or --scenes DIR"),
     };
     let spec = bundled_agent()?;
-    let env_base = match &a.env_config {
-        Some(p) => read_env_config(p)?,
-        None => agent.env(),
+    let file = a.env_config.as_deref().map(read_env_config).transpose()?;
+    let env_base = file.as_ref().map_or_else(|| agent.env(), |f| f.env);
+    let agent = match file.and_then(|f| f.macros) {
+        Some(m) if agent.macros().is_some() => agent.with_macros(m)?,
+        _ => agent,
     };
     let env_cfg = EnvConfig {
         max_steps: a.steps,
@@ -351,6 +385,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
     let mut results = Results::new(name.clone(), &ds.name, split, env_cfg, a.seed, episodes);
     results.shard = shard;
+    results.macros = agent.macros().filter(|m| *m != MacroConfig::default());
     let path = a.out.join("results.json");
     crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;
 

@@ -111,6 +111,7 @@ pub fn run(a: &ExperimentArgs) -> Result<()> {
             force: a.force,
             report: false,
             epsilon: 0.0,
+            stall_snap: 0,
             label: None,
             shard: None,
             // The frontier agent runs in the environment trained in.

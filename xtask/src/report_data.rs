@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use agent::protocol::{mean_ci, Results};
-use agent::{EnvConfig, EpisodeRecord};
+use agent::{EnvConfig, EpisodeRecord, MacroConfig};
 use anyhow::{bail, Context, Result};
 
 /// Episodes averaged in each point of a training curve.
@@ -61,7 +61,8 @@ pub(crate) struct Group {
 }
 
 pub(crate) fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
-    let mut groups: BTreeMap<(String, String), (EnvConfig, Vec<EpisodeRecord>)> = BTreeMap::new();
+    type Held = (EnvConfig, Option<MacroConfig>, Vec<EpisodeRecord>);
+    let mut groups: BTreeMap<(String, String), Held> = BTreeMap::new();
     for d in dirs {
         let path = d.join("results.json");
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -72,7 +73,7 @@ pub(crate) fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
         }
         let g = groups
             .entry((r.method.clone(), r.dataset.clone()))
-            .or_insert_with(|| (r.env, Vec::new()));
+            .or_insert_with(|| (r.env, r.macros, Vec::new()));
         if g.0 != r.env {
             bail!(
                 "{}: {} on {} ran in another environment than the results of the same name before it ({} against {}); give one run its own --label",
@@ -83,11 +84,21 @@ pub(crate) fn load(dirs: &[PathBuf]) -> Result<Vec<Group>> {
                 describe_env(&g.0)
             );
         }
-        g.1.extend(r.episodes);
+        if g.1 != r.macros {
+            bail!(
+                "{}: {} on {} ran with other macro-actions than the results of the same name before it ({:?} against {:?}); give one run its own --label",
+                path.display(),
+                r.method,
+                r.dataset,
+                r.macros,
+                g.1
+            );
+        }
+        g.2.extend(r.episodes);
     }
     Ok(groups
         .into_iter()
-        .map(|((method, dataset), (env, episodes))| Group {
+        .map(|((method, dataset), (env, _, episodes))| Group {
             method,
             dataset,
             env,

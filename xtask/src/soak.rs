@@ -328,7 +328,11 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Resul
     let learned =
         EvalAgent::learned(&bytes, 0.0).with_context(|| format!("reading {}", ckpt.display()))?;
     drop(bytes);
-    let agents = [EvalAgent::Frontier, EvalAgent::FrontierNoSweep, learned];
+    let agents = [
+        EvalAgent::scripted("frontier")?,
+        EvalAgent::scripted("frontier-nosweep")?,
+        learned,
+    ];
     let log_path = a.out.join("soak.jsonl");
     let mut log = std::fs::File::create(&log_path)
         .with_context(|| format!("creating {}", log_path.display()))?;
@@ -475,8 +479,8 @@ fn record_one(
 ) -> Result<()> {
     let out = a.out.join("recording.mcap");
     let (method, checkpoint) = match agent {
-        EvalAgent::Frontier => ("frontier", None),
-        EvalAgent::FrontierNoSweep => ("frontier-nosweep", None),
+        EvalAgent::Frontier(_) => ("frontier", None),
+        EvalAgent::FrontierNoSweep(_) => ("frontier-nosweep", None),
         EvalAgent::Learned(_) => ("frontier", Some(ckpt.to_path_buf())),
     };
     crate::record_cmd::run(&RecordArgs {

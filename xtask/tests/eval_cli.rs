@@ -610,6 +610,95 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
     let _ = std::fs::remove_dir_all(&d);
 }
 
+/// How each episode's navigations ended: (all, those ended by "frontier
+/// seen").
+fn navigation_endings(dir: &std::path::Path) -> (usize, usize) {
+    let r = results_json(dir);
+    let navs: Vec<&serde_json::Value> = r["episodes"]
+        .as_array()
+        .expect("episodes")
+        .iter()
+        .flat_map(|e| e["macros"].as_array().expect("macros"))
+        .filter(|m| m["action"].get("Navigate").is_some())
+        .collect();
+    let seen = navs.iter().filter(|m| m["status"] == "Explored").count();
+    (navs.len(), seen)
+}
+
+/// The `[macros]` table of `--env-config` sets a scripted agent's
+/// macro-actions: without "frontier seen" no navigation ends on it, the
+/// results say what ran, a report will not pool it with the defaults
+/// under one name, and bad keys are named with the file.
+#[test]
+fn env_config_sets_a_scripted_agents_macro_actions() {
+    let d = tmp("eval-macros");
+    let commit = d.join("commit.toml");
+    std::fs::write(&commit, "[macros]\nstop_when_explored = false\n").expect("toml");
+    let eval = |out: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--method",
+            "frontier-nosweep",
+            "--dataset",
+            "floorplans",
+            "--episodes-per-scene",
+            "1",
+            "--steps",
+            "150",
+            "--quiet",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let (ok, _, err) = eval(&d.join("default"), &[]);
+    assert!(ok, "{err}");
+    let (ok, _, err) = eval(&d.join("commit"), &["--env-config", s(&commit)]);
+    assert!(ok, "{err}");
+    let (all, seen) = navigation_endings(&d.join("default"));
+    assert!(all > 0 && seen > 0, "the defaults end on frontier seen");
+    let (all, seen) = navigation_endings(&d.join("commit"));
+    assert!(
+        all > 0 && seen == 0,
+        "{seen} of {all} ended on frontier seen"
+    );
+    assert!(results_json(&d.join("default")).get("macros").is_none());
+    let m = &results_json(&d.join("commit"))["macros"];
+    assert_eq!(m["stop_when_explored"], false, "{m}");
+    assert_eq!(m["max_steps"], 50, "{m}");
+
+    let (ok, _, err) = run(&[
+        "report",
+        s(&d.join("default")),
+        s(&d.join("commit")),
+        "--trajectories",
+        "0",
+        "--out",
+        s(&d.join("r")),
+    ]);
+    assert!(
+        !ok && err.contains("macro-actions") && err.contains("--label"),
+        "{err}"
+    );
+
+    for (text, key) in [
+        ("[macros]\nmax_steps = 0\n", "macros.max_steps"),
+        ("[macros]\nstop_when_seen = false\n", "stop_when_seen"),
+    ] {
+        let bad = d.join("bad.toml");
+        std::fs::write(&bad, text).expect("toml");
+        let (ok, _, err) = eval(&d.join("bad"), &["--env-config", s(&bad)]);
+        assert!(!ok, "{text} accepted");
+        assert!(!err.contains("panicked"), "{err}");
+        assert!(
+            err.contains(key) && err.contains("bad.toml"),
+            "{text}: {err}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&d);
+}
+
 /// `eval --shard I/N` run as a Slurm array would run it (the array script
 /// in a loop over the task ids, no scheduler), then `merge`: the same
 /// results as the unsharded run, episode for episode; and `merge` refuses

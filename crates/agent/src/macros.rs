@@ -90,6 +90,26 @@ impl Default for MacroConfig {
     }
 }
 
+impl MacroConfig {
+    /// The first setting out of range, as (key, what is wrong).
+    ///
+    /// # Errors
+    /// A zero step cap or stall count, or a reach radius that is not a
+    /// positive number.
+    pub fn check(&self) -> Result<(), (&'static str, &'static str)> {
+        if self.max_steps == 0 {
+            return Err(("max_steps", "must be at least 1"));
+        }
+        if !(self.reach_radius_cells > 0.0 && self.reach_radius_cells.is_finite()) {
+            return Err(("reach_radius_cells", "must be positive"));
+        }
+        if self.stall_steps == 0 {
+            return Err(("stall_steps", "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
 /// What a macro-action did.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MacroOutcome {

@@ -58,6 +58,9 @@ pub enum ProtocolError {
     /// An epsilon out of range, or given to a policy without options.
     #[error("{0}")]
     Epsilon(String),
+    /// Macro-actions out of range, or given to a trained policy.
+    #[error("{0}")]
+    Macros(String),
     /// The environment could not be made or reset.
     #[error(transparent)]
     Env(#[from] EnvError),
@@ -93,10 +96,11 @@ pub const START_SNAP_M: f32 = 0.5;
 /// An agent to evaluate.
 #[derive(Clone)]
 pub enum EvalAgent {
-    /// Yamauchi's frontier agent: the nearest frontier, then a full turn.
-    Frontier,
+    /// Yamauchi's frontier agent: the nearest frontier, then a full turn,
+    /// with these macro-actions.
+    Frontier(MacroConfig),
     /// The frontier agent without its full turns on arrival.
-    FrontierNoSweep,
+    FrontierNoSweep(MacroConfig),
     /// A trained policy.
     Learned(Box<PolicyAgent>),
 }
@@ -107,10 +111,37 @@ impl EvalAgent {
     /// # Errors
     /// An unknown name.
     pub fn scripted(name: &str) -> Result<EvalAgent, ProtocolError> {
+        let m = MacroConfig::default();
         match name {
-            "frontier" => Ok(EvalAgent::Frontier),
-            "frontier-nosweep" => Ok(EvalAgent::FrontierNoSweep),
+            "frontier" => Ok(EvalAgent::Frontier(m)),
+            "frontier-nosweep" => Ok(EvalAgent::FrontierNoSweep(m)),
             _ => Err(ProtocolError::UnknownMethod { name: name.into() }),
+        }
+    }
+
+    /// The scripted agent with the macro-actions `macros` instead of the
+    /// defaults; a trained policy keeps the ones it was trained with.
+    ///
+    /// # Errors
+    /// `macros` out of range ([`MacroConfig::check`]), or a trained policy.
+    pub fn with_macros(self, macros: MacroConfig) -> Result<EvalAgent, ProtocolError> {
+        if let Err((key, what)) = macros.check() {
+            return Err(ProtocolError::Macros(format!("macros.{key}: {what}")));
+        }
+        match self {
+            EvalAgent::Frontier(_) => Ok(EvalAgent::Frontier(macros)),
+            EvalAgent::FrontierNoSweep(_) => Ok(EvalAgent::FrontierNoSweep(macros)),
+            EvalAgent::Learned(_) => Err(ProtocolError::Macros(
+                "a trained policy runs the macro-actions it was trained with".into(),
+            )),
+        }
+    }
+
+    /// A scripted agent's macro-actions (`None` for a trained policy).
+    pub fn macros(&self) -> Option<MacroConfig> {
+        match self {
+            EvalAgent::Frontier(m) | EvalAgent::FrontierNoSweep(m) => Some(*m),
+            EvalAgent::Learned(_) => None,
         }
     }
 
@@ -137,15 +168,22 @@ impl EvalAgent {
     }
 
     /// Its name in results: the scripted agent's, or the method's
-    /// (`NAME-epsE` with an epsilon above 0).
+    /// (`NAME-epsE` with an epsilon above 0, then `-snapK` with a stall
+    /// snap after K navigations).
     pub fn name(&self) -> String {
         match self {
-            EvalAgent::Frontier => SCRIPTED[0].into(),
-            EvalAgent::FrontierNoSweep => SCRIPTED[1].into(),
-            EvalAgent::Learned(p) if p.epsilon > 0.0 => {
-                format!("{}-eps{}", p.method.name(), p.epsilon)
+            EvalAgent::Frontier(_) => SCRIPTED[0].into(),
+            EvalAgent::FrontierNoSweep(_) => SCRIPTED[1].into(),
+            EvalAgent::Learned(p) => {
+                let mut name = p.method.name().to_string();
+                if p.epsilon > 0.0 {
+                    name += &format!("-eps{}", p.epsilon);
+                }
+                if p.stall_snap > 0 {
+                    name += &format!("-snap{}", p.stall_snap);
+                }
+                name
             }
-            EvalAgent::Learned(p) => p.method.name().into(),
         }
     }
 
@@ -435,15 +473,14 @@ pub fn run_episode(
         start: job.start,
     })?;
     let mut rec = Recorder::default();
-    let macros = MacroConfig::default();
     match agent {
-        EvalAgent::Frontier => run_frontier(&mut env, &macros, &mut rec, |_, _, _| {}),
-        EvalAgent::FrontierNoSweep => {
+        EvalAgent::Frontier(macros) => run_frontier(&mut env, macros, &mut rec, |_, _, _| {}),
+        EvalAgent::FrontierNoSweep(macros) => {
             let fcfg = FrontierConfig {
                 sweeps: false,
                 ..FrontierConfig::default()
             };
-            run_frontier_with(&mut env, &macros, &fcfg, &mut rec, |_, _, _| {});
+            run_frontier_with(&mut env, macros, &fcfg, &mut rec, |_, _, _| {});
         }
         EvalAgent::Learned(policy) => {
             let mut p = (**policy).clone();
@@ -487,14 +524,16 @@ pub fn evaluate(
         .par_iter()
         .map(|j| run_episode(agent, dataset, j, env_cfg, spec))
         .collect::<Result<Vec<_>, _>>()?;
-    Ok(Results::new(
+    let mut results = Results::new(
         agent.name(),
         dataset,
         split,
         env_cfg,
         jobs.first().map_or(0, |j| j.seed),
         episodes,
-    ))
+    );
+    results.macros = agent.macros().filter(|m| *m != MacroConfig::default());
+    Ok(results)
 }
 
 /// `results.json`: one method's episodes on one dataset split.
@@ -514,6 +553,10 @@ pub struct Results {
     /// before it was recorded ran with the defaults.
     #[serde(default)]
     pub env: EnvConfig,
+    /// A scripted agent's macro-actions when they are not the defaults
+    /// ([`EvalAgent::with_macros`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub macros: Option<MacroConfig>,
     /// Episodes, sorted by scene and index.
     pub episodes: Vec<EpisodeRecord>,
     /// The slice of the evaluation these results hold (`None`: all of it).
@@ -540,6 +583,7 @@ impl Results {
             steps: env.max_steps,
             seed,
             env,
+            macros: None,
             episodes,
             shard: None,
         }
@@ -638,4 +682,52 @@ pub fn paired(pairs: &[(&EpisodeRecord, &EpisodeRecord)], step: usize) -> Option
         equal: d.len() - better - worse,
         worse,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_scripted_agent_takes_macro_actions_in_range_and_keeps_its_name() {
+        let agent = EvalAgent::scripted("frontier-nosweep").expect("known");
+        assert_eq!(agent.macros(), Some(MacroConfig::default()));
+        let commit = MacroConfig {
+            stop_when_explored: false,
+            ..MacroConfig::default()
+        };
+        let agent = agent.with_macros(commit).expect("in range");
+        assert_eq!(agent.macros(), Some(commit));
+        assert_eq!(agent.name(), "frontier-nosweep");
+        for (bad, key) in [
+            (
+                MacroConfig {
+                    max_steps: 0,
+                    ..commit
+                },
+                "macros.max_steps",
+            ),
+            (
+                MacroConfig {
+                    reach_radius_cells: f64::NAN,
+                    ..commit
+                },
+                "macros.reach_radius_cells",
+            ),
+            (
+                MacroConfig {
+                    stall_steps: 0,
+                    ..commit
+                },
+                "macros.stall_steps",
+            ),
+        ] {
+            let e = EvalAgent::scripted("frontier")
+                .expect("known")
+                .with_macros(bad)
+                .err()
+                .expect("out of range");
+            assert!(e.to_string().starts_with(key), "{e}");
+        }
+    }
 }

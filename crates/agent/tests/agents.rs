@@ -537,3 +537,39 @@ fn full_with_goals_anywhere_navigates_as_arbitrary_does() {
             .stop_when_explored
     );
 }
+
+/// With a stall snap, a policy with goals anywhere that keeps choosing
+/// where nothing is left to see is sent to the frontier nearest its goal
+/// after that many fruitless navigations, and maps more; without it, it
+/// goes where it chose and maps nothing.
+#[test]
+fn a_stall_snap_sends_fruitless_goals_anywhere_to_the_frontier() {
+    use agent::oc::{Goals, Method, OptionRunner, Snap, LOOK, NAVIGATE};
+    let run = |after: u32| {
+        let mut env = two_rooms(1000);
+        env.reset(&at(&env, 64, 45, 0.0)).expect("reset");
+        let mut runner =
+            OptionRunner::new(Method::Full, &MacroConfig::default(), Snap::Reachable, 1.0)
+                .with_goals(Goals::Anywhere)
+                .with_stall_snap(after);
+        // A full turn maps the first room; the door stays a frontier.
+        runner.run(&mut env, LOOK, &[1.0], |_, _| {});
+        (0..2)
+            .map(|_| {
+                // The map's centre: the start cell, seen already.
+                let o = runner.run(&mut env, NAVIGATE, &[0.0, 0.0], |_, _| {});
+                let MacroAction::Navigate { goal } = o.action else {
+                    panic!("a navigation: {:?}", o.action);
+                };
+                (goal, o.reward())
+            })
+            .collect::<Vec<_>>()
+    };
+    let kept = run(0);
+    assert_eq!(kept[0].0, kept[1].0, "without the snap, the same goal");
+    assert!(kept.iter().all(|&(_, r)| r == 0.0), "{kept:?}");
+    let snapped = run(1);
+    assert_eq!(snapped[0], kept[0], "the first navigation is the policy's");
+    assert_ne!(snapped[1].0, kept[1].0, "the second goes elsewhere");
+    assert!(snapped[1].1 > 0.0, "and maps more: {snapped:?}");
+}

@@ -306,15 +306,8 @@ impl TrainConfig {
         if !(n.look_full_at > 0.0 && n.look_full_at <= 1.0) {
             return bad("net.look_full_at", "must be in (0, 1]");
         }
-        let m = &self.macros;
-        if m.max_steps == 0 {
-            return bad("macros.max_steps", "must be at least 1");
-        }
-        if !(m.reach_radius_cells > 0.0 && m.reach_radius_cells.is_finite()) {
-            return bad("macros.reach_radius_cells", "must be positive");
-        }
-        if m.stall_steps == 0 {
-            return bad("macros.stall_steps", "must be at least 1");
+        if let Err((key, what)) = self.macros.check() {
+            return bad(&format!("macros.{key}"), what);
         }
         let env = EnvConfig {
             max_steps: self.episode_steps,

@@ -67,6 +67,10 @@ pub struct PolicyAgent {
     /// greedy argmax; a small value is a diagnostic for policies whose
     /// option values are too close to choose by).
     pub epsilon: f32,
+    /// Goals anywhere go to the frontier nearest them after this many
+    /// navigations in a row without a gain (0, the default: never; an
+    /// evaluation diagnostic, [`OptionRunner::with_stall_snap`]).
+    pub stall_snap: u32,
 }
 
 impl Clone for PolicyAgent {
@@ -83,6 +87,7 @@ impl Clone for PolicyAgent {
             ws: Workspace::new(),
             deterministic: self.deterministic,
             epsilon: self.epsilon,
+            stall_snap: self.stall_snap,
         }
     }
 }
@@ -117,6 +122,7 @@ impl PolicyAgent {
             ws: Workspace::new(),
             deterministic: false,
             epsilon: 0.0,
+            stall_snap: 0,
         })
     }
 
@@ -160,7 +166,8 @@ impl PolicyAgent {
             rng: Rng::new(seed),
             option: None,
             runner: OptionRunner::new(self.method, &self.macros, self.snap, nc.look_full_at)
-                .with_goals(self.goals),
+                .with_goals(self.goals)
+                .with_stall_snap(self.stall_snap),
         }
     }
 

@@ -42,6 +42,11 @@ pub struct OptionRunner {
     snap: Snap,
     look_full_at: f32,
     driver: FrontierDriver,
+    /// After this many navigations in a row that gained no coverage, goals
+    /// anywhere go to the frontier nearest them (0: never).
+    stall_snap: u32,
+    /// Navigations in a row that gained no coverage.
+    idle: u32,
 }
 
 impl OptionRunner {
@@ -60,7 +65,19 @@ impl OptionRunner {
             snap,
             look_full_at,
             driver: FrontierDriver::new(method.macro_config(macros), ChooserConfig::default()),
+            stall_snap: 0,
+            idle: 0,
         }
+    }
+
+    /// The same runner, with goals anywhere snapped to the frontier
+    /// ([`Snap`] over frontier goals) once `after` navigations in a row
+    /// gained no coverage, until one gains some (0: never). An evaluation
+    /// diagnostic: a policy that keeps choosing two explored ends of a
+    /// house is sent to the pocket it left.
+    pub fn with_stall_snap(mut self, after: u32) -> OptionRunner {
+        self.stall_snap = after;
+        self
     }
 
     /// The same runner with navigation goals where `goals` says
@@ -93,6 +110,13 @@ impl OptionRunner {
         mut on_step: impl FnMut(&mut E, &StepResult),
     ) -> OptionOutcome {
         let (action, outcome) = self.run_option(env, w, a, &mut on_step);
+        if w != LOOK {
+            self.idle = if outcome.reward > 0.0 {
+                0
+            } else {
+                self.idle + 1
+            };
+        }
         let mut done = OptionOutcome {
             action,
             outcome,
@@ -181,7 +205,8 @@ impl OptionRunner {
         }
         let n = env.map().config().size;
         let target = goal_cell([a[0], a[1]], n, n);
-        if self.anywhere && self.snap == Snap::Cell {
+        let anywhere = self.anywhere && (self.stall_snap == 0 || self.idle < self.stall_snap);
+        if anywhere && self.snap == Snap::Cell {
             let m = MacroAction::Navigate { goal: target };
             return (m, self.driver.runner.run(env, m, on_step));
         }
@@ -195,7 +220,7 @@ impl OptionRunner {
         let pose = env.pose();
         let (r, c) = g.cell_of(pose.x, pose.z);
         let agent = g.contains(r, c).then_some((r as usize, c as usize));
-        if self.anywhere {
+        if anywhere {
             let found = agent.and_then(|agent| {
                 self.driver.choose(env.map(), |ch, map, c| {
                     ch.reachable_nearest_to(map, agent, target, c)

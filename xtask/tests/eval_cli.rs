@@ -467,6 +467,18 @@ fn bad_arguments_fail_cleanly() {
         (
             vec![
                 "eval",
+                "--stall-snap",
+                "2",
+                "--dataset",
+                "floorplans",
+                "--out",
+                "/tmp/x",
+            ],
+            "--stall-snap applies to learned",
+        ),
+        (
+            vec![
+                "eval",
                 "--dataset",
                 "floorplans",
                 "--steps",
@@ -508,6 +520,46 @@ fn bad_arguments_fail_cleanly() {
     }
 }
 
+/// `eval` of `method` on one start per test floor plan, `steps` steps
+/// each, quietly into `out`, with `extra` arguments.
+fn one_start_each(
+    method: &str,
+    steps: &str,
+    out: &std::path::Path,
+    extra: &[&str],
+) -> (bool, String, String) {
+    let mut args = vec![
+        "eval",
+        "--method",
+        method,
+        "--dataset",
+        "floorplans",
+        "--episodes-per-scene",
+        "1",
+        "--steps",
+        steps,
+        "--quiet",
+        "--out",
+        s(out),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// An `--env-config` file of `text` is refused cleanly, naming `key` and
+/// the file.
+fn bad_env_config_is_named(d: &std::path::Path, text: &str, key: &str) {
+    let bad = d.join("bad.toml");
+    std::fs::write(&bad, text).expect("toml");
+    let (ok, _, err) = one_start_each("frontier", "20", &d.join("bad"), &["--env-config", s(&bad)]);
+    assert!(!ok, "{text} accepted");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        err.contains(key) && err.contains("bad.toml"),
+        "{text}: {err}"
+    );
+}
+
 /// Coverage after each episode's first step, and the recorded field of view.
 fn first_step_coverage(dir: &std::path::Path) -> (Vec<f64>, f64) {
     let bytes = std::fs::read(dir.join("results.json")).expect("results.json");
@@ -527,24 +579,7 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
     let narrow = d.join("narrow.toml");
     // A training config's other tables are ignored.
     std::fs::write(&narrow, "episodes = 3\n[env.sensor]\nhfov_deg = 45.0\n").expect("toml");
-    let eval = |out: &std::path::Path, extra: &[&str]| {
-        let mut args = vec![
-            "eval",
-            "--method",
-            "frontier",
-            "--dataset",
-            "floorplans",
-            "--episodes-per-scene",
-            "1",
-            "--steps",
-            "20",
-            "--quiet",
-            "--out",
-            s(out),
-        ];
-        args.extend_from_slice(extra);
-        run(&args)
-    };
+    let eval = |out: &std::path::Path, extra: &[&str]| one_start_each("frontier", "20", out, extra);
     let (ok, _, err) = eval(&d.join("wide"), &[]);
     assert!(ok, "{err}");
     let (ok, _, err) = eval(
@@ -597,15 +632,7 @@ fn env_config_sets_the_camera_and_names_bad_keys() {
         ("[env.map]\nmax_range_m = -1.0\n", "env.map.max_range_m"),
         ("[env.actions]\nturn_rad = 0.0\n", "env.actions.turn_rad"),
     ] {
-        let bad = d.join("bad.toml");
-        std::fs::write(&bad, text).expect("toml");
-        let (ok, _, err) = eval(&d.join("bad"), &["--env-config", s(&bad)]);
-        assert!(!ok, "{text} accepted");
-        assert!(!err.contains("panicked"), "{err}");
-        assert!(
-            err.contains(key) && err.contains("bad.toml"),
-            "{text}: {err}"
-        );
+        bad_env_config_is_named(&d, text, key);
     }
     let _ = std::fs::remove_dir_all(&d);
 }
@@ -635,22 +662,7 @@ fn env_config_sets_a_scripted_agents_macro_actions() {
     let commit = d.join("commit.toml");
     std::fs::write(&commit, "[macros]\nstop_when_explored = false\n").expect("toml");
     let eval = |out: &std::path::Path, extra: &[&str]| {
-        let mut args = vec![
-            "eval",
-            "--method",
-            "frontier-nosweep",
-            "--dataset",
-            "floorplans",
-            "--episodes-per-scene",
-            "1",
-            "--steps",
-            "150",
-            "--quiet",
-            "--out",
-            s(out),
-        ];
-        args.extend_from_slice(extra);
-        run(&args)
+        one_start_each("frontier-nosweep", "150", out, extra)
     };
     let (ok, _, err) = eval(&d.join("default"), &[]);
     assert!(ok, "{err}");
@@ -686,15 +698,7 @@ fn env_config_sets_a_scripted_agents_macro_actions() {
         ("[macros]\nmax_steps = 0\n", "macros.max_steps"),
         ("[macros]\nstop_when_seen = false\n", "stop_when_seen"),
     ] {
-        let bad = d.join("bad.toml");
-        std::fs::write(&bad, text).expect("toml");
-        let (ok, _, err) = eval(&d.join("bad"), &["--env-config", s(&bad)]);
-        assert!(!ok, "{text} accepted");
-        assert!(!err.contains("panicked"), "{err}");
-        assert!(
-            err.contains(key) && err.contains("bad.toml"),
-            "{text}: {err}"
-        );
+        bad_env_config_is_named(&d, text, key);
     }
     let _ = std::fs::remove_dir_all(&d);
 }

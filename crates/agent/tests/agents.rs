@@ -554,9 +554,10 @@ fn a_stall_snap_sends_fruitless_goals_anywhere_to_the_frontier() {
                 .with_stall_snap(after);
         // A full turn maps the first room; the door stays a frontier.
         runner.run(&mut env, LOOK, &[1.0], |_, _| {});
-        (0..2)
+        (0..3)
             .map(|_| {
-                // The map's centre: the start cell, seen already.
+                // The map's centre, in the first room: mapped by the first
+                // navigation there, then nothing is left to see.
                 let o = runner.run(&mut env, NAVIGATE, &[0.0, 0.0], |_, _| {});
                 let MacroAction::Navigate { goal } = o.action else {
                     panic!("a navigation: {:?}", o.action);
@@ -566,10 +567,17 @@ fn a_stall_snap_sends_fruitless_goals_anywhere_to_the_frontier() {
             .collect::<Vec<_>>()
     };
     let kept = run(0);
-    assert_eq!(kept[0].0, kept[1].0, "without the snap, the same goal");
-    assert!(kept.iter().all(|&(_, r)| r == 0.0), "{kept:?}");
+    assert!(
+        kept.iter().all(|&(g, _)| g == kept[0].0),
+        "without the snap, the same goal: {kept:?}"
+    );
+    assert!(kept[1].1 == 0.0 && kept[2].1 == 0.0, "{kept:?}");
     let snapped = run(1);
-    assert_eq!(snapped[0], kept[0], "the first navigation is the policy's");
-    assert_ne!(snapped[1].0, kept[1].0, "the second goes elsewhere");
-    assert!(snapped[1].1 > 0.0, "and maps more: {snapped:?}");
+    assert_eq!(
+        snapped[..2],
+        kept[..2],
+        "the policy's goals until a fruitless one"
+    );
+    assert_ne!(snapped[2].0, kept[2].0, "then it goes elsewhere");
+    assert!(snapped[2].1 > 0.0, "and maps more: {snapped:?}");
 }

@@ -265,9 +265,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
             let mut agent = EvalAgent::learned(&bytes, a.epsilon)
                 .with_context(|| format!("reading {}", file.display()))?;
             if let EvalAgent::Learned(p) = &mut agent {
-                let anywhere = p.goals == agent::oc::Goals::Anywhere
-                    || p.method == agent::oc::Method::Arbitrary;
-                if a.stall_snap > 0 && !anywhere {
+                if a.stall_snap > 0 && !p.goals_anywhere() {
                     bail!(
                         "--stall-snap applies to policies with goals anywhere; {} has frontier goals",
                         file.display()
@@ -385,7 +383,7 @@ pub fn run(a: &EvalArgs) -> Result<Results> {
     let episodes = records.into_iter().collect::<Result<Vec<_>>>()?;
     let mut results = Results::new(name.clone(), &ds.name, split, env_cfg, a.seed, episodes);
     results.shard = shard;
-    results.macros = agent.macros().filter(|m| *m != MacroConfig::default());
+    results.macros = agent.recorded_macros();
     let path = a.out.join("results.json");
     crate::write_atomic(&path, &serde_json::to_vec(&results)?)?;
 

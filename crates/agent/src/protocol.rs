@@ -145,6 +145,12 @@ impl EvalAgent {
         }
     }
 
+    /// What [`Results::macros`] records: a scripted agent's macro-actions
+    /// when they are not the defaults.
+    pub fn recorded_macros(&self) -> Option<MacroConfig> {
+        self.macros().filter(|m| *m != MacroConfig::default())
+    }
+
     /// The trained policy of checkpoint bytes, choosing options
     /// epsilon-greedily with `epsilon` (0 is the paper's greedy protocol).
     ///
@@ -532,7 +538,7 @@ pub fn evaluate(
         jobs.first().map_or(0, |j| j.seed),
         episodes,
     );
-    results.macros = agent.macros().filter(|m| *m != MacroConfig::default());
+    results.macros = agent.recorded_macros();
     Ok(results)
 }
 

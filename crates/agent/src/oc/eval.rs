@@ -158,6 +158,12 @@ impl PolicyAgent {
         Ok(())
     }
 
+    /// Whether its navigation goals may lie anywhere (`goals =
+    /// "anywhere"`, or `arbitrary`, whose always do).
+    pub fn goals_anywhere(&self) -> bool {
+        self.goals == Goals::Anywhere || self.method == Method::Arbitrary
+    }
+
     /// A new episode's state of this policy: its sampling stream from
     /// `seed`, no option under way, and its training's macro-actions.
     pub fn start(&self, seed: u64) -> PolicyState {

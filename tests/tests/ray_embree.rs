@@ -1,6 +1,7 @@
 //! The packet raycaster against Embree 4 (through embreex) and against parry's
 //! `TriMesh` on the furnished house mesh of `data/peers/ray/` (Z up, 1058
-//! triangles), pose 6, 256 x 256, 90 degree HFOV.
+//! triangles), pose 6, 256 x 256, 90 degree HFOV, and on a cut of a dense,
+//! scan-like mesh.
 
 use std::path::PathBuf;
 
@@ -115,6 +116,64 @@ fn packet_tracer_matches_parry_on_all_poses() {
         assert!(
             bad <= frame.depth.len() / 200,
             "pose {i}: {bad} pixels differ from parry by more than 1 mm"
+        );
+    }
+}
+
+/// A scan-like mesh: `data/peers/ray/dense_cut/`, the triangles of the dense
+/// ICL-NUIM office (437 824 triangles, every vertex jittered by 3 mm) that a
+/// 64 x 64 patch of one 256 x 256 view sees, with Embree's depth for that
+/// patch traced on the whole mesh (`make_cut.py` there).
+#[test]
+fn depth_matches_embree_on_a_dense_scan() {
+    let dir = fixture("dense_cut");
+    let scene = mesh::load_ply(&dir.join("office_cut.ply"), UpAxis::Y).expect("office_cut.ply");
+    let text = std::fs::read_to_string(dir.join("patch.json")).expect("patch.json");
+    let json: serde_json::Value = serde_json::from_str(&text).expect("patch.json parses");
+    assert_eq!(
+        scene.triangles().len() as u64,
+        json["triangles"].as_u64().expect("triangles")
+    );
+    let p = &json["pose"];
+    let f = |k: &str| p[k].as_f64().expect("pose field") as f32;
+    let pose = CameraPose::from_yaw(glam::Vec3::new(f("x"), f("y"), f("z")), f("yaw"));
+    let window = |k: &str| {
+        let r = &json["patch"][k];
+        let at = |i: usize| r[i].as_u64().expect("patch bound") as usize;
+        at(0)..at(1)
+    };
+    let (rows, cols) = (window("rows"), window("cols"));
+    let reference = npy::read(&dir.join("depth_patch.npy")).expect("Embree depth");
+    assert_eq!(reference.shape, vec![rows.len(), cols.len()]);
+    let caster = Raycaster::new(&scene);
+    let mut frame = Frame::default();
+    for parallel in [false, true] {
+        let opts = RenderOptions {
+            rgb: false,
+            parallel,
+        };
+        caster.render(&scene, &camera(), &pose, opts, &mut frame);
+        let (mut close, mut hits) = (0usize, 0usize);
+        for (k, (v, u)) in rows
+            .clone()
+            .flat_map(|v| cols.clone().map(move |u| (v, u)))
+            .enumerate()
+        {
+            let theirs = reference.data[k] as f32;
+            let ours = frame.depth[v * 256 + u];
+            assert_eq!(
+                ours > 0.0,
+                theirs > 0.0,
+                "hit/miss differs at pixel ({u}, {v}): ours {ours}, Embree {theirs}"
+            );
+            hits += usize::from(theirs > 0.0);
+            close += usize::from((ours - theirs).abs() <= 1e-3);
+        }
+        let n = rows.len() * cols.len();
+        assert!(hits > n / 2, "the patch sees the mesh ({hits} of {n} hit)");
+        assert!(
+            close as f64 >= 0.995 * n as f64,
+            "only {close} of {n} patch pixels within 1 mm of Embree"
         );
     }
 }

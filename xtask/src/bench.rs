@@ -29,6 +29,16 @@ pub struct BenchArgs {
     /// of the built-in medians of `data/peers/RESULTS.md`.
     #[arg(long, value_name = "FILE")]
     pub peer_nn: Option<std::path::PathBuf>,
+    /// A dense mesh folder (`office_dense.ply` and `poses.json`, the format
+    /// of the peers' dense-mesh folder) for the render group's dense cases:
+    /// throughput over its poses and BVH build time and memory at 0.1, 0.5
+    /// and 1 M triangles.
+    #[arg(long, value_name = "DIR")]
+    pub dense: Option<std::path::PathBuf>,
+    /// Embree's figures on the dense mesh measured in the same session (the
+    /// JSON of `xtask/peers/embree_ray.py`), printed beside ours.
+    #[arg(long, value_name = "FILE", requires = "dense")]
+    pub peer_ray: Option<std::path::PathBuf>,
 }
 
 /// Peer medians from `data/peers/RESULTS.md` (scikit-fmm 2025.6.23, 1 thread).
@@ -91,7 +101,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let records = match g {
             "fmm" => bench_fmm(&timer)?,
             "mapping" => bench_mapping(&timer)?,
-            "render" => bench_render(&timer)?,
+            "render" => {
+                let mut r = bench_render(&timer)?;
+                if let Some(dir) = &args.dense {
+                    r.extend(bench_render_dense(&timer, dir, args.peer_ray.as_deref())?);
+                }
+                r
+            }
             "env" => bench_env(args.quick)?,
             "nn" => crate::bench_nn::bench_nn(args.quick, args.peer_nn.as_deref())?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
@@ -368,6 +384,204 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
             threads: 1,
             figure: "Mrays/s".into(),
             summary: rate(s, size * size),
+            peer: None,
+        });
+    }
+    Ok(records)
+}
+
+/// Embree's figures of `xtask/peers/embree_ray.py`: Mrays/s by thread count
+/// and BVH build milliseconds by triangle count.
+struct EmbreeRay {
+    mrays: std::collections::BTreeMap<String, f64>,
+    build_ms: std::collections::BTreeMap<String, f64>,
+}
+
+fn read_embree_ray(path: &std::path::Path) -> Result<EmbreeRay> {
+    use anyhow::Context;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let table = |key: &str| -> Result<std::collections::BTreeMap<String, f64>> {
+        let Some(obj) = json[key].as_object() else {
+            bail!("{}: `{key}` is not an object", path.display());
+        };
+        obj.iter()
+            .map(|(k, v)| match v.as_f64() {
+                Some(x) => Ok((k.clone(), x)),
+                None => bail!("{}: `{key}.{k}` is not a number", path.display()),
+            })
+            .collect()
+    };
+    Ok(EmbreeRay {
+        mrays: table("mrays_per_s")?,
+        build_ms: table("build_ms")?,
+    })
+}
+
+/// The poses of a dense-mesh folder's `poses.json` (Y up; yaw 0 looks along
+/// -Z) and its image size and field of view.
+fn dense_poses(path: &std::path::Path) -> Result<(Vec<CameraPose>, sim::Camera)> {
+    use anyhow::Context;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let json: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not JSON", path.display()))?;
+    let num = |v: &serde_json::Value, what: &str| {
+        v.as_f64()
+            .ok_or_else(|| anyhow::anyhow!("{}: {what} is not a number", path.display()))
+    };
+    let Some(poses) = json["poses"].as_array() else {
+        bail!("{}: no `poses` array", path.display());
+    };
+    let poses = poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let f = |k: &str| num(&p[k], &format!("poses[{i}].{k}")).map(|x| x as f32);
+            Ok(CameraPose::from_yaw(
+                Vec3::new(f("x")?, f("y")?, f("z")?),
+                f("yaw")?,
+            ))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let size = |i: usize| num(&json["size"][i], &format!("size[{i}]")).map(|x| x as usize);
+    let camera = sim::Camera {
+        width: size(0)?,
+        height: size(1)?,
+        hfov_rad: (num(&json["hfov_deg"], "hfov_deg")? as f32).to_radians(),
+        max_depth_m: 1000.0,
+    };
+    if poses.is_empty() || camera.width == 0 || camera.height == 0 {
+        bail!("{}: no poses or an empty image", path.display());
+    }
+    Ok((poses, camera))
+}
+
+/// The first `n` triangles of `scene` repeated, copy `k` shifted by `30 k` m
+/// along x (as `xtask/peers/embree_ray.py` builds them for Embree).
+fn repeated(scene: &sim::Scene, n: usize) -> Result<sim::Scene> {
+    let (v, t) = (scene.vertices(), scene.triangles());
+    let copies = n.div_ceil(t.len());
+    let vertices = (0..copies)
+        .flat_map(|k| {
+            v.iter()
+                .map(move |p| *p + Vec3::new(30.0 * k as f32, 0.0, 0.0))
+        })
+        .collect();
+    let triangles: Vec<[u32; 3]> = (0..copies)
+        .flat_map(|k| {
+            t.iter()
+                .map(move |tri| tri.map(|i| i + (k * v.len()) as u32))
+        })
+        .take(n)
+        .collect();
+    let colors = sim::Colors::PerTriangle(vec![[200; 3]; triangles.len()]);
+    Ok(sim::Scene::new(
+        std::path::Path::new(&format!("repeated_{n}")),
+        vertices,
+        triangles,
+        colors,
+    )?)
+}
+
+/// The render group's dense cases: depth throughput over a dense mesh's
+/// poses at 1 and 2 threads, and BVH build time and memory at 0.1, 0.5 and
+/// 1 M triangles; Embree beside them when its file is given.
+fn bench_render_dense(
+    timer: &Timer,
+    dir: &std::path::Path,
+    peer: Option<&std::path::Path>,
+) -> Result<Vec<Record>> {
+    let scene = sim::mesh::load_ply(&dir.join("office_dense.ply"), sim::UpAxis::Y)?;
+    let (poses, camera) = dense_poses(&dir.join("poses.json"))?;
+    let embree = peer.map(read_embree_ray).transpose()?;
+    let tool = "Embree 4 (embreex), same session";
+    let caster = sim::Raycaster::new(&scene);
+    let mut frame = sim::Frame::new(camera.width, camera.height);
+    let tris = scene.triangles().len();
+    let rays = camera.width * camera.height * poses.len();
+    let mut records = Vec::new();
+    for threads in [1usize, 2] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()?;
+        let opts = sim::RenderOptions {
+            rgb: false,
+            parallel: threads > 1,
+        };
+        let s = pool.install(|| {
+            timer.time_ms(|| {
+                for p in &poses {
+                    caster.render(&scene, &camera, p, opts, &mut frame);
+                }
+            })
+        });
+        let m = |ms: f64| rays as f64 / (ms * 1e3);
+        let summary = Summary {
+            median: m(s.median),
+            min: m(s.max),
+            max: m(s.min),
+        };
+        let peer = embree
+            .as_ref()
+            .and_then(|e| e.mrays.get(&threads.to_string()))
+            .map(|&median| Peer {
+                tool,
+                median,
+                speedup: summary.median / median,
+            });
+        records.push(Record {
+            bench: "render".into(),
+            case: format!(
+                "{} ({tris} triangles) {}x{} depth, {} poses",
+                scene.name(),
+                camera.width,
+                camera.height,
+                poses.len()
+            ),
+            threads,
+            figure: "Mrays/s".into(),
+            summary,
+            peer,
+        });
+    }
+    for n in [100_000usize, 500_000, 1_000_000] {
+        let big = repeated(&scene, n)?;
+        let mut bytes = 0;
+        let s = Timer {
+            min_samples: 3,
+            min_time: Duration::ZERO,
+        }
+        .time_ms(|| bytes = sim::Raycaster::new(&big).memory_bytes());
+        let peer = embree
+            .as_ref()
+            .and_then(|e| e.build_ms.get(&n.to_string()))
+            .map(|&median| Peer {
+                tool,
+                median,
+                speedup: median / s.median,
+            });
+        records.push(Record {
+            bench: "render".into(),
+            case: format!("BVH build, {n} triangles"),
+            threads: 1,
+            figure: "ms".into(),
+            summary: s,
+            peer,
+        });
+        let mb = bytes as f64 / 1e6;
+        records.push(Record {
+            bench: "render".into(),
+            case: format!("BVH + triangles memory, {n} triangles"),
+            threads: 1,
+            figure: "MB".into(),
+            summary: Summary {
+                median: mb,
+                min: mb,
+                max: mb,
+            },
             peer: None,
         });
     }

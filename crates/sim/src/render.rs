@@ -6,7 +6,9 @@
 //! tested against all 16 rays at once (plain arrays that the compiler turns
 //! into SIMD), a subtree is skipped when no ray of the packet can hit it
 //! closer than its current hit, and the triangle test hoists everything that
-//! depends only on the shared origin out of the per-ray loop. Rays are not
+//! depends only on the shared origin out of the per-ray loop. The lane loops
+//! are branch-free and compiled for the CPU's widest vectors at run time
+//! (16 lanes are one AVX-512 register). Rays are not
 //! normalised: the direction of pixel `(u, v)` has unit component along the
 //! optical axis, so the ray parameter of a hit *is* the planar depth.
 //!
@@ -180,6 +182,38 @@ impl RayBasis {
     }
 }
 
+/// One band's trace, run through `pulp` with the widest vector instructions
+/// the CPU has (AVX-512, AVX2 + FMA, else the x86-64 baseline): the lane
+/// loops of the box and triangle tests are plain arrays, which the compiler
+/// vectorises for the instructions enabled where they are inlined.
+struct TraceBand<'a> {
+    caster: &'a Raycaster,
+    basis: &'a RayBasis,
+    max_depth: f32,
+    v0: usize,
+    w: usize,
+    depth: &'a mut [f32],
+    tri: &'a mut [u32],
+    bary: &'a mut [[f32; 2]],
+}
+
+impl pulp::WithSimd for TraceBand<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        self.caster.trace_band(
+            self.basis,
+            self.max_depth,
+            self.v0,
+            self.w,
+            self.depth,
+            self.tri,
+            self.bary,
+        );
+    }
+}
+
 /// Per-packet ray state, structure of arrays.
 struct Packet {
     dx: [f32; LANES],
@@ -249,6 +283,15 @@ impl Raycaster {
         self.bvh.nodes.len()
     }
 
+    /// Bytes the caster holds: hierarchy, triangles, normals and colours.
+    pub fn memory_bytes(&self) -> usize {
+        use std::mem::size_of_val;
+        size_of_val(self.bvh.nodes.as_slice())
+            + size_of_val(self.bvh.tris.as_slice())
+            + size_of_val(self.normals.as_slice())
+            + size_of_val(self.flat.as_slice())
+    }
+
     /// Renders depth (and RGB if asked) for a camera at `pose` into `frame`,
     /// resizing it to the camera's image size if needed.
     pub fn render(
@@ -265,7 +308,17 @@ impl Raycaster {
         let band = TH * w;
         let max_depth = camera.max_depth_m;
         let work = |(bi, (((depth, tri), bary), rgb)): (usize, BandBufs<'_>)| {
-            self.trace_band(&basis, max_depth, bi * TH, w, depth, tri, bary);
+            let band = TraceBand {
+                caster: self,
+                basis: &basis,
+                max_depth,
+                v0: bi * TH,
+                w,
+                depth,
+                tri,
+                bary,
+            };
+            pulp::Arch::new().dispatch(band);
             if opts.rgb {
                 self.shade_band(scene, &basis, bi * TH, w, tri, bary, rgb);
             }
@@ -298,6 +351,7 @@ impl Raycaster {
 
     /// Traces one band of up to `TH` rows starting at image row `v0`.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn trace_band(
         &self,
         basis: &RayBasis,
@@ -354,7 +408,7 @@ impl Raycaster {
     }
 
     /// Walks the hierarchy with one packet, keeping each lane's closest hit.
-    #[inline(never)]
+    #[inline(always)]
     fn trace_packet(&self, o: Vec3, p: &mut Packet) {
         let nodes = &self.bvh.nodes;
         let mut stack = [0u32; 2 * MAX_DEPTH + 2];
@@ -454,12 +508,13 @@ impl Raycaster {
             let u = (s.x * px + s.y * py + s.z * pz) * inv;
             let v = (dx * q.x + dy * q.y + dz * q.z) * inv;
             let t = t_num * inv;
-            let ok = det != 0.0
-                && u >= -EDGE_EPS
-                && v >= -EDGE_EPS
-                && u + v <= 1.0 + EDGE_EPS
-                && t > NEAR
-                && t < p.t[i];
+            // Bitwise `&`, not `&&`: no branch per lane, so the loop vectorises.
+            let ok = (det != 0.0)
+                & (u >= -EDGE_EPS)
+                & (v >= -EDGE_EPS)
+                & (u + v <= 1.0 + EDGE_EPS)
+                & (t > NEAR)
+                & (t < p.t[i]);
             p.t[i] = if ok { t } else { p.t[i] };
             p.u[i] = if ok { u } else { p.u[i] };
             p.v[i] = if ok { v } else { p.v[i] };

@@ -82,6 +82,25 @@ fn depth_matches_embree_pose6() {
     assert!(frame.rgb.iter().any(|&c| c > 0), "RGB is shaded");
 }
 
+/// The run-time choice of vector width (AVX-512 or AVX2 where the CPU has
+/// them) changes no bit of a frame against the x86-64 baseline.
+#[test]
+fn vector_width_changes_nothing() {
+    let scene = mesh::load_ply(&fixture("house.ply"), UpAxis::Z).expect("house.ply loads");
+    let wide = Raycaster::new(&scene);
+    let base = wide.clone().with_baseline_vectors();
+    let (mut a, mut b) = (Frame::default(), Frame::default());
+    for i in (0..100).step_by(9) {
+        let p = pose(i);
+        wide.render(&scene, &camera(), &p, RenderOptions::default(), &mut a);
+        base.render(&scene, &camera(), &p, RenderOptions::default(), &mut b);
+        let bits = |f: &Frame| f.depth.iter().map(|d| d.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b), "pose {i}: depth differs");
+        assert_eq!(a.triangle, b.triangle, "pose {i}: triangle ids differ");
+        assert_eq!(a.rgb, b.rgb, "pose {i}: RGB differs");
+    }
+}
+
 #[test]
 fn packet_tracer_matches_parry_on_all_poses() {
     let scene = mesh::load_ply(&fixture("house.ply"), UpAxis::Z).expect("house.ply loads");

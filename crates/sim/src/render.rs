@@ -148,6 +148,9 @@ pub struct Raycaster {
     normals: Vec<Vec3>,
     /// Per-triangle colour as f32 (zero for per-vertex colours).
     flat: Vec<[f32; 3]>,
+    /// Trace with the x86-64 baseline's instructions even where wider
+    /// vectors exist (for comparisons).
+    baseline: bool,
 }
 
 /// The per-frame ray basis: direction of pixel `(u, v)` is
@@ -275,7 +278,18 @@ impl Raycaster {
             bvh: Bvh::build(&corners),
             normals,
             flat,
+            baseline: false,
         }
+    }
+
+    /// The same caster tracing with the instruction-set baseline only, not
+    /// the widest vectors the CPU has. Each lane computes the same
+    /// operations in the same order either way (no fused multiply-adds), so
+    /// the frames are bit-identical; this exists to check that and to time
+    /// the difference.
+    pub fn with_baseline_vectors(mut self) -> Raycaster {
+        self.baseline = true;
+        self
     }
 
     /// Number of BVH nodes (for reports).
@@ -318,7 +332,11 @@ impl Raycaster {
                 tri,
                 bary,
             };
-            pulp::Arch::new().dispatch(band);
+            if self.baseline {
+                pulp::Simd::vectorize(pulp::Scalar::new(), band);
+            } else {
+                pulp::Arch::new().dispatch(band);
+            }
             if opts.rgb {
                 self.shade_band(scene, &basis, bi * TH, w, tri, bary, rgb);
             }

@@ -102,9 +102,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "fmm" => bench_fmm(&timer)?,
             "mapping" => bench_mapping(&timer)?,
             "render" => {
+                // A bad peer file fails before anything is timed.
+                let embree = args.peer_ray.as_deref().map(read_embree_ray).transpose()?;
                 let mut r = bench_render(&timer)?;
                 if let Some(dir) = &args.dense {
-                    r.extend(bench_render_dense(&timer, dir, args.peer_ray.as_deref())?);
+                    r.extend(bench_render_dense(&timer, dir, embree.as_ref())?);
                 }
                 r
             }
@@ -182,14 +184,14 @@ fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
                 median: m,
                 speedup: m / s.median,
             });
-            records.push(Record {
-                bench: "fmm".into(),
-                case: format!("{case} order {order}"),
-                threads: 1,
-                figure: "ms".into(),
-                summary: s,
+            records.push(Record::new(
+                "fmm",
+                format!("{case} order {order}"),
+                1,
+                "ms",
+                s,
                 peer,
-            });
+            ));
         }
     }
     // One planning step as the agent runs it: dilation, windowed early-stopping
@@ -409,8 +411,8 @@ fn read_embree_ray(path: &std::path::Path) -> Result<EmbreeRay> {
         };
         obj.iter()
             .map(|(k, v)| match v.as_f64() {
-                Some(x) => Ok((k.clone(), x)),
-                None => bail!("{}: `{key}.{k}` is not a number", path.display()),
+                Some(x) if x.is_finite() && x > 0.0 => Ok((k.clone(), x)),
+                _ => bail!("{}: `{key}.{k}` is not a positive number", path.display()),
             })
             .collect()
     };
@@ -492,12 +494,22 @@ fn repeated(scene: &sim::Scene, n: usize) -> Result<sim::Scene> {
 fn bench_render_dense(
     timer: &Timer,
     dir: &std::path::Path,
-    peer: Option<&std::path::Path>,
+    embree: Option<&EmbreeRay>,
 ) -> Result<Vec<Record>> {
     let scene = sim::mesh::load_ply(&dir.join("office_dense.ply"), sim::UpAxis::Y)?;
     let (poses, camera) = dense_poses(&dir.join("poses.json"))?;
-    let embree = peer.map(read_embree_ray).transpose()?;
-    let tool = "Embree 4 (embreex), same session";
+    // Embree's figure under `key` of one of its tables, with our speed-up.
+    type Table = std::collections::BTreeMap<String, f64>;
+    let embree_peer =
+        |table: fn(&EmbreeRay) -> &Table, key: usize, speedup: &dyn Fn(f64) -> f64| {
+            let e = embree?;
+            let &median = table(e).get(&key.to_string())?;
+            Some(Peer {
+                tool: "Embree 4 (embreex), same session",
+                median,
+                speedup: speedup(median),
+            })
+        };
     let caster = sim::Raycaster::new(&scene);
     let mut frame = sim::Frame::new(camera.width, camera.height);
     let tris = scene.triangles().len();
@@ -524,28 +536,17 @@ fn bench_render_dense(
             min: m(s.max),
             max: m(s.min),
         };
-        let peer = embree
-            .as_ref()
-            .and_then(|e| e.mrays.get(&threads.to_string()))
-            .map(|&median| Peer {
-                tool,
-                median,
-                speedup: summary.median / median,
-            });
-        records.push(Record {
-            bench: "render".into(),
-            case: format!(
-                "{} ({tris} triangles) {}x{} depth, {} poses",
-                scene.name(),
-                camera.width,
-                camera.height,
-                poses.len()
-            ),
-            threads,
-            figure: "Mrays/s".into(),
-            summary,
-            peer,
-        });
+        let peer = embree_peer(|e| &e.mrays, threads, &|m| summary.median / m);
+        let case = format!(
+            "{} ({tris} triangles) {}x{} depth, {} poses",
+            scene.name(),
+            camera.width,
+            camera.height,
+            poses.len()
+        );
+        records.push(Record::new(
+            "render", case, threads, "Mrays/s", summary, peer,
+        ));
     }
     for n in [100_000usize, 500_000, 1_000_000] {
         let big = repeated(&scene, n)?;
@@ -555,35 +556,12 @@ fn bench_render_dense(
             min_time: Duration::ZERO,
         }
         .time_ms(|| bytes = sim::Raycaster::new(&big).memory_bytes());
-        let peer = embree
-            .as_ref()
-            .and_then(|e| e.build_ms.get(&n.to_string()))
-            .map(|&median| Peer {
-                tool,
-                median,
-                speedup: median / s.median,
-            });
-        records.push(Record {
-            bench: "render".into(),
-            case: format!("BVH build, {n} triangles"),
-            threads: 1,
-            figure: "ms".into(),
-            summary: s,
-            peer,
-        });
-        let mb = bytes as f64 / 1e6;
-        records.push(Record {
-            bench: "render".into(),
-            case: format!("BVH + triangles memory, {n} triangles"),
-            threads: 1,
-            figure: "MB".into(),
-            summary: Summary {
-                median: mb,
-                min: mb,
-                max: mb,
-            },
-            peer: None,
-        });
+        let peer = embree_peer(|e| &e.build_ms, n, &|m| m / s.median);
+        let case = format!("BVH build, {n} triangles");
+        records.push(Record::new("render", case, 1, "ms", s, peer));
+        let case = format!("BVH + triangles memory, {n} triangles");
+        let mb = Summary::single(bytes as f64 / 1e6);
+        records.push(Record::new("render", case, 1, "MB", mb, None));
     }
     Ok(records)
 }
@@ -698,4 +676,80 @@ fn bench_env(quick: bool) -> Result<Vec<Record>> {
         }
     }
     Ok(records)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn write(name: &str, text: &str) -> std::path::PathBuf {
+        let dir = std::env::temp_dir().join(format!("lexo-bench-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("peer.json");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn embree_peer_file_is_read_and_bad_fields_are_named() {
+        let p = write(
+            "ok",
+            r#"{"mrays_per_s": {"1": 6.1, "2": 11.9}, "build_ms": {"100000": 124.0}}"#,
+        );
+        let e = read_embree_ray(&p).unwrap();
+        assert_eq!(e.mrays["2"], 11.9);
+        assert_eq!(e.build_ms["100000"], 124.0);
+        for (name, text, field) in [
+            ("missing", r#"{"mrays_per_s": {"1": 6.1}}"#, "`build_ms`"),
+            (
+                "zero",
+                r#"{"mrays_per_s": {"1": 0}, "build_ms": {}}"#,
+                "`mrays_per_s.1`",
+            ),
+            (
+                "text",
+                r#"{"mrays_per_s": {}, "build_ms": {"1": "x"}}"#,
+                "`build_ms.1`",
+            ),
+            ("notjson", "mrays", "not JSON"),
+        ] {
+            let p = write(name, text);
+            let e = format!("{:#}", read_embree_ray(&p).err().unwrap());
+            assert!(e.contains("peer.json") && e.contains(field), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn dense_poses_read_the_camera_and_name_bad_fields() {
+        let p = write(
+            "poses",
+            r#"{"size": [64, 48], "hfov_deg": 90, "poses": [{"x": 1, "y": 2, "z": 3, "yaw": 0.5}]}"#,
+        );
+        let (poses, cam) = dense_poses(&p).unwrap();
+        assert_eq!((cam.width, cam.height), (64, 48));
+        assert!((cam.hfov_rad - std::f32::consts::FRAC_PI_2).abs() < 1e-6);
+        assert_eq!(poses[0].position, Vec3::new(1.0, 2.0, 3.0));
+        let p = write(
+            "badpose",
+            r#"{"size": [64, 48], "hfov_deg": 90, "poses": [{"x": 1, "y": 2, "yaw": 0.5}]}"#,
+        );
+        let e = format!("{:#}", dense_poses(&p).err().unwrap());
+        assert!(e.contains("poses[0].z"), "{e}");
+    }
+
+    #[test]
+    fn repeated_meshes_have_the_asked_size_and_shifted_copies() {
+        let v = vec![Vec3::ZERO, Vec3::X, Vec3::Y];
+        let one = sim::Scene::new(
+            std::path::Path::new("tri"),
+            v,
+            vec![[0, 1, 2]],
+            sim::Colors::PerTriangle(vec![[1; 3]]),
+        )
+        .unwrap();
+        let big = repeated(&one, 3).unwrap();
+        assert_eq!(big.triangles().len(), 3);
+        assert_eq!(big.corners(2)[0], Vec3::new(60.0, 0.0, 0.0));
+    }
 }

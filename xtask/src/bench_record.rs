@@ -33,6 +33,17 @@ impl Summary {
     }
 }
 
+impl Summary {
+    /// A single figure (median, min and max alike).
+    pub fn single(v: f64) -> Self {
+        Self {
+            median: v,
+            min: v,
+            max: v,
+        }
+    }
+}
+
 /// One line of the bench output.
 #[derive(Clone, Debug, Serialize)]
 pub struct Record {
@@ -49,6 +60,27 @@ pub struct Record {
     pub summary: Summary,
     /// The peer's median on the same case and machine kind, if known.
     pub peer: Option<Peer>,
+}
+
+impl Record {
+    /// A line of group `bench`.
+    pub fn new(
+        bench: &str,
+        case: String,
+        threads: usize,
+        figure: &str,
+        summary: Summary,
+        peer: Option<Peer>,
+    ) -> Self {
+        Self {
+            bench: bench.into(),
+            case,
+            threads,
+            figure: figure.into(),
+            summary,
+            peer,
+        }
+    }
 }
 
 /// A peer figure.

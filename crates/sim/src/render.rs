@@ -179,8 +179,23 @@ impl RayBasis {
 
     #[inline]
     fn dir(&self, u: usize, v: usize) -> Vec3 {
-        let a = (u as f32 + 0.5 - self.k.cx) / self.k.fx;
-        let b = (v as f32 + 0.5 - self.k.cy) / self.k.fy;
+        self.dir_ab(self.a(u), self.b(v))
+    }
+
+    /// The right-hand factor of column `u`.
+    #[inline(always)]
+    fn a(&self, u: usize) -> f32 {
+        (u as f32 + 0.5 - self.k.cx) / self.k.fx
+    }
+
+    /// The downward factor of row `v`.
+    #[inline(always)]
+    fn b(&self, v: usize) -> f32 {
+        (v as f32 + 0.5 - self.k.cy) / self.k.fy
+    }
+
+    #[inline(always)]
+    fn dir_ab(&self, a: f32, b: f32) -> Vec3 {
         self.base + a * self.right + b * self.down
     }
 }
@@ -198,6 +213,8 @@ struct TraceBand<'a> {
     depth: &'a mut [f32],
     tri: &'a mut [u32],
     bary: &'a mut [[f32; 2]],
+    /// The scene and the band's RGB, when it is shaded.
+    shade: Option<(&'a Scene, &'a mut [u8])>,
 }
 
 impl pulp::WithSimd for TraceBand<'_> {
@@ -205,15 +222,13 @@ impl pulp::WithSimd for TraceBand<'_> {
 
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _simd: S) {
-        self.caster.trace_band(
-            self.basis,
-            self.max_depth,
-            self.v0,
-            self.w,
-            self.depth,
-            self.tri,
-            self.bary,
-        );
+        let b = self;
+        b.caster
+            .trace_band(b.basis, b.max_depth, b.v0, b.w, b.depth, b.tri, b.bary);
+        if let Some((scene, rgb)) = b.shade {
+            b.caster
+                .shade_band(scene, b.basis, b.v0, b.w, b.tri, b.bary, rgb);
+        }
     }
 }
 
@@ -331,14 +346,12 @@ impl Raycaster {
                 depth,
                 tri,
                 bary,
+                shade: opts.rgb.then_some((scene, rgb)),
             };
             if self.baseline {
                 pulp::Simd::vectorize(pulp::Scalar::new(), band);
             } else {
                 pulp::Arch::new().dispatch(band);
-            }
-            if opts.rgb {
-                self.shade_band(scene, &basis, bi * TH, w, tri, bary, rgb);
             }
         };
         let Frame {
@@ -543,6 +556,7 @@ impl Raycaster {
     /// RGB for one band: surface colour times a headlight shading
     /// `0.3 + 0.7 |n . d|`; black where nothing was hit.
     #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
     fn shade_band(
         &self,
         scene: &Scene,
@@ -557,31 +571,45 @@ impl Raycaster {
             Colors::PerVertex(c) => Some(c.as_slice()),
             Colors::PerTriangle(_) => None,
         };
-        for (i, ((&t, &[u, v]), px)) in tri
-            .iter()
-            .zip(bary)
-            .zip(rgb.chunks_exact_mut(3))
-            .enumerate()
-        {
-            if t == NO_HIT {
-                px.copy_from_slice(&[0, 0, 0]);
-                continue;
-            }
-            let d = basis.dir(i % w, v0 + i / w);
-            // |n . d| / |d|: one reciprocal square root, no normalised vector.
-            let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs() / d.length();
-            let c = match per_vertex {
-                None => self.flat[t as usize],
-                Some(c) => {
-                    let [a, b, e] = scene.triangles()[t as usize].map(|k| c[k as usize]);
-                    let wa = 1.0 - u - v;
-                    [0, 1, 2]
-                        .map(|k| wa * f32::from(a[k]) + u * f32::from(b[k]) + v * f32::from(e[k]))
+        // Row by row: no integer division per pixel, one row factor a row.
+        let rows = tri.chunks(w).zip(bary.chunks(w)).zip(rgb.chunks_mut(3 * w));
+        for (r, ((tri, bary), rgb)) in rows.enumerate() {
+            let b = basis.b(v0 + r);
+            let row = tri.iter().zip(bary).zip(rgb.chunks_exact_mut(3));
+            for (col, ((&t, &uv), px)) in row.enumerate() {
+                if t == NO_HIT {
+                    px.copy_from_slice(&[0, 0, 0]);
+                    continue;
                 }
-            };
-            for k in 0..3 {
-                px[k] = (c[k] * shade + 0.5).min(255.0) as u8;
+                let d = basis.dir_ab(basis.a(col), b);
+                self.shade_pixel(scene, per_vertex, t, uv, d, px);
             }
+        }
+    }
+
+    /// One hit pixel's colour.
+    #[inline(always)]
+    fn shade_pixel(
+        &self,
+        scene: &Scene,
+        per_vertex: Option<&[[u8; 3]]>,
+        t: u32,
+        [u, v]: [f32; 2],
+        d: Vec3,
+        px: &mut [u8],
+    ) {
+        // |n . d| / |d|: one reciprocal square root, no normalised vector.
+        let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs() / d.length();
+        let c = match per_vertex {
+            None => self.flat[t as usize],
+            Some(c) => {
+                let [a, b, e] = scene.triangles()[t as usize].map(|k| c[k as usize]);
+                let wa = 1.0 - u - v;
+                [0, 1, 2].map(|k| wa * f32::from(a[k]) + u * f32::from(b[k]) + v * f32::from(e[k]))
+            }
+        };
+        for k in 0..3 {
+            px[k] = (c[k] * shade + 0.5).min(255.0) as u8;
         }
     }
 

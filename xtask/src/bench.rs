@@ -683,14 +683,6 @@ fn bench_env(quick: bool) -> Result<Vec<Record>> {
 mod tests {
     use super::*;
 
-    fn write(name: &str, text: &str) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("lexo-bench-{}-{name}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("peer.json");
-        std::fs::write(&p, text).unwrap();
-        p
-    }
-
     #[test]
     fn embree_peer_file_is_read_and_bad_fields_are_named() {
         let p = write(
@@ -718,6 +710,11 @@ mod tests {
             let e = format!("{:#}", read_embree_ray(&p).err().unwrap());
             assert!(e.contains("peer.json") && e.contains(field), "{name}: {e}");
         }
+    }
+
+    /// `text` as `peer.json` in a scratch folder of its own.
+    fn write(name: &str, text: &str) -> std::path::PathBuf {
+        testkit::tmp_file(&format!("bench-{name}"), "peer.json", text)
     }
 
     #[test]

@@ -372,11 +372,7 @@ mod tests {
     use super::*;
 
     fn write(name: &str, text: &str) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("lexo-peer-{}-{name}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("peer.jsonl");
-        std::fs::write(&p, text).unwrap();
-        p
+        testkit::tmp_file(&format!("peer-{name}"), "peer.jsonl", text)
     }
 
     #[test]

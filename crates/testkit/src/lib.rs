@@ -89,3 +89,10 @@ pub fn tmp(tag: &str) -> PathBuf {
     std::fs::create_dir_all(&d).expect("temp dir");
     d
 }
+
+/// A file `name` holding `text` in a fresh scratch folder [`tmp`]`(tag)`.
+pub fn tmp_file(tag: &str, name: &str, text: &str) -> PathBuf {
+    let p = tmp(tag).join(name);
+    std::fs::write(&p, text).expect("scratch file");
+    p
+}

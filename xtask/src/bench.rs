@@ -312,6 +312,17 @@ fn embree_mrays(size: usize, threads: usize) -> Option<f64> {
     })
 }
 
+/// Mrays/s of `rays` per call from a summary of milliseconds per call (the
+/// slowest call gives the minimum rate).
+fn rate(s: Summary, rays: usize) -> Summary {
+    let m = |ms: f64| rays as f64 / (ms * 1e3);
+    Summary {
+        median: m(s.median),
+        min: m(s.max),
+        max: m(s.min),
+    }
+}
+
 fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
     let path = workspace_root().join("data/peers/ray/house.ply");
     let scene = sim::mesh::load_ply(&path, sim::UpAxis::Z)?;
@@ -320,14 +331,6 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
     let parry = sim::ParryCaster::new(&scene)?;
     let mut records = Vec::new();
     // Mrays/s over all poses from a per-frame time summary.
-    let rate = |s: Summary, rays: usize| {
-        let m = |ms: f64| rays as f64 / (ms * 1e3);
-        Summary {
-            median: m(s.median),
-            min: m(s.max),
-            max: m(s.min),
-        }
-    };
     for size in [256usize, 128] {
         let camera = sim::Camera {
             width: size,
@@ -530,12 +533,7 @@ fn bench_render_dense(
                 }
             })
         });
-        let m = |ms: f64| rays as f64 / (ms * 1e3);
-        let summary = Summary {
-            median: m(s.median),
-            min: m(s.max),
-            max: m(s.min),
-        };
+        let summary = rate(s, rays);
         let peer = embree_peer(|e| &e.mrays, threads, &|m| summary.median / m);
         let case = format!(
             "{} ({tris} triangles) {}x{} depth, {} poses",

@@ -40,8 +40,8 @@ impl GridGeometry {
     #[inline]
     pub fn cell_of(&self, x: f32, z: f32) -> (i64, i64) {
         (
-            ((z - self.origin_z) / self.cell_m).floor() as i64,
-            ((x - self.origin_x) / self.cell_m).floor() as i64,
+            floor_i64((z - self.origin_z) / self.cell_m),
+            floor_i64((x - self.origin_x) / self.cell_m),
         )
     }
 
@@ -74,6 +74,23 @@ impl GridGeometry {
     pub fn cell_area_m2(&self) -> f32 {
         self.cell_m * self.cell_m
     }
+}
+
+/// `x.floor() as i64`, exactly (NaN gives 0, out-of-range values saturate),
+/// without a call to `floorf`: the x86-64 baseline has no rounding
+/// instruction. For `|x| < 2^23` the truncation is exact in `f32`, and
+/// larger floats are integers already.
+#[inline(always)]
+pub(crate) fn floor_i64(x: f32) -> i64 {
+    let t = x as i64;
+    t.saturating_sub(i64::from(t as f32 > x))
+}
+
+/// `x.ceil() as i64`, exactly, as [`floor_i64`].
+#[inline(always)]
+pub(crate) fn ceil_i64(x: f32) -> i64 {
+    let t = x as i64;
+    t.saturating_add(i64::from((t as f32) < x))
 }
 
 /// Pinhole intrinsics in pixels. Pixel `(u, v)` (column, row from the top-left)
@@ -171,6 +188,45 @@ mod tests {
         let f = pose.rotation * Vec3::NEG_Z;
         let (dx, dz) = yaw_forward(0.7);
         assert!((f.x - dx).abs() < 1e-6 && (f.z - dz).abs() < 1e-6);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn floor_and_ceil_match_the_library(bits in proptest::prelude::any::<u32>()) {
+            let x = f32::from_bits(bits);
+            proptest::prop_assert_eq!(floor_i64(x), x.floor() as i64);
+            proptest::prop_assert_eq!(ceil_i64(x), x.ceil() as i64);
+        }
+    }
+
+    #[test]
+    fn floor_and_ceil_at_the_edges() {
+        for x in [
+            0.0f32,
+            -0.0,
+            0.5,
+            -0.5,
+            1.0,
+            -1.0,
+            8388607.5,
+            -8388607.5,
+            8388608.0,
+            -8388609.0,
+            9.3e18,
+            -9.3e18,
+            1e30,
+            -1e30,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            f32::MIN_POSITIVE,
+            -f32::MIN_POSITIVE,
+        ] {
+            assert_eq!(floor_i64(x), x.floor() as i64, "floor {x}");
+            assert_eq!(ceil_i64(x), x.ceil() as i64, "ceil {x}");
+        }
     }
 
     #[test]

@@ -1,10 +1,10 @@
 //! The exploration map: five packed layers plus the frontier blacklist and the
 //! collision layer, updated from depth images.
 
-use glam::{Vec2, Vec3};
+use glam::Vec2;
 
 use crate::bitgrid::{dilate_row3, BitGrid};
-use crate::geometry::{CameraPose, GridGeometry, Intrinsics};
+use crate::geometry::{ceil_i64, floor_i64, CameraPose, GridGeometry, Intrinsics};
 use crate::MapError;
 
 /// Map parameters. Defaults: 512 x 512 cells of 5 cm (25.6 m square), growing
@@ -146,7 +146,8 @@ impl Layer {
 /// Counts from one depth update.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct UpdateStats {
-    /// Pixels with a usable depth (finite, > 0).
+    /// Pixels with a usable depth (finite, > 0, with a world point that `f32`
+    /// holds).
     pub valid_pixels: usize,
     /// Pixels that fell in the obstacle band inside the map and range.
     pub obstacle_points: usize,
@@ -174,6 +175,43 @@ pub struct MapState {
     scratch_rows: Vec<u64>,
     // Scratch for the fan fill: farthest floor-plane point per image column.
     scratch_fan: Vec<Option<Vec2>>,
+    // Scratch for one image row's points.
+    scratch_rays: RowRays,
+}
+
+/// One depth row's world points, a lane per pixel, and the per-column ray
+/// slopes they start from.
+#[derive(Clone, Debug, Default)]
+struct RowRays {
+    /// `(u + 0.5 - cx) / fx` per column.
+    dir_u: Vec<f32>,
+    px: Vec<f32>,
+    py: Vec<f32>,
+    pz: Vec<f32>,
+    /// Floor-plane distance from the camera.
+    dist: Vec<f32>,
+    /// Continuous grid row and column.
+    gr: Vec<f32>,
+    gc: Vec<f32>,
+}
+
+impl RowRays {
+    fn prepare(&mut self, k: &Intrinsics) {
+        let w = k.width;
+        self.dir_u.clear();
+        self.dir_u
+            .extend((0..w).map(|u| (u as f32 + 0.5 - k.cx) / k.fx));
+        for b in [
+            &mut self.px,
+            &mut self.py,
+            &mut self.pz,
+            &mut self.dist,
+            &mut self.gr,
+            &mut self.gc,
+        ] {
+            b.resize(w, 0.0);
+        }
+    }
 }
 
 impl MapState {
@@ -195,6 +233,7 @@ impl MapState {
             collision: g(),
             scratch_rows: vec![0; 4 * n.div_ceil(64)],
             scratch_fan: Vec::new(),
+            scratch_rays: RowRays::default(),
         })
     }
 
@@ -299,36 +338,80 @@ impl MapState {
         );
         self.scratch_fan.clear();
         self.scratch_fan.resize(k.width, None);
-        // Per-column rays: the pixel's camera-frame direction at unit depth.
+        let g = self.geometry;
+        let rays = &mut self.scratch_rays;
+        rays.prepare(k);
+        let (rx, ry, rz) = (
+            pose.rotation.x_axis,
+            pose.rotation.y_axis,
+            pose.rotation.z_axis,
+        );
+        let pos = pose.position;
         for v in 0..k.height {
             let row = &depth[v * k.width..(v + 1) * k.width];
-            for (u, &d) in row.iter().enumerate() {
+            // The row's points, branch-free so that it runs on vector lanes;
+            // the operations are those of `Intrinsics::unproject`, glam's
+            // `Mat3 * Vec3 + Vec3`, `Vec2::length` and `cell_of`, in their
+            // order, so every value is the one a pixel-by-pixel loop gets.
+            let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
+            let n = row.len();
+            let (dir_u, px, py, pz) = (
+                &rays.dir_u[..n],
+                &mut rays.px[..n],
+                &mut rays.py[..n],
+                &mut rays.pz[..n],
+            );
+            let (dist, gr, gc) = (&mut rays.dist[..n], &mut rays.gr[..n], &mut rays.gc[..n]);
+            for u in 0..n {
                 // Nothing within the traced depth, which reaches past the
                 // range: any depth beyond the range gives the ray's free
                 // extent (only its direction matters there).
-                let d = if d == 0.0 && free_when_empty {
+                let d0 = row[u];
+                let d = if d0 == 0.0 && free_when_empty {
                     2.0 * range
                 } else {
-                    d
+                    d0
                 };
-                if !(d.is_finite() && d > 0.0) {
+                let (x, y, z) = (dir_u[u] * d, dir_v * d, -d);
+                let wx = rx.x * x + ry.x * y + rz.x * z + pos.x;
+                let wy = rx.y * x + ry.y * y + rz.y * z + pos.y;
+                let wz = rx.z * x + ry.z * y + rz.z * z + pos.z;
+                let (fx, fz) = (wx - cam.x, wz - cam.y);
+                px[u] = wx;
+                py[u] = wy;
+                pz[u] = wz;
+                dist[u] = (fx * fx + fz * fz).sqrt();
+                gr[u] = (wz - g.origin_z) / g.cell_m;
+                gc[u] = (wx - g.origin_x) / g.cell_m;
+            }
+            for u in 0..n {
+                let d0 = row[u];
+                let d = if d0 == 0.0 && free_when_empty {
+                    2.0 * range
+                } else {
+                    d0
+                };
+                let r = dist[u];
+                // A depth so large that its point overflows `f32` (`r` is
+                // then infinite or NaN) has no usable direction either.
+                if !(d.is_finite() && d > 0.0 && r.is_finite()) {
                     continue;
                 }
                 stats.valid_pixels += 1;
-                let p: Vec3 = pose.rotation * k.unproject(u, v, d) + pose.position;
-                let flat = Vec2::new(p.x, p.z) - cam;
-                let r = flat.length();
+                let p = Vec2::new(px[u], pz[u]);
                 let end = if r > range {
-                    cam + flat * (range / r)
+                    cam + (p - cam) * (range / r)
                 } else {
-                    let h = p.y - floor_y;
-                    if h >= hmin && h <= hmax {
-                        let (cr, cc) = self.geometry.cell_of(p.x, p.z);
-                        if self.occupancy.set_checked(cr, cc) {
-                            stats.obstacle_points += 1;
-                        }
+                    let h = py[u] - floor_y;
+                    if h >= hmin
+                        && h <= hmax
+                        && self
+                            .occupancy
+                            .set_checked(floor_i64(gr[u]), floor_i64(gc[u]))
+                    {
+                        stats.obstacle_points += 1;
                     }
-                    Vec2::new(p.x, p.z)
+                    p
                 };
                 let slot = &mut self.scratch_fan[u];
                 match slot {
@@ -544,8 +627,8 @@ impl Coverage {
 fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
     let rmin = a.x.min(b.x).min(c.x);
     let rmax = a.x.max(b.x).max(c.x);
-    let r0 = (rmin - 0.5).ceil().max(0.0) as i64;
-    let r1 = ((rmax - 0.5).floor() as i64).min(grid.rows() as i64 - 1);
+    let r0 = ceil_i64(rmin - 0.5).max(0);
+    let r1 = floor_i64(rmax - 0.5).min(grid.rows() as i64 - 1);
     let edges = [(a, b), (b, c), (c, a)];
     for r in r0..=r1 {
         let y = r as f32 + 0.5;
@@ -564,7 +647,7 @@ fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
             }
         }
         if lo <= hi {
-            grid.set_span(r, (lo - 0.5).ceil() as i64, (hi - 0.5).floor() as i64);
+            grid.set_span(r, ceil_i64(lo - 0.5), floor_i64(hi - 0.5));
         }
     }
 }
@@ -572,8 +655,8 @@ fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
 /// Marks every cell the segment from `a` to `b` passes through (grid
 /// coordinates), by exact grid traversal (Amanatides-Woo).
 fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
-    let (mut r, mut c) = (a.x.floor() as i64, a.y.floor() as i64);
-    let (rb, cb) = (b.x.floor() as i64, b.y.floor() as i64);
+    let (mut r, mut c) = (floor_i64(a.x), floor_i64(a.y));
+    let (rb, cb) = (floor_i64(b.x), floor_i64(b.y));
     let d = b - a;
     let step_r = if d.x > 0.0 { 1 } else { -1 };
     let step_c = if d.y > 0.0 { 1 } else { -1 };
@@ -607,17 +690,22 @@ fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
     } else {
         f32::INFINITY
     };
-    let max_steps = (rb - r).abs() + (cb - c).abs() + 2;
+    // Saturating: the ends may lie far outside the grid (the camera may).
+    let max_steps = rb
+        .saturating_sub(r)
+        .saturating_abs()
+        .saturating_add(cb.saturating_sub(c).saturating_abs())
+        .saturating_add(2);
     for _ in 0..max_steps {
         grid.set_checked(r, c);
         if r == rb && c == cb {
             break;
         }
         if t_max_r < t_max_c {
-            r += step_r;
+            r = r.wrapping_add(step_r);
             t_max_r += t_delta_r;
         } else {
-            c += step_c;
+            c = c.wrapping_add(step_c);
             t_max_c += t_delta_c;
         }
     }

@@ -431,3 +431,89 @@ fn an_empty_ray_traced_past_the_range_is_free_out_to_it() {
         assert_eq!(s.newly_explored, 0, "traced to {short} m");
     }
 }
+
+/// One depth value of a test image: a mix of returns in and beyond the
+/// range, no-returns, and values no sensor gives.
+fn depth_value() -> impl Strategy<Value = f32> {
+    prop_oneof![
+        4 => 0.05f32..6.0,
+        1 => Just(0.0f32),
+        1 => prop::sample::select(vec![
+            f32::NAN, f32::INFINITY, f32::NEG_INFINITY, -1.0, 1e30, 3.0e38, 1e-30,
+        ]),
+    ]
+}
+
+proptest! {
+    /// The row-vector update marks exactly the cells, and counts exactly the
+    /// pixels, that the pixel-by-pixel formula does (`Intrinsics::unproject`,
+    /// the pose, `GridGeometry::cell_of`), for any camera orientation and any
+    /// depth values.
+    #[test]
+    fn obstacles_are_those_of_the_pixel_by_pixel_formula(
+        w in 1usize..37, h in 1usize..29, seed_depth in prop::collection::vec(depth_value(), 37 * 29),
+        axis in (-1.0f32..1.0, -1.0f32..1.0, -1.0f32..1.0), angle in -3.2f32..3.2,
+        pos in (-4.0f32..4.0, 0.2f32..2.0, -4.0f32..4.0), hfov in 0.3f32..2.8, traced in prop::bool::ANY,
+    ) {
+        let depth = &seed_depth[..w * h];
+        let k = Intrinsics::from_hfov(w, h, hfov);
+        let axis = Vec3::new(axis.0, axis.1, axis.2).try_normalize().unwrap_or(Vec3::Y);
+        let pose = CameraPose {
+            rotation: glam::Mat3::from_axis_angle(axis, angle),
+            position: Vec3::new(pos.0, pos.1, pos.2),
+        };
+        let config = MapConfig::default();
+        let mut map = MapState::new(config, 0.3, -0.2).expect("config");
+        let traced_m = if traced { config.max_range_m } else { 0.0 };
+        let stats = map.integrate_depth_traced(depth, &k, &pose, 0.0, traced_m).expect("update");
+        let g = *map.geometry();
+        let mut want = BitGrid::new(g.rows, g.cols);
+        let (mut valid, mut obstacles) = (0, 0);
+        for v in 0..h {
+            for u in 0..w {
+                let mut d = depth[v * w + u];
+                if d == 0.0 && traced {
+                    d = 2.0 * config.max_range_m;
+                }
+                let p = pose.rotation * k.unproject(u, v, d) + pose.position;
+                let r = (glam::Vec2::new(p.x, p.z) - glam::Vec2::new(pose.position.x, pose.position.z)).length();
+                if !(d.is_finite() && d > 0.0 && r.is_finite()) {
+                    continue;
+                }
+                valid += 1;
+                let height = p.y;
+                if r <= config.max_range_m
+                    && height >= config.obstacle_min_height_m
+                    && height <= config.obstacle_max_height_m
+                {
+                    let (cr, cc) = g.cell_of(p.x, p.z);
+                    if want.set_checked(cr, cc) {
+                        obstacles += 1;
+                    }
+                }
+            }
+        }
+        prop_assert_eq!(stats.valid_pixels, valid);
+        prop_assert_eq!(stats.obstacle_points, obstacles);
+        prop_assert_eq!(map.layer(Layer::Occupancy), &want);
+    }
+}
+
+/// Found by the test above: a depth near `f32::MAX` whose world point
+/// overflows once rotated made the ray's end infinite, and tracing the cells
+/// to it overflowed `i64` (a panic in a debug build). Such a pixel is no
+/// return.
+#[test]
+fn a_depth_whose_point_overflows_f32_is_no_return() {
+    let k = Intrinsics::from_hfov(4, 3, HFOV);
+    let pose = CameraPose {
+        rotation: glam::Mat3::from_axis_angle(Vec3::new(1.0, 1.0, 0.0).normalize(), 0.7),
+        position: Vec3::new(0.5, 1.0, -0.5),
+    };
+    let mut depth = vec![1.5f32; 12];
+    depth[5] = 3.0e38;
+    let mut map = MapState::new(MapConfig::default(), 0.0, 0.0).expect("config");
+    let stats = map.integrate_depth(&depth, &k, &pose, 0.0).expect("update");
+    assert_eq!(stats.valid_pixels, 11);
+    assert!(stats.newly_explored > 0);
+}

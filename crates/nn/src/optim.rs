@@ -139,19 +139,23 @@ impl Adam {
             let p = store.get_mut(id);
             let m = self.m[id.index()].get_or_insert_with(|| Tensor::zeros(g.shape()));
             let v = self.v[id.index()].get_or_insert_with(|| Tensor::zeros(g.shape()));
-            for (((pv, &gv), mv), vv) in p
-                .data_mut()
-                .iter_mut()
-                .zip(g.data())
-                .zip(m.data_mut())
-                .zip(v.data_mut())
-            {
-                let gv = gv + c.weight_decay * *pv;
-                *mv = c.beta1 * *mv + (1.0 - c.beta1) * gv;
-                *vv = c.beta2 * *vv + (1.0 - c.beta2) * gv * gv;
-                let denom = vv.sqrt() / bc2_sqrt + c.eps;
-                *pv -= step_size * *mv / denom;
-            }
+            let k = AdamStep {
+                beta1: c.beta1,
+                beta2: c.beta2,
+                eps: c.eps,
+                weight_decay: c.weight_decay,
+                step_size,
+                bc2_sqrt,
+            };
+            over_chunks4(
+                p.data_mut(),
+                g.data(),
+                m.data_mut(),
+                v.data_mut(),
+                |p, g, m, v| {
+                    k.apply(p, g, m, v);
+                },
+            );
         }
     }
 
@@ -196,4 +200,62 @@ pub fn clip_grad_norm(grads: &mut Grads, max_norm: f32) -> f32 {
         }
     }
     norm
+}
+
+/// The constants of one Adam step.
+#[derive(Clone, Copy)]
+struct AdamStep {
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    weight_decay: f32,
+    step_size: f32,
+    bc2_sqrt: f32,
+}
+
+impl AdamStep {
+    /// The update of one run of entries, compiled for the widest vector
+    /// unit found at run time (the same operations lane by lane: no fused
+    /// multiply-add, so every value is the scalar loop's).
+    fn apply(&self, p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32]) {
+        let k = *self;
+        pulp::Arch::new().dispatch(
+            #[inline(always)]
+            || {
+                for (((pv, &gv), mv), vv) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut())
+                {
+                    let gv = gv + k.weight_decay * *pv;
+                    *mv = k.beta1 * *mv + (1.0 - k.beta1) * gv;
+                    *vv = k.beta2 * *vv + (1.0 - k.beta2) * gv * gv;
+                    let denom = vv.sqrt() / k.bc2_sqrt + k.eps;
+                    *pv -= k.step_size * *mv / denom;
+                }
+            },
+        );
+    }
+}
+
+/// Entries per parallel task of an optimiser step (256 KiB per array).
+const STEP_CHUNK: usize = 1 << 16;
+
+/// `f` over matching runs of four equally long arrays: in parallel runs of
+/// [`STEP_CHUNK`] when threads allow and the arrays are long, else at once.
+/// Entries are independent, so the split changes no value.
+fn over_chunks4(
+    a: &mut [f32],
+    b: &[f32],
+    c: &mut [f32],
+    d: &mut [f32],
+    f: impl Fn(&mut [f32], &[f32], &mut [f32], &mut [f32]) + Sync + Send,
+) {
+    use rayon::prelude::*;
+    if crate::threads() == 1 || a.len() <= STEP_CHUNK {
+        f(a, b, c, d);
+        return;
+    }
+    a.par_chunks_mut(STEP_CHUNK)
+        .zip(b.par_chunks(STEP_CHUNK))
+        .zip(c.par_chunks_mut(STEP_CHUNK))
+        .zip(d.par_chunks_mut(STEP_CHUNK))
+        .for_each(|(((a, b), c), d)| f(a, b, c, d));
 }

@@ -73,3 +73,61 @@ fn clipping_scales_to_the_max_norm_only_when_above() {
         &[0.3, 0.4]
     );
 }
+
+/// Adam's step runs on vector lanes and, with threads, in parallel runs of
+/// a long parameter: every value must still be the one the scalar formula
+/// (PyTorch's order of operations) gives, on one thread and on two.
+#[test]
+fn adam_on_vectors_and_threads_is_the_scalar_formula_bit_for_bit() {
+    use nn::{Adam, AdamConfig};
+    let n = 300_001; // several parallel runs and a ragged tail
+    let mut rng = nn::Rng::new(9);
+    let p0: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
+    let seeds: Vec<Vec<f32>> = (0..3)
+        .map(|_| (0..n).map(|_| rng.normal() * 0.1).collect())
+        .collect();
+    let config = AdamConfig {
+        lr: 0.01,
+        weight_decay: 0.05,
+        ..AdamConfig::default()
+    };
+    let run = |threads: usize| {
+        let mut store = ParamStore::new();
+        store
+            .add("p", Kind::Param, Tensor::new(&[n], p0.clone()).expect("p"))
+            .expect("add");
+        let mut adam = Adam::new(config);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        nn::set_threads(threads);
+        for seed in &seeds {
+            let grads = grads_of(&store, seed);
+            pool.install(|| adam.step(&mut store, &grads));
+        }
+        nn::set_threads(1);
+        store.by_name("p").expect("p").data().to_vec()
+    };
+    // The scalar formula, step by step.
+    let (mut p, mut m, mut v) = (p0.clone(), vec![0.0f32; n], vec![0.0f32; n]);
+    for (t, seed) in seeds.iter().enumerate() {
+        let t = t as i32 + 1;
+        let bc1 = 1.0 - f64::from(config.beta1).powi(t);
+        let bc2 = 1.0 - f64::from(config.beta2).powi(t);
+        let step_size = (f64::from(config.lr) / bc1) as f32;
+        let bc2_sqrt = bc2.sqrt() as f32;
+        for i in 0..n {
+            let g = seed[i] + config.weight_decay * p[i];
+            m[i] = config.beta1 * m[i] + (1.0 - config.beta1) * g;
+            v[i] = config.beta2 * v[i] + (1.0 - config.beta2) * g * g;
+            let denom = v[i].sqrt() / bc2_sqrt + config.eps;
+            p[i] -= step_size * m[i] / denom;
+        }
+    }
+    for threads in [1, 2] {
+        let got = run(threads);
+        let same = got.iter().zip(&p).all(|(a, b)| a.to_bits() == b.to_bits());
+        assert!(same, "{threads} thread(s) differ from the scalar formula");
+    }
+}

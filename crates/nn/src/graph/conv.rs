@@ -4,14 +4,15 @@
 
 use super::*;
 
-/// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`)
-/// and the weight `wv`, in tiles of `tile` output rows; `cols` holds
+/// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`),
+/// the weight `wv` and the bias (added while the output is in cache), in tiles of `tile` output rows; `cols` holds
 /// `ckk x tile ow` values, `part` `o x tile ow` (unused when one tile
 /// covers the image).
 #[allow(clippy::too_many_arguments)]
 fn conv_image(
     xn: &[f32],
     wv: &[f32],
+    bias: Option<&[f32]>,
     one: &Window,
     o: usize,
     tile: usize,
@@ -23,6 +24,9 @@ fn conv_image(
     if tile >= one.oh {
         im2col(xn, one, &mut cols[..ckk * l]);
         conv_gemm(yn, o, l, ckk, wv, &cols[..ckk * l]);
+        if let Some(b) = bias {
+            add_bias(yn, b, l);
+        }
         return;
     }
     for r0 in (0..one.oh).step_by(tile) {
@@ -31,7 +35,11 @@ fn conv_image(
         let p = &mut part[..o * nc];
         conv_tile(xn, wv, one, o, r0..r1, cols, p);
         for (oc, src) in p.chunks(nc).enumerate() {
-            yn[oc * l + r0 * one.ow..][..nc].copy_from_slice(src);
+            let dst = &mut yn[oc * l + r0 * one.ow..][..nc];
+            match bias {
+                Some(b) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + b[oc]),
+                None => dst.copy_from_slice(src),
+            }
         }
     }
 }
@@ -73,6 +81,7 @@ fn conv_gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]
 fn conv_image_rows_parallel(
     xn: &[f32],
     wv: &[f32],
+    bias: Option<&[f32]>,
     win: &Window,
     o: usize,
     tile: usize,
@@ -110,7 +119,11 @@ fn conv_image_rows_parallel(
         let mut off = 0;
         for r in &ranges {
             let nc = r.len() * ow;
-            yc[r.start * ow..][..nc].copy_from_slice(&tm[off + oc * nc..][..nc]);
+            let (dst, src) = (&mut yc[r.start * ow..][..nc], &tm[off + oc * nc..][..nc]);
+            match bias {
+                Some(b) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + b[oc]),
+                None => dst.copy_from_slice(src),
+            }
             off += o * nc;
         }
     });
@@ -216,6 +229,16 @@ fn conv_backward_per_image(
     pool.extend(wt.map(Tensor::into_data));
 }
 
+/// Adds `bias[c]` to every value of channel `c`'s planes (`l` values each)
+/// of `y` (`[.., O, l]`).
+fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
+    let o = bias.len();
+    for (i, plane) in y.chunks_mut(l).enumerate() {
+        let bo = bias[i % o];
+        plane.iter_mut().for_each(|v| *v += bo);
+    }
+}
+
 /// Values of the column matrix per forward tile (1 MiB of f32, half of
 /// one core's 2 MiB L2 on this machine kind): the unfolded input of a tile is multiplied
 /// while it is still in cache, and the tile's product is large enough for
@@ -288,6 +311,7 @@ impl<'p> Graph<'p> {
             conv_image_rows_parallel(
                 self.value(x).data(),
                 self.value(w).data(),
+                b.map(|b| self.value(b).data()),
                 &win,
                 o,
                 tile,
@@ -325,12 +349,14 @@ impl<'p> Graph<'p> {
                 .collect();
             {
                 let (xd, wv) = (self.value(x).data(), self.value(w).data());
+                let bias = b.map(|b| self.value(b).data());
                 let run = |gi: usize, yc: &mut [f32], cols: &mut Tensor, part: &mut Tensor| {
                     for (j, yn) in yc.chunks_mut(o * l).enumerate() {
                         let n = gi * per + j;
                         conv_image(
                             &xd[n * chw..][..chw],
                             wv,
+                            bias,
                             &one,
                             o,
                             tile,
@@ -386,17 +412,13 @@ impl<'p> Graph<'p> {
                     yd[(n * o + oc) * l..][..l].copy_from_slice(&t[oc * nl + n * l..][..l]);
                 }
             }
+            if let Some(b) = b {
+                add_bias(yd, self.value(b).data(), l);
+            }
             self.free(tmp);
             cols
         };
         self.free(cols);
-        if let Some(b) = b {
-            let bv = self.value(b).data();
-            for (i, plane) in y.data_mut().chunks_mut(l).enumerate() {
-                let bo = bv[i % o];
-                plane.iter_mut().for_each(|v| *v += bo);
-            }
-        }
         let grad = self.needs(x) || self.needs(w) || b.is_some_and(|b| self.needs(b));
         Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
     }
@@ -412,8 +434,13 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         let (o, ckk, l, nl) = (v(*w).shape()[0], win.ckk(), win.l(), win.n * win.l());
         if let Some(b) = b {
             if let Some(db) = slot(nodes, params, pool, g, *b) {
-                for (p, plane) in gyd.chunks(l).enumerate() {
-                    db[p % o] += plane.iter().sum::<f32>();
+                // Each plane's sum as the sequential loop forms it (in
+                // parallel when allowed), added in plane order.
+                let sums = crate::kernels::plane_sums(gyd, l, |_, plane| {
+                    f64::from(plane.iter().sum::<f32>())
+                });
+                for (p, s) in sums.into_iter().enumerate() {
+                    db[p % o] += s as f32;
                 }
             }
         }

@@ -228,3 +228,71 @@ fn convolution_matches_the_direct_loops_on_every_path() {
     }
     nn::set_threads(1);
 }
+
+/// A convolution with a bias, at the map encoder's first layer (5 -> 32
+/// channels, 512 x 512, stride 2: in row tiles, the bias added as each
+/// tile is copied to the output) on one thread, and as one image's rows on
+/// two threads and as groups of images: the direct loops plus the bias,
+/// the same values bit for bit on every path, and the bias's gradient the
+/// sums of the seed's planes.
+#[test]
+fn a_biased_tiled_convolution_is_the_same_on_every_path() {
+    let mut rng = Rng::new(8);
+    let cs = Case::square(2, 5, 512, 32, 3, 2, 1);
+    let x = rand(&mut rng, &[cs.n, cs.c, cs.h, cs.w]);
+    let wt = rand(&mut rng, &[cs.o, cs.c, cs.k, cs.k]);
+    let bias = rand(&mut rng, &[cs.o]);
+    let oh = 256;
+    let gy = rand(&mut rng, &[cs.n, cs.o, oh, oh]);
+    let (yd, _, _) = direct(&cs, x.data(), wt.data(), gy.data());
+    let l = oh * oh;
+    let want: Vec<f64> = yd
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v + f64::from(bias.data()[(i / l) % cs.o]))
+        .collect();
+    let mut db_want = vec![0.0f64; cs.o];
+    for (p, plane) in gy.data().chunks(l).enumerate() {
+        db_want[p % cs.o] += plane.iter().map(|&v| f64::from(v)).sum::<f64>();
+    }
+    let mut outputs = Vec::new();
+    for (threads, batch) in [(1, 2), (2, 1), (2, 2), (1, 1)] {
+        nn::set_threads(threads);
+        let n = batch * cs.c * cs.h * cs.w;
+        let xb = Tensor::new(&[batch, cs.c, cs.h, cs.w], x.data()[..n].to_vec()).expect("x");
+        let store = nn::ParamStore::new();
+        let mut g = Graph::new(&store, Workspace::new());
+        let (xv, wv, bv) = (g.leaf(xb), g.leaf(wt.clone()), g.leaf(bias.clone()));
+        let y = g.conv2d(xv, wv, Some(bv), cs.stride, cs.pad).expect("conv");
+        let got = g.value(y).data().to_vec();
+        close(
+            &format!("y, {threads} threads, batch {batch}"),
+            &got,
+            &want[..got.len()],
+        );
+        if batch == 2 {
+            let mut grads = Grads::new();
+            g.backward_with(y, &gy, &mut grads).expect("backward");
+            close(
+                &format!("db, {threads} threads"),
+                g.leaf_grad(bv).expect("db").data(),
+                &db_want,
+            );
+        }
+        outputs.push(got);
+    }
+    nn::set_threads(1);
+    let first_image = |v: &Vec<f32>| {
+        v[..cs.o * l]
+            .iter()
+            .map(|x| x.to_bits())
+            .collect::<Vec<_>>()
+    };
+    for (i, out) in outputs.iter().enumerate().skip(1) {
+        assert_eq!(
+            first_image(out),
+            first_image(&outputs[0]),
+            "path {i} differs"
+        );
+    }
+}

@@ -269,7 +269,13 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
     let mut rng = Rng::new(0);
     let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();
     let wanted = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
-    for threads in [1usize, 2] {
+    let thread_counts: Vec<usize> = match std::env::var("LEXO_BENCH_NN_THREADS") {
+        Ok(t) => vec![t
+            .parse()
+            .map_err(|_| anyhow::anyhow!("LEXO_BENCH_NN_THREADS: `{t}` is not a thread count"))?],
+        Err(_) => vec![1, 2],
+    };
+    for threads in thread_counts {
         let mut store = ParamStore::new();
         let net = Net::Resnet(ResNet18::new(&mut store, "", 3, Some(1000), &mut rng)?);
         for size in [128usize, 256] {

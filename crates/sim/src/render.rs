@@ -246,6 +246,50 @@ struct Packet {
     v: [f32; LANES],
 }
 
+/// Pixels per run of [`Raycaster::shade_band`]'s vector pass.
+const SHADE_RUN: usize = 64;
+
+/// One run of pixels to shade, structure of arrays: normals, the hit
+/// triangle's colours at its three corners and the hit's barycentric
+/// coordinates (all zero for pixels without a hit).
+struct ShadeRun {
+    n: [[f32; SHADE_RUN]; 3],
+    /// Corner, channel, pixel.
+    c: [[[f32; SHADE_RUN]; 3]; 3],
+    uv: [[f32; SHADE_RUN]; 2],
+}
+
+impl ShadeRun {
+    /// The bytes of the run's first `len` pixels, columns from `col0` in a
+    /// row of downward factor `b`, into `rgb` (3 bytes a pixel).
+    #[inline(always)]
+    fn shade(&self, basis: &RayBasis, col0: usize, b: f32, len: usize, rgb: &mut [u8]) {
+        let mut out = [[0.0f32; SHADE_RUN]; 3];
+        let (o, r, d) = (basis.base, basis.right, basis.down);
+        for j in 0..SHADE_RUN {
+            let a = basis.a(col0 + j);
+            let dx = (o.x + a * r.x) + b * d.x;
+            let dy = (o.y + a * r.y) + b * d.y;
+            let dz = (o.z + a * r.z) + b * d.z;
+            let dot = (self.n[0][j] * dx + self.n[1][j] * dy) + self.n[2][j] * dz;
+            let len = ((dx * dx + dy * dy) + dz * dz).sqrt();
+            let shade = 0.3 + 0.7 * dot.abs() / len;
+            let (u, v) = (self.uv[0][j], self.uv[1][j]);
+            let wa = 1.0 - u - v;
+            let c = &self.c;
+            for k in 0..3 {
+                let colour = wa * c[0][k][j] + u * c[1][k][j] + v * c[2][k][j];
+                out[k][j] = (colour * shade + 0.5).min(255.0);
+            }
+        }
+        for (j, px) in rgb.chunks_exact_mut(3).take(len).enumerate() {
+            for k in 0..3 {
+                px[k] = out[k][j] as u8;
+            }
+        }
+    }
+}
+
 #[inline(always)]
 fn min(a: f32, b: f32) -> f32 {
     if a < b {
@@ -554,7 +598,13 @@ impl Raycaster {
     }
 
     /// RGB for one band: surface colour times a headlight shading
-    /// `0.3 + 0.7 |n . d|`; black where nothing was hit.
+    /// `0.3 + 0.7 |n . d| / |d|`; black where nothing was hit.
+    ///
+    /// Row by row, in runs of [`SHADE_RUN`] pixels: a scalar pass gathers
+    /// each pixel's normal and colour (zero where nothing was hit, which
+    /// shades to black), then a branch-free pass over the run forms the
+    /// ray, the shading and the bytes on vector lanes. The arithmetic is
+    /// [`Raycaster::shade_pixel`]'s, operation for operation.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn shade_band(
@@ -571,24 +621,71 @@ impl Raycaster {
             Colors::PerVertex(c) => Some(c.as_slice()),
             Colors::PerTriangle(_) => None,
         };
-        // Row by row: no integer division per pixel, one row factor a row.
+        let mut run = ShadeRun {
+            n: [[0.0; SHADE_RUN]; 3],
+            c: [[[0.0; SHADE_RUN]; 3]; 3],
+            uv: [[0.0; SHADE_RUN]; 2],
+        };
         let rows = tri.chunks(w).zip(bary.chunks(w)).zip(rgb.chunks_mut(3 * w));
         for (r, ((tri, bary), rgb)) in rows.enumerate() {
             let b = basis.b(v0 + r);
-            let row = tri.iter().zip(bary).zip(rgb.chunks_exact_mut(3));
-            for (col, ((&t, &uv), px)) in row.enumerate() {
-                if t == NO_HIT {
-                    px.copy_from_slice(&[0, 0, 0]);
-                    continue;
+            let parts = tri
+                .chunks(SHADE_RUN)
+                .zip(bary.chunks(SHADE_RUN))
+                .zip(rgb.chunks_mut(3 * SHADE_RUN));
+            for (k, ((tri, bary), rgb)) in parts.enumerate() {
+                // Neighbouring pixels mostly see the same triangle: gather
+                // its normal and corner colours only when it changes.
+                let (mut last, mut nrm, mut corners) = (NO_HIT, Vec3::ZERO, [[0.0f32; 3]; 3]);
+                for (j, (&t, &[u, v])) in tri.iter().zip(bary).enumerate() {
+                    if t != last {
+                        (nrm, corners) = if t == NO_HIT {
+                            (Vec3::ZERO, [[0.0; 3]; 3])
+                        } else {
+                            (
+                                self.normals[t as usize],
+                                self.corner_colours(scene, per_vertex, t),
+                            )
+                        };
+                        last = t;
+                    }
+                    run.n[0][j] = nrm.x;
+                    run.n[1][j] = nrm.y;
+                    run.n[2][j] = nrm.z;
+                    for (q, corner) in corners.iter().enumerate() {
+                        for (ch, &value) in corner.iter().enumerate() {
+                            run.c[q][ch][j] = value;
+                        }
+                    }
+                    // Flat colours mix with weights 1, 0, 0: the colour itself.
+                    let mixed = per_vertex.is_some() && t != NO_HIT;
+                    run.uv[0][j] = if mixed { u } else { 0.0 };
+                    run.uv[1][j] = if mixed { v } else { 0.0 };
                 }
-                let d = basis.dir_ab(basis.a(col), b);
-                self.shade_pixel(scene, per_vertex, t, uv, d, px);
+                run.shade(basis, k * SHADE_RUN, b, tri.len(), rgb);
             }
         }
     }
 
-    /// One hit pixel's colour.
+    /// A hit triangle's colours at its three corners: its vertices', or
+    /// its own colour at the first corner (and zero at the others) when
+    /// the scene is coloured per triangle.
     #[inline(always)]
+    fn corner_colours(
+        &self,
+        scene: &Scene,
+        per_vertex: Option<&[[u8; 3]]>,
+        t: u32,
+    ) -> [[f32; 3]; 3] {
+        match per_vertex {
+            None => [self.flat[t as usize], [0.0; 3], [0.0; 3]],
+            Some(c) => scene.triangles()[t as usize].map(|k| c[k as usize].map(f32::from)),
+        }
+    }
+
+    /// One hit pixel's colour, pixel by pixel: the formula
+    /// [`Raycaster::shade_band`] computes on vector lanes.
+    #[cfg(test)]
     fn shade_pixel(
         &self,
         scene: &Scene,
@@ -598,7 +695,7 @@ impl Raycaster {
         d: Vec3,
         px: &mut [u8],
     ) {
-        // |n . d| / |d|: one reciprocal square root, no normalised vector.
+        // |n . d| / |d|: no normalised vector.
         let shade = 0.3 + 0.7 * self.normals[t as usize].dot(d).abs() / d.length();
         let c = match per_vertex {
             None => self.flat[t as usize],
@@ -698,6 +795,96 @@ impl ParryCaster {
                     .filter(|&t| t < camera.max_depth_m)
                     .unwrap_or(0.0);
                 depth.push(d);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use std::path::Path;
+
+    /// A soup of triangles around the origin, coloured per vertex or per
+    /// triangle, from `seed`.
+    fn soup(seed: u64, per_vertex: bool) -> Scene {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut vertices = Vec::new();
+        let mut triangles = Vec::new();
+        for t in 0..60u32 {
+            let c = Vec3::new(next() * 8.0 - 4.0, next() * 4.0 - 2.0, next() * 8.0 - 4.0);
+            for _ in 0..3 {
+                vertices.push(c + Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5) * 3.0);
+            }
+            triangles.push([3 * t, 3 * t + 1, 3 * t + 2]);
+        }
+        let mut byte = || (next() * 256.0) as u8;
+        let colors = if per_vertex {
+            Colors::PerVertex(
+                (0..vertices.len())
+                    .map(|_| [byte(), byte(), byte()])
+                    .collect(),
+            )
+        } else {
+            Colors::PerTriangle(
+                (0..triangles.len())
+                    .map(|_| [byte(), byte(), byte()])
+                    .collect(),
+            )
+        };
+        Scene::new(Path::new("soup"), vertices, triangles, colors).expect("a valid soup")
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        /// The vector pass of the shading gives every pixel the bytes of
+        /// the pixel-by-pixel formula (black where nothing was hit), at any
+        /// orientation and image size, on the widest vectors and on the
+        /// baseline.
+        #[test]
+        fn shading_is_the_pixel_by_pixel_formula(
+            seed in 0u64..1000,
+            per_vertex in any::<bool>(),
+            (yaw, pitch, roll) in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
+            (width, height) in (1usize..150, 1usize..40),
+            baseline in any::<bool>(),
+        ) {
+            let scene = soup(seed, per_vertex);
+            let mut caster = Raycaster::new(&scene);
+            if baseline {
+                caster = caster.with_baseline_vectors();
+            }
+            let camera = Camera { width, height, hfov_rad: 1.6, max_depth_m: 100.0 };
+            let pose = CameraPose {
+                rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
+                position: Vec3::new(0.1, 0.2, -0.3),
+            };
+            let mut frame = Frame::default();
+            let opts = RenderOptions { rgb: true, ..RenderOptions::default() };
+            caster.render(&scene, &camera, &pose, opts, &mut frame);
+            let basis = RayBasis::new(&camera, &pose);
+            let colours = match scene.colors() {
+                Colors::PerVertex(c) => Some(c.as_slice()),
+                Colors::PerTriangle(_) => None,
+            };
+            for v in 0..height {
+                for u in 0..width {
+                    let i = v * width + u;
+                    let mut want = [0u8; 3];
+                    let t = frame.triangle[i];
+                    if t != NO_HIT {
+                        caster.shade_pixel(&scene, colours, t, frame.bary[i], basis.dir(u, v), &mut want);
+                    }
+                    prop_assert_eq!(&frame.rgb[3 * i..3 * i + 3], &want[..], "pixel ({}, {})", u, v);
+                }
             }
         }
     }

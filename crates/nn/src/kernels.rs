@@ -62,11 +62,11 @@ pub(crate) fn for_planes2(
 
 /// `f(plane index, plane)` for every `hw`-sized plane of `data`, in
 /// parallel when allowed.
-pub(crate) fn plane_sums(
+pub(crate) fn plane_sums<T: Send>(
     data: &[f32],
     hw: usize,
-    f: impl Fn(usize, &[f32]) -> f64 + Sync + Send,
-) -> Vec<f64> {
+    f: impl Fn(usize, &[f32]) -> T + Sync + Send,
+) -> Vec<T> {
     if hw == 0 {
         return Vec::new();
     }
@@ -96,6 +96,28 @@ pub(crate) fn sum_f64(p: &[f32], g: impl Fn(f32) -> f32) -> f64 {
         total += f64::from(s);
     }
     total
+}
+
+/// `(sum(p), sum(p * h))` in one pass, each as [`sum_f64`] forms its sum
+/// (16 f32 lanes per block of 256 values, blocks added in f64).
+pub(crate) fn sum_and_dot_f64(p: &[f32], h: &[f32]) -> (f64, f64) {
+    let (mut total, mut dot) = (0.0f64, 0.0f64);
+    for (pb, hb) in p.chunks(256).zip(h.chunks(256)) {
+        let (mut s, mut d) = ([0.0f32; 16], [0.0f32; 16]);
+        let (mut pi, mut hi) = (pb.chunks_exact(16), hb.chunks_exact(16));
+        for (pc, hc) in (&mut pi).zip(&mut hi) {
+            for l in 0..16 {
+                s[l] += pc[l];
+                d[l] += pc[l] * hc[l];
+            }
+        }
+        let (pr, hr) = (pi.remainder(), hi.remainder());
+        let s_rest: f32 = pr.iter().sum();
+        let d_rest: f32 = pr.iter().zip(hr).map(|(a, b)| a * b).sum();
+        total += f64::from(s_rest + s.iter().sum::<f32>());
+        dot += f64::from(d_rest + d.iter().sum::<f32>());
+    }
+    (total, dot)
 }
 
 /// `dst (m x n) (+)= op(a) * op(b)`, all row-major. `a` is `m x k`, or
@@ -237,7 +259,7 @@ pub(crate) fn im2col_rows(
 }
 
 /// `o[j] = src[S * j]`, with the stride known to the compiler.
-#[inline]
+#[inline(always)]
 fn gather_strided<const S: usize>(o: &mut [f32], src: &[f32]) {
     let n = o.len();
     assert!(n == 0 || src.len() > S * (n - 1));
@@ -257,6 +279,7 @@ fn gather_strided<const S: usize>(o: &mut [f32], src: &[f32]) {
 
 /// Output columns `[lo, hi)` whose input column `ow * stride + k - pad`
 /// lies in `0..w`.
+#[inline(always)]
 fn valid_range(ow: usize, stride: usize, k: usize, pad: usize, w: usize) -> (usize, usize) {
     // ow * stride + k >= pad  and  ow * stride + k - pad < w.
     let lo = if k >= pad {
@@ -318,89 +341,157 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
 /// compiler vectorises across the output row.
 pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
     let (hw, l) = (g.h * g.w, g.l());
-    let run = |(nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
+    let run = |rows: &mut RowMax, (nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
         let plane = &x[nc * hw..][..hw];
-        if plane.iter().any(|v| v.is_nan()) {
-            max_pool_plane(plane, nc, g, yp, ap, |v, best| {
+        // In runs without an early exit, so that the test vectorises.
+        let nan = plane
+            .chunks(256)
+            .any(|c| c.iter().fold(false, |a, v| a | v.is_nan()));
+        if nan {
+            max_pool_plane(plane, nc, g, yp, ap, rows, |v, best| {
                 v > best || (v.is_nan() && !best.is_nan())
             });
         } else {
-            max_pool_plane(plane, nc, g, yp, ap, |v, best| v > best);
+            max_pool_plane(plane, nc, g, yp, ap, rows, |v, best| v > best);
         }
     };
     let planes = y.chunks_mut(l).zip(arg.chunks_mut(l)).enumerate();
     if crate::threads() == 1 {
-        planes.for_each(run);
+        let mut rows = RowMax::default();
+        planes.for_each(|p| run(&mut rows, p));
     } else {
-        planes.collect::<Vec<_>>().into_par_iter().for_each(run);
+        planes
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .for_each_init(RowMax::default, run);
     }
 }
 
+/// `a` when `take`, else `b`, by indexing: the compiler keeps it a
+/// select (an `if` whose operand is a load becomes a branch, which
+/// mispredicts on the maxima of noisy data).
+#[inline(always)]
+fn max_by<T: Copy>(take: bool, a: T, b: T) -> T {
+    [b, a][usize::from(take)]
+}
+
+/// The row pass's scratch of [`max_pool_plane`], reused from plane to
+/// plane: per input row, the best value over each output column's window
+/// and the column it is at.
+#[derive(Default)]
+struct RowMax {
+    best: Vec<f32>,
+    at: Vec<u32>,
+    /// One window column's inputs across the output row.
+    cand: Vec<f32>,
+    /// Per window column, the output columns whose window reaches it.
+    ranges: Vec<(usize, usize)>,
+}
+
 /// One plane of [`max_pool`]; `gt(v, best)`: `v` replaces `best`.
+#[inline(always)]
 fn max_pool_plane(
     plane: &[f32],
     nc: usize,
     g: &Window,
     yp: &mut [f32],
     ap: &mut [u32],
+    rows: &mut RowMax,
     gt: impl Fn(f32, f32) -> bool,
 ) {
     let hw = g.h * g.w;
-    {
-        // Row pass: per input row, the best over each output column's window.
-        let mut hv = vec![f32::NEG_INFINITY; g.h * g.ow];
-        let mut hc = vec![0u32; g.h * g.ow];
-        for r in 0..g.h {
-            let row = &plane[r * g.w..][..g.w];
-            for ow in 0..g.ow {
-                let c0 = (ow * g.stride).saturating_sub(g.pad);
-                let c1 = (ow * g.stride + g.kw).saturating_sub(g.pad).min(g.w);
-                let (mut best, mut at) = (row[c0], c0);
-                for (c, &v) in row.iter().enumerate().take(c1).skip(c0 + 1) {
-                    // Selects, not branches: maxima of noisy data are
-                    // unpredictable.
-                    let take = gt(v, best);
-                    best = if take { v } else { best };
-                    at = if take { c } else { at };
-                }
-                hv[r * g.ow + ow] = best;
-                hc[r * g.ow + ow] = at as u32;
+    let RowMax {
+        best: hv,
+        at: hc,
+        cand,
+        ranges,
+    } = rows;
+    hv.resize(g.h * g.ow, 0.0);
+    hc.resize(g.h * g.ow, 0);
+    cand.resize(g.ow, 0.0);
+    ranges.clear();
+    ranges.extend((0..g.kw).map(|kj| valid_range(g.ow, g.stride, kj, g.pad, g.w)));
+    // Row pass: per input row, the best over each output column's window,
+    // one window column at a time across the whole output row (in window
+    // order: on ties the first stays). Each window starts at -inf on its
+    // first real column, which a -inf input then keeps. The candidates are
+    // gathered first so that the comparisons run on contiguous lanes, as
+    // selects: maxima of noisy data are unpredictable.
+    for r in 0..g.h {
+        let row = &plane[r * g.w..][..g.w];
+        let (bv, bc) = (&mut hv[r * g.ow..][..g.ow], &mut hc[r * g.ow..][..g.ow]);
+        for (ow, (b, c)) in bv.iter_mut().zip(bc.iter_mut()).enumerate() {
+            *b = f32::NEG_INFINITY;
+            *c = (ow * g.stride).saturating_sub(g.pad) as u32;
+        }
+        for (kj, &(lo, hi)) in ranges.iter().enumerate() {
+            if lo >= hi {
+                continue;
+            }
+            let first = lo * g.stride + kj - g.pad;
+            let cv = &mut cand[lo..hi];
+            match g.stride {
+                1 => cv.copy_from_slice(&row[first..first + (hi - lo)]),
+                2 => gather_strided::<2>(cv, &row[first..first + 2 * (hi - lo - 1) + 1]),
+                s => cv
+                    .iter_mut()
+                    .zip(row[first..].iter().step_by(s))
+                    .for_each(|(o, v)| *o = *v),
+            }
+            let (step, first) = (g.stride as u32, first as u32);
+            let lanes = bv[lo..hi].iter_mut().zip(&mut bc[lo..hi]).zip(cv.iter());
+            for (k, ((b, c), &v)) in lanes.enumerate() {
+                let take = gt(v, *b);
+                let (nb, nc) = (
+                    max_by(take, v, *b),
+                    max_by(take, first + k as u32 * step, *c),
+                );
+                *b = nb;
+                *c = nc;
             }
         }
-        // Column pass over the window rows, whole output rows at a time.
-        for oh in 0..g.oh {
-            let r0 = (oh * g.stride).saturating_sub(g.pad);
-            let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
-            let yrow = &mut yp[oh * g.ow..][..g.ow];
-            let arow = &mut ap[oh * g.ow..][..g.ow];
-            yrow.copy_from_slice(&hv[r0 * g.ow..][..g.ow]);
-            for (a, &c) in arow.iter_mut().zip(&hc[r0 * g.ow..][..g.ow]) {
-                *a = (r0 * g.w) as u32 + c;
-            }
-            for r in r0 + 1..r1 {
-                let (vr, cr) = (&hv[r * g.ow..][..g.ow], &hc[r * g.ow..][..g.ow]);
-                let rb = (r * g.w) as u32;
-                for k in 0..g.ow {
-                    let take = gt(vr[k], yrow[k]);
-                    yrow[k] = if take { vr[k] } else { yrow[k] };
-                    arow[k] = if take { rb + cr[k] } else { arow[k] };
-                }
-            }
-            let base = (nc * hw) as u32;
-            arow.iter_mut().for_each(|a| *a += base);
+    }
+    // Column pass over the window rows, whole output rows at a time.
+    for oh in 0..g.oh {
+        let r0 = (oh * g.stride).saturating_sub(g.pad);
+        let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
+        let yrow = &mut yp[oh * g.ow..][..g.ow];
+        let arow = &mut ap[oh * g.ow..][..g.ow];
+        yrow.copy_from_slice(&hv[r0 * g.ow..][..g.ow]);
+        for (a, &c) in arow.iter_mut().zip(&hc[r0 * g.ow..][..g.ow]) {
+            *a = (r0 * g.w) as u32 + c;
         }
+        for r in r0 + 1..r1 {
+            let (vr, cr) = (&hv[r * g.ow..][..g.ow], &hc[r * g.ow..][..g.ow]);
+            let rb = (r * g.w) as u32;
+            let lanes = yrow.iter_mut().zip(arow.iter_mut()).zip(vr.iter().zip(cr));
+            for ((y, a), (&v, &c)) in lanes {
+                let take = gt(v, *y);
+                let (ny, na) = (max_by(take, v, *y), max_by(take, rb + c, *a));
+                *y = ny;
+                *a = na;
+            }
+        }
+        let base = (nc * hw) as u32;
+        arow.iter_mut().for_each(|a| *a += base);
     }
 }
 
 /// `out[i] = f(a[i])`, in parallel chunks when threads allow.
 pub(crate) fn map1(out: &mut [f32], a: &[f32], f: impl Fn(f32) -> f32 + Sync + Send) {
+    zip2(out, a, |o, v| *o = f(v));
+}
+
+/// `g(&mut out[i], a[i])` for every `i`, in parallel chunks when threads
+/// allow and the data is large.
+pub(crate) fn zip2(out: &mut [f32], a: &[f32], g: impl Fn(&mut f32, f32) + Sync + Send) {
     const CHUNK: usize = 1 << 15;
     if crate::threads() == 1 || out.len() < 2 * CHUNK {
-        out.iter_mut().zip(a).for_each(|(o, &v)| *o = f(v));
+        out.iter_mut().zip(a).for_each(|(o, &v)| g(o, v));
     } else {
         out.par_chunks_mut(CHUNK)
             .zip(a.par_chunks(CHUNK))
-            .for_each(|(o, a)| o.iter_mut().zip(a).for_each(|(o, &v)| *o = f(v)));
+            .for_each(|(o, a)| o.iter_mut().zip(a).for_each(|(o, &v)| g(o, v)));
     }
 }
 

@@ -396,7 +396,10 @@ pub fn read_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, NnError> {
 /// from step to step.
 #[derive(Clone, Debug, Default)]
 pub struct Grads {
-    pub(crate) g: Vec<Option<Tensor>>,
+    g: Vec<Option<Tensor>>,
+    /// Slots that [`Grads::zero`] cleared and no backward pass has written
+    /// since: their buffers hold stale values, which nothing reads.
+    cleared: Vec<bool>,
 }
 
 impl Grads {
@@ -405,28 +408,66 @@ impl Grads {
         Grads::default()
     }
 
-    /// The gradient of `id`, when one was computed.
+    /// The gradient of `id`, when one was computed (since the last
+    /// [`Grads::zero`], which a backward pass then turns into zeros where
+    /// it did not reach).
     pub fn get(&self, id: ParamId) -> Option<&Tensor> {
+        if self.cleared.get(id.0).copied().unwrap_or(false) {
+            return None;
+        }
         self.g.get(id.0).and_then(Option::as_ref)
     }
 
-    /// Sets every gradient to zero (keeping the buffers).
+    /// Sets every gradient to zero, keeping the buffers. Nothing is
+    /// written: the next backward pass stores each gradient it reaches in
+    /// place of the old one (rather than adding it to zeros) and fills the
+    /// rest with zeros. Until then the cleared gradients read as none.
     pub fn zero(&mut self) {
-        for t in self.g.iter_mut().flatten() {
-            t.data_mut().fill(0.0);
-        }
+        self.cleared.clear();
+        self.cleared.resize(self.g.len(), true);
     }
 
-    /// All gradients, mutable.
+    /// All gradients, mutable (not the cleared ones a backward pass has
+    /// not reached yet).
     pub fn iter_mut(&mut self) -> impl Iterator<Item = &mut Tensor> {
-        self.g.iter_mut().flatten()
+        let cleared = &self.cleared;
+        self.g
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| !cleared.get(*i).copied().unwrap_or(false))
+            .filter_map(|(_, t)| t.as_mut())
     }
 
-    /// The accumulation buffer of `id` shaped like `like`.
-    pub(crate) fn slot(&mut self, id: ParamId, like: &[usize]) -> &mut Tensor {
+    /// Adds `gy` to the gradient of `id`, or makes it the gradient when
+    /// there is none yet or it was cleared. Returns the buffer left over
+    /// (`gy` itself, or the cleared gradient it replaced), for reuse.
+    pub(crate) fn accumulate(&mut self, id: ParamId, gy: Tensor) -> Option<Tensor> {
         if self.g.len() <= id.0 {
             self.g.resize(id.0 + 1, None);
         }
-        self.g[id.0].get_or_insert_with(|| Tensor::zeros(like))
+        let cleared = self
+            .cleared
+            .get_mut(id.0)
+            .map(std::mem::take)
+            .unwrap_or(false);
+        match &mut self.g[id.0] {
+            Some(t) if !cleared && t.shape() == gy.shape() => {
+                crate::kernels::zip2(t.data_mut(), gy.data(), |a, b| *a += b);
+                Some(gy)
+            }
+            slot => slot.replace(gy),
+        }
+    }
+
+    /// Fills the gradients still cleared after a backward pass (those it
+    /// did not reach) with zeros.
+    pub(crate) fn settle(&mut self) {
+        for (t, c) in self.g.iter_mut().zip(&mut self.cleared) {
+            if std::mem::take(c) {
+                if let Some(t) = t {
+                    crate::kernels::for_chunks(t.data_mut(), 1 << 16, |_, c| c.fill(0.0));
+                }
+            }
+        }
     }
 }

@@ -131,3 +131,39 @@ fn adam_on_vectors_and_threads_is_the_scalar_formula_bit_for_bit() {
         assert!(same, "{threads} thread(s) differ from the scalar formula");
     }
 }
+
+/// `zero` writes nothing: the next backward pass stores the gradients it
+/// reaches, adds a second pass's, and leaves zeros where it did not reach;
+/// before it, the cleared gradients read as none.
+#[test]
+fn zeroed_gradients_are_replaced_summed_or_zero_filled() {
+    let mut store = ParamStore::new();
+    for (name, v) in [("a", [1.0, 2.0]), ("b", [3.0, 4.0])] {
+        store
+            .add(name, Kind::Param, Tensor::new(&[2], v.to_vec()).expect("t"))
+            .expect("add");
+    }
+    let (a, b) = (store.id("a").expect("a"), store.id("b").expect("b"));
+    let seed = |v: [f32; 2]| Tensor::new(&[2], v.to_vec()).expect("seed");
+    let pass = |grads: &mut Grads, id, v: [f32; 2]| {
+        let mut g = Graph::new(&store, Workspace::new());
+        let p = g.param(id);
+        g.backward_with(p, &seed(v), grads).expect("backward");
+    };
+    let mut grads = Grads::new();
+    pass(&mut grads, a, [5.0, 6.0]);
+    pass(&mut grads, b, [7.0, 8.0]);
+    pass(&mut grads, a, [1.0, 1.0]);
+    assert_eq!(grads.get(a).expect("a").data(), [6.0, 7.0]);
+    assert_eq!(grads.get(b).expect("b").data(), [7.0, 8.0]);
+    grads.zero();
+    assert!(grads.get(a).is_none() && grads.get(b).is_none());
+    assert_eq!(grads.iter_mut().count(), 0);
+    // Reaches `a` only: `a` is the new gradient, `b` zeros.
+    pass(&mut grads, a, [-0.5, 2.5]);
+    assert_eq!(grads.get(a).expect("a").data(), [-0.5, 2.5]);
+    assert_eq!(grads.get(b).expect("b").data(), [0.0, 0.0]);
+    pass(&mut grads, a, [1.5, 1.5]);
+    assert_eq!(grads.get(a).expect("a").data(), [1.0, 4.0]);
+    assert_eq!(grads.iter_mut().count(), 2);
+}

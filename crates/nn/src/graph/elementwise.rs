@@ -106,8 +106,11 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
     match op {
         Op::Relu(x) => {
             let y = v(Var(i)).data();
-            if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                acc2(dx, gyd, y, |gv, yv| if yv > 0.0 { gv } else { 0.0 });
+            let f = |gv: f32, yv: f32| if yv > 0.0 { gv } else { 0.0 };
+            match slot_fresh(nodes, params, pool, g, *x) {
+                Some((dx, true)) => map2(dx, gyd, y, move |gv, yv| 0.0 + f(gv, yv)),
+                Some((dx, false)) => acc2(dx, gyd, y, f),
+                None => {}
             }
         }
         Op::Sigmoid(x) | Op::Tanh(x) | Op::Exp(x) => {
@@ -150,11 +153,12 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         }
         Op::Add(a, b) | Op::Sub(a, b) => {
             let sign = if matches!(op, Op::Sub(..)) { -1.0 } else { 1.0 };
-            if let Some(da) = slot(nodes, params, pool, g, *a) {
-                acc2(da, gyd, gyd, |gv, _| gv);
-            }
-            if let Some(db) = slot(nodes, params, pool, g, *b) {
-                acc2(db, gyd, gyd, move |gv, _| sign * gv);
+            for (x, k) in [(*a, 1.0), (*b, sign)] {
+                match slot_fresh(nodes, params, pool, g, x) {
+                    Some((dx, true)) => map1(dx, gyd, move |gv| 0.0 + k * gv),
+                    Some((dx, false)) => zip2(dx, gyd, move |d, gv| *d += k * gv),
+                    None => {}
+                }
             }
         }
         Op::Mul(a, b) => {

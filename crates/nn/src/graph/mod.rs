@@ -16,7 +16,7 @@ pub use pool::Workspace;
 
 use crate::kernels::{
     acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, im2col_rows, map1, map2,
-    max_pool, plane_sums, sum_f64, Window,
+    max_pool, plane_sums, sum_and_dot_f64, sum_f64, zip2, Window,
 };
 use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};
@@ -171,6 +171,27 @@ fn slot<'g>(
         g[v.0] = Some(alloc(pool, val(nodes, params, v).shape(), 0.0));
     }
     g[v.0].as_mut().map(Tensor::data_mut)
+}
+
+/// As [`slot`], for a caller that writes every value: a buffer created here
+/// is not zeroed first, and the flag says so. Into a fresh buffer the caller
+/// writes `0.0 + v` (the bits `+=` onto zeros gives), into an old one it
+/// adds.
+fn slot_fresh<'g>(
+    nodes: &[Node],
+    params: &ParamStore,
+    pool: &mut Pool,
+    g: &'g mut [Option<Tensor>],
+    v: Var,
+) -> Option<(&'g mut [f32], bool)> {
+    if !nodes[v.0].grad {
+        return None;
+    }
+    let fresh = g[v.0].is_none();
+    if fresh {
+        g[v.0] = Some(alloc_dirty(pool, val(nodes, params, v).shape()));
+    }
+    g[v.0].as_mut().map(|t| (t.data_mut(), fresh))
 }
 
 impl<'p> Graph<'p> {
@@ -435,22 +456,25 @@ impl<'p> Graph<'p> {
                 self.leaf_grads.push((Var(i), gy));
                 continue;
             }
-            self.backprop(i, &gy, &mut g, grads)?;
+            if let Op::Param(id) = self.nodes[i].op {
+                // The whole gradient of a parameter: it becomes the stored
+                // one (or is added to it), without a copy.
+                if let Some(left) = grads.accumulate(id, gy) {
+                    self.free(left);
+                }
+                continue;
+            }
+            self.backprop(i, &gy, &mut g)?;
             self.free(gy);
         }
         for t in g.into_iter().flatten() {
             self.free(t);
         }
+        grads.settle();
         Ok(())
     }
 
-    fn backprop(
-        &mut self,
-        i: usize,
-        gy: &Tensor,
-        g: &mut [Option<Tensor>],
-        grads: &mut Grads,
-    ) -> Result<(), NnError> {
+    fn backprop(&mut self, i: usize, gy: &Tensor, g: &mut [Option<Tensor>]) -> Result<(), NnError> {
         // Take the op out while its inputs' gradients are written; put back after.
         let op = std::mem::replace(&mut self.nodes[i].op, Op::Leaf);
         let mut c = Back {
@@ -461,14 +485,8 @@ impl<'p> Graph<'p> {
             g,
         };
         match &op {
-            Op::Leaf => {}
-            Op::Param(id) => {
-                let slot = grads.slot(*id, gy.shape());
-                slot.data_mut()
-                    .iter_mut()
-                    .zip(gy.data())
-                    .for_each(|(a, b)| *a += b);
-            }
+            // Both are handled by the backward loop.
+            Op::Leaf | Op::Param(_) => {}
             Op::Conv { .. } => conv::backward(&mut c, &op, gy),
             Op::Bn { .. } => norm::backward(&mut c, &op, gy),
             Op::Relu(_)

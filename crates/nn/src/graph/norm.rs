@@ -176,15 +176,11 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         let (n, c, hw) = (xs[0], xs[1], xs[2] * xs[3]);
         let m = (n * hw) as f32;
         let xh = xhat.data();
-        let pg = plane_sums(gyd, hw, |_, p| sum_f64(p, |v| v));
-        let pgx = plane_sums(gyd, hw, |nc, p| {
-            let h = &xh[nc * hw..][..hw];
-            let mut t = 0.0f64;
-            for (pb, hb) in p.chunks(256).zip(h.chunks(256)) {
-                t += f64::from(pb.iter().zip(hb).map(|(a, b)| a * b).sum::<f32>());
-            }
-            t
-        });
+        // Per plane, the sums of dy and of dy * xhat, in one pass.
+        let (pg, pgx): (Vec<f64>, Vec<f64>) =
+            plane_sums(gyd, hw, |nc, p| sum_and_dot_f64(p, &xh[nc * hw..][..hw]))
+                .into_iter()
+                .unzip();
         let per_channel = |s: &[f64]| -> Vec<f32> {
             (0..c)
                 .map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32)
@@ -200,20 +196,25 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         if needs(*x) {
             let wv = v(*w).data();
             let train = *train;
-            if let Some(dx) = slot(nodes, params, pool, g, *x) {
+            if let Some((dx, fresh)) = slot_fresh(nodes, params, pool, g, *x) {
                 for_planes(dx, hw, |nc, ds| {
                     let ch = nc % c;
                     let k = wv[ch] * inv_std[ch];
                     let (gs, hs) = (&gyd[nc * hw..][..hw], &xh[nc * hw..][..hw]);
-                    if train {
-                        let (a, bb) = (sg[ch] / m, sgx[ch] / m);
-                        for j in 0..hw {
-                            ds[j] += k * (gs[j] - a - hs[j] * bb);
+                    // `0.0 + term` into a fresh buffer (which holds no
+                    // values yet): the bits of adding onto zeros.
+                    match (train, fresh) {
+                        (true, fresh) => {
+                            let (a, bb) = (sg[ch] / m, sgx[ch] / m);
+                            let t = |j: usize| k * (gs[j] - a - hs[j] * bb);
+                            if fresh {
+                                (0..hw).for_each(|j| ds[j] = 0.0 + t(j));
+                            } else {
+                                (0..hw).for_each(|j| ds[j] += t(j));
+                            }
                         }
-                    } else {
-                        for j in 0..hw {
-                            ds[j] += k * gs[j];
-                        }
+                        (false, true) => (0..hw).for_each(|j| ds[j] = 0.0 + k * gs[j]),
+                        (false, false) => (0..hw).for_each(|j| ds[j] += k * gs[j]),
                     }
                 });
             }

@@ -243,19 +243,29 @@ pub(crate) fn im2col_rows(
                 orow[hi..].fill(0.0);
                 if lo < hi {
                     let first = lo * g.stride + kj - g.pad;
-                    let (o, n) = (&mut orow[lo..hi], hi - lo);
-                    match g.stride {
-                        1 => o.copy_from_slice(&src[first..first + n]),
-                        2 => gather_strided::<2>(o, &src[first..first + 2 * (n - 1) + 1]),
-                        s => o
-                            .iter_mut()
-                            .zip(src[first..].iter().step_by(s))
-                            .for_each(|(o, v)| *o = *v),
-                    }
+                    gather_every(&mut orow[lo..hi], &src[first..], g.stride);
                 }
             }
         }
     });
+}
+
+/// `o[j] = src[stride * j]`: a copy for stride 1, the stride known to the
+/// compiler for 2 (the common strides of convolutions and pooling).
+#[inline(always)]
+fn gather_every(o: &mut [f32], src: &[f32], stride: usize) {
+    let n = o.len();
+    if n == 0 {
+        return;
+    }
+    match stride {
+        1 => o.copy_from_slice(&src[..n]),
+        2 => gather_strided::<2>(o, &src[..2 * (n - 1) + 1]),
+        s => o
+            .iter_mut()
+            .zip(src.iter().step_by(s))
+            .for_each(|(o, v)| *o = *v),
+    }
 }
 
 /// `o[j] = src[S * j]`, with the stride known to the compiler.
@@ -430,14 +440,7 @@ fn max_pool_plane(
             }
             let first = lo * g.stride + kj - g.pad;
             let cv = &mut cand[lo..hi];
-            match g.stride {
-                1 => cv.copy_from_slice(&row[first..first + (hi - lo)]),
-                2 => gather_strided::<2>(cv, &row[first..first + 2 * (hi - lo - 1) + 1]),
-                s => cv
-                    .iter_mut()
-                    .zip(row[first..].iter().step_by(s))
-                    .for_each(|(o, v)| *o = *v),
-            }
+            gather_every(cv, &row[first..], g.stride);
             let (step, first) = (g.stride as u32, first as u32);
             let lanes = bv[lo..hi].iter_mut().zip(&mut bc[lo..hi]).zip(cv.iter());
             for (k, ((b, c), &v)) in lanes.enumerate() {

@@ -397,8 +397,8 @@ pub fn read_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, NnError> {
 #[derive(Clone, Debug, Default)]
 pub struct Grads {
     g: Vec<Option<Tensor>>,
-    /// Slots that [`Grads::zero`] cleared and no backward pass has written
-    /// since: their buffers hold stale values, which nothing reads.
+    /// Per slot of `g`: [`Grads::zero`] cleared it and no backward pass has
+    /// written it since (its buffer holds stale values, which nothing reads).
     cleared: Vec<bool>,
 }
 
@@ -430,12 +430,11 @@ impl Grads {
     /// All gradients, mutable (not the cleared ones a backward pass has
     /// not reached yet).
     pub fn iter_mut(&mut self) -> impl Iterator<Item = &mut Tensor> {
-        let cleared = &self.cleared;
         self.g
             .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| !cleared.get(*i).copied().unwrap_or(false))
-            .filter_map(|(_, t)| t.as_mut())
+            .zip(&self.cleared)
+            .filter(|(_, &cleared)| !cleared)
+            .filter_map(|(t, _)| t.as_mut())
     }
 
     /// Adds `gy` to the gradient of `id`, or makes it the gradient when
@@ -444,12 +443,9 @@ impl Grads {
     pub(crate) fn accumulate(&mut self, id: ParamId, gy: Tensor) -> Option<Tensor> {
         if self.g.len() <= id.0 {
             self.g.resize(id.0 + 1, None);
+            self.cleared.resize(id.0 + 1, false);
         }
-        let cleared = self
-            .cleared
-            .get_mut(id.0)
-            .map(std::mem::take)
-            .unwrap_or(false);
+        let cleared = std::mem::take(&mut self.cleared[id.0]);
         match &mut self.g[id.0] {
             Some(t) if !cleared && t.shape() == gy.shape() => {
                 crate::kernels::zip2(t.data_mut(), gy.data(), |a, b| *a += b);

@@ -246,6 +246,14 @@ struct Packet {
     v: [f32; LANES],
 }
 
+/// The scene's colours per vertex, when it is coloured so.
+fn vertex_colours(scene: &Scene) -> Option<&[[u8; 3]]> {
+    match scene.colors() {
+        Colors::PerVertex(c) => Some(c.as_slice()),
+        Colors::PerTriangle(_) => None,
+    }
+}
+
 /// Pixels per run of [`Raycaster::shade_band`]'s vector pass.
 const SHADE_RUN: usize = 64;
 
@@ -617,10 +625,7 @@ impl Raycaster {
         bary: &[[f32; 2]],
         rgb: &mut [u8],
     ) {
-        let per_vertex = match scene.colors() {
-            Colors::PerVertex(c) => Some(c.as_slice()),
-            Colors::PerTriangle(_) => None,
-        };
+        let per_vertex = vertex_colours(scene);
         let mut run = ShadeRun {
             n: [[0.0; SHADE_RUN]; 3],
             c: [[[0.0; SHADE_RUN]; 3]; 3],
@@ -871,10 +876,7 @@ mod tests {
             let opts = RenderOptions { rgb: true, ..RenderOptions::default() };
             caster.render(&scene, &camera, &pose, opts, &mut frame);
             let basis = RayBasis::new(&camera, &pose);
-            let colours = match scene.colors() {
-                Colors::PerVertex(c) => Some(c.as_slice()),
-                Colors::PerTriangle(_) => None,
-            };
+            let colours = vertex_colours(&scene);
             for v in 0..height {
                 for u in 0..width {
                     let i = v * width + u;

@@ -164,13 +164,7 @@ fn slot<'g>(
     g: &'g mut [Option<Tensor>],
     v: Var,
 ) -> Option<&'g mut [f32]> {
-    if !nodes[v.0].grad {
-        return None;
-    }
-    if g[v.0].is_none() {
-        g[v.0] = Some(alloc(pool, val(nodes, params, v).shape(), 0.0));
-    }
-    g[v.0].as_mut().map(Tensor::data_mut)
+    grad_buffer(nodes, params, pool, g, v, true).map(|(d, _)| d)
 }
 
 /// As [`slot`], for a caller that writes every value: a buffer created here
@@ -184,12 +178,30 @@ fn slot_fresh<'g>(
     g: &'g mut [Option<Tensor>],
     v: Var,
 ) -> Option<(&'g mut [f32], bool)> {
+    grad_buffer(nodes, params, pool, g, v, false)
+}
+
+/// The gradient buffer of `v` (created, zeroed or not, when there is none)
+/// and whether it was created here.
+fn grad_buffer<'g>(
+    nodes: &[Node],
+    params: &ParamStore,
+    pool: &mut Pool,
+    g: &'g mut [Option<Tensor>],
+    v: Var,
+    zeroed: bool,
+) -> Option<(&'g mut [f32], bool)> {
     if !nodes[v.0].grad {
         return None;
     }
     let fresh = g[v.0].is_none();
     if fresh {
-        g[v.0] = Some(alloc_dirty(pool, val(nodes, params, v).shape()));
+        let shape = val(nodes, params, v).shape();
+        g[v.0] = Some(if zeroed {
+            alloc(pool, shape, 0.0)
+        } else {
+            alloc_dirty(pool, shape)
+        });
     }
     g[v.0].as_mut().map(|t| (t.data_mut(), fresh))
 }

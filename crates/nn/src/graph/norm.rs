@@ -201,23 +201,25 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
                     let ch = nc % c;
                     let k = wv[ch] * inv_std[ch];
                     let (gs, hs) = (&gyd[nc * hw..][..hw], &xh[nc * hw..][..hw]);
-                    // `0.0 + term` into a fresh buffer (which holds no
-                    // values yet): the bits of adding onto zeros.
-                    match (train, fresh) {
-                        (true, fresh) => {
-                            let (a, bb) = (sg[ch] / m, sgx[ch] / m);
-                            let t = |j: usize| k * (gs[j] - a - hs[j] * bb);
-                            if fresh {
-                                (0..hw).for_each(|j| ds[j] = 0.0 + t(j));
-                            } else {
-                                (0..hw).for_each(|j| ds[j] += t(j));
-                            }
-                        }
-                        (false, true) => (0..hw).for_each(|j| ds[j] = 0.0 + k * gs[j]),
-                        (false, false) => (0..hw).for_each(|j| ds[j] += k * gs[j]),
+                    if train {
+                        let (a, bb) = (sg[ch] / m, sgx[ch] / m);
+                        write_or_add(ds, fresh, |j| k * (gs[j] - a - hs[j] * bb));
+                    } else {
+                        write_or_add(ds, fresh, |j| k * gs[j]);
                     }
                 });
             }
         }
+    }
+}
+
+/// `ds[j] (+)= t(j)`: into a fresh buffer (which holds no values yet)
+/// `0.0 + t(j)`, the bits of adding onto zeros; otherwise added.
+#[inline(always)]
+fn write_or_add(ds: &mut [f32], fresh: bool, t: impl Fn(usize) -> f32) {
+    if fresh {
+        (0..ds.len()).for_each(|j| ds[j] = 0.0 + t(j));
+    } else {
+        (0..ds.len()).for_each(|j| ds[j] += t(j));
     }
 }

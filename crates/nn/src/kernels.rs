@@ -221,7 +221,142 @@ pub(crate) fn im2col_rows(
         oh: rows.len(),
         ..*full
     };
-    let row0 = rows.start;
+    if shifted_planes(g) {
+        im2col_shifted(x, g, full.oh, rows.start, cols);
+        return;
+    }
+    im2col_by_rows(x, g, rows.start, cols);
+}
+
+/// Whether [`im2col_shifted`] applies: each input plane, or each of its
+/// `stride`² phase planes, is at most the output's width, so a kernel
+/// row's unfolded plane is one shifted copy with its edge columns zeroed.
+/// Strided 1 x 1 windows are left to the direct gather, which the phase
+/// split would only precede.
+fn shifted_planes(g: &Window) -> bool {
+    match g.stride {
+        1 => g.ow == g.w,
+        s => s <= 4 && g.kh * g.kw > 1 && g.w.div_ceil(s) <= g.ow,
+    }
+}
+
+/// [`im2col_rows`] by phase planes: with stride `s`, the input rows and
+/// columns congruent to `(ri, rj)` mod `s` form a phase plane (stored
+/// `ow` wide; the plane itself for stride 1), and kernel offset `(ki,
+/// kj)` reads the phase plane of `(ki - pad, kj - pad)` mod `s`, shifted
+/// by their floor quotients. Each (kernel offset, image) is then one copy
+/// over the tile's valid rows, the columns outside the input zeroed after
+/// (the copy brings in a neighbouring row's values there), and the
+/// invalid rows zeroed. The values are those of [`im2col_by_rows`].
+fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut [f32]) {
+    let (s, ow, kk, hw) = (g.stride, g.ow, g.kh * g.kw, g.h * g.w);
+    let (l, nl) = (g.l(), g.n * g.l());
+    if kk * nl == 0 {
+        return;
+    }
+    let ph = g.h.div_ceil(s);
+    let plen = ph * ow;
+    let shift = |k: usize| {
+        let d = k as isize - g.pad as isize;
+        (d.div_euclid(s as isize), d.rem_euclid(s as isize) as usize)
+    };
+    // Per kernel offset: its phase plane, the tile's valid rows, the copy's
+    // source offset in the phase plane, and the valid columns.
+    let taps: Vec<Tap> = (0..kk)
+        .map(|k| {
+            let (ki, kj) = (k / g.kw, k % g.kw);
+            let ((ai, ri), (aj, rj)) = (shift(ki), shift(kj));
+            let (lo, hi) = valid_range(full_oh, s, ki, g.pad, g.h);
+            let rlo = lo.clamp(row0, row0 + g.oh) - row0;
+            let rhi = (hi.clamp(row0, row0 + g.oh) - row0).max(rlo);
+            Tap {
+                phase: ri * s + rj,
+                rows: rlo..rhi,
+                start: ((rlo + row0) as isize + ai) * ow as isize + aj,
+                cols: valid_range(ow, s, kj, g.pad, g.w),
+            }
+        })
+        .collect();
+    let mut used = vec![false; s * s];
+    taps.iter().for_each(|t| used[t.phase] = true);
+    // The phase rows the tile reads.
+    let q0 = (row0 as isize + shift(0).0).clamp(0, ph as isize) as usize;
+    let q1 = ((row0 + g.oh) as isize + shift(g.kh - 1).0).clamp(0, ph as isize) as usize;
+    let run = |scratch: &mut Vec<f32>, (c, out): (usize, &mut [f32])| {
+        for n in 0..g.n {
+            let plane = &x[(n * g.c + c) * hw..][..hw];
+            let phases: &[f32] = if s == 1 {
+                plane
+            } else {
+                scratch.resize(s * s * plen, 0.0);
+                for q in q0..q1 {
+                    for ri in 0..s {
+                        let ih = q * s + ri;
+                        if ih >= g.h {
+                            break;
+                        }
+                        let src = &plane[ih * g.w..][..g.w];
+                        for rj in (0..s.min(g.w)).filter(|&rj| used[ri * s + rj]) {
+                            let dst = &mut scratch[((ri * s + rj) * ph + q) * ow..][..ow];
+                            let cnt = (g.w - rj).div_ceil(s);
+                            gather_every(&mut dst[..cnt], &src[rj..], s);
+                        }
+                    }
+                }
+                scratch
+            };
+            for (k, t) in taps.iter().enumerate() {
+                let p = &phases[t.phase * plen..][..plen];
+                let o = &mut out[k * nl + n * l..][..l];
+                o[..t.rows.start * ow].fill(0.0);
+                o[t.rows.end * ow..].fill(0.0);
+                if t.rows.is_empty() {
+                    continue;
+                }
+                let dst = &mut o[t.rows.start * ow..t.rows.end * ow];
+                // The copy's source, clipped to the phase plane: what falls
+                // outside it is in the columns zeroed below.
+                let end = t.start + dst.len() as isize;
+                let skip = ((-t.start).max(0) as usize).min(dst.len());
+                let m = (dst.len() - skip).saturating_sub((end - plen as isize).max(0) as usize);
+                if m > 0 {
+                    let from = (t.start + skip as isize) as usize;
+                    dst[skip..skip + m].copy_from_slice(&p[from..][..m]);
+                }
+                let (lo, hi) = t.cols;
+                if lo > 0 || hi < ow {
+                    for row in dst.chunks_exact_mut(ow) {
+                        row[..lo].fill(0.0);
+                        row[hi..].fill(0.0);
+                    }
+                }
+            }
+        }
+    };
+    let channels = cols.chunks_mut(kk * nl).enumerate();
+    if crate::threads() == 1 {
+        let mut scratch = Vec::new();
+        channels.for_each(|c| run(&mut scratch, c));
+    } else {
+        channels
+            .collect::<Vec<_>>()
+            .into_par_iter()
+            .for_each_init(Vec::new, run);
+    }
+}
+
+/// One kernel offset of [`im2col_shifted`].
+struct Tap {
+    phase: usize,
+    rows: std::ops::Range<usize>,
+    start: isize,
+    cols: (usize, usize),
+}
+
+/// [`im2col_rows`] one output row at a time: the general form, for
+/// windows [`im2col_shifted`] does not cover; `g.oh` is the tile's rows,
+/// from `row0`.
+fn im2col_by_rows(x: &[f32], g: &Window, row0: usize, cols: &mut [f32]) {
     let (l, nl) = (g.l(), g.n * g.l());
     for_chunks(cols, nl, |row, out| {
         let c = row / (g.kh * g.kw);
@@ -547,6 +682,48 @@ pub(crate) fn adaptive_bin(i: usize, o: usize, n: usize) -> (usize, usize) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The phase-plane im2col against the row-by-row one, on whole images
+    /// and on tiles of output rows, at strides 1-3, odd and even sizes and
+    /// paddings from none to wider than the kernel's half.
+    #[test]
+    fn shifted_im2col_matches_row_by_row() {
+        let mut tried = 0;
+        for &(h, w) in &[(7, 9), (8, 8), (5, 6), (16, 16), (4, 1), (1, 5), (13, 10)] {
+            for k in 1..=5 {
+                for s in 1..=3 {
+                    for p in 0..=3 {
+                        let Some(g) = Window::new([2, 3, h, w], k, k, s, p) else {
+                            continue;
+                        };
+                        if !shifted_planes(&g) {
+                            continue;
+                        }
+                        tried += 1;
+                        let x: Vec<f32> = (0..2 * 3 * h * w).map(|i| i as f32 + 0.5).collect();
+                        for tile in [g.oh, 1, 2, 3] {
+                            for r0 in (0..g.oh).step_by(tile) {
+                                let rows = r0..(r0 + tile).min(g.oh);
+                                let t = Window {
+                                    oh: rows.len(),
+                                    ..g
+                                };
+                                let len = g.ckk() * g.n * t.l();
+                                let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
+                                im2col_rows(&x, &g, rows.clone(), &mut a);
+                                im2col_by_rows(&x, &t, rows.start, &mut b);
+                                assert!(
+                                    a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                                    "{h}x{w} k{k} s{s} p{p} rows {rows:?}"
+                                );
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        assert!(tried > 50, "{tried} windows took the shifted form");
+    }
 
     /// The separable pooling against a direct scan of each window in
     /// row-major order, on values with many ties and a few NaNs.

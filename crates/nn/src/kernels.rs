@@ -441,7 +441,68 @@ fn valid_range(ow: usize, stride: usize, k: usize, pad: usize, w: usize) -> (usi
 }
 
 /// Folds `cols` back and adds into `dx` (NCHW): the adjoint of [`im2col`].
+/// Each input value takes its terms in kernel-offset order, whichever
+/// form runs.
 pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
+    // The masked add is slower than row-wise adds on wide rows, faster on
+    // narrow ones, where each row's add is short.
+    if g.stride == 1 && g.ow == g.w && g.w <= 8 {
+        col2im_add_shifted(cols, g, dx);
+    } else {
+        col2im_add_by_rows(cols, g, dx);
+    }
+}
+
+/// [`col2im_add`] for stride 1 and the output as wide as the input (a
+/// narrow one): a
+/// kernel offset's terms are one shifted add over its valid rows, the
+/// columns outside the input masked out (the shift lands them in a
+/// neighbouring row).
+fn col2im_add_shifted(cols: &[f32], g: &Window, dx: &mut [f32]) {
+    let (l, nl, kk, w, hw) = (g.l(), g.n * g.l(), g.kh * g.kw, g.w, g.h * g.w);
+    // Per kernel offset: valid rows, the shift, the column mask over the
+    // plane (none when every column is valid).
+    let taps: Vec<(std::ops::Range<usize>, isize, Option<Vec<bool>>)> = (0..kk)
+        .map(|k| {
+            let (ki, kj) = (k / g.kw, k % g.kw);
+            let (rlo, rhi) = valid_range(g.oh, 1, ki, g.pad, g.h);
+            let (lo, hi) = valid_range(g.ow, 1, kj, g.pad, g.w);
+            let mask =
+                (lo > 0 || hi < w).then(|| (0..l).map(|i| (lo..hi).contains(&(i % w))).collect());
+            let shift = (ki as isize - g.pad as isize) * w as isize + kj as isize - g.pad as isize;
+            (rlo..rhi, shift, mask)
+        })
+        .collect();
+    for_chunks(dx, hw, |nc, plane| {
+        let (n, c) = (nc / g.c, nc % g.c);
+        for (k, (rows, shift, mask)) in taps.iter().enumerate() {
+            if rows.is_empty() {
+                continue;
+            }
+            let band = rows.start * w..rows.end * w;
+            let src = &cols[(c * kk + k) * nl + n * l..][band.clone()];
+            // Clipped to the plane: what falls outside it is masked out.
+            let start = band.start as isize + shift;
+            let skip = ((-start).max(0) as usize).min(src.len());
+            let end = (start + src.len() as isize).min(hw as isize);
+            let from = (start + skip as isize) as usize;
+            let m = (end - from as isize).max(0) as usize;
+            let (src, dst) = (&src[skip..skip + m], &mut plane[from..from + m]);
+            match mask {
+                None => dst.iter_mut().zip(src).for_each(|(d, v)| *d += v),
+                Some(mask) => {
+                    let mask = &mask[band.start + skip..][..m];
+                    for ((d, v), &keep) in dst.iter_mut().zip(src).zip(mask) {
+                        *d = if keep { *d + v } else { *d };
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// [`col2im_add`] one output row at a time: the general form.
+fn col2im_add_by_rows(cols: &[f32], g: &Window, dx: &mut [f32]) {
     let (l, nl, kk) = (g.l(), g.n * g.l(), g.kh * g.kw);
     // Parallel over channels: a channel owns its kernel rows and its planes.
     // dx is NCHW, so a channel's planes are strided; work per (n, c) plane.
@@ -450,6 +511,11 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
         for k in 0..kk {
             let (ki, kj) = (k / g.kw, k % g.kw);
             let src = &cols[(c * kk + k) * nl + n * l..][..l];
+            let (lo, hi) = valid_range(g.ow, g.stride, kj, g.pad, g.w);
+            if lo >= hi {
+                continue;
+            }
+            let first = lo * g.stride + kj - g.pad;
             for oh in 0..g.oh {
                 let ih = (oh * g.stride + ki) as isize - g.pad as isize;
                 if ih < 0 || ih >= g.h as isize {
@@ -457,21 +523,17 @@ pub(crate) fn col2im_add(cols: &[f32], g: &Window, dx: &mut [f32]) {
                 }
                 let drow = &mut plane[ih as usize * g.w..][..g.w];
                 let srow = &src[oh * g.ow..][..g.ow];
-                let (lo, hi) = valid_range(g.ow, g.stride, kj, g.pad, g.w);
-                if lo < hi {
-                    let first = lo * g.stride + kj - g.pad;
-                    if g.stride == 1 {
-                        for (d, v) in drow[first..first + (hi - lo)].iter_mut().zip(&srow[lo..hi]) {
-                            *d += v;
-                        }
-                    } else {
-                        for (d, v) in drow[first..]
-                            .iter_mut()
-                            .step_by(g.stride)
-                            .zip(&srow[lo..hi])
-                        {
-                            *d += v;
-                        }
+                if g.stride == 1 {
+                    for (d, v) in drow[first..first + (hi - lo)].iter_mut().zip(&srow[lo..hi]) {
+                        *d += v;
+                    }
+                } else {
+                    for (d, v) in drow[first..]
+                        .iter_mut()
+                        .step_by(g.stride)
+                        .zip(&srow[lo..hi])
+                    {
+                        *d += v;
                     }
                 }
             }
@@ -723,6 +785,43 @@ mod tests {
             }
         }
         assert!(tried > 50, "{tried} windows took the shifted form");
+    }
+
+    /// The shifted col2im against the row-by-row one, bit for bit, onto
+    /// a gradient that already holds values (so the order of the terms
+    /// shows), with infinities and NaNs among the terms.
+    #[test]
+    fn shifted_col2im_matches_row_by_row() {
+        let mut tried = 0;
+        for &(h, w) in &[(7, 9), (8, 8), (5, 6), (16, 16), (4, 1), (1, 5), (13, 10)] {
+            for k in 1..=5 {
+                for p in 0..=3 {
+                    let Some(g) = Window::new([2, 3, h, w], k, k, 1, p) else {
+                        continue;
+                    };
+                    if g.ow != g.w {
+                        continue;
+                    }
+                    tried += 1;
+                    let cols: Vec<f32> = (0..g.ckk() * g.n * g.l())
+                        .map(|i| match i % 97 {
+                            5 => f32::INFINITY,
+                            11 => f32::NAN,
+                            v => (v as f32 * 0.37).sin() * 1e3,
+                        })
+                        .collect();
+                    let dx0: Vec<f32> = (0..2 * 3 * h * w).map(|i| (i as f32).cos()).collect();
+                    let (mut a, mut b) = (dx0.clone(), dx0);
+                    col2im_add_shifted(&cols, &g, &mut a);
+                    col2im_add_by_rows(&cols, &g, &mut b);
+                    assert!(
+                        a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
+                        "{h}x{w} k{k} p{p}"
+                    );
+                }
+            }
+        }
+        assert!(tried > 20, "{tried} windows took the shifted form");
     }
 
     /// The separable pooling against a direct scan of each window in

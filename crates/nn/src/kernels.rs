@@ -326,8 +326,8 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
                 let (lo, hi) = t.cols;
                 if lo > 0 || hi < ow {
                     for row in dst.chunks_exact_mut(ow) {
-                        row[..lo].fill(0.0);
-                        row[hi..].fill(0.0);
+                        zero_short(&mut row[..lo]);
+                        zero_short(&mut row[hi..]);
                     }
                 }
             }
@@ -342,6 +342,20 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
             .collect::<Vec<_>>()
             .into_par_iter()
             .for_each_init(Vec::new, run);
+    }
+}
+
+/// Zeroes `s`, whose length is usually a padding's (0-3), with plain
+/// stores: a fill becomes a call to `memset`, which costs more than the
+/// stores at these lengths.
+#[inline(always)]
+fn zero_short(s: &mut [f32]) {
+    match s {
+        [] => {}
+        [a] => *a = 0.0,
+        [a, b] => (*a, *b) = (0.0, 0.0),
+        [a, b, c] => (*a, *b, *c) = (0.0, 0.0, 0.0),
+        _ => s.fill(0.0),
     }
 }
 

@@ -560,8 +560,29 @@ fn col2im_add_by_rows(cols: &[f32], g: &Window, dx: &mut [f32]) {
 /// ties, as PyTorch; NaN wins and propagates). Separable: a maximum over
 /// each row's window columns, then one over the window rows, which the
 /// compiler vectorises across the output row.
-pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
-    let (hw, l) = (g.h * g.w, g.l());
+///
+/// Without `arg` (no gradient to route), only the values are formed.
+pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: Option<&mut [u32]>) {
+    let l = g.l();
+    match arg {
+        Some(a) => max_pool_planes::<true>(x, g, y.chunks_mut(l).zip(a.chunks_mut(l))),
+        None => max_pool_planes::<false>(
+            x,
+            g,
+            y.chunks_mut(l)
+                .zip(std::iter::repeat_with(<&mut [u32]>::default)),
+        ),
+    }
+}
+
+/// [`max_pool`] over its (output plane, index plane) pairs; the index
+/// planes are empty and untouched unless `ARG`.
+fn max_pool_planes<'a, const ARG: bool>(
+    x: &[f32],
+    g: &Window,
+    planes: impl Iterator<Item = (&'a mut [f32], &'a mut [u32])>,
+) {
+    let hw = g.h * g.w;
     let run = |rows: &mut RowMax, (nc, (yp, ap)): (usize, (&mut [f32], &mut [u32]))| {
         let plane = &x[nc * hw..][..hw];
         // In runs without an early exit, so that the test vectorises.
@@ -569,14 +590,14 @@ pub(crate) fn max_pool(x: &[f32], g: &Window, y: &mut [f32], arg: &mut [u32]) {
             .chunks(256)
             .any(|c| c.iter().fold(false, |a, v| a | v.is_nan()));
         if nan {
-            max_pool_plane(plane, nc, g, yp, ap, rows, |v, best| {
+            max_pool_plane::<ARG>(plane, nc, g, yp, ap, rows, |v, best| {
                 v > best || (v.is_nan() && !best.is_nan())
             });
         } else {
-            max_pool_plane(plane, nc, g, yp, ap, rows, |v, best| v > best);
+            max_pool_plane::<ARG>(plane, nc, g, yp, ap, rows, |v, best| v > best);
         }
     };
-    let planes = y.chunks_mut(l).zip(arg.chunks_mut(l)).enumerate();
+    let planes = planes.enumerate();
     if crate::threads() == 1 {
         let mut rows = RowMax::default();
         planes.for_each(|p| run(&mut rows, p));
@@ -609,9 +630,10 @@ struct RowMax {
     ranges: Vec<(usize, usize)>,
 }
 
-/// One plane of [`max_pool`]; `gt(v, best)`: `v` replaces `best`.
+/// One plane of [`max_pool`]; `gt(v, best)`: `v` replaces `best`. The
+/// indices are tracked (and `ap` written) only when `ARG`.
 #[inline(always)]
-fn max_pool_plane(
+fn max_pool_plane<const ARG: bool>(
     plane: &[f32],
     nc: usize,
     g: &Window,
@@ -628,7 +650,9 @@ fn max_pool_plane(
         ranges,
     } = rows;
     hv.resize(g.h * g.ow, 0.0);
-    hc.resize(g.h * g.ow, 0);
+    if ARG {
+        hc.resize(g.h * g.ow, 0);
+    }
     cand.resize(g.ow, 0.0);
     ranges.clear();
     ranges.extend((0..g.kw).map(|kj| valid_range(g.ow, g.stride, kj, g.pad, g.w)));
@@ -640,10 +664,12 @@ fn max_pool_plane(
     // selects: maxima of noisy data are unpredictable.
     for r in 0..g.h {
         let row = &plane[r * g.w..][..g.w];
-        let (bv, bc) = (&mut hv[r * g.ow..][..g.ow], &mut hc[r * g.ow..][..g.ow]);
-        for (ow, (b, c)) in bv.iter_mut().zip(bc.iter_mut()).enumerate() {
-            *b = f32::NEG_INFINITY;
-            *c = (ow * g.stride).saturating_sub(g.pad) as u32;
+        let bv = &mut hv[r * g.ow..][..g.ow];
+        bv.fill(f32::NEG_INFINITY);
+        if ARG {
+            for (ow, c) in hc[r * g.ow..][..g.ow].iter_mut().enumerate() {
+                *c = (ow * g.stride).saturating_sub(g.pad) as u32;
+            }
         }
         for (kj, &(lo, hi)) in ranges.iter().enumerate() {
             if lo >= hi {
@@ -652,16 +678,23 @@ fn max_pool_plane(
             let first = lo * g.stride + kj - g.pad;
             let cv = &mut cand[lo..hi];
             gather_every(cv, &row[first..], g.stride);
-            let (step, first) = (g.stride as u32, first as u32);
-            let lanes = bv[lo..hi].iter_mut().zip(&mut bc[lo..hi]).zip(cv.iter());
-            for (k, ((b, c), &v)) in lanes.enumerate() {
-                let take = gt(v, *b);
-                let (nb, nc) = (
-                    max_by(take, v, *b),
-                    max_by(take, first + k as u32 * step, *c),
-                );
-                *b = nb;
-                *c = nc;
+            if ARG {
+                let bc = &mut hc[r * g.ow..][lo..hi];
+                let (step, first) = (g.stride as u32, first as u32);
+                let lanes = bv[lo..hi].iter_mut().zip(bc).zip(cv.iter());
+                for (k, ((b, c), &v)) in lanes.enumerate() {
+                    let take = gt(v, *b);
+                    let (nb, nc) = (
+                        max_by(take, v, *b),
+                        max_by(take, first + k as u32 * step, *c),
+                    );
+                    *b = nb;
+                    *c = nc;
+                }
+            } else {
+                for (b, &v) in bv[lo..hi].iter_mut().zip(cv.iter()) {
+                    *b = max_by(gt(v, *b), v, *b);
+                }
             }
         }
     }
@@ -670,8 +703,16 @@ fn max_pool_plane(
         let r0 = (oh * g.stride).saturating_sub(g.pad);
         let r1 = (oh * g.stride + g.kh).saturating_sub(g.pad).min(g.h);
         let yrow = &mut yp[oh * g.ow..][..g.ow];
-        let arow = &mut ap[oh * g.ow..][..g.ow];
         yrow.copy_from_slice(&hv[r0 * g.ow..][..g.ow]);
+        if !ARG {
+            for r in r0 + 1..r1 {
+                for (y, &v) in yrow.iter_mut().zip(&hv[r * g.ow..][..g.ow]) {
+                    *y = max_by(gt(v, *y), v, *y);
+                }
+            }
+            continue;
+        }
+        let arow = &mut ap[oh * g.ow..][..g.ow];
         for (a, &c) in arow.iter_mut().zip(&hc[r0 * g.ow..][..g.ow]) {
             *a = (r0 * g.w) as u32 + c;
         }
@@ -863,7 +904,13 @@ mod tests {
             let g = Window::new([n, c, h, w], k, k, s, p).expect("window");
             let mut y = vec![0.0; n * c * g.l()];
             let mut arg = vec![0u32; y.len()];
-            max_pool(&x, &g, &mut y, &mut arg);
+            max_pool(&x, &g, &mut y, Some(&mut arg));
+            let mut values = vec![0.0; y.len()];
+            max_pool(&x, &g, &mut values, None);
+            assert!(y
+                .iter()
+                .zip(&values)
+                .all(|(a, b)| a.to_bits() == b.to_bits()));
             for nc in 0..n * c {
                 for oh in 0..g.oh {
                     for ow in 0..g.ow {

@@ -20,9 +20,11 @@ impl<'p> Graph<'p> {
                 )
             })?;
         let mut y = self.alloc_dirty(&[xs[0], xs[1], win.oh, win.ow]);
-        let mut arg = vec![0u32; y.numel()];
-        max_pool(self.value(x).data(), &win, y.data_mut(), &mut arg);
         let grad = self.needs(x);
+        // The maxima's indices route the gradient; without one, none.
+        let mut arg = vec![0u32; if grad { y.numel() } else { 0 }];
+        let routes = grad.then_some(&mut arg[..]);
+        max_pool(self.value(x).data(), &win, y.data_mut(), routes);
         Ok(self.push(y, Op::MaxPool { x, arg }, grad))
     }
 

@@ -37,29 +37,6 @@ pub(crate) fn for_planes(data: &mut [f32], hw: usize, f: impl Fn(usize, &mut [f3
     for_chunks(data, hw, f);
 }
 
-/// `f(plane index, plane of a, plane of b)` over two tensors of planes.
-pub(crate) fn for_planes2(
-    a: &mut [f32],
-    b: &mut [f32],
-    hw: usize,
-    f: impl Fn(usize, &mut [f32], &mut [f32]) + Sync + Send,
-) {
-    if hw == 0 {
-        return;
-    }
-    if crate::threads() == 1 {
-        a.chunks_mut(hw)
-            .zip(b.chunks_mut(hw))
-            .enumerate()
-            .for_each(|(i, (p, q))| f(i, p, q));
-    } else {
-        a.par_chunks_mut(hw)
-            .zip(b.par_chunks_mut(hw))
-            .enumerate()
-            .for_each(|(i, (p, q))| f(i, p, q));
-    }
-}
-
 /// `f(plane index, plane)` for every `hw`-sized plane of `data`, in
 /// parallel when allowed.
 pub(crate) fn plane_sums<T: Send>(
@@ -98,22 +75,24 @@ pub(crate) fn sum_f64(p: &[f32], g: impl Fn(f32) -> f32) -> f64 {
     total
 }
 
-/// `(sum(p), sum(p * h))` in one pass, each as [`sum_f64`] forms its sum
-/// (16 f32 lanes per block of 256 values, blocks added in f64).
-pub(crate) fn sum_and_dot_f64(p: &[f32], h: &[f32]) -> (f64, f64) {
+/// `(sum(p), sum(p * h))` in one pass, `h = (x - mu) * is` formed on the
+/// way (batch norm's x-hat, with the forward's operations), each sum as
+/// [`sum_f64`] forms its sum (16 f32 lanes per block of 256 values,
+/// blocks added in f64).
+pub(crate) fn sum_and_dot_f64(p: &[f32], x: &[f32], mu: f32, is: f32) -> (f64, f64) {
     let (mut total, mut dot) = (0.0f64, 0.0f64);
-    for (pb, hb) in p.chunks(256).zip(h.chunks(256)) {
+    for (pb, xb) in p.chunks(256).zip(x.chunks(256)) {
         let (mut s, mut d) = ([0.0f32; 16], [0.0f32; 16]);
-        let (mut pi, mut hi) = (pb.chunks_exact(16), hb.chunks_exact(16));
-        for (pc, hc) in (&mut pi).zip(&mut hi) {
+        let (mut pi, mut xi) = (pb.chunks_exact(16), xb.chunks_exact(16));
+        for (pc, xc) in (&mut pi).zip(&mut xi) {
             for l in 0..16 {
                 s[l] += pc[l];
-                d[l] += pc[l] * hc[l];
+                d[l] += pc[l] * ((xc[l] - mu) * is);
             }
         }
-        let (pr, hr) = (pi.remainder(), hi.remainder());
+        let (pr, xr) = (pi.remainder(), xi.remainder());
         let s_rest: f32 = pr.iter().sum();
-        let d_rest: f32 = pr.iter().zip(hr).map(|(a, b)| a * b).sum();
+        let d_rest: f32 = pr.iter().zip(xr).map(|(a, v)| a * ((v - mu) * is)).sum();
         total += f64::from(s_rest + s.iter().sum::<f32>());
         dot += f64::from(d_rest + d.iter().sum::<f32>());
     }
@@ -255,11 +234,21 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
         return;
     }
     let ph = g.h.div_ceil(s);
-    let plen = ph * ow;
     let shift = |k: usize| {
         let d = k as isize - g.pad as isize;
         (d.div_euclid(s as isize), d.rem_euclid(s as isize) as usize)
     };
+    // The phase rows the tile reads (with stride 1, the plane itself is
+    // read, all of it).
+    let (q0, q1) = if s == 1 {
+        (0, g.h)
+    } else {
+        (
+            (row0 as isize + shift(0).0).clamp(0, ph as isize) as usize,
+            ((row0 + g.oh) as isize + shift(g.kh - 1).0).clamp(0, ph as isize) as usize,
+        )
+    };
+    let plen = (q1 - q0) * ow;
     // Per kernel offset: its phase plane, the tile's valid rows, the copy's
     // source offset in the phase plane, and the valid columns.
     let taps: Vec<Tap> = (0..kk)
@@ -272,23 +261,22 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
             Tap {
                 phase: ri * s + rj,
                 rows: rlo..rhi,
-                start: ((rlo + row0) as isize + ai) * ow as isize + aj,
+                start: ((rlo + row0) as isize + ai - q0 as isize) * ow as isize + aj,
                 cols: valid_range(ow, s, kj, g.pad, g.w),
             }
         })
         .collect();
     let mut used = vec![false; s * s];
     taps.iter().for_each(|t| used[t.phase] = true);
-    // The phase rows the tile reads.
-    let q0 = (row0 as isize + shift(0).0).clamp(0, ph as isize) as usize;
-    let q1 = ((row0 + g.oh) as isize + shift(g.kh - 1).0).clamp(0, ph as isize) as usize;
     let run = |scratch: &mut Vec<f32>, (c, out): (usize, &mut [f32])| {
         for n in 0..g.n {
             let plane = &x[(n * g.c + c) * hw..][..hw];
             let phases: &[f32] = if s == 1 {
                 plane
             } else {
-                scratch.resize(s * s * plen, 0.0);
+                if scratch.len() < s * s * plen {
+                    scratch.resize(s * s * plen, 0.0);
+                }
                 for q in q0..q1 {
                     for ri in 0..s {
                         let ih = q * s + ri;
@@ -297,7 +285,8 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
                         }
                         let src = &plane[ih * g.w..][..g.w];
                         for rj in (0..s.min(g.w)).filter(|&rj| used[ri * s + rj]) {
-                            let dst = &mut scratch[((ri * s + rj) * ph + q) * ow..][..ow];
+                            let at = (ri * s + rj) * plen + (q - q0) * ow;
+                            let dst = &mut scratch[at..][..ow];
                             let cnt = (g.w - rj).div_ceil(s);
                             gather_every(&mut dst[..cnt], &src[rj..], s);
                         }
@@ -333,15 +322,18 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
             }
         }
     };
+    // The phase planes' scratch, kept per thread from call to call (a
+    // tile's band of rows; allocating and zeroing it per call cost more
+    // than the unfolding on large planes).
+    thread_local! {
+        static PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    }
+    let run = |c| PHASES.with_borrow_mut(|scratch| run(scratch, c));
     let channels = cols.chunks_mut(kk * nl).enumerate();
     if crate::threads() == 1 {
-        let mut scratch = Vec::new();
-        channels.for_each(|c| run(&mut scratch, c));
+        channels.for_each(run);
     } else {
-        channels
-            .collect::<Vec<_>>()
-            .into_par_iter()
-            .for_each_init(Vec::new, run);
+        channels.collect::<Vec<_>>().into_par_iter().for_each(run);
     }
 }
 

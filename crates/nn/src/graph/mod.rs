@@ -15,8 +15,8 @@ mod shape;
 pub use pool::Workspace;
 
 use crate::kernels::{
-    acc2, adaptive_bin, col2im_add, for_planes, for_planes2, gemm, im2col, im2col_rows, map1, map2,
-    max_pool, plane_sums, sum_and_dot_f64, sum_f64, zip2, Window,
+    acc2, adaptive_bin, col2im_add, for_planes, gemm, im2col, im2col_rows, map1, map2, max_pool,
+    plane_sums, sum_and_dot_f64, sum_f64, zip2, Window,
 };
 use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};
@@ -69,7 +69,10 @@ enum Op {
         x: Var,
         w: Var,
         b: Var,
-        xhat: Tensor,
+        /// The statistics it normalised with (the batch's in training
+        /// mode, the running ones in evaluation mode): the backward forms
+        /// x-hat again from `x` with them.
+        mean: Vec<f32>,
         inv_std: Vec<f32>,
         train: bool,
     },
@@ -280,10 +283,7 @@ impl<'p> Graph<'p> {
                 pool.push(t.into_data());
             }
             match n.op {
-                Op::Bn { xhat, inv_std, .. } => {
-                    pool.push(xhat.into_data());
-                    pool.push(inv_std);
-                }
+                Op::Bn { inv_std, .. } => pool.push(inv_std),
                 Op::MaxPool { .. } | Op::Gather { .. } => {}
                 _ => {}
             }

@@ -104,12 +104,9 @@ impl<'p> Graph<'p> {
         }
         let mut y = self.alloc_dirty(&xs);
         let grad = self.needs(x) || self.needs(w) || self.needs(b);
+        // With a backward to come, the output is formed through x-hat, as
+        // the backward forms x-hat again; without, with the folded affine.
         let keep = self.record && grad;
-        let mut xhat = if keep {
-            self.alloc_dirty(&xs)
-        } else {
-            Tensor::default()
-        };
         {
             let (xv, wv, bv) = (
                 self.value(x).data(),
@@ -122,13 +119,10 @@ impl<'p> Graph<'p> {
                 (mean[ch], inv_std[ch], wv[ch], bv[ch])
             };
             if keep {
-                for_planes2(y.data_mut(), xhat.data_mut(), hw, |nc, dst, xh| {
+                for_planes(y.data_mut(), hw, |nc, dst| {
                     let (mu, is, wc, bc) = coef(nc);
-                    let src = &xv[nc * hw..][..hw];
-                    for k in 0..hw {
-                        let h = (src[k] - mu) * is;
-                        xh[k] = h;
-                        dst[k] = h * wc + bc;
+                    for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
+                        *d = (v - mu) * is * wc + bc;
                     }
                 });
             } else {
@@ -148,7 +142,7 @@ impl<'p> Graph<'p> {
                 x,
                 w,
                 b,
-                xhat,
+                mean,
                 inv_std,
                 train,
             },
@@ -167,7 +161,7 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         x,
         w,
         b,
-        xhat,
+        mean,
         inv_std,
         train,
     } = op
@@ -175,12 +169,15 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         let xs = v(*x).shape().to_vec();
         let (n, c, hw) = (xs[0], xs[1], xs[2] * xs[3]);
         let m = (n * hw) as f32;
-        let xh = xhat.data();
+        let xv = v(*x).data();
+        let xhat = |nc: usize| (&xv[nc * hw..][..hw], mean[nc % c], inv_std[nc % c]);
         // Per plane, the sums of dy and of dy * xhat, in one pass.
-        let (pg, pgx): (Vec<f64>, Vec<f64>) =
-            plane_sums(gyd, hw, |nc, p| sum_and_dot_f64(p, &xh[nc * hw..][..hw]))
-                .into_iter()
-                .unzip();
+        let (pg, pgx): (Vec<f64>, Vec<f64>) = plane_sums(gyd, hw, |nc, p| {
+            let (xp, mu, is) = xhat(nc);
+            sum_and_dot_f64(p, xp, mu, is)
+        })
+        .into_iter()
+        .unzip();
         let per_channel = |s: &[f64]| -> Vec<f32> {
             (0..c)
                 .map(|ch| (0..n).map(|i| s[i * c + ch]).sum::<f64>() as f32)
@@ -200,10 +197,11 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
                 for_planes(dx, hw, |nc, ds| {
                     let ch = nc % c;
                     let k = wv[ch] * inv_std[ch];
-                    let (gs, hs) = (&gyd[nc * hw..][..hw], &xh[nc * hw..][..hw]);
+                    let gs = &gyd[nc * hw..][..hw];
                     if train {
+                        let (xp, mu, is) = xhat(nc);
                         let (a, bb) = (sg[ch] / m, sgx[ch] / m);
-                        write_or_add(ds, fresh, |j| k * (gs[j] - a - hs[j] * bb));
+                        write_or_add(ds, fresh, |j| k * (gs[j] - a - (xp[j] - mu) * is * bb));
                     } else {
                         write_or_add(ds, fresh, |j| k * gs[j]);
                     }

@@ -792,46 +792,53 @@ pub(crate) fn adaptive_bin(i: usize, o: usize, n: usize) -> (usize, usize) {
 mod tests {
     use super::*;
 
+    /// Windows over 7 plane sizes (2 images, 3 channels), kernels 1-5,
+    /// the given strides and paddings 0-3.
+    fn windows(strides: std::ops::RangeInclusive<usize>) -> Vec<Window> {
+        let sizes = [(7, 9), (8, 8), (5, 6), (16, 16), (4, 1), (1, 5), (13, 10)];
+        let mut out = Vec::new();
+        for (h, w) in sizes {
+            for k in 1..=5 {
+                for s in strides.clone() {
+                    out.extend((0..=3).filter_map(|p| Window::new([2, 3, h, w], k, k, s, p)));
+                }
+            }
+        }
+        out
+    }
+
+    fn same_bits(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+
     /// The phase-plane im2col against the row-by-row one, on whole images
     /// and on tiles of output rows, at strides 1-3, odd and even sizes and
     /// paddings from none to wider than the kernel's half.
     #[test]
     fn shifted_im2col_matches_row_by_row() {
-        let mut tried = 0;
-        for &(h, w) in &[(7, 9), (8, 8), (5, 6), (16, 16), (4, 1), (1, 5), (13, 10)] {
-            for k in 1..=5 {
-                for s in 1..=3 {
-                    for p in 0..=3 {
-                        let Some(g) = Window::new([2, 3, h, w], k, k, s, p) else {
-                            continue;
-                        };
-                        if !shifted_planes(&g) {
-                            continue;
-                        }
-                        tried += 1;
-                        let x: Vec<f32> = (0..2 * 3 * h * w).map(|i| i as f32 + 0.5).collect();
-                        for tile in [g.oh, 1, 2, 3] {
-                            for r0 in (0..g.oh).step_by(tile) {
-                                let rows = r0..(r0 + tile).min(g.oh);
-                                let t = Window {
-                                    oh: rows.len(),
-                                    ..g
-                                };
-                                let len = g.ckk() * g.n * t.l();
-                                let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
-                                im2col_rows(&x, &g, rows.clone(), &mut a);
-                                im2col_by_rows(&x, &t, rows.start, &mut b);
-                                assert!(
-                                    a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
-                                    "{h}x{w} k{k} s{s} p{p} rows {rows:?}"
-                                );
-                            }
-                        }
-                    }
+        let shifted: Vec<Window> = windows(1..=3).into_iter().filter(shifted_planes).collect();
+        assert!(
+            shifted.len() > 50,
+            "{} windows took the shifted form",
+            shifted.len()
+        );
+        for g in shifted {
+            let x: Vec<f32> = (0..g.n * g.c * g.h * g.w).map(|i| i as f32 + 0.5).collect();
+            for tile in [g.oh, 1, 2, 3] {
+                for r0 in (0..g.oh).step_by(tile) {
+                    let rows = r0..(r0 + tile).min(g.oh);
+                    let t = Window {
+                        oh: rows.len(),
+                        ..g
+                    };
+                    let len = g.ckk() * g.n * t.l();
+                    let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
+                    im2col_rows(&x, &g, rows.clone(), &mut a);
+                    im2col_by_rows(&x, &t, rows.start, &mut b);
+                    assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
                 }
             }
         }
-        assert!(tried > 50, "{tried} windows took the shifted form");
     }
 
     /// The shifted col2im against the row-by-row one, bit for bit, onto
@@ -839,36 +846,24 @@ mod tests {
     /// shows), with infinities and NaNs among the terms.
     #[test]
     fn shifted_col2im_matches_row_by_row() {
-        let mut tried = 0;
-        for &(h, w) in &[(7, 9), (8, 8), (5, 6), (16, 16), (4, 1), (1, 5), (13, 10)] {
-            for k in 1..=5 {
-                for p in 0..=3 {
-                    let Some(g) = Window::new([2, 3, h, w], k, k, 1, p) else {
-                        continue;
-                    };
-                    if g.ow != g.w {
-                        continue;
-                    }
-                    tried += 1;
-                    let cols: Vec<f32> = (0..g.ckk() * g.n * g.l())
-                        .map(|i| match i % 97 {
-                            5 => f32::INFINITY,
-                            11 => f32::NAN,
-                            v => (v as f32 * 0.37).sin() * 1e3,
-                        })
-                        .collect();
-                    let dx0: Vec<f32> = (0..2 * 3 * h * w).map(|i| (i as f32).cos()).collect();
-                    let (mut a, mut b) = (dx0.clone(), dx0);
-                    col2im_add_shifted(&cols, &g, &mut a);
-                    col2im_add_by_rows(&cols, &g, &mut b);
-                    assert!(
-                        a.iter().zip(&b).all(|(a, b)| a.to_bits() == b.to_bits()),
-                        "{h}x{w} k{k} p{p}"
-                    );
-                }
-            }
+        let same_width: Vec<Window> = windows(1..=1).into_iter().filter(|g| g.ow == g.w).collect();
+        assert!(same_width.len() > 20, "{} windows", same_width.len());
+        for g in same_width {
+            let cols: Vec<f32> = (0..g.ckk() * g.n * g.l())
+                .map(|i| match i % 97 {
+                    5 => f32::INFINITY,
+                    11 => f32::NAN,
+                    v => (v as f32 * 0.37).sin() * 1e3,
+                })
+                .collect();
+            let dx0: Vec<f32> = (0..g.n * g.c * g.h * g.w)
+                .map(|i| (i as f32).cos())
+                .collect();
+            let (mut a, mut b) = (dx0.clone(), dx0);
+            col2im_add_shifted(&cols, &g, &mut a);
+            col2im_add_by_rows(&cols, &g, &mut b);
+            assert!(same_bits(&a, &b), "{g:?}");
         }
-        assert!(tried > 20, "{tried} windows took the shifted form");
     }
 
     /// The separable pooling against a direct scan of each window in

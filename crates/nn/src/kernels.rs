@@ -305,13 +305,8 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
                 let dst = &mut o[t.rows.start * ow..t.rows.end * ow];
                 // The copy's source, clipped to the phase plane: what falls
                 // outside it is in the columns zeroed below.
-                let end = t.start + dst.len() as isize;
-                let skip = ((-t.start).max(0) as usize).min(dst.len());
-                let m = (dst.len() - skip).saturating_sub((end - plen as isize).max(0) as usize);
-                if m > 0 {
-                    let from = (t.start + skip as isize) as usize;
-                    dst[skip..skip + m].copy_from_slice(&p[from..][..m]);
-                }
+                let (skip, from, m) = clip_shifted(t.start, dst.len(), plen);
+                dst[skip..skip + m].copy_from_slice(&p[from..][..m]);
                 let (lo, hi) = t.cols;
                 if lo > 0 || hi < ow {
                     for row in dst.chunks_exact_mut(ow) {
@@ -335,6 +330,17 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
     } else {
         channels.collect::<Vec<_>>().into_par_iter().for_each(run);
     }
+}
+
+/// The part of `len` values placed at `start` (possibly negative) that
+/// falls inside `0..bound`: `(skip, from, m)`, the values `skip..skip + m`
+/// at `from..from + m`.
+fn clip_shifted(start: isize, len: usize, bound: usize) -> (usize, usize, usize) {
+    let skip = ((-start).max(0) as usize).min(len);
+    let from = start + skip as isize;
+    let end = (start + len as isize).min(bound as isize);
+    let m = (end - from).max(0) as usize;
+    (skip, (from as usize).min(bound), m)
 }
 
 /// Zeroes `s`, whose length is usually a padding's (0-3), with plain
@@ -488,11 +494,7 @@ fn col2im_add_shifted(cols: &[f32], g: &Window, dx: &mut [f32]) {
             let band = rows.start * w..rows.end * w;
             let src = &cols[(c * kk + k) * nl + n * l..][band.clone()];
             // Clipped to the plane: what falls outside it is masked out.
-            let start = band.start as isize + shift;
-            let skip = ((-start).max(0) as usize).min(src.len());
-            let end = (start + src.len() as isize).min(hw as isize);
-            let from = (start + skip as isize) as usize;
-            let m = (end - from as isize).max(0) as usize;
+            let (skip, from, m) = clip_shifted(band.start as isize + shift, src.len(), hw);
             let (src, dst) = (&src[skip..skip + m], &mut plane[from..from + m]);
             match mask {
                 None => dst.iter_mut().zip(src).for_each(|(d, v)| *d += v),

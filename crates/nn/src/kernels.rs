@@ -137,6 +137,30 @@ pub(crate) fn gemm(
     matmul(d, acc, a, b, 1.0f32, par());
 }
 
+/// `dst (m x n) += a (m x k) * bᵀ`, `a`'s rows `lda` apart (a block of
+/// columns of a wider matrix), `b` (`n x k`) row-major: a weight
+/// gradient's product over one tile of output positions.
+///
+/// # Panics
+/// Slices shorter than the shapes say.
+pub(crate) fn gemm_add_abt(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    lda: usize,
+    b: &[f32],
+) {
+    if m == 0 || n == 0 || k == 0 {
+        return;
+    }
+    let a = MatRef::from_row_major_slice_with_stride(&a[..(m - 1) * lda + k], m, k, lda);
+    let b = MatRef::from_row_major_slice(&b[..n * k], n, k).transpose();
+    let d = MatMut::from_row_major_slice_mut(&mut dst[..m * n], m, n);
+    matmul(d, Accum::Add, a, b, 1.0f32, par());
+}
+
 /// Geometry of a 2-D convolution or pooling window.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub(crate) struct Window {
@@ -325,6 +349,52 @@ fn im2col_shifted(x: &[f32], g: &Window, full_oh: usize, row0: usize, cols: &mut
     }
     let run = |c| PHASES.with_borrow_mut(|scratch| run(scratch, c));
     let channels = cols.chunks_mut(kk * nl).enumerate();
+    if crate::threads() == 1 {
+        channels.for_each(run);
+    } else {
+        channels.collect::<Vec<_>>().into_par_iter().for_each(run);
+    }
+}
+
+/// The height and width of each of [`padded_phases`]'s planes: enough
+/// for every output position and kernel offset.
+pub(crate) fn phase_dims(g: &Window) -> (usize, usize) {
+    (g.oh + (g.kh - 1) / g.stride, g.ow + (g.kw - 1) / g.stride)
+}
+
+/// One image's channels (`x`, `[C, H, W]`), zero-padded by `g.pad` and
+/// split by phase, rows `band` of each phase plane: with stride `s`, plane
+/// `(c s + a) s + b` of `out` holds the padded input's rows `s i + a` (`i`
+/// in `band`) and columns `s j + b`, `band.len() x pw` each (`pw` of
+/// [`phase_dims`]). Kernel offset `(ki, kj)` at output `(oi, oj)` then
+/// reads plane `(c s + ki % s) s + kj % s` at `(oi + ki / s, oj + kj /
+/// s)`: each kernel offset's inputs for an output row are one contiguous
+/// run. Channels in parallel when threads allow.
+pub(crate) fn padded_phases(x: &[f32], g: &Window, band: std::ops::Range<usize>, out: &mut [f32]) {
+    let (s, (ph, pw)) = (g.stride, phase_dims(g));
+    let (hw, bh) = (g.h * g.w, band.len());
+    let run = |(c, planes): (usize, &mut [f32])| {
+        let src = &x[c * hw..][..hw];
+        for (ab, plane) in planes.chunks_exact_mut(bh * pw).enumerate() {
+            let (a, b) = (ab / s, ab % s);
+            let (ilo, ihi) = valid_range(ph, s, a, g.pad, g.h);
+            let (jlo, jhi) = valid_range(pw, s, b, g.pad, g.w);
+            for (i, row) in band.clone().zip(plane.chunks_exact_mut(pw)) {
+                if i < ilo || i >= ihi {
+                    row.fill(0.0);
+                    continue;
+                }
+                zero_short(&mut row[..jlo]);
+                zero_short(&mut row[jhi..]);
+                if jlo < jhi {
+                    let from = (s * i + a - g.pad) * g.w + s * jlo + b - g.pad;
+                    gather_every(&mut row[jlo..jhi], &src[from..], s);
+                }
+            }
+        }
+    };
+    let per = s * s * bh * pw;
+    let channels = out[..g.c * per].chunks_mut(per).enumerate();
     if crate::threads() == 1 {
         channels.for_each(run);
     } else {

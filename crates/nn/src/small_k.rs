@@ -1,6 +1,7 @@
 //! A matrix product for convolutions with a short reduction (few input
 //! channels): `dst (m x n) = a (m x k) * b (k x n)`, all row-major, in
-//! register blocks of 8 rows of `a` by 48 columns of `b` with AVX-512.
+//! register blocks of 8 rows of `a` by 48 columns of `b` with AVX-512
+//! (2 by 32 with AVX2).
 //! The column matrix `b` is read as it is laid out by im2col, without
 //! packing; faer's packed kernel is far from its peak at these shapes
 //! (k = 45 and 288 in the map encoder's first two layers, 147 in
@@ -28,89 +29,206 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
     assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
     pulp::Arch::new().dispatch(Product {
         dst: &mut dst[..m * n],
+        ldd: n,
         m,
         n,
         k,
         a: &a[..m * k],
         b: &b[..k * n],
+        rows: Dense(n),
+        bias: None,
     })
 }
 
-struct Product<'a> {
+/// `dst = a * b + bias` through the kernel, where row `p` of `b` is
+/// `b[rows[p]..][..n]` (rows anywhere in `b`, such as the shifted rows of
+/// a convolution's padded input planes) and row `i` of `dst` is
+/// `dst[i * ldd..][..n]`; `bias[i]` is added to row `i` after the product
+/// (the bits of adding it to the product's values). Returns `false`,
+/// leaving `dst` untouched, where the kernel does not apply.
+///
+/// # Panics
+/// Slices shorter than the shapes say, `rows` shorter than `k`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_rows(
+    dst: &mut [f32],
+    ldd: usize,
+    m: usize,
+    n: usize,
+    a: &[f32],
+    b: &[f32],
+    rows: &[usize],
+    bias: Option<&[f32]>,
+) -> bool {
+    let k = rows.len();
+    if m == 0 || n == 0 || k == 0 || k > MAX_K {
+        return false;
+    }
+    assert!(ldd >= n && dst.len() >= (m - 1) * ldd + n && a.len() >= m * k);
+    assert!(rows.iter().all(|&r| r + n <= b.len()));
+    assert!(bias.is_none_or(|v| v.len() >= m));
+    pulp::Arch::new().dispatch(Product {
+        dst,
+        ldd,
+        m,
+        n,
+        k,
+        a: &a[..m * k],
+        b,
+        rows,
+        bias,
+    })
+}
+
+/// Whether the kernel runs on this CPU (AVX-512, or AVX2 with FMA).
+pub(crate) fn available() -> bool {
+    struct Lanes;
+    impl WithSimd for Lanes {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> usize {
+            S::F32_LANES
+        }
+    }
+    matches!(pulp::Arch::new().dispatch(Lanes), 8 | 16)
+}
+
+/// Where row `p` of the product's right-hand matrix starts.
+trait RowStart: Copy {
+    fn at(self, p: usize) -> usize;
+}
+
+/// Rows `n` apart: a dense row-major matrix.
+#[derive(Clone, Copy)]
+struct Dense(usize);
+
+impl RowStart for Dense {
+    #[inline(always)]
+    fn at(self, p: usize) -> usize {
+        p * self.0
+    }
+}
+
+impl RowStart for &[usize] {
+    #[inline(always)]
+    fn at(self, p: usize) -> usize {
+        self[p]
+    }
+}
+
+struct Product<'a, R> {
     dst: &'a mut [f32],
+    ldd: usize,
     m: usize,
     n: usize,
     k: usize,
     a: &'a [f32],
     b: &'a [f32],
+    rows: R,
+    bias: Option<&'a [f32]>,
 }
 
-impl WithSimd for Product<'_> {
+impl<R: RowStart> WithSimd for Product<'_, R> {
     type Output = bool;
 
     #[inline(always)]
     fn with_simd<S: Simd>(self, simd: S) -> bool {
-        // Accumulators: rows x 3 vectors, within the register file (32
-        // registers with AVX-512, 16 with AVX2).
+        // Accumulators: rows x vectors, with the vectors of `b` and one
+        // broadcast within the register file (32 registers with AVX-512:
+        // 8 x 3 + 3 + 1; 16 with AVX2: 2 x 4 + 4 + 1; 4 x 3 + 3 + 1
+        // leaves the compiler none and it spills, and measured slowest of
+        // 4 x 3, 6 x 2, 3 x 3, 4 x 2, 5 x 2, 2 x 4 and 3 x 4).
         match S::F32_LANES {
-            16 => self.run::<S, 8>(simd),
-            8 => self.run::<S, 4>(simd),
+            16 => self.run::<S, 8, 3>(simd),
+            8 => self.run::<S, 2, 4>(simd),
             _ => return false,
         }
         true
     }
 }
 
-impl Product<'_> {
-    /// Column blocks of 3 vectors outside, row blocks inside, so a block
-    /// of `b` (k x 3 vectors) is reused from cache by every row block.
+impl<R: RowStart> Product<'_, R> {
+    /// Column blocks of `V` vectors outside, row blocks inside: a block
+    /// of `b` (k x V vectors) is first packed into one contiguous panel,
+    /// then reused from cache by every row block; the rows left over take
+    /// one block of their own size. Read in place, the rows of `b` lie a
+    /// row of the column matrix apart, a stride that maps them onto a
+    /// few sets of the L1 cache, which then cannot hold the block (20
+    /// GFLOP/s on AVX2 at the map encoder's shapes, unpacked).
     #[inline(always)]
-    fn run<S: Simd, const R: usize>(mut self, simd: S) {
-        let nb = 3 * S::F32_LANES;
+    fn run<S: Simd, const RB: usize, const V: usize>(mut self, simd: S) {
+        let nb = V * S::F32_LANES;
+        thread_local! {
+            static PANEL: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+        }
+        let mut panel = PANEL.take();
+        panel.resize(self.k * nb, 0.0);
         let mut j = 0;
         while j < self.n {
             let w = (self.n - j).min(nb);
-            let mut r = 0;
-            while r + R <= self.m {
-                self.block::<S, R>(simd, r, j, w);
-                r += R;
+            for (p, dst) in panel.chunks_exact_mut(nb).enumerate() {
+                dst[..w].copy_from_slice(&self.b[self.rows.at(p) + j..][..w]);
+                dst[w..].fill(0.0);
             }
-            while r < self.m {
-                self.block::<S, 1>(simd, r, j, w);
-                r += 1;
+            let mut r = 0;
+            while r + RB <= self.m {
+                self.block::<S, RB, V>(simd, &panel, r, j, w);
+                r += RB;
+            }
+            match self.m - r {
+                0 => {}
+                1 => self.block::<S, 1, V>(simd, &panel, r, j, w),
+                2 => self.block::<S, 2, V>(simd, &panel, r, j, w),
+                3 => self.block::<S, 3, V>(simd, &panel, r, j, w),
+                4 => self.block::<S, 4, V>(simd, &panel, r, j, w),
+                _ => {
+                    while r < self.m {
+                        self.block::<S, 1, V>(simd, &panel, r, j, w);
+                        r += 1;
+                    }
+                }
             }
             j += nb;
         }
+        PANEL.set(panel);
     }
 
-    /// Rows `r..r + R`, columns `j..j + w` of `dst`.
+    /// Rows `r..r + RB`, columns `j..j + w` of `dst`, from the packed
+    /// panel of `b`'s columns `j..j + w` (`k x V` vectors, zero past `w`).
     #[inline(always)]
-    fn block<S: Simd, const R: usize>(&mut self, simd: S, r: usize, j: usize, w: usize) {
-        let (n, k, lanes) = (self.n, self.k, S::F32_LANES);
-        let (a, b) = (self.a, self.b);
-        let rows: [&[f32]; R] = std::array::from_fn(|i| &a[(r + i) * k..][..k]);
-        let mut acc = [[simd.splat_f32s(0.0); 3]; R];
-        let full = w == 3 * lanes;
-        for p in 0..k {
-            let seg = &b[p * n + j..][..w];
-            let bv: [S::f32s; 3] = if full {
-                let (v, _) = S::as_simd_f32s(seg);
-                [v[0], v[1], v[2]]
-            } else {
-                std::array::from_fn(|q| simd.partial_load_f32s(seg.get(q * lanes..).unwrap_or(&[])))
-            };
+    fn block<S: Simd, const RB: usize, const V: usize>(
+        &mut self,
+        simd: S,
+        panel: &[f32],
+        r: usize,
+        j: usize,
+        w: usize,
+    ) {
+        let (k, lanes) = (self.k, S::F32_LANES);
+        let a = self.a;
+        let rows: [&[f32]; RB] = std::array::from_fn(|i| &a[(r + i) * k..][..k]);
+        let mut acc = [[simd.splat_f32s(0.0); V]; RB];
+        let (panel, _) = S::as_simd_f32s(&panel[..k * V * lanes]);
+        for (p, bv) in panel.chunks_exact(V).enumerate() {
             for (row, ar) in acc.iter_mut().zip(&rows) {
                 let av = simd.splat_f32s(ar[p]);
                 for (c, v) in row.iter_mut().zip(bv) {
-                    *c = simd.mul_add_e_f32s(av, v, *c);
+                    *c = simd.mul_add_e_f32s(av, *v, *c);
                 }
             }
         }
         for (i, row) in acc.iter().enumerate() {
-            let d = &mut self.dst[(r + i) * n + j..][..w];
+            let d = &mut self.dst[(r + i) * self.ldd + j..][..w];
+            let add = self.bias.map(|v| simd.splat_f32s(v[r + i]));
             for (q, v) in row.iter().enumerate() {
-                if let Some(part) = d.get_mut(q * lanes..) {
-                    simd.partial_store_f32s(part, *v);
+                let v = match add {
+                    Some(bv) => simd.add_f32s(*v, bv),
+                    None => *v,
+                };
+                if (q + 1) * lanes <= w {
+                    S::as_mut_simd_f32s(&mut d[q * lanes..][..lanes]).0[0] = v;
+                } else if let Some(part) = d.get_mut(q * lanes..) {
+                    simd.partial_store_f32s(part, v);
                 }
             }
         }
@@ -174,11 +292,14 @@ mod tests {
                 v3,
                 Product {
                     dst: &mut d,
+                    ldd: n,
                     m,
                     n,
                     k,
                     a: &a,
                     b: &b,
+                    rows: Dense(n),
+                    bias: None,
                 },
             );
             assert!(applied);
@@ -203,6 +324,41 @@ mod tests {
         #[cfg(not(target_arch = "x86_64"))]
         {
             false
+        }
+    }
+
+    /// Rows of `b` taken anywhere (overlapping, out of order), a strided
+    /// destination and a bias: against an f64 triple loop, and leaving the
+    /// destination's gaps untouched.
+    #[test]
+    fn takes_rows_from_a_table() {
+        let mut rng = Rng::new(5);
+        for &(m, n, k, ldd) in &[(13, 101, 45, 130), (8, 24, 7, 24), (3, 5, 30, 9)] {
+            let a: Vec<f32> = (0..m * k).map(|_| rng.normal()).collect();
+            let b: Vec<f32> = (0..3 * n + k).map(|_| rng.normal()).collect();
+            let rows: Vec<usize> = (0..k).map(|p| (p * 7919) % (2 * n + k)).collect();
+            let bias: Vec<f32> = (0..m).map(|_| rng.normal()).collect();
+            let mut d = vec![f32::NAN; (m - 1) * ldd + n];
+            if !gemm_rows(&mut d, ldd, m, n, &a, &b, &rows, Some(&bias)) {
+                assert!(!has_vector_unit(), "declined on a CPU it is written for");
+                return;
+            }
+            for i in 0..m {
+                for j in 0..n {
+                    let want: f64 = (0..k)
+                        .map(|p| f64::from(a[i * k + p]) * f64::from(b[rows[p] + j]))
+                        .sum::<f64>()
+                        + f64::from(bias[i]);
+                    let got = f64::from(d[i * ldd + j]);
+                    assert!(
+                        (got - want).abs() <= 1e-4 * (1.0 + want.abs()),
+                        "{m}x{n}x{k} [{i},{j}]: {got} vs {want}"
+                    );
+                }
+                if i + 1 < m {
+                    assert!(d[i * ldd + n..(i + 1) * ldd].iter().all(|v| v.is_nan()));
+                }
+            }
         }
     }
 

@@ -184,6 +184,39 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 0,
         },
+        // Without a column matrix (short reductions): strides 3 and 4,
+        // an even kernel, padding wider than the stride, channel counts
+        // that leave partial row blocks when split over threads.
+        Case {
+            n: 2,
+            c: 2,
+            h: 11,
+            w: 13,
+            o: 9,
+            k: 5,
+            stride: 3,
+            pad: 2,
+        },
+        Case {
+            n: 1,
+            c: 3,
+            h: 17,
+            w: 10,
+            o: 17,
+            k: 2,
+            stride: 1,
+            pad: 0,
+        },
+        Case {
+            n: 1,
+            c: 4,
+            h: 40,
+            w: 33,
+            o: 24,
+            k: 4,
+            stride: 4,
+            pad: 3,
+        },
         // ResNet18 at 96 x 96 and 160 x 160, batch 2: the stem, and the
         // third and fourth stages' strided 3 x 3, 1 x 1 downsample and
         // stride-1 3 x 3 (and 80 x 80's downsamples).

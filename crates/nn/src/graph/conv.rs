@@ -44,6 +44,97 @@ fn conv_image(
     }
 }
 
+/// Whether [`conv_image_direct`] takes a convolution: a kernel of more
+/// than one offset whose reduction the short-reduction kernel takes (on a
+/// CPU it is written for), at strides up to 4.
+fn direct(win: &Window) -> bool {
+    win.kh * win.kw > 1
+        && win.stride <= 4
+        && win.ckk() <= crate::small_k::MAX_K
+        && crate::small_k::available()
+}
+
+/// Bytes of one band of [`conv_image_direct`]'s phase planes: half of one
+/// core's L2 on this machine kind, so the band's rows stay in cache while
+/// every output row that reads them is formed.
+const PHASE_BAND: usize = 1 << 19;
+
+/// One image of a convolution without a column matrix, in bands of output
+/// rows: the rows of the input's padded phase planes the band reads
+/// (`kernels::padded_phases`, into `phases`), then per output row one
+/// product of the weight with the rows of those planes that row reads
+/// (`small_k::gemm_rows`), the bias added as the product is stored. With
+/// threads, the output channels are split between them. The values are
+/// those of im2col and the same kernel, bias added after.
+fn conv_image_direct(
+    xn: &[f32],
+    wv: &[f32],
+    bias: Option<&[f32]>,
+    one: &Window,
+    o: usize,
+    yn: &mut [f32],
+    phases: &mut Vec<f32>,
+) {
+    use rayon::prelude::*;
+    let (s, (_, pw)) = (one.stride, crate::kernels::phase_dims(one));
+    let (ckk, kk, l, reach) = (one.ckk(), one.kh * one.kw, one.l(), (one.kh - 1) / s);
+    // Output rows per band, and the phase rows a band holds.
+    let row_bytes = 4 * one.c * s * s * pw;
+    let band = (PHASE_BAND / row_bytes.max(1))
+        .saturating_sub(reach)
+        .clamp(1, one.oh);
+    let bh = band + reach;
+    let need = one.c * s * s * bh * pw;
+    if phases.len() < need {
+        phases.resize(need, 0.0);
+    }
+    let off: Vec<usize> = (0..ckk)
+        .map(|q| {
+            let (c, ki, kj) = (q / kk, (q % kk) / one.kw, q % one.kw);
+            ((c * s + ki % s) * s + kj % s) * bh * pw + (ki / s) * pw + kj / s
+        })
+        .collect();
+    let parts = crate::kernel_threads().min(o.div_ceil(8));
+    // Whole blocks of 8 channels per part, the kernel's row block.
+    let per = o.div_ceil(parts).next_multiple_of(8);
+    for r0 in (0..one.oh).step_by(band) {
+        let r1 = (r0 + band).min(one.oh);
+        // Always `bh` phase rows, so that `off` holds for every band
+        // (rows past the planes' end are zeros).
+        crate::kernels::padded_phases(xn, one, r0..r0 + bh, phases);
+        let planes: &[f32] = &phases[..need];
+        let run = |co: usize, y: &mut [f32]| {
+            let m = y.len() / l;
+            let a = &wv[co * ckk..][..m * ckk];
+            let b = bias.map(|b| &b[co..co + m]);
+            let mut rows = off.clone();
+            for oi in r0..r1 {
+                rows.iter_mut()
+                    .zip(&off)
+                    .for_each(|(r, &f)| *r = f + (oi - r0) * pw);
+                let done = crate::small_k::gemm_rows(
+                    &mut y[oi * one.ow..],
+                    l,
+                    m,
+                    one.ow,
+                    a,
+                    planes,
+                    &rows,
+                    b,
+                );
+                debug_assert!(done);
+            }
+        };
+        if parts > 1 {
+            yn.par_chunks_mut(per * l)
+                .enumerate()
+                .for_each(|(i, y)| crate::sequential(|| run(i * per, y)));
+        } else {
+            run(0, yn);
+        }
+    }
+}
+
 /// Output rows `rows` of one image's convolution into `out`
 /// (`[o, rows.len() ow]`), through the column buffer `cols`.
 fn conv_tile(
@@ -196,8 +287,14 @@ fn conv_backward_per_image(
             for n in first..(first + per).min(win.n) {
                 let dy = &gyd[n * o * l..][..o * l];
                 if let Some(dw) = dwp.as_deref_mut() {
-                    im2col(&xd[n * chw..][..chw], &one, c.data_mut());
-                    gemm(dw.data_mut(), o, ckk, l, dy, false, c.data(), true, true);
+                    weight_grad(
+                        &xd[n * chw..][..chw],
+                        &one,
+                        dy,
+                        o,
+                        c.data_mut(),
+                        dw.data_mut(),
+                    );
                 }
                 if let Some(dxg) = dxp.as_deref_mut() {
                     match &wt {
@@ -229,6 +326,22 @@ fn conv_backward_per_image(
     pool.extend(wt.map(Tensor::into_data));
 }
 
+/// Adds one image's weight gradient, `dy (o x l) * colsᵀ`, to `dw`
+/// (`o x ckk`), unfolding the input in tiles of output rows whose columns
+/// stay in cache while they are multiplied (`cols` holds at least one
+/// tile).
+fn weight_grad(xn: &[f32], one: &Window, dy: &[f32], o: usize, cols: &mut [f32], dw: &mut [f32]) {
+    let (ckk, l, ow) = (one.ckk(), one.l(), one.ow);
+    let tile = (COL_TILE / (ckk * ow).max(1)).clamp(1, one.oh);
+    for r0 in (0..one.oh).step_by(tile) {
+        let r1 = (r0 + tile).min(one.oh);
+        let nc = (r1 - r0) * ow;
+        let c = &mut cols[..ckk * nc];
+        im2col_rows(xn, one, r0..r1, c);
+        gemm_add_abt(dw, o, ckk, nc, &dy[r0 * ow..], l, c);
+    }
+}
+
 /// Adds `bias[c]` to every value of channel `c`'s planes (`l` values each)
 /// of `y` (`[.., O, l]`).
 fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
@@ -237,6 +350,12 @@ fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
         let bo = bias[i % o];
         plane.iter_mut().for_each(|v| *v += bo);
     }
+}
+
+thread_local! {
+    /// [`conv_image_direct`]'s phase planes, kept per thread from call to
+    /// call (every value is written on each call).
+    static DIRECT_PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Values of the column matrix per forward tile (1 MiB of f32, half of
@@ -298,7 +417,37 @@ impl<'p> Graph<'p> {
         let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
         let mut y = self.alloc_dirty(&[win.n, o, win.oh, win.ow]);
         let threads = crate::kernel_threads();
-        let cols = if win.n == 1 && threads > 1 && win.oh >= 2 {
+        let cols = if per_image(&win) && direct(&win) {
+            // Short reductions: no column matrix, the product reads the
+            // input's padded phase planes; with threads, groups of images
+            // in parallel (or one image's output channels split).
+            let one = Window { n: 1, ..win };
+            let chw = xs[1] * xs[2] * xs[3];
+            let groups = crate::image_groups(win.n);
+            let per = win.n.div_ceil(groups);
+            let (xd, wv) = (self.value(x).data(), self.value(w).data());
+            let bias = b.map(|b| self.value(b).data());
+            let run = |gi: usize, yc: &mut [f32]| {
+                // Taken out while in use: the call may wait on other
+                // threads' work, which may convolve on this thread.
+                let mut ph = DIRECT_PHASES.take();
+                for (j, yn) in yc.chunks_mut(o * l).enumerate() {
+                    let n = gi * per + j;
+                    conv_image_direct(&xd[n * chw..][..chw], wv, bias, &one, o, yn, &mut ph);
+                }
+                DIRECT_PHASES.set(ph);
+            };
+            if groups > 1 {
+                use rayon::prelude::*;
+                y.data_mut()
+                    .par_chunks_mut(per * o * l)
+                    .enumerate()
+                    .for_each(|(gi, yc)| crate::sequential(|| run(gi, yc)));
+            } else {
+                run(0, y.data_mut());
+            }
+            Tensor::default()
+        } else if win.n == 1 && threads > 1 && win.oh >= 2 {
             // One image on several threads: its output rows in tiles
             // spread over the threads, each tile's product sequential.
             let tile = (COL_TILE / (ckk * win.ow).max(1))
@@ -418,7 +567,9 @@ impl<'p> Graph<'p> {
             self.free(tmp);
             cols
         };
-        self.free(cols);
+        if !cols.data().is_empty() {
+            self.free(cols);
+        }
         let grad = self.needs(x) || self.needs(w) || b.is_some_and(|b| self.needs(b));
         Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
     }
@@ -481,6 +632,59 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
             }
             pool.push(cols.into_data());
             pool.push(t.into_data());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Rng;
+
+    /// The direct form gives the bits of im2col, the same kernel and the
+    /// bias added after, over strides 1-4, paddings 0-3, kernels 2-7 and
+    /// channel counts with partial row blocks.
+    #[test]
+    fn the_direct_form_has_the_bits_of_the_unfolded_one() {
+        let mut rng = Rng::new(11);
+        let geoms = [
+            // c, h, w, o, k, stride, pad
+            (5, 64, 62, 20, 3, 2, 1),
+            (3, 33, 31, 9, 7, 2, 3),
+            (2, 11, 13, 5, 5, 3, 2),
+            (4, 17, 10, 17, 2, 1, 0),
+            (1, 40, 33, 3, 4, 4, 3),
+            (32, 20, 18, 8, 3, 2, 1),
+            (6, 9, 9, 16, 3, 1, 1),
+            // Several bands of output rows, the last one partial.
+            (32, 200, 190, 8, 3, 2, 1),
+            (3, 301, 300, 16, 7, 2, 3),
+        ];
+        for &(c, h, w, o, k, stride, pad) in &geoms {
+            let win =
+                Window::new([1, c, h, w], k, k, stride, pad).unwrap_or_else(|| panic!("window"));
+            if !direct(&win) {
+                assert!(!crate::small_k::available() || win.ckk() > crate::small_k::MAX_K);
+                continue;
+            }
+            let x: Vec<f32> = (0..c * h * w).map(|_| rng.normal()).collect();
+            let wv: Vec<f32> = (0..o * win.ckk()).map(|_| rng.normal()).collect();
+            let bias: Vec<f32> = (0..o).map(|_| rng.normal()).collect();
+            let l = win.l();
+            let mut cols = vec![0.0; win.ckk() * l];
+            im2col(&x, &win, &mut cols);
+            let mut want = vec![0.0; o * l];
+            assert!(crate::small_k::gemm(&mut want, o, l, win.ckk(), &wv, &cols));
+            add_bias(&mut want, &bias, l);
+            let mut got = vec![f32::NAN; o * l];
+            let mut phases = vec![f32::NAN; 3];
+            conv_image_direct(&x, &wv, Some(&bias), &win, o, &mut got, &mut phases);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&got),
+                bits(&want),
+                "{c}x{h}x{w} -> {o}, k {k} s {stride} p {pad}"
+            );
         }
     }
 }

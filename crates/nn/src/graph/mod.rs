@@ -15,8 +15,8 @@ mod shape;
 pub use pool::Workspace;
 
 use crate::kernels::{
-    acc2, adaptive_bin, col2im_add, for_planes, gemm, im2col, im2col_rows, map1, map2, max_pool,
-    plane_sums, sum_and_dot_f64, sum_f64, zip2, Window,
+    acc2, adaptive_bin, col2im_add, for_planes, gemm, gemm_add_abt, im2col, im2col_rows, map1,
+    map2, max_pool, plane_sums, sum_and_dot_f64, sum_f64, zip2, Window,
 };
 use crate::params::{Grads, Kind, ParamId, ParamStore};
 use crate::{NnError, Tensor};

@@ -1,6 +1,6 @@
 //! 2-d convolution: im2col and one matrix product per image (or one over the
-//! batch for small outputs), its row-tiled and threaded forms, and its
-//! backward.
+//! batch for small outputs), its row-tiled and threaded forms, the form
+//! without a column matrix for short reductions, and its backward.
 
 use super::*;
 
@@ -95,7 +95,8 @@ fn conv_image_direct(
         })
         .collect();
     let parts = crate::kernel_threads().min(o.div_ceil(8));
-    // Whole blocks of 8 channels per part, the kernel's row block.
+    // Channels per part in multiples of 8, a multiple of the kernel's row
+    // block with either vector width.
     let per = o.div_ceil(parts).next_multiple_of(8);
     for r0 in (0..one.oh).step_by(band) {
         let r1 = (r0 + band).min(one.oh);

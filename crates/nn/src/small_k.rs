@@ -2,10 +2,10 @@
 //! channels): `dst (m x n) = a (m x k) * b (k x n)`, all row-major, in
 //! register blocks of 8 rows of `a` by 48 columns of `b` with AVX-512
 //! (2 by 32 with AVX2).
-//! The column matrix `b` is read as it is laid out by im2col, without
-//! packing; faer's packed kernel is far from its peak at these shapes
-//! (k = 45 and 288 in the map encoder's first two layers, 147 in
-//! ResNet18's stem). Sequential: callers parallelise over tiles or images.
+//! Each column block of `b` is packed into one contiguous panel, which
+//! every row block then reads; faer's general kernel is far from its peak
+//! at these shapes (k = 45 and 288 in the map encoder's first two layers,
+//! 147 in ResNet18's stem). Sequential: callers parallelise over tiles or images.
 //! Written once over `pulp`'s vector types: AVX-512 and AVX2 + FMA from
 //! one source, chosen at run time.
 
@@ -47,8 +47,10 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
 /// (the bits of adding it to the product's values). Returns `false`,
 /// leaving `dst` untouched, where the kernel does not apply.
 ///
+/// The reduction's length is `rows.len()`.
+///
 /// # Panics
-/// Slices shorter than the shapes say, `rows` shorter than `k`.
+/// Slices shorter than the shapes say, a row of `b` past its end.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_rows(
     dst: &mut [f32],

@@ -44,9 +44,16 @@ pub struct SoakArgs {
     /// Length of the soak, hours.
     #[arg(long, conflicts_with = "minutes")]
     pub hours: Option<f64>,
-    /// Length of the soak, minutes (the default is one hour).
+    /// Length of the soak, minutes (the default is one hour, unless
+    /// `--episodes` is given).
     #[arg(long)]
     pub minutes: Option<f64>,
+    /// Stop after this many episodes (or at the time given, if that comes
+    /// first). With `--sample-s` below an episode's length, every episode
+    /// gives a sample, so the window's size does not depend on the
+    /// machine's speed.
+    #[arg(long)]
+    pub episodes: Option<u64>,
     /// Seconds between samples of memory and file descriptors.
     #[arg(long, default_value_t = 60.0)]
     pub sample_s: f64,
@@ -294,13 +301,17 @@ struct Totals {
 /// A dataset, scene or checkpoint that cannot be read, an episode that
 /// fails, or (after the summary is written) growth beyond the allowance.
 pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Result<Summary> {
-    let seconds = match (a.hours, a.minutes) {
-        (Some(h), _) => h * 3600.0,
-        (None, Some(m)) => m * 60.0,
-        (None, None) => 3600.0,
+    let seconds = match (a.hours, a.minutes, a.episodes) {
+        (Some(h), _, _) => Some(h * 3600.0),
+        (None, Some(m), _) => Some(m * 60.0),
+        (None, None, Some(_)) => None,
+        (None, None, None) => Some(3600.0),
     };
-    if !(seconds > 0.0 && seconds.is_finite()) {
+    if seconds.is_some_and(|s| !(s > 0.0 && s.is_finite())) {
         bail!("--hours / --minutes must be positive");
+    }
+    if a.episodes == Some(0) {
+        bail!("--episodes must be at least 1");
     }
     if !(a.sample_s > 0.0 && a.sample_s.is_finite()) {
         bail!("--sample-s must be positive");
@@ -337,7 +348,7 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Resul
     let mut log = std::fs::File::create(&log_path)
         .with_context(|| format!("creating {}", log_path.display()))?;
     let t0 = Instant::now();
-    let deadline = t0 + Duration::from_secs_f64(seconds);
+    let deadline = seconds.map(|s| t0 + Duration::from_secs_f64(s));
     let every = Duration::from_secs_f64(a.sample_s);
     let mut next_sample = t0;
     let mut samples = Vec::new();
@@ -378,7 +389,10 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Resul
             }
             let entry = &ds.scenes[(cycle % ds.scenes.len() as u64) as usize];
             for agent in &agents {
-                if Instant::now() >= deadline || stop.load(Ordering::SeqCst) {
+                if deadline.is_some_and(|d| Instant::now() >= d)
+                    || a.episodes.is_some_and(|n| tot.episodes >= n)
+                    || stop.load(Ordering::SeqCst)
+                {
                     break 'soak;
                 }
                 if Instant::now() >= next_sample {

@@ -1,4 +1,4 @@
-//! The two-minute soak: every dataset, the frontier agents and a learned
+//! A short soak (two cycles): every dataset, the frontier agents and a learned
 //! policy, recordings written and deleted; it fails if the memory floor or
 //! the open descriptors grow after warm-up. (Its own process: the leak
 //! self-check is in `soak_leak.rs`.)
@@ -12,13 +12,17 @@ static A: testkit::Counting = testkit::Counting;
 use xtask::soak::{soak, Sample, SoakArgs};
 
 #[test]
-fn two_minutes_over_every_dataset_hold_memory_and_descriptors_flat() {
+fn two_cycles_over_every_dataset_hold_memory_and_descriptors_flat() {
     let out = testkit::tmp("soak");
     let a = SoakArgs {
         hours: None,
-        minutes: Some(2.0),
-        sample_s: 2.0,
-        steps: 100,
+        // Two whole cycles (six datasets x three agents), each episode
+        // giving a sample: what is judged does not depend on the
+        // machine's speed.
+        minutes: None,
+        episodes: Some(36),
+        sample_s: 1e-3,
+        steps: 60,
         record_every: 10,
         checkpoint: None,
         max_growth: 0.02,
@@ -28,8 +32,7 @@ fn two_minutes_over_every_dataset_hold_memory_and_descriptors_flat() {
     };
     let s = soak(&a, &AtomicBool::new(false), Some(testkit::live_bytes)).expect("soak");
     eprintln!("{s:?}");
-    // Six datasets x three agents a cycle: at least two whole cycles.
-    assert!(s.episodes >= 36, "{s:?}");
+    assert_eq!(s.episodes, 36, "{s:?}");
     assert!(s.recordings >= 3, "{s:?}");
     assert!(
         s.flat,
@@ -47,10 +50,8 @@ fn two_minutes_over_every_dataset_hold_memory_and_descriptors_flat() {
         .lines()
         .map(|l| serde_json::from_str(l).expect("a sample"))
         .collect();
-    // Samples are taken between episodes, at most one per 2 s: on a slow
-    // VM an episode of 100 steps takes longer (39 of the 60 came in one
-    // run), so this asks for one every 6 s.
-    assert!(samples.len() >= 20, "{} samples", samples.len());
+    // One sample before each episode and one at the end.
+    assert_eq!(samples.len(), 37, "{} samples", samples.len());
     assert!(samples.windows(2).all(|w| w[0].t_s < w[1].t_s));
     assert!(out.join("soak.png").exists() && out.join("summary.json").exists());
     let _ = std::fs::remove_dir_all(&out);

@@ -13,11 +13,11 @@ fn a_leak_of_a_few_mebibytes_an_episode_fails_the_soak() {
     let out = testkit::tmp("soak-leak");
     let a = SoakArgs {
         hours: None,
-        // Samples are taken between episodes: short ones (about 0.7 s in
-        // a debug build on a slow 2-core VM, where 50 steps took 1.8 s and
-        // left 7 samples for the window) give the window its 8 or more.
-        minutes: Some(0.5),
-        sample_s: 1.0,
+        // A fixed count of episodes, each giving a sample: the window
+        // (the second half) holds about 12 on any machine.
+        minutes: None,
+        episodes: Some(24),
+        sample_s: 1e-3,
         steps: 20,
         record_every: 1000,
         checkpoint: None,

@@ -45,24 +45,32 @@ pub fn set_threads(n: usize) {
 }
 
 thread_local! {
-    static SEQUENTIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+    /// A thread setting for work started on this thread (0: none, so
+    /// [`set_threads`]'s holds).
+    static HERE: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
 }
 
 /// The thread setting of [`set_threads`] (1 inside work that is already
 /// spread over the threads).
 pub fn threads() -> usize {
-    if SEQUENTIAL.with(std::cell::Cell::get) {
-        return 1;
+    match HERE.with(std::cell::Cell::get) {
+        0 => THREADS.load(Ordering::Relaxed),
+        t => t,
     }
-    THREADS.load(Ordering::Relaxed)
 }
 
 /// Runs `f` with the kernels sequential on this thread (it is one of
 /// several parallel parts).
 pub(crate) fn sequential<R>(f: impl FnOnce() -> R) -> R {
-    let prev = SEQUENTIAL.with(|s| s.replace(true));
+    with_threads(1, f)
+}
+
+/// Runs `f` with the thread setting `n` (>= 1) for the kernels it starts
+/// on this thread.
+pub(crate) fn with_threads<R>(n: usize, f: impl FnOnce() -> R) -> R {
+    let prev = HERE.with(|s| s.replace(n));
     let r = f();
-    SEQUENTIAL.with(|s| s.set(prev));
+    HERE.with(|s| s.set(prev));
     r
 }
 

@@ -61,11 +61,14 @@ const PHASE_BAND: usize = 1 << 19;
 
 /// One image of a convolution without a column matrix, in bands of output
 /// rows: the rows of the input's padded phase planes the band reads
-/// (`kernels::padded_phases`, into `phases`), then per output row one
-/// product of the weight with the rows of those planes that row reads
+/// (`kernels::padded_phases`), then per output row one product of the
+/// weight with the rows of those planes that row reads
 /// (`small_k::gemm_rows`), the bias added as the product is stored. With
-/// threads, the output channels are split between them. The values are
-/// those of im2col and the same kernel, bias added after.
+/// threads and at least 8 output rows for each, the rows are split between
+/// them (each thread forms its own bands' planes, and its products go
+/// through a band-sized buffer into its rows of every channel plane), else
+/// the output channels. The values are those of im2col and the same kernel, bias added
+/// after, whichever the split.
 fn conv_image_direct(
     xn: &[f32],
     wv: &[f32],
@@ -73,67 +76,166 @@ fn conv_image_direct(
     one: &Window,
     o: usize,
     yn: &mut [f32],
-    phases: &mut Vec<f32>,
 ) {
     use rayon::prelude::*;
-    let (s, (_, pw)) = (one.stride, crate::kernels::phase_dims(one));
-    let (ckk, kk, l, reach) = (one.ckk(), one.kh * one.kw, one.l(), (one.kh - 1) / s);
-    // Output rows per band, and the phase rows a band holds.
-    let row_bytes = 4 * one.c * s * s * pw;
-    let band = (PHASE_BAND / row_bytes.max(1))
-        .saturating_sub(reach)
-        .clamp(1, one.oh);
-    let bh = band + reach;
-    let need = one.c * s * s * bh * pw;
-    if phases.len() < need {
-        phases.resize(need, 0.0);
+    let l = one.l();
+    let threads = crate::kernel_threads();
+    if threads > 1 && one.oh >= 8 * threads {
+        // An equal share of the output rows to each thread, its rows of
+        // every channel plane taken from each plane.
+        let share = one.oh.div_ceil(threads);
+        let d = Direct::new(one, share);
+        let mut parts: Vec<Vec<&mut [f32]>> = Vec::new();
+        for plane in yn.chunks_mut(l) {
+            for (t, rows) in plane.chunks_mut(share * one.ow).enumerate() {
+                if t == parts.len() {
+                    parts.push(Vec::with_capacity(o));
+                }
+                parts[t].push(rows);
+            }
+        }
+        parts
+            .into_par_iter()
+            .enumerate()
+            .for_each(|(t, mut planes)| {
+                crate::sequential(|| {
+                    with_direct_buffer(d.need + o * d.band * one.ow, |buf| {
+                        let (ph, tmp) = buf.split_at_mut(d.need);
+                        let r0 = t * share;
+                        let r1 = (r0 + share).min(one.oh);
+                        for b0 in (r0..r1).step_by(d.band) {
+                            let b1 = (b0 + d.band).min(r1);
+                            let nc = (b1 - b0) * one.ow;
+                            crate::kernels::padded_phases(xn, one, b0..b0 + d.bh, ph);
+                            d.product(ph, wv, bias, one, b0..b1, 0..o, tmp, nc, b0);
+                            for (dst, src) in planes.iter_mut().zip(tmp.chunks(nc)) {
+                                dst[(b0 - r0) * one.ow..][..nc].copy_from_slice(src);
+                            }
+                        }
+                    });
+                });
+            });
+        return;
     }
-    let off: Vec<usize> = (0..ckk)
-        .map(|q| {
-            let (c, ki, kj) = (q / kk, (q % kk) / one.kw, q % one.kw);
-            ((c * s + ki % s) * s + kj % s) * bh * pw + (ki / s) * pw + kj / s
-        })
-        .collect();
-    let parts = crate::kernel_threads().min(o.div_ceil(8));
+    let d = Direct::new(one, one.oh);
+    let parts = threads.min(o.div_ceil(8));
     // Channels per part in multiples of 8, a multiple of the kernel's row
     // block with either vector width.
     let per = o.div_ceil(parts).next_multiple_of(8);
-    for r0 in (0..one.oh).step_by(band) {
-        let r1 = (r0 + band).min(one.oh);
-        // Always `bh` phase rows, so that `off` holds for every band
-        // (rows past the planes' end are zeros).
-        crate::kernels::padded_phases(xn, one, r0..r0 + bh, phases);
-        let planes: &[f32] = &phases[..need];
-        let run = |co: usize, y: &mut [f32]| {
-            let m = y.len() / l;
-            let a = &wv[co * ckk..][..m * ckk];
-            let b = bias.map(|b| &b[co..co + m]);
-            let mut rows = off.clone();
-            for oi in r0..r1 {
-                rows.iter_mut()
-                    .zip(&off)
-                    .for_each(|(r, &f)| *r = f + (oi - r0) * pw);
-                let done = crate::small_k::gemm_rows(
-                    &mut y[oi * one.ow..],
-                    l,
-                    m,
-                    one.ow,
-                    a,
-                    planes,
-                    &rows,
-                    b,
-                );
-                debug_assert!(done);
+    with_direct_buffer(d.need, |ph| {
+        for r0 in (0..one.oh).step_by(d.band) {
+            let r1 = (r0 + d.band).min(one.oh);
+            crate::kernels::padded_phases(xn, one, r0..r0 + d.bh, ph);
+            let planes: &[f32] = ph;
+            let run = |co: usize, y: &mut [f32]| {
+                let m = y.len() / l;
+                d.product(planes, wv, bias, one, r0..r1, co..co + m, y, l, 0);
+            };
+            if parts > 1 {
+                yn.par_chunks_mut(per * l)
+                    .enumerate()
+                    .for_each(|(i, y)| crate::sequential(|| run(i * per, y)));
+            } else {
+                run(0, yn);
             }
-        };
-        if parts > 1 {
-            yn.par_chunks_mut(per * l)
-                .enumerate()
-                .for_each(|(i, y)| crate::sequential(|| run(i * per, y)));
-        } else {
-            run(0, yn);
+        }
+    });
+}
+
+/// The band geometry of [`conv_image_direct`] for one image.
+struct Direct {
+    /// Output rows per band.
+    band: usize,
+    /// Phase rows a band holds (`band` plus the kernel's reach).
+    bh: usize,
+    /// Values of one band's phase planes.
+    need: usize,
+    /// Width of a phase plane.
+    pw: usize,
+    /// Where each reduction index's value for the band's first output
+    /// row's first column lies in the band's planes.
+    off: Vec<usize>,
+}
+
+impl Direct {
+    /// Bands of at most `most` rows.
+    fn new(one: &Window, most: usize) -> Self {
+        let (s, (_, pw)) = (one.stride, crate::kernels::phase_dims(one));
+        let (kk, reach) = (one.kh * one.kw, (one.kh - 1) / s);
+        let row_bytes = 4 * one.c * s * s * pw;
+        let band = (PHASE_BAND / row_bytes.max(1))
+            .saturating_sub(reach)
+            .clamp(1, most.clamp(1, one.oh));
+        // Always `bh` phase rows, so that `off` holds for every band (rows
+        // past the planes' end are zeros).
+        let bh = band + reach;
+        let off = (0..one.ckk())
+            .map(|q| {
+                let (c, ki, kj) = (q / kk, (q % kk) / one.kw, q % one.kw);
+                ((c * s + ki % s) * s + kj % s) * bh * pw + (ki / s) * pw + kj / s
+            })
+            .collect();
+        Direct {
+            band,
+            bh,
+            need: one.c * s * s * bh * pw,
+            pw,
+            off,
         }
     }
+
+    /// Output rows `rows` of channels `chans` from the band's planes
+    /// (formed from row `rows.start`) into `y`, whose channel rows lie
+    /// `ldd` apart and whose output row `i` starts at `(i - y0) ow`.
+    #[allow(clippy::too_many_arguments)]
+    fn product(
+        &self,
+        planes: &[f32],
+        wv: &[f32],
+        bias: Option<&[f32]>,
+        one: &Window,
+        rows: std::ops::Range<usize>,
+        chans: std::ops::Range<usize>,
+        y: &mut [f32],
+        ldd: usize,
+        y0: usize,
+    ) {
+        let (ckk, m) = (one.ckk(), chans.len());
+        let a = &wv[chans.start * ckk..][..m * ckk];
+        let b = bias.map(|b| &b[chans]);
+        let mut at = self.off.clone();
+        for oi in rows.clone() {
+            let shift = (oi - rows.start) * self.pw;
+            at.iter_mut()
+                .zip(&self.off)
+                .for_each(|(r, &f)| *r = f + shift);
+            let done = crate::small_k::gemm_rows(
+                &mut y[(oi - y0) * one.ow..],
+                ldd,
+                m,
+                one.ow,
+                a,
+                &planes[..self.need],
+                &at,
+                b,
+            );
+            debug_assert!(done);
+        }
+    }
+}
+
+/// Runs `f` on this thread's buffer for [`conv_image_direct`], at least
+/// `len` values (kept from call to call; `f` writes every value it reads).
+/// Taken out while in use: `f` may wait on other threads' work, which may
+/// convolve on this thread.
+fn with_direct_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    let mut buf = DIRECT_BUFFER.take();
+    if buf.len() < len {
+        buf.resize(len, 0.0);
+    }
+    let r = f(&mut buf[..len]);
+    DIRECT_BUFFER.set(buf);
+    r
 }
 
 /// Output rows `rows` of one image's convolution into `out`
@@ -343,6 +445,28 @@ fn weight_grad(xn: &[f32], one: &Window, dy: &[f32], o: usize, cols: &mut [f32],
     }
 }
 
+/// Runs `run(first, images, buf)` on groups of the images of `y` (`len`
+/// values each), one group per buffer of `bufs`: with more than one, the
+/// groups run in parallel, each sequential inside.
+fn for_image_groups<B: Send>(
+    y: &mut [f32],
+    len: usize,
+    bufs: &mut [B],
+    run: impl Fn(usize, &mut [f32], &mut B) + Sync,
+) {
+    use rayon::prelude::*;
+    let per = (y.len() / len.max(1)).div_ceil(bufs.len().max(1)).max(1);
+    match bufs {
+        [] => {}
+        [one] => run(0, y, one),
+        _ => y
+            .par_chunks_mut(per * len)
+            .zip(bufs.par_iter_mut())
+            .enumerate()
+            .for_each(|(gi, (yc, buf))| crate::sequential(|| run(gi * per, yc, buf))),
+    }
+}
+
 /// Adds `bias[c]` to every value of channel `c`'s planes (`l` values each)
 /// of `y` (`[.., O, l]`).
 fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
@@ -354,9 +478,9 @@ fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
 }
 
 thread_local! {
-    /// [`conv_image_direct`]'s phase planes, kept per thread from call to
-    /// call (every value is written on each call).
-    static DIRECT_PHASES: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// [`conv_image_direct`]'s phase planes (and band buffer), kept per
+    /// thread from call to call.
+    static DIRECT_BUFFER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Values of the column matrix per forward tile (1 MiB of f32, half of
@@ -424,29 +548,15 @@ impl<'p> Graph<'p> {
             // in parallel (or one image's output channels split).
             let one = Window { n: 1, ..win };
             let chw = xs[1] * xs[2] * xs[3];
-            let groups = crate::image_groups(win.n);
-            let per = win.n.div_ceil(groups);
             let (xd, wv) = (self.value(x).data(), self.value(w).data());
             let bias = b.map(|b| self.value(b).data());
-            let run = |gi: usize, yc: &mut [f32]| {
-                // Taken out while in use: the call may wait on other
-                // threads' work, which may convolve on this thread.
-                let mut ph = DIRECT_PHASES.take();
+            let mut none = vec![(); crate::image_groups(win.n)];
+            for_image_groups(y.data_mut(), o * l, &mut none, |n0, yc, ()| {
                 for (j, yn) in yc.chunks_mut(o * l).enumerate() {
-                    let n = gi * per + j;
-                    conv_image_direct(&xd[n * chw..][..chw], wv, bias, &one, o, yn, &mut ph);
+                    let n = n0 + j;
+                    conv_image_direct(&xd[n * chw..][..chw], wv, bias, &one, o, yn);
                 }
-                DIRECT_PHASES.set(ph);
-            };
-            if groups > 1 {
-                use rayon::prelude::*;
-                y.data_mut()
-                    .par_chunks_mut(per * o * l)
-                    .enumerate()
-                    .for_each(|(gi, yc)| crate::sequential(|| run(gi, yc)));
-            } else {
-                run(0, y.data_mut());
-            }
+            });
             Tensor::default()
         } else if win.n == 1 && threads > 1 && win.oh >= 2 {
             // One image on several threads: its output rows in tiles
@@ -485,7 +595,6 @@ impl<'p> Graph<'p> {
             let tile = (COL_TILE / (ckk * win.ow).max(1)).clamp(1, win.oh);
             let tiled = tile < win.oh;
             let groups = crate::image_groups(win.n);
-            let per = win.n.div_ceil(groups);
             let mut bufs: Vec<(Tensor, Tensor)> = (0..groups)
                 .map(|_| {
                     let c = self.alloc_dirty(&[ckk, tile * win.ow]);
@@ -500,9 +609,9 @@ impl<'p> Graph<'p> {
             {
                 let (xd, wv) = (self.value(x).data(), self.value(w).data());
                 let bias = b.map(|b| self.value(b).data());
-                let run = |gi: usize, yc: &mut [f32], cols: &mut Tensor, part: &mut Tensor| {
+                for_image_groups(y.data_mut(), o * l, &mut bufs, |n0, yc, (cols, part)| {
                     for (j, yn) in yc.chunks_mut(o * l).enumerate() {
-                        let n = gi * per + j;
+                        let n = n0 + j;
                         conv_image(
                             &xd[n * chw..][..chw],
                             wv,
@@ -515,18 +624,7 @@ impl<'p> Graph<'p> {
                             part.data_mut(),
                         );
                     }
-                };
-                if groups > 1 {
-                    use rayon::prelude::*;
-                    y.data_mut()
-                        .par_chunks_mut(per * o * l)
-                        .zip(bufs.par_iter_mut())
-                        .enumerate()
-                        .for_each(|(gi, (yc, (c, p)))| crate::sequential(|| run(gi, yc, c, p)));
-                } else {
-                    let (c, p) = &mut bufs[0];
-                    run(0, y.data_mut(), c, p);
-                }
+                });
             }
             let mut bufs = bufs.into_iter();
             let (cols, first_part) = bufs.next().unwrap_or_default();
@@ -657,6 +755,8 @@ mod tests {
             (1, 40, 33, 3, 4, 4, 3),
             (32, 20, 18, 8, 3, 2, 1),
             (6, 9, 9, 16, 3, 1, 1),
+            // Rows split between threads, shares shorter than a band.
+            (2, 96, 40, 24, 3, 1, 1),
             // Several bands of output rows, the last one partial.
             (32, 200, 190, 8, 3, 2, 1),
             (3, 301, 300, 16, 7, 2, 3),
@@ -677,15 +777,27 @@ mod tests {
             let mut want = vec![0.0; o * l];
             assert!(crate::small_k::gemm(&mut want, o, l, win.ckk(), &wv, &cols));
             add_bias(&mut want, &bias, l);
-            let mut got = vec![f32::NAN; o * l];
-            let mut phases = vec![f32::NAN; 3];
-            conv_image_direct(&x, &wv, Some(&bias), &win, o, &mut got, &mut phases);
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            assert_eq!(
-                bits(&got),
-                bits(&want),
-                "{c}x{h}x{w} -> {o}, k {k} s {stride} p {pad}"
-            );
+            // One thread, then the rows or the channels split between two
+            // and three (uneven shares).
+            for threads in [1, 2, 3] {
+                let mut got = vec![f32::NAN; o * l];
+                let run = || {
+                    crate::with_threads(threads, || {
+                        conv_image_direct(&x, &wv, Some(&bias), &win, o, &mut got)
+                    })
+                };
+                rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap_or_else(|e| panic!("{e}"))
+                    .install(run);
+                assert_eq!(
+                    bits(&got),
+                    bits(&want),
+                    "{c}x{h}x{w} -> {o}, k {k} s {stride} p {pad}, {threads} threads"
+                );
+            }
         }
     }
 }

@@ -28,8 +28,10 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
     }
     assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
     pulp::Arch::new().dispatch(Product {
-        dst: &mut dst[..m * n],
-        ldd: n,
+        dst: Strided {
+            data: &mut dst[..m * n],
+            ldd: n,
+        },
         m,
         n,
         k,
@@ -43,18 +45,17 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
 /// `dst = a * b + bias` through the kernel, where row `p` of `b` is
 /// `b[rows[p]..][..n]` (rows anywhere in `b`, such as the shifted rows of
 /// a convolution's padded input planes) and row `i` of `dst` is
-/// `dst[i * ldd..][..n]`; `bias[i]` is added to row `i` after the product
-/// (the bits of adding it to the product's values). Returns `false`,
-/// leaving `dst` untouched, where the kernel does not apply.
+/// `dst.row(i)[..n]` (rows `ldd` apart in one slice, or each in a slice of
+/// its own); `bias[i]` is added to row `i` after the product (the bits of
+/// adding it to the product's values). Returns `false`, leaving `dst`
+/// untouched, where the kernel does not apply.
 ///
 /// The reduction's length is `rows.len()`.
 ///
 /// # Panics
 /// Slices shorter than the shapes say, a row of `b` past its end.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_rows(
-    dst: &mut [f32],
-    ldd: usize,
+    dst: impl RowsMut,
     m: usize,
     n: usize,
     a: &[f32],
@@ -66,12 +67,11 @@ pub(crate) fn gemm_rows(
     if m == 0 || n == 0 || k == 0 || k > MAX_K {
         return false;
     }
-    assert!(ldd >= n && dst.len() >= (m - 1) * ldd + n && a.len() >= m * k);
+    assert!(dst.holds(m, n) && a.len() >= m * k);
     assert!(rows.iter().all(|&r| r + n <= b.len()));
     assert!(bias.is_none_or(|v| v.len() >= m));
     pulp::Arch::new().dispatch(Product {
         dst,
-        ldd,
         m,
         n,
         k,
@@ -80,6 +80,47 @@ pub(crate) fn gemm_rows(
         rows,
         bias,
     })
+}
+
+/// Where the rows of a product's output lie.
+pub(crate) trait RowsMut {
+    /// Row `i` from its first value on.
+    fn row(&mut self, i: usize) -> &mut [f32];
+    /// Whether rows `0..m` each hold `n` values.
+    fn holds(&self, m: usize, n: usize) -> bool;
+}
+
+/// Rows `ldd` apart in one slice.
+pub(crate) struct Strided<'a> {
+    pub(crate) data: &'a mut [f32],
+    pub(crate) ldd: usize,
+}
+
+impl RowsMut for Strided<'_> {
+    #[inline(always)]
+    fn row(&mut self, i: usize) -> &mut [f32] {
+        &mut self.data[i * self.ldd..]
+    }
+    fn holds(&self, m: usize, n: usize) -> bool {
+        self.ldd >= n && self.data.len() >= (m - 1) * self.ldd + n
+    }
+}
+
+/// Row `i` at `from` in slice `i` (say one thread's share of each channel
+/// plane of a convolution's output).
+pub(crate) struct Each<'a, 'b> {
+    pub(crate) rows: &'a mut [&'b mut [f32]],
+    pub(crate) from: usize,
+}
+
+impl RowsMut for Each<'_, '_> {
+    #[inline(always)]
+    fn row(&mut self, i: usize) -> &mut [f32] {
+        &mut self.rows[i][self.from..]
+    }
+    fn holds(&self, m: usize, n: usize) -> bool {
+        self.rows.len() >= m && self.rows[..m].iter().all(|r| r.len() >= self.from + n)
+    }
 }
 
 /// Whether the kernel runs on this CPU (AVX-512, or AVX2 with FMA).
@@ -118,9 +159,8 @@ impl RowStart for &[usize] {
     }
 }
 
-struct Product<'a, R> {
-    dst: &'a mut [f32],
-    ldd: usize,
+struct Product<'a, R, D> {
+    dst: D,
     m: usize,
     n: usize,
     k: usize,
@@ -130,7 +170,7 @@ struct Product<'a, R> {
     bias: Option<&'a [f32]>,
 }
 
-impl<R: RowStart> WithSimd for Product<'_, R> {
+impl<R: RowStart, D: RowsMut> WithSimd for Product<'_, R, D> {
     type Output = bool;
 
     #[inline(always)]
@@ -149,7 +189,7 @@ impl<R: RowStart> WithSimd for Product<'_, R> {
     }
 }
 
-impl<R: RowStart> Product<'_, R> {
+impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
     /// Column blocks of `V` vectors outside, row blocks inside: a block
     /// of `b` (k x V vectors) is first packed into one contiguous panel,
     /// then reused from cache by every row block; the rows left over take
@@ -220,7 +260,7 @@ impl<R: RowStart> Product<'_, R> {
             }
         }
         for (i, row) in acc.iter().enumerate() {
-            let d = &mut self.dst[(r + i) * self.ldd + j..][..w];
+            let d = &mut self.dst.row(r + i)[j..][..w];
             let add = self.bias.map(|v| simd.splat_f32s(v[r + i]));
             for (q, v) in row.iter().enumerate() {
                 let v = match add {
@@ -293,8 +333,10 @@ mod tests {
             let applied = pulp::Simd::vectorize(
                 v3,
                 Product {
-                    dst: &mut d,
-                    ldd: n,
+                    dst: Strided {
+                        data: &mut d,
+                        ldd: n,
+                    },
                     m,
                     n,
                     k,
@@ -331,7 +373,7 @@ mod tests {
 
     /// Rows of `b` taken anywhere (overlapping, out of order), a strided
     /// destination and a bias: against an f64 triple loop, and leaving the
-    /// destination's gaps untouched.
+    /// destination's gaps untouched; then the same into rows of their own.
     #[test]
     fn takes_rows_from_a_table() {
         let mut rng = Rng::new(5);
@@ -341,9 +383,24 @@ mod tests {
             let rows: Vec<usize> = (0..k).map(|p| (p * 7919) % (2 * n + k)).collect();
             let bias: Vec<f32> = (0..m).map(|_| rng.normal()).collect();
             let mut d = vec![f32::NAN; (m - 1) * ldd + n];
-            if !gemm_rows(&mut d, ldd, m, n, &a, &b, &rows, Some(&bias)) {
+            let strided = Strided { data: &mut d, ldd };
+            if !gemm_rows(strided, m, n, &a, &b, &rows, Some(&bias)) {
                 assert!(!has_vector_unit(), "declined on a CPU it is written for");
                 return;
+            }
+            // Each row in a slice of its own, from an offset: the same bits.
+            let from = 3;
+            let mut own: Vec<Vec<f32>> = (0..m).map(|_| vec![f32::NAN; from + n + 2]).collect();
+            let mut each: Vec<&mut [f32]> = own.iter_mut().map(|r| r.as_mut_slice()).collect();
+            let each = Each {
+                rows: &mut each,
+                from,
+            };
+            assert!(gemm_rows(each, m, n, &a, &b, &rows, Some(&bias)));
+            for (i, r) in own.iter().enumerate() {
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&r[from..from + n]), bits(&d[i * ldd..][..n]));
+                assert!(r[..from].iter().chain(&r[from + n..]).all(|v| v.is_nan()));
             }
             for i in 0..m {
                 for j in 0..n {

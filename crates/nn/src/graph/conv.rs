@@ -65,10 +65,9 @@ const PHASE_BAND: usize = 1 << 19;
 /// weight with the rows of those planes that row reads
 /// (`small_k::gemm_rows`), the bias added as the product is stored. With
 /// threads and at least 8 output rows for each, the rows are split between
-/// them (each thread forms its own bands' planes, and its products go
-/// through a band-sized buffer into its rows of every channel plane), else
-/// the output channels. The values are those of im2col and the same kernel, bias added
-/// after, whichever the split.
+/// them (each thread forms its own bands' planes and writes its rows of
+/// every channel plane), else the output channels. The values are those of
+/// im2col and the same kernel, bias added after, whichever the split.
 fn conv_image_direct(
     xn: &[f32],
     wv: &[f32],
@@ -99,18 +98,14 @@ fn conv_image_direct(
             .enumerate()
             .for_each(|(t, mut planes)| {
                 crate::sequential(|| {
-                    with_direct_buffer(d.need + o * d.band * one.ow, |buf| {
-                        let (ph, tmp) = buf.split_at_mut(d.need);
+                    with_direct_buffer(d.need, |ph| {
                         let r0 = t * share;
                         let r1 = (r0 + share).min(one.oh);
                         for b0 in (r0..r1).step_by(d.band) {
                             let b1 = (b0 + d.band).min(r1);
-                            let nc = (b1 - b0) * one.ow;
                             crate::kernels::padded_phases(xn, one, b0..b0 + d.bh, ph);
-                            d.product(ph, wv, bias, one, b0..b1, 0..o, tmp, nc, b0);
-                            for (dst, src) in planes.iter_mut().zip(tmp.chunks(nc)) {
-                                dst[(b0 - r0) * one.ow..][..nc].copy_from_slice(src);
-                            }
+                            let out = Out::Each(&mut planes, r0);
+                            d.product(ph, (wv, bias), one, b0..b1, 0..o, out);
                         }
                     });
                 });
@@ -129,7 +124,14 @@ fn conv_image_direct(
             let planes: &[f32] = ph;
             let run = |co: usize, y: &mut [f32]| {
                 let m = y.len() / l;
-                d.product(planes, wv, bias, one, r0..r1, co..co + m, y, l, 0);
+                d.product(
+                    planes,
+                    (wv, bias),
+                    one,
+                    r0..r1,
+                    co..co + m,
+                    Out::Strided(y, l),
+                );
             };
             if parts > 1 {
                 yn.par_chunks_mut(per * l)
@@ -185,43 +187,49 @@ impl Direct {
     }
 
     /// Output rows `rows` of channels `chans` from the band's planes
-    /// (formed from row `rows.start`) into `y`, whose channel rows lie
-    /// `ldd` apart and whose output row `i` starts at `(i - y0) ow`.
-    #[allow(clippy::too_many_arguments)]
+    /// (formed from row `rows.start`) into `out`.
     fn product(
         &self,
         planes: &[f32],
-        wv: &[f32],
-        bias: Option<&[f32]>,
+        (wv, bias): (&[f32], Option<&[f32]>),
         one: &Window,
         rows: std::ops::Range<usize>,
         chans: std::ops::Range<usize>,
-        y: &mut [f32],
-        ldd: usize,
-        y0: usize,
+        mut out: Out<'_, '_>,
     ) {
-        let (ckk, m) = (one.ckk(), chans.len());
+        use crate::small_k::{gemm_rows, Each, Strided};
+        let (ckk, m, ow) = (one.ckk(), chans.len(), one.ow);
         let a = &wv[chans.start * ckk..][..m * ckk];
         let b = bias.map(|b| &b[chans]);
+        let planes = &planes[..self.need];
         let mut at = self.off.clone();
         for oi in rows.clone() {
             let shift = (oi - rows.start) * self.pw;
             at.iter_mut()
                 .zip(&self.off)
                 .for_each(|(r, &f)| *r = f + shift);
-            let done = crate::small_k::gemm_rows(
-                &mut y[(oi - y0) * one.ow..],
-                ldd,
-                m,
-                one.ow,
-                a,
-                &planes[..self.need],
-                &at,
-                b,
-            );
+            let done = match &mut out {
+                Out::Strided(y, ldd) => {
+                    let data = &mut y[oi * ow..];
+                    gemm_rows(Strided { data, ldd: *ldd }, m, ow, a, planes, &at, b)
+                }
+                Out::Each(y, first) => {
+                    let from = (oi - *first) * ow;
+                    gemm_rows(Each { rows: y, from }, m, ow, a, planes, &at, b)
+                }
+            };
             debug_assert!(done);
         }
     }
+}
+
+/// Where [`Direct::product`] puts output row `i` of channel `c`.
+enum Out<'a, 'b> {
+    /// At `c ldd + i ow` in one slice.
+    Strided(&'a mut [f32], usize),
+    /// At `(i - first) ow` in slice `c` (one thread's share of each
+    /// channel plane, from row `first`).
+    Each(&'a mut [&'b mut [f32]], usize),
 }
 
 /// Runs `f` on this thread's buffer for [`conv_image_direct`], at least
@@ -478,8 +486,8 @@ fn add_bias(y: &mut [f32], bias: &[f32], l: usize) {
 }
 
 thread_local! {
-    /// [`conv_image_direct`]'s phase planes (and band buffer), kept per
-    /// thread from call to call.
+    /// [`conv_image_direct`]'s phase planes, kept per thread from call to
+    /// call.
     static DIRECT_BUFFER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 

@@ -198,12 +198,17 @@ fn bench_case(
         .build()?;
     nn::set_threads(threads);
     let mut ws = Some(Workspace::new());
+    // The input is moved into each graph and taken back after, as a caller
+    // holding its batch would: no copy in the timed step (PyTorch reads its
+    // input in place).
+    let mut held = Some(x.clone());
     let fwd = pool.install(|| {
         time_ms(samples, min_time, || {
             let mut g = Graph::no_grad(store, ws.take().unwrap_or_default());
-            let xv = g.input_from(x);
+            let xv = g.input(held.take().unwrap_or_else(|| x.clone()));
             net.forward(&mut g, xv)?;
-            ws = Some(g.into_workspace());
+            let (back, w) = g.into_workspace_keeping(Some(xv));
+            (held, ws) = (back, Some(w));
             Ok(())
         })
     })?;
@@ -215,12 +220,13 @@ fn bench_case(
             let updates = {
                 let mut g = Graph::new(store, ws.take().unwrap_or_default());
                 g.set_train(net.train_mode());
-                let xv = g.input_from(x);
+                let xv = g.input(held.take().unwrap_or_else(|| x.clone()));
                 let y = net.forward(&mut g, xv)?;
                 let l = g.mean(y);
                 g.backward(l, &mut grads)?;
                 let u = g.take_buffer_updates();
-                ws = Some(g.into_workspace());
+                let (back, w) = g.into_workspace_keeping(Some(xv));
+                (held, ws) = (back, Some(w));
                 u
             };
             store.apply_updates(updates);

@@ -375,6 +375,24 @@ pub(crate) fn padded_phases(x: &[f32], g: &Window, band: std::ops::Range<usize>,
     let (hw, bh) = (g.h * g.w, band.len());
     let run = |(c, planes): (usize, &mut [f32])| {
         let src = &x[c * hw..][..hw];
+        if s == 2 {
+            // Both column phases of an input row in one pass.
+            for (a, pair) in planes.chunks_exact_mut(2 * bh * pw).enumerate() {
+                let (p0, p1) = pair.split_at_mut(bh * pw);
+                let (ilo, ihi) = valid_range(ph, 2, a, g.pad, g.h);
+                let rows = p0.chunks_exact_mut(pw).zip(p1.chunks_exact_mut(pw));
+                for (i, (r0, r1)) in band.clone().zip(rows) {
+                    if i < ilo || i >= ihi {
+                        r0.fill(0.0);
+                        r1.fill(0.0);
+                    } else {
+                        let from = (2 * i + a - g.pad) * g.w;
+                        split_columns(&src[from..][..g.w], g.pad, r0, r1);
+                    }
+                }
+            }
+            return;
+        }
         for (ab, plane) in planes.chunks_exact_mut(bh * pw).enumerate() {
             let (a, b) = (ab / s, ab % s);
             let (ilo, ihi) = valid_range(ph, s, a, g.pad, g.h);
@@ -400,6 +418,53 @@ pub(crate) fn padded_phases(x: &[f32], g: &Window, band: std::ops::Range<usize>,
     } else {
         channels.collect::<Vec<_>>().into_par_iter().for_each(run);
     }
+}
+
+/// An input row `src`, padded by `pad` on the left, split by column
+/// phase for stride 2: `p[b][j]` is the padded row's column `2 j + b`
+/// (input column `2 j + b - pad`), zero where that lies outside the row.
+/// The input's pairs of columns go to the two phases in one vector pass.
+fn split_columns(src: &[f32], pad: usize, p0: &mut [f32], p1: &mut [f32]) {
+    let (w, pw) = (src.len(), p0.len());
+    // Even input columns `2 k` land in phase `pad % 2` at `k + pad / 2`,
+    // odd ones `2 k + 1` in the other phase at `k + (pad + 1) / 2`.
+    let (ce, co) = ((pad / 2).min(pw), pad.div_ceil(2).min(pw));
+    let (e, o) = if pad % 2 == 0 { (p0, p1) } else { (p1, p0) };
+    let ne = w.div_ceil(2).min(pw - ce);
+    let no = (w / 2).min(pw - co);
+    zero_short(&mut e[..ce]);
+    zero_short(&mut o[..co]);
+    let pairs = ne.min(no);
+    struct Pairs<'a> {
+        src: &'a [f32],
+        e: &'a mut [f32],
+        o: &'a mut [f32],
+    }
+    impl pulp::WithSimd for Pairs<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let n = self.e.len();
+            let (e, o, src) = (self.e, &mut self.o[..n], &self.src[..2 * n]);
+            for k in 0..n {
+                e[k] = src[2 * k];
+                o[k] = src[2 * k + 1];
+            }
+        }
+    }
+    pulp::Arch::new().dispatch(Pairs {
+        src,
+        e: &mut e[ce..ce + pairs],
+        o: &mut o[co..co + pairs],
+    });
+    for k in pairs..ne {
+        e[ce + k] = src[2 * k];
+    }
+    for k in pairs..no {
+        o[co + k] = src[2 * k + 1];
+    }
+    zero_short(&mut e[ce + ne..]);
+    zero_short(&mut o[co + no..]);
 }
 
 /// The part of `len` values placed at `start` (possibly negative) that

@@ -209,8 +209,15 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
         while j < self.n {
             let w = (self.n - j).min(nb);
             for (p, dst) in panel.chunks_exact_mut(nb).enumerate() {
-                dst[..w].copy_from_slice(&self.b[self.rows.at(p) + j..][..w]);
-                dst[w..].fill(0.0);
+                let src = &self.b[self.rows.at(p) + j..];
+                if w == nb {
+                    // A copy of known length, as vector moves: a call to
+                    // `memmove` costs more than the copy at this size.
+                    dst.copy_from_slice(&src[..nb]);
+                } else {
+                    dst[..w].copy_from_slice(&src[..w]);
+                    dst[w..].fill(0.0);
+                }
             }
             let mut r = 0;
             while r + RB <= self.m {

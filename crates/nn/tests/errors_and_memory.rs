@@ -320,3 +320,55 @@ fn the_pool_does_not_grow_with_inputs_made_outside_it() {
         "{sizes:?}"
     );
 }
+
+#[test]
+fn an_input_handed_back_is_unchanged_and_gives_the_same_step() {
+    let mut rng = Rng::new(8);
+    let mut store = ParamStore::new();
+    let cfg = MapEncoderConfig {
+        input_size: 32,
+        channels: [8, 8, 8, 8, 8, 8, 8],
+        hidden: 16,
+        ..MapEncoderConfig::default()
+    };
+    let enc = MapEncoder::new(&mut store, "", cfg, &mut rng).expect("encoder");
+    let w0 = store.id("0.weight").expect("first layer");
+    let x = Tensor::new(
+        &[2, 5, 32, 32],
+        (0..2 * 5 * 32 * 32).map(|_| rng.uniform()).collect(),
+    )
+    .expect("x");
+    // A training step's loss and first-layer gradient bits, the input
+    // copied in (`None`) or moved in, and what the graph hands back.
+    let step = |held: Option<Tensor>, ws: Workspace| {
+        let mut grads = Grads::new();
+        let mut g = Graph::new(&store, ws);
+        g.set_train(true);
+        let xv = match held {
+            Some(t) => g.input(t),
+            None => g.input_from(&x),
+        };
+        let y = enc.forward(&mut g, xv).expect("forward");
+        let l = g.mean(y);
+        g.backward(l, &mut grads).expect("backward");
+        let loss = g.value(l).data()[0].to_bits();
+        let (back, ws) = g.into_workspace_keeping(Some(xv));
+        let bits: Vec<u32> = grads
+            .get(w0)
+            .expect("gradient")
+            .data()
+            .iter()
+            .map(|v| v.to_bits())
+            .collect();
+        (loss, bits, back, ws)
+    };
+    let (loss0, grad0, back, ws) = step(None, Workspace::new());
+    assert_eq!(back.as_ref(), Some(&x));
+    let (loss1, grad1, back, _) = step(back, ws);
+    assert_eq!((loss1, &grad1), (loss0, &grad0));
+    assert_eq!(back.as_ref(), Some(&x));
+    // A parameter's value stays in the store.
+    let mut g = Graph::new(&store, Workspace::new());
+    let w = g.param(w0);
+    assert!(g.into_workspace_keeping(Some(w)).0.is_none());
+}

@@ -749,8 +749,8 @@ mod tests {
     use crate::Rng;
 
     /// The direct form gives the bits of im2col, the same kernel and the
-    /// bias added after, over strides 1-4, paddings 0-3, kernels 2-7 and
-    /// channel counts with partial row blocks.
+    /// bias added after, over strides 1-4, paddings 0-3 (stride 2 at each),
+    /// kernels 2-7 and channel counts with partial row blocks.
     #[test]
     fn the_direct_form_has_the_bits_of_the_unfolded_one() {
         let mut rng = Rng::new(11);
@@ -763,6 +763,10 @@ mod tests {
             (1, 40, 33, 3, 4, 4, 3),
             (32, 20, 18, 8, 3, 2, 1),
             (6, 9, 9, 16, 3, 1, 1),
+            // Stride 2 at even paddings, and an input column no output reads.
+            (3, 21, 23, 8, 3, 2, 0),
+            (2, 30, 29, 8, 5, 2, 2),
+            (4, 17, 25, 8, 2, 2, 0),
             // Rows split between threads, shares shorter than a band.
             (2, 96, 40, 24, 3, 1, 1),
             // Several bands of output rows, the last one partial.

@@ -271,6 +271,14 @@ impl<'p> Graph<'p> {
 
     /// Ends the graph; its buffers go back to a workspace for the next one.
     pub fn into_workspace(self) -> Workspace {
+        self.into_workspace_keeping(None).1
+    }
+
+    /// [`Graph::into_workspace`], handing back the value of `keep`: say an
+    /// input passed in with [`Graph::input`], which a caller who runs the
+    /// next graph on the same input then moves in again instead of copying
+    /// it in ([`Graph::input_from`]). `None` for a parameter.
+    pub fn into_workspace_keeping(self, keep: Option<Var>) -> (Option<Tensor>, Workspace) {
         let Graph {
             mut nodes,
             mut pool,
@@ -278,8 +286,13 @@ impl<'p> Graph<'p> {
             ..
         } = self;
         pool.extend(leaf_grads.into_iter().map(|(_, t)| t.into_data()));
-        for n in nodes.drain(..) {
+        let mut kept_input = None;
+        for (i, n) in nodes.drain(..).enumerate() {
             if let Val::Own(t) = n.val {
+                if keep == Some(Var(i)) {
+                    kept_input = Some(t);
+                    continue;
+                }
                 pool.push(t.into_data());
             }
             match n.op {
@@ -291,7 +304,7 @@ impl<'p> Graph<'p> {
         // What the previous graph left and this one never took goes.
         let mut kept = pool.fresh;
         kept.retain(|v| v.capacity() > 0);
-        Workspace { pool: kept, nodes }
+        (kept_input, Workspace { pool: kept, nodes })
     }
 
     /// Running-statistic updates queued by batch norm in training mode,

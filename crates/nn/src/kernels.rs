@@ -376,12 +376,14 @@ pub(crate) fn padded_phases(x: &[f32], g: &Window, band: std::ops::Range<usize>,
     let run = |(c, planes): (usize, &mut [f32])| {
         let src = &x[c * hw..][..hw];
         if s == 2 {
-            // Both column phases of an input row in one pass.
-            for (a, pair) in planes.chunks_exact_mut(2 * bh * pw).enumerate() {
-                let (p0, p1) = pair.split_at_mut(bh * pw);
-                let (ilo, ihi) = valid_range(ph, 2, a, g.pad, g.h);
-                let rows = p0.chunks_exact_mut(pw).zip(p1.chunks_exact_mut(pw));
-                for (i, (r0, r1)) in band.clone().zip(rows) {
+            // Both column phases of an input row in one pass, the input
+            // rows in order (a stream the prefetcher follows).
+            let (top, bottom) = planes.split_at_mut(2 * bh * pw);
+            let mut halves = [top.split_at_mut(bh * pw), bottom.split_at_mut(bh * pw)];
+            for (k, i) in band.clone().enumerate() {
+                for (a, (p0, p1)) in halves.iter_mut().enumerate() {
+                    let (r0, r1) = (&mut p0[k * pw..][..pw], &mut p1[k * pw..][..pw]);
+                    let (ilo, ihi) = valid_range(ph, 2, a, g.pad, g.h);
                     if i < ilo || i >= ihi {
                         r0.fill(0.0);
                         r1.fill(0.0);

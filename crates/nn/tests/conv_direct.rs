@@ -229,6 +229,11 @@ fn convolution_matches_the_direct_loops_on_every_path() {
         Case::square(2, 256, 6, 512, 1, 2, 0),
         Case::square(2, 128, 10, 256, 1, 2, 0),
         Case::square(2, 256, 10, 512, 1, 2, 0),
+        // Batch 1: on threads, one image's output rows split between them
+        // (the weight gradient in per-thread partials).
+        Case::square(1, 5, 64, 32, 3, 2, 1),
+        Case::square(1, 3, 96, 64, 7, 2, 3),
+        Case::square(1, 4, 50, 16, 3, 1, 1),
     ];
     // One thread, and two and three (groups of images, or one image's
     // output rows, on parallel threads).

@@ -440,18 +440,59 @@ fn conv_backward_per_image(
 /// Adds one image's weight gradient, `dy (o x l) * colsᵀ`, to `dw`
 /// (`o x ckk`), unfolding the input in tiles of output rows whose columns
 /// stay in cache while they are multiplied (`cols` holds at least one
-/// tile).
+/// tile; with threads and room for a tile each, the rows are split
+/// between them).
 fn weight_grad(xn: &[f32], one: &Window, dy: &[f32], o: usize, cols: &mut [f32], dw: &mut [f32]) {
+    use rayon::prelude::*;
     let (ckk, l, ow) = (one.ckk(), one.l(), one.ow);
     let tile = (COL_TILE / (ckk * ow).max(1)).clamp(1, one.oh);
-    for r0 in (0..one.oh).step_by(tile) {
-        let r1 = (r0 + tile).min(one.oh);
-        let nc = (r1 - r0) * ow;
-        let c = &mut cols[..ckk * nc];
-        im2col_rows(xn, one, r0..r1, c);
-        gemm_add_abt(dw, o, ckk, nc, &dy[r0 * ow..], l, c);
+    let tiles = |rows: std::ops::Range<usize>, tile: usize, cols: &mut [f32], dw: &mut [f32]| {
+        for r0 in rows.clone().step_by(tile) {
+            let r1 = (r0 + tile).min(rows.end);
+            let nc = (r1 - r0) * ow;
+            let c = &mut cols[..ckk * nc];
+            im2col_rows(xn, one, r0..r1, c);
+            gemm_add_abt(dw, o, ckk, nc, &dy[r0 * ow..], l, c);
+        }
+    };
+    // A small gradient over many output rows (a first layer's): an equal
+    // share of the rows to each thread, each thread's tiles into its own
+    // partial gradient, the partials then added in thread order. One
+    // product over all the rows' reduction, split inside, leaves the
+    // threads waiting on each other.
+    let threads = crate::kernel_threads();
+    let share = one.oh.div_ceil(threads);
+    let split = tile.min(share);
+    if threads == 1
+        || one.oh < 8 * threads
+        || o * ckk > SPLIT_GRAD
+        || cols.len() < threads * ckk * split * ow
+    {
+        tiles(0..one.oh, tile, cols, dw);
+        return;
+    }
+    let tile = split;
+    let mut partials: Vec<Vec<f32>> = (1..threads).map(|_| vec![0.0; o * ckk]).collect();
+    let mut parts: Vec<&mut [f32]> = std::iter::once(&mut dw[..o * ckk])
+        .chain(partials.iter_mut().map(|p| &mut p[..]))
+        .collect();
+    parts
+        .par_iter_mut()
+        .zip(cols.par_chunks_mut(ckk * tile * ow))
+        .enumerate()
+        .for_each(|(t, (part, c))| {
+            let rows = (t * share).min(one.oh)..((t + 1) * share).min(one.oh);
+            crate::sequential(|| tiles(rows, tile, c, part));
+        });
+    for p in &partials {
+        dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);
     }
 }
+
+/// The largest weight gradient (values) that [`weight_grad`] forms in
+/// per-thread partials: beyond it, the product's output is large enough
+/// for the general product to split well.
+const SPLIT_GRAD: usize = 1 << 15;
 
 /// Runs `run(first, images, buf)` on groups of the images of `y` (`len`
 /// values each), one group per buffer of `bufs`: with more than one, the
@@ -692,10 +733,10 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
         let (o, ckk, l, nl) = (v(*w).shape()[0], win.ckk(), win.l(), win.n * win.l());
         if let Some(b) = b {
             if let Some(db) = slot(nodes, params, pool, g, *b) {
-                // Each plane's sum as the sequential loop forms it (in
-                // parallel when allowed), added in plane order.
+                // Each plane's sum in vector lanes, blocks added in f64
+                // (in parallel when allowed), added in plane order.
                 let sums = crate::kernels::plane_sums(gyd, l, |_, plane| {
-                    f64::from(plane.iter().sum::<f32>())
+                    crate::kernels::sum_f64(plane, |v| v)
                 });
                 for (p, s) in sums.into_iter().enumerate() {
                     db[p % o] += s as f32;

@@ -260,8 +260,16 @@ pub(super) fn backward(c: &mut Back<'_>, op: &Op, gy: &Tensor) {
             } else {
                 gyd[0]
             };
-            if let Some(dx) = slot(nodes, params, pool, g, *x) {
-                dx.iter_mut().for_each(|d| *d += v);
+            // A fresh buffer is written once (`0.0 + v`, the bits of the
+            // add onto zeros), not zeroed first.
+            if let Some((dx, fresh)) = slot_fresh(nodes, params, pool, g, *x) {
+                crate::kernels::for_chunks(dx, 1 << 15, |_, d| {
+                    if fresh {
+                        d.fill(0.0 + v);
+                    } else {
+                        d.iter_mut().for_each(|d| *d += v);
+                    }
+                });
             }
         }
         Op::Reshape(x) => {

@@ -431,7 +431,11 @@ fn split_columns(src: &[f32], pad: usize, p0: &mut [f32], p1: &mut [f32]) {
     // Even input columns `2 k` land in phase `pad % 2` at `k + pad / 2`,
     // odd ones `2 k + 1` in the other phase at `k + (pad + 1) / 2`.
     let (ce, co) = ((pad / 2).min(pw), pad.div_ceil(2).min(pw));
-    let (e, o) = if pad % 2 == 0 { (p0, p1) } else { (p1, p0) };
+    let (e, o) = if pad.is_multiple_of(2) {
+        (p0, p1)
+    } else {
+        (p1, p0)
+    };
     let ne = w.div_ceil(2).min(pw - ce);
     let no = (w / 2).min(pw - co);
     zero_short(&mut e[..ce]);

@@ -380,10 +380,11 @@ pub(crate) fn padded_phases(x: &[f32], g: &Window, band: std::ops::Range<usize>,
             // rows in order (a stream the prefetcher follows).
             let (top, bottom) = planes.split_at_mut(2 * bh * pw);
             let mut halves = [top.split_at_mut(bh * pw), bottom.split_at_mut(bh * pw)];
+            let valid = [0, 1].map(|a| valid_range(ph, 2, a, g.pad, g.h));
             for (k, i) in band.clone().enumerate() {
                 for (a, (p0, p1)) in halves.iter_mut().enumerate() {
                     let (r0, r1) = (&mut p0[k * pw..][..pw], &mut p1[k * pw..][..pw]);
-                    let (ilo, ihi) = valid_range(ph, 2, a, g.pad, g.h);
+                    let (ilo, ihi) = valid[a];
                     if i < ilo || i >= ihi {
                         r0.fill(0.0);
                         r1.fill(0.0);

@@ -78,11 +78,9 @@ fn conv_image_direct(
 ) {
     use rayon::prelude::*;
     let l = one.l();
-    let threads = crate::kernel_threads();
-    if threads > 1 && one.oh >= 8 * threads {
+    if let Some(share) = row_shares(one) {
         // An equal share of the output rows to each thread, its rows of
         // every channel plane taken from each plane.
-        let share = one.oh.div_ceil(threads);
         let d = Direct::new(one, share);
         let mut parts: Vec<Vec<&mut [f32]>> = Vec::new();
         for plane in yn.chunks_mut(l) {
@@ -113,7 +111,7 @@ fn conv_image_direct(
         return;
     }
     let d = Direct::new(one, one.oh);
-    let parts = threads.min(o.div_ceil(8));
+    let parts = crate::kernel_threads().min(o.div_ceil(8));
     // Channels per part in multiples of 8, a multiple of the kernel's row
     // block with either vector width.
     let per = o.div_ceil(parts).next_multiple_of(8);
@@ -461,17 +459,13 @@ fn weight_grad(xn: &[f32], one: &Window, dy: &[f32], o: usize, cols: &mut [f32],
     // product over all the rows' reduction, split inside, leaves the
     // threads waiting on each other.
     let threads = crate::kernel_threads();
-    let share = one.oh.div_ceil(threads);
-    let split = tile.min(share);
-    if threads == 1
-        || one.oh < 8 * threads
-        || o * ckk > SPLIT_GRAD
-        || cols.len() < threads * ckk * split * ow
-    {
+    let split = row_shares(one)
+        .map(|share| (share, tile.min(share)))
+        .filter(|&(_, t)| o * ckk <= SPLIT_GRAD && cols.len() >= threads * ckk * t * ow);
+    let Some((share, tile)) = split else {
         tiles(0..one.oh, tile, cols, dw);
         return;
-    }
-    let tile = split;
+    };
     let mut partials: Vec<Vec<f32>> = (1..threads).map(|_| vec![0.0; o * ckk]).collect();
     let mut parts: Vec<&mut [f32]> = std::iter::once(&mut dw[..o * ckk])
         .chain(partials.iter_mut().map(|p| &mut p[..]))
@@ -487,6 +481,13 @@ fn weight_grad(xn: &[f32], one: &Window, dy: &[f32], o: usize, cols: &mut [f32],
     for p in &partials {
         dw.iter_mut().zip(p).for_each(|(d, v)| *d += v);
     }
+}
+
+/// Output rows per thread when one image's rows are split between the
+/// threads: with more than one thread and at least 8 rows for each.
+fn row_shares(one: &Window) -> Option<usize> {
+    let threads = crate::kernel_threads();
+    (threads > 1 && one.oh >= 8 * threads).then(|| one.oh.div_ceil(threads))
 }
 
 /// The largest weight gradient (values) that [`weight_grad`] forms in

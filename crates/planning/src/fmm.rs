@@ -13,13 +13,9 @@
 //! by two masked cells on every side, so neighbour look-ups need no bounds
 //! checks beyond the slice's own.
 
-use crate::heap::CellHeap;
+use crate::heap::{CellHeap, FAR, FROZEN};
 use crate::{DistanceField, Mask, PlanError, Window};
 
-const FAR: u8 = 0;
-const NARROW: u8 = 1;
-const FROZEN: u8 = 2;
-const MASKED: u8 = 3;
 const PAD: usize = 2;
 
 /// Accuracy of the upwind finite differences.
@@ -92,7 +88,6 @@ impl Default for SolveOptions {
 /// given size, solves allocate nothing.
 #[derive(Default, Debug)]
 pub struct Fmm {
-    flags: Vec<u8>,
     /// Final value of frozen cells, `f64::MAX` elsewhere: the updates read
     /// only this, so they need no flag tests.
     frozen: Vec<f64>,
@@ -215,8 +210,6 @@ impl Fmm {
                 self.inv_2a[k0][k1] = 1.0 / (2.0 * a);
             }
         }
-        self.flags.clear();
-        self.flags.resize(n, MASKED);
         self.frozen.clear();
         self.frozen.resize(n, f64::MAX);
         self.heap.reset(n);
@@ -236,7 +229,7 @@ impl Fmm {
             let dst = (r + PAD) * pc + PAD;
             for c in 0..win.cols {
                 if free_at(win.row0 + r, win.col0 + c) {
-                    self.flags[dst + c] = FAR;
+                    self.heap.mark(dst + c, FAR);
                 }
             }
         }
@@ -245,6 +238,9 @@ impl Fmm {
         self.batch.clear();
         for &(r, c) in goals {
             let i = to_padded(r, c);
+            if self.heap.state(i) == FAR {
+                self.heap.mark(i, FROZEN);
+            }
             self.freeze(i, 0.0);
             self.batch.push(i as u32);
         }
@@ -313,7 +309,7 @@ impl Fmm {
             }
             frozen += self.batch.len();
             if let (Some(t), Stop::Reached { margin, .. }) = (target, stop) {
-                if limit.is_infinite() && self.flags[t] == FROZEN {
+                if limit.is_infinite() && self.heap.state(t) == FROZEN {
                     limit = self.frozen[t] + margin;
                 }
             }
@@ -329,32 +325,31 @@ impl Fmm {
         let pc = self.stride;
         for k in 0..self.batch.len() {
             let a = self.batch[k] as usize;
-            for (off, sign) in [(pc, -1isize), (pc, 1), (1, -1), (1, 1)] {
-                let nb = offset(a, off, sign);
-                match self.flags[nb] {
-                    NARROW => {
-                        let d = self.update::<O2, TT>(nb);
-                        if d != 0.0 && d.is_finite() {
-                            self.heap.set(nb as u32, d);
-                        }
+            for nb in [a - pc, a + pc, a - 1, a + 1] {
+                let state = self.heap.state(nb);
+                if state < FAR {
+                    // Queued: `state` is its slot.
+                    let d = self.update::<O2, TT>(nb);
+                    if d != 0.0 && d.is_finite() {
+                        self.heap.set(state, nb as u32, d);
                     }
-                    FAR => {
-                        let d = self.update::<O2, TT>(nb);
-                        if d != 0.0 && d.is_finite() {
-                            self.flags[nb] = NARROW;
-                            self.heap.push(nb as u32, d);
-                        }
+                } else if state == FAR {
+                    let d = self.update::<O2, TT>(nb);
+                    if d != 0.0 && d.is_finite() {
+                        self.heap.push(nb as u32, d);
                     }
-                    _ => {}
-                }
-                // Second order: the cell two steps away sees `a` through
-                // its frozen neighbour ("jump" update, as scikit-fmm).
-                if O2 && self.flags[nb] == FROZEN {
-                    let nb2 = offset(a, 2 * off, sign);
-                    if self.flags[nb2] == NARROW {
+                } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
+                    // Second order: the cell two steps away sees `a` through
+                    // its frozen neighbour `nb` ("jump" update, as
+                    // scikit-fmm). `a` enters that cell's stencil only as a
+                    // second neighbour no larger than `nb`; otherwise its
+                    // update would reproduce the value it holds.
+                    let nb2 = 2 * nb - a;
+                    let state2 = self.heap.state(nb2);
+                    if state2 < FAR {
                         let d = self.update::<O2, TT>(nb2);
                         if d != 0.0 && d.is_finite() {
-                            self.heap.set(nb2 as u32, d);
+                            self.heap.set(state2, nb2 as u32, d);
                         }
                     }
                 }
@@ -364,7 +359,6 @@ impl Fmm {
 
     #[inline]
     fn freeze(&mut self, i: usize, value: f64) {
-        self.flags[i] = FROZEN;
         self.frozen[i] = value;
     }
 
@@ -474,15 +468,6 @@ impl Fmm {
         } else {
             0.0
         }
-    }
-}
-
-#[inline]
-fn offset(i: usize, off: usize, sign: isize) -> usize {
-    if sign < 0 {
-        i - off
-    } else {
-        i + off
     }
 }
 

@@ -3,14 +3,24 @@
 //! Keys are non-negative `f64`s compared through their bit patterns (for
 //! non-negative floats the IEEE order and the unsigned integer order agree),
 //! stored beside the cell in one array so that a sift touches one cache line
-//! per level. `pos[cell]` holds the cell's slot while it is queued. Buffers are
-//! kept between solves: once grown, pushing and popping allocate nothing.
+//! per level. `pos[cell]` holds the cell's slot while it is queued, and the
+//! cell's state otherwise ([`FAR`], [`FROZEN`], [`MASKED`]): the solver reads
+//! one word per neighbour to learn both whether it is queued and where.
+//! Buffers are kept between solves: once grown, pushing and popping allocate
+//! nothing.
 //!
 //! (Measured on the 512 x 512 house grid, order 2: a lazy-deletion heap
-//! without the position table took 25 ms against 15 ms per solve; Floyd's
-//! bottom-up pop made no measurable difference and was dropped.)
+//! without the position table took 25 ms against 15 ms per solve. Slower
+//! than this layout and dropped: Floyd's bottom-up pop, keys and cells in
+//! separate arrays, each node's children on one aligned 64-byte line, and a
+//! bucket queue of equal-width buckets; see `docs/benchmarks.md`.)
 
-const NONE: u32 = u32::MAX;
+/// Not yet reached (and not queued).
+pub(crate) const FAR: u32 = u32::MAX - 2;
+/// Popped: its value is final.
+pub(crate) const FROZEN: u32 = u32::MAX - 1;
+/// Never queued (an obstacle or the padding).
+pub(crate) const MASKED: u32 = u32::MAX;
 const ARITY: usize = 4;
 
 #[derive(Clone, Copy, Debug)]
@@ -32,11 +42,24 @@ fn bits(key: f64) -> u64 {
 }
 
 impl CellHeap {
-    /// Empties the heap and makes room for `n` cells.
+    /// Empties the heap and makes room for `n` cells, all [`MASKED`].
     pub(crate) fn reset(&mut self, n: usize) {
         self.entries.clear();
         self.pos.clear();
-        self.pos.resize(n, NONE);
+        self.pos.resize(n, MASKED);
+    }
+
+    /// The cell's slot if it is queued (a value below [`FAR`]), else its state.
+    #[inline]
+    pub(crate) fn state(&self, cell: usize) -> u32 {
+        self.pos[cell]
+    }
+
+    /// Sets the state of a cell that is not queued.
+    #[inline]
+    pub(crate) fn mark(&mut self, cell: usize, state: u32) {
+        debug_assert!(state >= FAR && self.pos[cell] >= FAR);
+        self.pos[cell] = state;
     }
 
     #[inline]
@@ -55,11 +78,11 @@ impl CellHeap {
         self.sift_up(slot, e);
     }
 
-    /// Changes the key of a queued cell.
+    /// Changes the key of the cell queued at `slot` (its [`CellHeap::state`]).
     #[inline]
-    pub(crate) fn set(&mut self, cell: u32, key: f64) {
-        let slot = self.pos[cell as usize] as usize;
-        debug_assert!(slot != NONE as usize);
+    pub(crate) fn set(&mut self, slot: u32, cell: u32, key: f64) {
+        let slot = slot as usize;
+        debug_assert!(slot < self.entries.len() && self.entries[slot].cell == cell);
         let new = Entry {
             key: bits(key),
             cell,
@@ -72,10 +95,11 @@ impl CellHeap {
         }
     }
 
+    /// Removes the smallest key; its cell becomes [`FROZEN`].
     #[inline]
     pub(crate) fn pop(&mut self) -> Option<(u32, f64)> {
         let top = *self.entries.first()?;
-        self.pos[top.cell as usize] = NONE;
+        self.pos[top.cell as usize] = FROZEN;
         let last = self.entries.pop().expect("non-empty");
         let n = self.entries.len();
         if n > 0 {
@@ -161,7 +185,7 @@ mod tests {
             let mut reference = std::collections::BTreeMap::new();
             for (cell, key) in ops {
                 if reference.contains_key(&cell) {
-                    h.set(cell, key);
+                    h.set(h.state(cell as usize), cell, key);
                 } else {
                     h.push(cell, key);
                 }
@@ -172,6 +196,7 @@ mod tests {
             while let Some((cell, key)) = h.pop() {
                 prop_assert!(key >= last);
                 prop_assert_eq!(reference[&cell], key);
+                prop_assert_eq!(h.state(cell as usize), FROZEN);
                 last = key;
                 seen += 1;
             }

@@ -1,7 +1,8 @@
 """scikit-fmm's times on the bundled fast-marching grids, for comparing with
 `cargo xtask bench fmm` in the same session.
 
-  python xtask/peers/skfmm_fmm.py [REPEAT]      (needs numpy and scikit-fmm)
+  python xtask/peers/skfmm_fmm.py [REPEAT] > skfmm.jsonl   (needs numpy and scikit-fmm)
+  cargo xtask bench fmm --peer-fmm skfmm.jsonl
 
 Called as Active Neural SLAM calls it: the traversable mask as a masked array, the
 goal set to 0, `skfmm.distance(phi, dx=1, order=k)`. House 512 and empty 512 from

@@ -29,6 +29,11 @@ pub struct BenchArgs {
     /// of the built-in medians of `data/peers/RESULTS.md`.
     #[arg(long, value_name = "FILE")]
     pub peer_nn: Option<std::path::PathBuf>,
+    /// scikit-fmm figures measured on this machine in the same session
+    /// (JSON lines from `xtask/peers/skfmm_fmm.py`), used by the fmm group
+    /// in place of the built-in medians of `data/peers/RESULTS.md`.
+    #[arg(long, value_name = "FILE")]
+    pub peer_fmm: Option<std::path::PathBuf>,
     /// A dense mesh folder (`office_dense.ply` and `poses.json`, the format
     /// of the peers' dense-mesh folder) for the render group's dense cases:
     /// throughput over its poses and BVH build time and memory at 0.1, 0.5
@@ -99,7 +104,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     std::fs::create_dir_all(&out_dir)?;
     for g in groups {
         let records = match g {
-            "fmm" => bench_fmm(&timer)?,
+            "fmm" => {
+                // A bad peer file fails before anything is timed.
+                let peers = args.peer_fmm.as_deref().map(read_skfmm).transpose()?;
+                bench_fmm(&timer, peers.as_ref())?
+            }
             "mapping" => bench_mapping(&timer)?,
             "render" => {
                 // A bad peer file fails before anything is timed.
@@ -155,7 +164,49 @@ fn upsample2(g: &grid::Grid) -> grid::Grid {
     grid::Grid { rows, cols, free }
 }
 
-fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
+/// scikit-fmm medians, ms, by (case, order).
+type SkfmmTable = std::collections::HashMap<(String, u32), f64>;
+
+/// One line of `xtask/peers/skfmm_fmm.py`'s output.
+#[derive(serde::Deserialize)]
+struct SkfmmLine {
+    case: String,
+    order: u32,
+    median_ms: f64,
+}
+
+/// Reads scikit-fmm's figures: one JSON object per line with `case`,
+/// `order` and `median_ms`.
+///
+/// # Errors
+/// An unreadable file, or a line that is not such an object or whose
+/// median is not a positive number (the error names the file and line).
+fn read_skfmm(path: &std::path::Path) -> Result<SkfmmTable> {
+    use anyhow::Context;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut table = SkfmmTable::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let p: SkfmmLine = serde_json::from_str(line).with_context(|| {
+            format!("{} line {}: not a scikit-fmm figure", path.display(), i + 1)
+        })?;
+        if !(p.median_ms.is_finite() && p.median_ms > 0.0) {
+            bail!(
+                "{} line {}: field median_ms must be a positive number of ms, got {}",
+                path.display(),
+                i + 1,
+                p.median_ms
+            );
+        }
+        table.insert((p.case, p.order), p.median_ms);
+    }
+    Ok(table)
+}
+
+fn bench_fmm(timer: &Timer, peers: Option<&SkfmmTable>) -> Result<Vec<Record>> {
     let dir = workspace_root().join("data/peers/fmm");
     let house = grid::load(&dir.join("grid_house_512.pgm"))?;
     let empty = grid::load(&dir.join("grid_empty_512.pgm"))?;
@@ -179,8 +230,15 @@ fn bench_fmm(timer: &Timer) -> Result<Vec<Record>> {
                 fmm.distance(&mask, &[goal], &opts, &mut field)
                     .expect("solve");
             });
-            let peer = skfmm_ms(case, order).map(|m| Peer {
-                tool: "scikit-fmm",
+            let (tool, median) = match peers {
+                Some(t) => (
+                    "scikit-fmm (same session)",
+                    t.get(&(case.to_string(), order)).copied(),
+                ),
+                None => ("scikit-fmm", skfmm_ms(case, order)),
+            };
+            let peer = median.map(|m| Peer {
+                tool,
                 median: m,
                 speedup: m / s.median,
             });
@@ -707,6 +765,35 @@ mod tests {
             let p = write(name, text);
             let e = format!("{:#}", read_embree_ray(&p).err().unwrap());
             assert!(e.contains("peer.json") && e.contains(field), "{name}: {e}");
+        }
+    }
+
+    #[test]
+    fn skfmm_peer_lines_are_read_by_case_and_order_and_bad_lines_named() {
+        let p = write(
+            "skfmm",
+            "{\"case\": \"grid_house_512\", \"order\": 2, \"median_ms\": 64.8, \"min_ms\": 60.1}\n\n\
+             {\"case\": \"grid_house_512\", \"order\": 1, \"median_ms\": 52.8, \"min_ms\": 50.0}\n",
+        );
+        let t = read_skfmm(&p).unwrap();
+        assert_eq!(t.len(), 2);
+        assert_eq!(t[&("grid_house_512".to_string(), 2)], 64.8);
+        assert!(!t.contains_key(&("grid_empty_512".to_string(), 2)));
+        for (name, text, want) in [
+            (
+                "skfmm-missing",
+                "{\"case\": \"a\", \"order\": 2, \"median_ms\": 1}\n{\"case\": \"a\"}\n",
+                "line 2",
+            ),
+            (
+                "skfmm-zero",
+                "{\"case\": \"a\", \"order\": 2, \"median_ms\": 0}\n",
+                "median_ms",
+            ),
+        ] {
+            let p = write(name, text);
+            let e = format!("{:#}", read_skfmm(&p).err().unwrap());
+            assert!(e.contains("peer.json") && e.contains(want), "{name}: {e}");
         }
     }
 

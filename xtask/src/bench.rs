@@ -182,28 +182,16 @@ struct SkfmmLine {
 /// An unreadable file, or a line that is not such an object or whose
 /// median is not a positive number (the error names the file and line).
 fn read_skfmm(path: &std::path::Path) -> Result<SkfmmTable> {
-    use anyhow::Context;
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut table = SkfmmTable::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let p: SkfmmLine = serde_json::from_str(line).with_context(|| {
-            format!("{} line {}: not a scikit-fmm figure", path.display(), i + 1)
-        })?;
-        if !(p.median_ms.is_finite() && p.median_ms > 0.0) {
-            bail!(
-                "{} line {}: field median_ms must be a positive number of ms, got {}",
-                path.display(),
-                i + 1,
-                p.median_ms
-            );
-        }
-        table.insert((p.case, p.order), p.median_ms);
-    }
-    Ok(table)
+    let lines = crate::bench_record::read_peer_lines(
+        path,
+        "a scikit-fmm figure",
+        "median_ms",
+        |p: &SkfmmLine| p.median_ms,
+    )?;
+    Ok(lines
+        .into_iter()
+        .map(|p| ((p.case, p.order), p.median_ms))
+        .collect())
 }
 
 fn bench_fmm(timer: &Timer, peers: Option<&SkfmmTable>) -> Result<Vec<Record>> {

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use agent::oc::{NetConfig, OptionCriticNet};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
 
@@ -64,26 +64,14 @@ struct PeerLine {
 /// An unreadable file, or a line that is not such an object (the error
 /// names the file and line).
 pub fn read_peer_file(path: &Path) -> Result<PeerTable> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut table = PeerTable::new();
-    for (i, line) in text.lines().enumerate() {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let p: PeerLine = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}: not a peer figure", path.display(), i + 1))?;
-        if !(p.median.is_finite() && p.median > 0.0) {
-            anyhow::bail!(
-                "{} line {}: field median must be a positive number of ms, got {}",
-                path.display(),
-                i + 1,
-                p.median
-            );
-        }
-        table.insert((p.case, p.threads, p.figure), p.median);
-    }
-    Ok(table)
+    let lines =
+        crate::bench_record::read_peer_lines(path, "a peer figure", "median", |p: &PeerLine| {
+            p.median
+        })?;
+    Ok(lines
+        .into_iter()
+        .map(|p| ((p.case, p.threads, p.figure), p.median))
+        .collect())
 }
 
 fn time_ms(

@@ -93,3 +93,38 @@ pub struct Peer {
     /// How many times faster we are (peer time / our time, or our rate / peer rate).
     pub speedup: f64,
 }
+
+/// Reads a peer's figures: one JSON object per line (blank lines skipped),
+/// each a `T` whose `median` (ms, named `field`) is a positive number.
+///
+/// # Errors
+/// An unreadable file, or a line that is not such an object (the error
+/// names the file, the line and, for a bad median, the field).
+pub fn read_peer_lines<T: serde::de::DeserializeOwned>(
+    path: &std::path::Path,
+    what: &str,
+    field: &str,
+    median: impl Fn(&T) -> f64,
+) -> anyhow::Result<Vec<T>> {
+    use anyhow::Context;
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let p: T = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not {what}", path.display(), i + 1))?;
+        let m = median(&p);
+        if !(m.is_finite() && m > 0.0) {
+            anyhow::bail!(
+                "{} line {}: field {field} must be a positive number of ms, got {m}",
+                path.display(),
+                i + 1,
+            );
+        }
+        out.push(p);
+    }
+    Ok(out)
+}

@@ -88,8 +88,9 @@ impl Default for SolveOptions {
 /// given size, solves allocate nothing.
 #[derive(Default, Debug)]
 pub struct Fmm {
-    /// Final value of frozen cells, `f64::MAX` elsewhere: the updates read
-    /// only this, so they need no flag tests.
+    /// Final value of frozen cells, `f64::INFINITY` elsewhere (the output's
+    /// value for cells never solved): the updates read only this, so they
+    /// need no flag tests, and the solved window is copied out as it is.
     frozen: Vec<f64>,
     /// `1 / speed` per padded cell (travel time only).
     inv_speed: Vec<f64>,
@@ -211,7 +212,7 @@ impl Fmm {
             }
         }
         self.frozen.clear();
-        self.frozen.resize(n, f64::MAX);
+        self.frozen.resize(n, f64::INFINITY);
         self.heap.reset(n);
         if let Some(s) = speed {
             self.inv_speed.clear();
@@ -261,7 +262,8 @@ impl Fmm {
                 (Order::First, true) => self.march::<false, true>(target, limit, opts.stop),
                 (Order::Second, true) => self.march::<true, true>(target, limit, opts.stop),
             };
-        // Copy the solved window out (one pass when it is the whole grid).
+        // Copy the solved window out (one pass when it is the whole grid;
+        // unsolved cells already hold infinity).
         let whole = win == Window::full(mask.rows, mask.cols);
         if !(whole && out.rows == mask.rows && out.cols == mask.cols) {
             out.reset(mask.rows, mask.cols);
@@ -270,9 +272,7 @@ impl Fmm {
             let src = (r + PAD) * pc + PAD;
             let dst = (win.row0 + r) * mask.cols + win.col0;
             let vals = &self.frozen[src..src + win.cols];
-            for (o, &v) in out.data[dst..dst + win.cols].iter_mut().zip(vals) {
-                *o = if v == f64::MAX { f64::INFINITY } else { v };
-            }
+            out.data[dst..dst + win.cols].copy_from_slice(vals);
         }
         Ok(SolveStats {
             frozen,
@@ -381,7 +381,7 @@ impl Fmm {
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
             // Values are non-negative: no absolute values needed.
             let value = self.frozen[i - off].min(self.frozen[i + off]);
-            terms[dim] = if value < f64::MAX {
+            terms[dim] = if value < f64::INFINITY {
                 (1.0, value)
             } else {
                 (0.0, 0.0)
@@ -407,17 +407,17 @@ impl Fmm {
             let (a1, a2) = (self.frozen[i - off], self.frozen[i - 2 * off]);
             let (b1, b2) = (self.frozen[i + off], self.frozen[i + 2 * off]);
             let mut value1 = a1;
-            let mut value2 = if a1 < f64::MAX && a2 <= a1 {
+            let mut value2 = if a1 < f64::INFINITY && a2 <= a1 {
                 a2
             } else {
-                f64::MAX
+                f64::INFINITY
             };
             let take_b = b1 < value1;
             value1 = if take_b { b1 } else { value1 };
             value2 = if take_b && b2 <= b1 { b2 } else { value2 };
-            terms[dim] = if value2 < f64::MAX {
+            terms[dim] = if value2 < f64::INFINITY {
                 (AA, ONE_THIRD * (4.0 * value1 - value2))
-            } else if value1 < f64::MAX {
+            } else if value1 < f64::INFINITY {
                 (1.0, value1)
             } else {
                 (0.0, 0.0)

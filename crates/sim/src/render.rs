@@ -298,6 +298,18 @@ impl ShadeRun {
     }
 }
 
+/// A hint to bring `v`'s cache line into every level of the cache; no
+/// effect on other targets.
+#[inline(always)]
+fn prefetch<T>(v: Option<&T>) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v) = v {
+        safe_arch::prefetch_t0(v);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
+}
+
 #[inline(always)]
 fn min(a: f32, b: f32) -> f32 {
     if a < b {
@@ -504,6 +516,8 @@ impl Raycaster {
             let node = &nodes[ni];
             if node.count == 0 {
                 let l = node.first as usize;
+                self.prefetch_below(l);
+                self.prefetch_below(l + 1);
                 let hl = self.packet_hits_box(o, p, l);
                 let hr = self.packet_hits_box(o, p, l + 1);
                 // Near child first, by the packet's direction along the split
@@ -552,6 +566,28 @@ impl Raycaster {
         }
     }
 
+    /// Asks the cache for what a visit to node `ni` reads after its box:
+    /// its children's boxes, or its triangles. Issued as a node's children
+    /// are tested, so a child's next level is on its way while the tests
+    /// run (the dense scan's nodes and triangles are 24 MB, far past L2).
+    #[inline(always)]
+    fn prefetch_below(&self, ni: usize) {
+        let Some(n) = self.bvh.nodes.get(ni) else {
+            return;
+        };
+        let at = n.first as usize;
+        if n.count == 0 {
+            // Two 36-byte siblings: two cache lines at most.
+            prefetch(self.bvh.nodes.get(at));
+            prefetch(self.bvh.nodes.get(at + 1));
+        } else {
+            // 40-byte triangles: one line for every one and a half.
+            for k in (at..at + n.count as usize).step_by(2) {
+                prefetch(self.bvh.tris.get(k));
+            }
+        }
+    }
+
     /// True when some lane's ray enters node `ni`'s box before its current
     /// closest hit.
     #[inline(always)]
@@ -580,6 +616,10 @@ impl Raycaster {
         let s = o - Vec3::from(tr.v0);
         let q = s.cross(e1);
         let t_num = e2.dot(q);
+        // The tests first, into locals; the packet only where some lane
+        // hits, which most tests miss.
+        let (mut tt, mut uu, mut vv) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
+        let mut ok = [false; LANES];
         for i in 0..LANES {
             let (dx, dy, dz) = (p.dx[i], p.dy[i], p.dz[i]);
             // pv = d x e2
@@ -592,15 +632,24 @@ impl Raycaster {
             let v = (dx * q.x + dy * q.y + dz * q.z) * inv;
             let t = t_num * inv;
             // Bitwise `&`, not `&&`: no branch per lane, so the loop vectorises.
-            let ok = (det != 0.0)
+            ok[i] = (det != 0.0)
                 & (u >= -EDGE_EPS)
                 & (v >= -EDGE_EPS)
                 & (u + v <= 1.0 + EDGE_EPS)
                 & (t > NEAR)
                 & (t < p.t[i]);
-            p.t[i] = if ok { t } else { p.t[i] };
-            p.u[i] = if ok { u } else { p.u[i] };
-            p.v[i] = if ok { v } else { p.v[i] };
+            (tt[i], uu[i], vv[i]) = (t, u, v);
+        }
+        if !ok.iter().fold(false, |a, &b| a | b) {
+            return;
+        }
+        for i in 0..LANES {
+            let ok = ok[i];
+            // The closest hit as a minimum rather than a select on the
+            // held value, the same bits: where `ok`, `t < p.t[i]`.
+            p.t[i] = min(if ok { tt[i] } else { f32::INFINITY }, p.t[i]);
+            p.u[i] = if ok { uu[i] } else { p.u[i] };
+            p.v[i] = if ok { vv[i] } else { p.v[i] };
             p.tri[i] = if ok { tr.id } else { p.tri[i] };
         }
     }

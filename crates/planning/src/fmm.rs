@@ -308,6 +308,12 @@ impl Fmm {
                 self.batch.push(a);
             }
             frozen += self.batch.len();
+            // The next cell to pop is most likely the one now on top: its
+            // neighbours' values and states are asked for while this
+            // batch's neighbours are relaxed.
+            if let Some(next) = self.heap.peek_cell() {
+                self.prefetch_around::<O2>(next);
+            }
             if let (Some(t), Stop::Reached { margin, .. }) = (target, stop) {
                 if limit.is_infinite() && self.heap.state(t) == FROZEN {
                     limit = self.frozen[t] + margin;
@@ -353,6 +359,21 @@ impl Fmm {
                         }
                     }
                 }
+            }
+        }
+    }
+
+    /// Asks the cache for the rows above and below cell `i` that its
+    /// relaxation reads: the neighbours' states and the frozen values of
+    /// their stencils (two rows each way at second order).
+    #[inline(always)]
+    fn prefetch_around<const O2: bool>(&self, i: usize) {
+        let pc = self.stride;
+        let reach = if O2 { 2 } else { 1 };
+        for k in 1..=reach {
+            for c in [i.wrapping_sub(k * pc), i + k * pc] {
+                crate::prefetch(self.frozen.get(c));
+                self.heap.prefetch_state(c);
             }
         }
     }

@@ -62,6 +62,19 @@ impl CellHeap {
         self.pos[cell] = state;
     }
 
+    /// The cell with the smallest key.
+    #[inline]
+    pub(crate) fn peek_cell(&self) -> Option<usize> {
+        self.entries.first().map(|e| e.cell as usize)
+    }
+
+    /// Asks the cache for `cell`'s entry in the position table (no effect
+    /// past its end).
+    #[inline(always)]
+    pub(crate) fn prefetch_state(&self, cell: usize) {
+        crate::prefetch(self.pos.get(cell));
+    }
+
     #[inline]
     pub(crate) fn peek_key(&self) -> Option<f64> {
         self.entries.first().map(|e| f64::from_bits(e.key))

@@ -228,3 +228,15 @@ pub enum PlanError {
         value: f64,
     },
 }
+
+/// A hint to bring `v`'s cache line into every level of the cache; no
+/// effect on other targets.
+#[inline(always)]
+fn prefetch<T>(v: Option<&T>) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v) = v {
+        safe_arch::prefetch_t0(v);
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
+}

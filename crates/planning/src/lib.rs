@@ -229,10 +229,11 @@ pub enum PlanError {
     },
 }
 
-/// A hint to bring `v`'s cache line into every level of the cache; no
-/// effect on other targets.
+/// A hint to bring `v`'s cache line into every level of the cache (x86-64;
+/// no effect on other targets, nor for `None`). The solver's and the
+/// raycaster's (`sim`) prefetches.
 #[inline(always)]
-fn prefetch<T>(v: Option<&T>) {
+pub fn prefetch<T>(v: Option<&T>) {
     #[cfg(target_arch = "x86_64")]
     if let Some(v) = v {
         safe_arch::prefetch_t0(v);

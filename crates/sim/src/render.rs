@@ -298,18 +298,6 @@ impl ShadeRun {
     }
 }
 
-/// A hint to bring `v`'s cache line into every level of the cache; no
-/// effect on other targets.
-#[inline(always)]
-fn prefetch<T>(v: Option<&T>) {
-    #[cfg(target_arch = "x86_64")]
-    if let Some(v) = v {
-        safe_arch::prefetch_t0(v);
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = v;
-}
-
 #[inline(always)]
 fn min(a: f32, b: f32) -> f32 {
     if a < b {
@@ -578,12 +566,12 @@ impl Raycaster {
         let at = n.first as usize;
         if n.count == 0 {
             // Two 36-byte siblings: two cache lines at most.
-            prefetch(self.bvh.nodes.get(at));
-            prefetch(self.bvh.nodes.get(at + 1));
+            planning::prefetch(self.bvh.nodes.get(at));
+            planning::prefetch(self.bvh.nodes.get(at + 1));
         } else {
             // 40-byte triangles: one line for every one and a half.
             for k in (at..at + n.count as usize).step_by(2) {
-                prefetch(self.bvh.tris.get(k));
+                planning::prefetch(self.bvh.tris.get(k));
             }
         }
     }

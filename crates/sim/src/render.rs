@@ -557,7 +557,8 @@ impl Raycaster {
     /// Asks the cache for what a visit to node `ni` reads after its box:
     /// its children's boxes, or its triangles. Issued as a node's children
     /// are tested, so a child's next level is on its way while the tests
-    /// run (the dense scan's nodes and triangles are 24 MB, far past L2).
+    /// run (the dense scan's nodes and triangles take tens of MB, far past
+    /// L2).
     #[inline(always)]
     fn prefetch_below(&self, ni: usize) {
         let Some(n) = self.bvh.nodes.get(ni) else {

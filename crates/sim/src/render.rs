@@ -21,7 +21,7 @@ use mapping::{CameraPose, Intrinsics};
 use parry3d::query::RayCast;
 use rayon::prelude::*;
 
-use crate::bvh::{Bvh, MAX_DEPTH};
+use crate::bvh::{Bvh, Node, MAX_DEPTH};
 use crate::scene::{Colors, Scene};
 
 /// One band's slices of the frame buffers: depth, triangle ids,
@@ -233,6 +233,7 @@ impl pulp::WithSimd for TraceBand<'_> {
 }
 
 /// Per-packet ray state, structure of arrays.
+#[derive(Clone, Copy)]
 struct Packet {
     dx: [f32; LANES],
     dy: [f32; LANES],
@@ -244,6 +245,102 @@ struct Packet {
     tri: [u32; LANES],
     u: [f32; LANES],
     v: [f32; LANES],
+}
+
+/// Packets side by side in a tile, traced from one cut of the hierarchy.
+const TILE: usize = 8;
+/// Levels the tile's frustum walks down before its packets take over. With
+/// tiles of four packets on the dense office (437 824 triangles, one pose,
+/// an instrumented build), the cut held about five subtrees and a packet's
+/// box tests fell from 99 to 60.
+const CUT_DEPTH: usize = 10;
+
+/// Bounds on a tile's rays: per axis, the range of the inverse direction
+/// when all rays agree on its sign.
+struct Frustum {
+    lo: [f32; 3],
+    hi: [f32; 3],
+    bounded: [bool; 3],
+    /// The tile's first ray, which orders the cut.
+    first: [f32; 3],
+    t_max: f32,
+}
+
+impl Frustum {
+    fn new(ps: &[Packet], t_max: f32) -> Frustum {
+        let mut lo = [f32::INFINITY; 3];
+        let mut hi = [f32::NEG_INFINITY; 3];
+        for p in ps {
+            for (a, inv) in [&p.ix, &p.iy, &p.iz].into_iter().enumerate() {
+                for &x in inv {
+                    lo[a] = lo[a].min(x);
+                    hi[a] = hi[a].max(x);
+                }
+            }
+        }
+        let bounded = [0, 1, 2].map(|a| (lo[a] > 0.0) == (hi[a] > 0.0) && lo[a] != 0.0);
+        Frustum {
+            lo,
+            hi,
+            bounded,
+            first: [ps[0].dx[0], ps[0].dy[0], ps[0].dz[0]],
+            t_max,
+        }
+    }
+
+    /// False only when no ray of the tile enters the box before `t_max`.
+    /// Each ray's slab distance `(plane - o) * inv` lies between the
+    /// plane's products with the range's ends (rounding is monotone).
+    #[inline(always)]
+    fn may_enter(&self, o: Vec3, n: &Node) -> bool {
+        let (mut tn, mut tf) = (0.0f32, self.t_max);
+        for (a, o) in [o.x, o.y, o.z].into_iter().enumerate() {
+            if !self.bounded[a] {
+                continue;
+            }
+            let (l, h) = (n.min[a] - o, n.max[a] - o);
+            let (p0, p1) = (l * self.lo[a], l * self.hi[a]);
+            let (p2, p3) = (h * self.lo[a], h * self.hi[a]);
+            tn = max(tn, min(min(p0, p1), min(p2, p3)));
+            tf = min(tf, max(max(p0, p1), max(p2, p3)));
+        }
+        tn <= tf
+    }
+}
+
+/// Sets up the packets of the tile whose first column is `t0`, in a band of
+/// `rows` rows from image row `v0`, and returns how many the image holds.
+/// Lanes outside the image start beyond reach (`t` of -1) with the ray of
+/// the nearest pixel, so they hit nothing and keep the tile's bounds tight.
+#[inline(always)]
+fn fill_tile(
+    basis: &RayBasis,
+    max_depth: f32,
+    v0: usize,
+    rows: usize,
+    w: usize,
+    t0: usize,
+    ps: &mut [Packet; TILE],
+) -> usize {
+    let np = (w - t0).div_ceil(TW).min(TILE);
+    for (j, p) in ps[..np].iter_mut().enumerate() {
+        let u0 = t0 + j * TW;
+        for lane in 0..LANES {
+            let (du, dv) = (lane % TW, lane / TW);
+            let (u, v) = (u0 + du, v0 + dv);
+            let inside = u < w && dv < rows;
+            let d = basis.dir(u.min(w - 1), v.min(v0 + rows - 1));
+            p.dx[lane] = d.x;
+            p.dy[lane] = d.y;
+            p.dz[lane] = d.z;
+            p.ix[lane] = safe_inv(d.x);
+            p.iy[lane] = safe_inv(d.y);
+            p.iz[lane] = safe_inv(d.z);
+            p.t[lane] = if inside { max_depth } else { -1.0 };
+            p.tri[lane] = NO_HIT;
+        }
+    }
+    np
 }
 
 /// The scene's colours per vertex, when it is coloured so.
@@ -446,7 +543,7 @@ impl Raycaster {
         bary: &mut [[f32; 2]],
     ) {
         let rows = depth.len() / w;
-        let mut p = Packet {
+        let blank = Packet {
             dx: [0.0; LANES],
             dy: [0.0; LANES],
             dz: [0.0; LANES],
@@ -458,48 +555,81 @@ impl Raycaster {
             u: [0.0; LANES],
             v: [0.0; LANES],
         };
-        for u0 in (0..w).step_by(TW) {
-            for lane in 0..LANES {
-                let (du, dv) = (lane % TW, lane / TW);
-                let (u, v) = (u0 + du, v0 + dv);
-                let inside = u < w && dv < rows;
-                let d = basis.dir(u.min(w - 1), v);
-                p.dx[lane] = d.x;
-                p.dy[lane] = d.y;
-                p.dz[lane] = d.z;
-                p.ix[lane] = safe_inv(d.x);
-                p.iy[lane] = safe_inv(d.y);
-                p.iz[lane] = safe_inv(d.z);
-                // Lanes outside the image never hit anything.
-                p.t[lane] = if inside { max_depth } else { -1.0 };
-                p.tri[lane] = NO_HIT;
-            }
-            self.trace_packet(basis.origin, &mut p);
-            for lane in 0..LANES {
-                let (du, dv) = (lane % TW, lane / TW);
-                let u = u0 + du;
-                if u >= w || dv >= rows {
-                    continue;
+        let mut ps = [blank; TILE];
+        // At most one node of a cut lies on each path from the root.
+        let mut cut = [0u32; 1 << CUT_DEPTH];
+        for t0 in (0..w).step_by(TW * TILE) {
+            let np = fill_tile(basis, max_depth, v0, rows, w, t0, &mut ps);
+            let f = Frustum::new(&ps[..np], max_depth);
+            let roots = self.tile_cut(basis.origin, &f, &mut cut);
+            for (j, p) in ps[..np].iter_mut().enumerate() {
+                for &root in &cut[..roots] {
+                    if self.packet_hits_box(basis.origin, p, root as usize) {
+                        self.trace_packet(basis.origin, p, root as usize);
+                    }
                 }
-                let i = dv * w + u;
-                let hit = p.tri[lane] != NO_HIT;
-                depth[i] = if hit { p.t[lane] } else { 0.0 };
-                tri[i] = p.tri[lane];
-                bary[i] = [p.u[lane], p.v[lane]];
+                let u0 = t0 + j * TW;
+                for lane in 0..LANES {
+                    let (du, dv) = (lane % TW, lane / TW);
+                    let u = u0 + du;
+                    if u >= w || dv >= rows {
+                        continue;
+                    }
+                    let i = dv * w + u;
+                    let hit = p.tri[lane] != NO_HIT;
+                    depth[i] = if hit { p.t[lane] } else { 0.0 };
+                    tri[i] = p.tri[lane];
+                    bary[i] = [p.u[lane], p.v[lane]];
+                }
             }
         }
     }
 
-    /// Walks the hierarchy with one packet, keeping each lane's closest hit.
+    /// Writes the subtrees a tile's packets start from into `cut` and
+    /// returns their number: the nodes [`CUT_DEPTH`] levels down (or leaves
+    /// above that) whose boxes the tile's frustum may enter, in the order a
+    /// walk nearest first along the tile's first ray meets them. A box no
+    /// ray enters holds no hit, so the packets find the hits a walk from
+    /// the root finds.
+    fn tile_cut(&self, o: Vec3, f: &Frustum, cut: &mut [u32; 1 << CUT_DEPTH]) -> usize {
+        let nodes = &self.bvh.nodes;
+        let mut len = 0;
+        let mut stack = [(0u32, 0u32); CUT_DEPTH + 1];
+        let mut sp = 0usize;
+        if f.may_enter(o, &nodes[0]) {
+            stack[0] = (0, 0);
+            sp = 1;
+        }
+        while sp > 0 {
+            sp -= 1;
+            let (ni, d) = stack[sp];
+            let node = &nodes[ni as usize];
+            if node.count != 0 || d as usize >= CUT_DEPTH {
+                cut[len] = ni;
+                len += 1;
+                continue;
+            }
+            let l = node.first;
+            let neg = f.first[node.axis as usize] < 0.0;
+            let (near, far) = if neg { (l + 1, l) } else { (l, l + 1) };
+            for c in [far, near] {
+                if f.may_enter(o, &nodes[c as usize]) {
+                    stack[sp] = (c, d + 1);
+                    sp += 1;
+                }
+            }
+        }
+        len
+    }
+
+    /// Walks the subtree at `root`, whose box the packet enters, keeping
+    /// each lane's closest hit.
     #[inline(always)]
-    fn trace_packet(&self, o: Vec3, p: &mut Packet) {
+    fn trace_packet(&self, o: Vec3, p: &mut Packet, root: usize) {
         let nodes = &self.bvh.nodes;
         let mut stack = [0u32; 2 * MAX_DEPTH + 2];
         let mut sp = 0usize;
-        let mut ni = 0usize;
-        if !self.packet_hits_box(o, p, ni) {
-            return;
-        }
+        let mut ni = root;
         loop {
             let node = &nodes[ni];
             if node.count == 0 {
@@ -883,6 +1013,131 @@ mod tests {
             )
         };
         Scene::new(Path::new("soup"), vertices, triangles, colors).expect("a valid soup")
+    }
+
+    /// `n` triangles up to 1 m across, scattered through a 12 m cube
+    /// around the origin from `seed`: a tree deeper than [`CUT_DEPTH`].
+    fn dense_soup(seed: u64, n: u32) -> Scene {
+        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 40) as f32 / (1u64 << 24) as f32
+        };
+        let mut vertices = Vec::new();
+        for _ in 0..n {
+            let c = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5) * 12.0;
+            for _ in 0..3 {
+                vertices.push(c + Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5));
+            }
+        }
+        let triangles = (0..n).map(|t| [3 * t, 3 * t + 1, 3 * t + 2]).collect();
+        let colors = Colors::PerTriangle(vec![[200, 100, 50]; n as usize]);
+        Scene::new(Path::new("dense soup"), vertices, triangles, colors).expect("a valid soup")
+    }
+
+    fn blank_tile() -> [Packet; TILE] {
+        [Packet {
+            dx: [0.0; LANES],
+            dy: [0.0; LANES],
+            dz: [0.0; LANES],
+            ix: [0.0; LANES],
+            iy: [0.0; LANES],
+            iz: [0.0; LANES],
+            t: [0.0; LANES],
+            tri: [NO_HIT; LANES],
+            u: [0.0; LANES],
+            v: [0.0; LANES],
+        }; TILE]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(12))]
+
+        /// A tile's frustum may enter every box that some lane of its
+        /// packets enters, for every node of the tree: the cut drops no
+        /// subtree that holds a hit.
+        #[test]
+        fn the_tile_frustum_misses_no_box_a_lane_enters(
+            seed in 0u64..1000,
+            (yaw, pitch, roll) in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
+            (width, height) in (1usize..90, 1usize..13),
+            (x, y, z) in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
+        ) {
+            let scene = dense_soup(seed, 3000);
+            let caster = Raycaster::new(&scene);
+            let camera = Camera { width, height, hfov_rad: 1.6, max_depth_m: 8.0 };
+            let pose = CameraPose {
+                rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
+                position: Vec3::new(x, y, z),
+            };
+            let basis = RayBasis::new(&camera, &pose);
+            let o = basis.origin;
+            let mut ps = blank_tile();
+            let mut entered = 0usize;
+            for v0 in (0..height).step_by(TH) {
+                let rows = (height - v0).min(TH);
+                for t0 in (0..width).step_by(TW * TILE) {
+                    let np = fill_tile(&basis, camera.max_depth_m, v0, rows, width, t0, &mut ps);
+                    let f = Frustum::new(&ps[..np], camera.max_depth_m);
+                    for (ni, n) in caster.bvh.nodes.iter().enumerate() {
+                        if ps[..np].iter().any(|p| caster.packet_hits_box(o, p, ni)) {
+                            entered += 1;
+                            prop_assert!(f.may_enter(o, n), "node {} at tile ({}, {})", ni, t0, v0);
+                        }
+                    }
+                }
+            }
+            prop_assert!(entered > 0);
+        }
+
+        /// Every pixel's depth has the bits of the closest hit among all of
+        /// the scene's triangles, each tried with the packets' own test:
+        /// the cut, the frustum and the walk below it lose no hit and add
+        /// none.
+        #[test]
+        fn packets_from_the_cut_find_the_closest_of_all_hits(
+            seed in 0u64..1000,
+            (yaw, pitch, roll) in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
+            (width, height) in (1usize..90, 1usize..13),
+            (x, y, z) in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
+        ) {
+            let scene = dense_soup(seed, 3000);
+            let caster = Raycaster::new(&scene);
+            let camera = Camera { width, height, hfov_rad: 1.6, max_depth_m: 8.0 };
+            let pose = CameraPose {
+                rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
+                position: Vec3::new(x, y, z),
+            };
+            let mut frame = Frame::default();
+            caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
+            let basis = RayBasis::new(&camera, &pose);
+            let mut ps = blank_tile();
+            let mut hits = 0usize;
+            for v0 in (0..height).step_by(TH) {
+                let rows = (height - v0).min(TH);
+                for t0 in (0..width).step_by(TW * TILE) {
+                    let np = fill_tile(&basis, camera.max_depth_m, v0, rows, width, t0, &mut ps);
+                    for (j, p) in ps[..np].iter_mut().enumerate() {
+                        for k in 0..caster.bvh.tris.len() {
+                            caster.packet_hits_tri(basis.origin, p, k);
+                        }
+                        for lane in 0..LANES {
+                            let (u, dv) = (t0 + j * TW + lane % TW, lane / TW);
+                            if u >= width || dv >= rows {
+                                continue;
+                            }
+                            let i = (v0 + dv) * width + u;
+                            let want = if p.tri[lane] == NO_HIT { 0.0 } else { p.t[lane] };
+                            hits += usize::from(p.tri[lane] != NO_HIT);
+                            prop_assert_eq!(frame.depth[i].to_bits(), want.to_bits(), "pixel ({}, {})", u, v0 + dv);
+                        }
+                    }
+                }
+            }
+            prop_assert!(hits > 0 || width * height < 64);
+        }
     }
 
     proptest! {

@@ -247,6 +247,21 @@ struct Packet {
     v: [f32; LANES],
 }
 
+impl Packet {
+    const BLANK: Packet = Packet {
+        dx: [0.0; LANES],
+        dy: [0.0; LANES],
+        dz: [0.0; LANES],
+        ix: [0.0; LANES],
+        iy: [0.0; LANES],
+        iz: [0.0; LANES],
+        t: [0.0; LANES],
+        tri: [NO_HIT; LANES],
+        u: [0.0; LANES],
+        v: [0.0; LANES],
+    };
+}
+
 /// Packets side by side in a tile, traced from one cut of the hierarchy.
 const TILE: usize = 8;
 /// Levels the tile's frustum walks down before its packets take over. With
@@ -543,19 +558,7 @@ impl Raycaster {
         bary: &mut [[f32; 2]],
     ) {
         let rows = depth.len() / w;
-        let blank = Packet {
-            dx: [0.0; LANES],
-            dy: [0.0; LANES],
-            dz: [0.0; LANES],
-            ix: [0.0; LANES],
-            iy: [0.0; LANES],
-            iz: [0.0; LANES],
-            t: [0.0; LANES],
-            tri: [NO_HIT; LANES],
-            u: [0.0; LANES],
-            v: [0.0; LANES],
-        };
-        let mut ps = [blank; TILE];
+        let mut ps = [Packet::BLANK; TILE];
         // At most one node of a cut lies on each path from the root.
         let mut cut = [0u32; 1 << CUT_DEPTH];
         for t0 in (0..w).step_by(TW * TILE) {
@@ -979,16 +982,21 @@ mod tests {
     use proptest::prelude::*;
     use std::path::Path;
 
-    /// A soup of triangles around the origin, coloured per vertex or per
-    /// triangle, from `seed`.
-    fn soup(seed: u64, per_vertex: bool) -> Scene {
+    /// Values uniform in [0, 1) from `seed` (xorshift).
+    fn uniform(seed: u64) -> impl FnMut() -> f32 {
         let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
+        move || {
             s ^= s << 13;
             s ^= s >> 7;
             s ^= s << 17;
             (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        }
+    }
+
+    /// A soup of triangles around the origin, coloured per vertex or per
+    /// triangle, from `seed`.
+    fn soup(seed: u64, per_vertex: bool) -> Scene {
+        let mut next = uniform(seed);
         let mut vertices = Vec::new();
         let mut triangles = Vec::new();
         for t in 0..60u32 {
@@ -1018,13 +1026,7 @@ mod tests {
     /// `n` triangles up to 1 m across, scattered through a 12 m cube
     /// around the origin from `seed`: a tree deeper than [`CUT_DEPTH`].
     fn dense_soup(seed: u64, n: u32) -> Scene {
-        let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 24) as f32
-        };
+        let mut next = uniform(seed);
         let mut vertices = Vec::new();
         for _ in 0..n {
             let c = Vec3::new(next() - 0.5, next() - 0.5, next() - 0.5) * 12.0;
@@ -1037,19 +1039,56 @@ mod tests {
         Scene::new(Path::new("dense soup"), vertices, triangles, colors).expect("a valid soup")
     }
 
-    fn blank_tile() -> [Packet; TILE] {
-        [Packet {
-            dx: [0.0; LANES],
-            dy: [0.0; LANES],
-            dz: [0.0; LANES],
-            ix: [0.0; LANES],
-            iy: [0.0; LANES],
-            iz: [0.0; LANES],
-            t: [0.0; LANES],
-            tri: [NO_HIT; LANES],
-            u: [0.0; LANES],
-            v: [0.0; LANES],
-        }; TILE]
+    /// Triangles in the soup of the cut's tests.
+    const SOUP: u32 = 3000;
+
+    /// The soup from `seed` and its caster, and a camera of `size` pixels
+    /// at `at` turned by yaw, pitch and roll `ypr`.
+    fn soup_view(
+        seed: u64,
+        (yaw, pitch, roll): (f32, f32, f32),
+        (width, height): (usize, usize),
+        (x, y, z): (f32, f32, f32),
+    ) -> (Scene, Raycaster, Camera, CameraPose) {
+        let scene = dense_soup(seed, SOUP);
+        let caster = Raycaster::new(&scene);
+        let camera = Camera {
+            width,
+            height,
+            hfov_rad: 1.6,
+            max_depth_m: 8.0,
+        };
+        let pose = CameraPose {
+            rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
+            position: Vec3::new(x, y, z),
+        };
+        (scene, caster, camera, pose)
+    }
+
+    /// Calls `f` with each tile of the image, set up as the renderer sets
+    /// it up: its first row, its rows, its first column and its packets.
+    fn tiles(
+        camera: &Camera,
+        pose: &CameraPose,
+        mut f: impl FnMut(usize, usize, usize, &mut [Packet]),
+    ) {
+        let basis = RayBasis::new(camera, pose);
+        let mut ps = [Packet::BLANK; TILE];
+        for v0 in (0..camera.height).step_by(TH) {
+            let rows = (camera.height - v0).min(TH);
+            for t0 in (0..camera.width).step_by(TW * TILE) {
+                let np = fill_tile(
+                    &basis,
+                    camera.max_depth_m,
+                    v0,
+                    rows,
+                    camera.width,
+                    t0,
+                    &mut ps,
+                );
+                f(v0, rows, t0, &mut ps[..np]);
+            }
+        }
     }
 
     proptest! {
@@ -1061,35 +1100,25 @@ mod tests {
         #[test]
         fn the_tile_frustum_misses_no_box_a_lane_enters(
             seed in 0u64..1000,
-            (yaw, pitch, roll) in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
-            (width, height) in (1usize..90, 1usize..13),
-            (x, y, z) in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
+            ypr in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
+            size in (1usize..90, 1usize..13),
+            at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
         ) {
-            let scene = dense_soup(seed, 3000);
-            let caster = Raycaster::new(&scene);
-            let camera = Camera { width, height, hfov_rad: 1.6, max_depth_m: 8.0 };
-            let pose = CameraPose {
-                rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
-                position: Vec3::new(x, y, z),
-            };
-            let basis = RayBasis::new(&camera, &pose);
-            let o = basis.origin;
-            let mut ps = blank_tile();
-            let mut entered = 0usize;
-            for v0 in (0..height).step_by(TH) {
-                let rows = (height - v0).min(TH);
-                for t0 in (0..width).step_by(TW * TILE) {
-                    let np = fill_tile(&basis, camera.max_depth_m, v0, rows, width, t0, &mut ps);
-                    let f = Frustum::new(&ps[..np], camera.max_depth_m);
-                    for (ni, n) in caster.bvh.nodes.iter().enumerate() {
-                        if ps[..np].iter().any(|p| caster.packet_hits_box(o, p, ni)) {
-                            entered += 1;
-                            prop_assert!(f.may_enter(o, n), "node {} at tile ({}, {})", ni, t0, v0);
+            let (_, caster, camera, pose) = soup_view(seed, ypr, size, at);
+            let (mut entered, mut missed) = (0usize, Vec::new());
+            tiles(&camera, &pose, |v0, _, t0, ps| {
+                let f = Frustum::new(ps, camera.max_depth_m);
+                for (ni, n) in caster.bvh.nodes.iter().enumerate() {
+                    if ps.iter().any(|p| caster.packet_hits_box(pose.position, p, ni)) {
+                        entered += 1;
+                        if !f.may_enter(pose.position, n) {
+                            missed.push((ni, t0, v0));
                         }
                     }
                 }
-            }
+            });
             prop_assert!(entered > 0);
+            prop_assert!(missed.is_empty(), "(node, tile column, row): {:?}", missed);
         }
 
         /// Every pixel's depth has the bits of the closest hit among all of
@@ -1099,44 +1128,35 @@ mod tests {
         #[test]
         fn packets_from_the_cut_find_the_closest_of_all_hits(
             seed in 0u64..1000,
-            (yaw, pitch, roll) in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
-            (width, height) in (1usize..90, 1usize..13),
-            (x, y, z) in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
+            ypr in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
+            size in (1usize..90, 1usize..13),
+            at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
         ) {
-            let scene = dense_soup(seed, 3000);
-            let caster = Raycaster::new(&scene);
-            let camera = Camera { width, height, hfov_rad: 1.6, max_depth_m: 8.0 };
-            let pose = CameraPose {
-                rotation: Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, roll),
-                position: Vec3::new(x, y, z),
-            };
+            let (scene, caster, camera, pose) = soup_view(seed, ypr, size, at);
             let mut frame = Frame::default();
             caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
-            let basis = RayBasis::new(&camera, &pose);
-            let mut ps = blank_tile();
-            let mut hits = 0usize;
-            for v0 in (0..height).step_by(TH) {
-                let rows = (height - v0).min(TH);
-                for t0 in (0..width).step_by(TW * TILE) {
-                    let np = fill_tile(&basis, camera.max_depth_m, v0, rows, width, t0, &mut ps);
-                    for (j, p) in ps[..np].iter_mut().enumerate() {
-                        for k in 0..caster.bvh.tris.len() {
-                            caster.packet_hits_tri(basis.origin, p, k);
+            let (mut hits, mut wrong) = (0usize, Vec::new());
+            tiles(&camera, &pose, |v0, rows, t0, ps| {
+                for (j, p) in ps.iter_mut().enumerate() {
+                    for k in 0..caster.bvh.tris.len() {
+                        caster.packet_hits_tri(pose.position, p, k);
+                    }
+                    for lane in 0..LANES {
+                        let (u, dv) = (t0 + j * TW + lane % TW, lane / TW);
+                        if u >= camera.width || dv >= rows {
+                            continue;
                         }
-                        for lane in 0..LANES {
-                            let (u, dv) = (t0 + j * TW + lane % TW, lane / TW);
-                            if u >= width || dv >= rows {
-                                continue;
-                            }
-                            let i = (v0 + dv) * width + u;
-                            let want = if p.tri[lane] == NO_HIT { 0.0 } else { p.t[lane] };
-                            hits += usize::from(p.tri[lane] != NO_HIT);
-                            prop_assert_eq!(frame.depth[i].to_bits(), want.to_bits(), "pixel ({}, {})", u, v0 + dv);
+                        let got = frame.depth[(v0 + dv) * camera.width + u];
+                        let want = if p.tri[lane] == NO_HIT { 0.0 } else { p.t[lane] };
+                        hits += usize::from(p.tri[lane] != NO_HIT);
+                        if got.to_bits() != want.to_bits() {
+                            wrong.push((u, v0 + dv, got, want));
                         }
                     }
                 }
-            }
-            prop_assert!(hits > 0 || width * height < 64);
+            });
+            prop_assert!(hits > 0 || camera.width * camera.height < 64);
+            prop_assert!(wrong.is_empty(), "(column, row, depth, closest hit): {:?}", wrong);
         }
     }
 

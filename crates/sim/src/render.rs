@@ -282,17 +282,23 @@ struct Frustum {
 }
 
 impl Frustum {
+    /// Inlined into the vector-dispatched band: the bounds are taken lane
+    /// by lane over the packets, then over the lanes. The inverses are
+    /// never NaN, so this is the plain minimum and maximum.
+    #[inline(always)]
     fn new(ps: &[Packet], t_max: f32) -> Frustum {
-        let mut lo = [f32::INFINITY; 3];
-        let mut hi = [f32::NEG_INFINITY; 3];
+        let mut lanes_lo = [[f32::INFINITY; LANES]; 3];
+        let mut lanes_hi = [[f32::NEG_INFINITY; LANES]; 3];
         for p in ps {
             for (a, inv) in [&p.ix, &p.iy, &p.iz].into_iter().enumerate() {
-                for &x in inv {
-                    lo[a] = lo[a].min(x);
-                    hi[a] = hi[a].max(x);
+                for i in 0..LANES {
+                    lanes_lo[a][i] = min(lanes_lo[a][i], inv[i]);
+                    lanes_hi[a][i] = max(lanes_hi[a][i], inv[i]);
                 }
             }
         }
+        let lo = lanes_lo.map(|l| l.into_iter().fold(f32::INFINITY, min));
+        let hi = lanes_hi.map(|h| h.into_iter().fold(f32::NEG_INFINITY, max));
         let bounded = [0, 1, 2].map(|a| (lo[a] > 0.0) == (hi[a] > 0.0) && lo[a] != 0.0);
         Frustum {
             lo,

@@ -173,26 +173,26 @@ pub struct MapState {
     collision: BitGrid,
     // Scratch for frontier extraction: horizontally dilated unexplored rows.
     scratch_rows: Vec<u64>,
-    // Scratch for the fan fill: farthest floor-plane point per image column.
-    scratch_fan: Vec<Option<Vec2>>,
-    // Scratch for one image row's points.
+    // Scratch for one depth image's pass: per column, the ray slope and the
+    // farthest floor-plane point; per pixel of a row, its obstacle cell.
     scratch_rays: RowRays,
 }
 
-/// One depth row's world points, a lane per pixel, and the per-column ray
-/// slopes they start from.
+/// One depth image's per-column state and one row's obstacle cells, a lane
+/// per pixel.
 #[derive(Clone, Debug, Default)]
 struct RowRays {
     /// `(u + 0.5 - cx) / fx` per column.
     dir_u: Vec<f32>,
-    px: Vec<f32>,
-    py: Vec<f32>,
-    pz: Vec<f32>,
-    /// Floor-plane distance from the camera.
-    dist: Vec<f32>,
-    /// Continuous grid row and column.
-    gr: Vec<f32>,
-    gc: Vec<f32>,
+    /// The farthest floor-plane point of the column so far (world x and z)
+    /// and its squared distance from the camera; -1 while it has none.
+    fan_x: Vec<f32>,
+    fan_z: Vec<f32>,
+    fan_d2: Vec<f32>,
+    /// The row's obstacle cells: continuous grid row, or -1 for none, and
+    /// column.
+    cell_r: Vec<f32>,
+    cell_c: Vec<f32>,
 }
 
 impl RowRays {
@@ -201,15 +201,158 @@ impl RowRays {
         self.dir_u.clear();
         self.dir_u
             .extend((0..w).map(|u| (u as f32 + 0.5 - k.cx) / k.fx));
-        for b in [
-            &mut self.px,
-            &mut self.py,
-            &mut self.pz,
-            &mut self.dist,
-            &mut self.gr,
-            &mut self.gc,
+        for (b, fill) in [
+            (&mut self.fan_x, 0.0),
+            (&mut self.fan_z, 0.0),
+            (&mut self.fan_d2, -1.0),
         ] {
+            b.clear();
+            b.resize(w, fill);
+        }
+        for b in [&mut self.cell_r, &mut self.cell_c] {
             b.resize(w, 0.0);
+        }
+    }
+
+    /// The farthest floor-plane point of column `u`, if it has one.
+    fn fan_end(&self, u: usize) -> Option<Vec2> {
+        (self.fan_d2[u] >= 0.0).then(|| Vec2::new(self.fan_x[u], self.fan_z[u]))
+    }
+}
+
+/// One depth image's pass over its pixels, run through `pulp` with the
+/// widest vector instructions the CPU has: each row is one branch-free loop
+/// over plain arrays, which the compiler vectorises for the instructions
+/// enabled where it is inlined, then a scalar loop sets the row's obstacle
+/// cells. The operations are those of `Intrinsics::unproject`, glam's
+/// `Mat3 * Vec3 + Vec3`, `Vec2::length` and `cell_of`, in their order and
+/// without fused multiply-adds, so every value is the one a pixel-by-pixel
+/// loop gets.
+struct DepthPass<'a> {
+    depth: &'a [f32],
+    k: &'a Intrinsics,
+    pose: &'a CameraPose,
+    floor_y: f32,
+    /// Whether a 0 (nothing within the traced depth) is free space out to
+    /// the range.
+    free_when_empty: bool,
+    config: &'a MapConfig,
+    geometry: GridGeometry,
+    rays: &'a mut RowRays,
+    occupancy: &'a mut BitGrid,
+    stats: &'a mut UpdateStats,
+}
+
+impl pulp::WithSimd for DepthPass<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let DepthPass {
+            depth,
+            k,
+            pose,
+            floor_y,
+            free_when_empty,
+            config,
+            geometry: g,
+            rays,
+            occupancy,
+            stats,
+        } = self;
+        let cam = Vec2::new(pose.position.x, pose.position.z);
+        let range = config.max_range_m;
+        let (hmin, hmax) = (config.obstacle_min_height_m, config.obstacle_max_height_m);
+        let (rx, ry, rz) = (
+            pose.rotation.x_axis,
+            pose.rotation.y_axis,
+            pose.rotation.z_axis,
+        );
+        let pos = pose.position;
+        // Exact: the map is at most 16 384 cells a side.
+        let (rows, cols) = (g.rows as f32, g.cols as f32);
+        let n = k.width;
+        let RowRays {
+            dir_u,
+            fan_x,
+            fan_z,
+            fan_d2,
+            cell_r,
+            cell_c,
+        } = rays;
+        let (dir_u, fan_x, fan_z, fan_d2) = (
+            &dir_u[..n],
+            &mut fan_x[..n],
+            &mut fan_z[..n],
+            &mut fan_d2[..n],
+        );
+        let (cell_r, cell_c) = (&mut cell_r[..n], &mut cell_c[..n]);
+        for v in 0..k.height {
+            let row = &depth[v * n..(v + 1) * n];
+            let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
+            let mut valid = 0u32;
+            for u in 0..n {
+                // Nothing within the traced depth, which reaches past the
+                // range: any depth beyond the range gives the ray's free
+                // extent (only its direction matters there).
+                let d0 = row[u];
+                let d = if d0 == 0.0 && free_when_empty {
+                    2.0 * range
+                } else {
+                    d0
+                };
+                let (x, y, z) = (dir_u[u] * d, dir_v * d, -d);
+                let wx = rx.x * x + ry.x * y + rz.x * z + pos.x;
+                let wy = rx.y * x + ry.y * y + rz.y * z + pos.y;
+                let wz = rx.z * x + ry.z * y + rz.z * z + pos.z;
+                let (fx, fz) = (wx - cam.x, wz - cam.y);
+                let r = (fx * fx + fz * fz).sqrt();
+                // A depth so large that its point overflows `f32` (`r` is
+                // then infinite or NaN) has no usable direction either.
+                // Bitwise `&`: no branch per lane.
+                let ok = d.is_finite() & (d > 0.0) & r.is_finite();
+                valid += u32::from(ok);
+                // Beyond the range the ray ends at the range, with no
+                // obstacle; `cam + (p - cam) * (range / r)`.
+                let far = r > range;
+                let s = range / r;
+                let (ex, ez) = if far {
+                    (cam.x + fx * s, cam.y + fz * s)
+                } else {
+                    (wx, wz)
+                };
+                let (ecx, ecz) = (ex - cam.x, ez - cam.y);
+                let e2 = ecx * ecx + ecz * ecz;
+                // The column keeps its farthest end: a new one unless the
+                // held one is at least as far (both are finite where `ok`).
+                let take = ok & (fan_d2[u] < e2);
+                fan_x[u] = if take { ex } else { fan_x[u] };
+                fan_z[u] = if take { ez } else { fan_z[u] };
+                fan_d2[u] = if take { e2 } else { fan_d2[u] };
+                let h = wy - floor_y;
+                // The cell is the floor of the continuous row and column,
+                // inside the map exactly when they lie in `[0, rows)` and
+                // `[0, cols)` (the sizes are integers); NaN fails the tests.
+                let (gr, gc) = ((wz - g.origin_z) / g.cell_m, (wx - g.origin_x) / g.cell_m);
+                let cell = ok
+                    & !far
+                    & (h >= hmin)
+                    & (h <= hmax)
+                    & (gr >= 0.0)
+                    & (gr < rows)
+                    & (gc >= 0.0)
+                    & (gc < cols);
+                cell_r[u] = if cell { gr } else { -1.0 };
+                cell_c[u] = gc;
+            }
+            stats.valid_pixels += valid as usize;
+            for (&r, &c) in cell_r.iter().zip(cell_c.iter()) {
+                if r >= 0.0 {
+                    // Truncation is the floor for these non-negative values.
+                    occupancy.set(r as usize, c as usize);
+                    stats.obstacle_points += 1;
+                }
+            }
         }
     }
 }
@@ -232,7 +375,6 @@ impl MapState {
             blacklist: g(),
             collision: g(),
             scratch_rows: vec![0; 4 * n.div_ceil(64)],
-            scratch_fan: Vec::new(),
             scratch_rays: RowRays::default(),
         })
     }
@@ -329,97 +471,20 @@ impl MapState {
         }
         let before = self.explored.count_ones();
         let mut stats = UpdateStats::default();
+        self.scratch_rays.prepare(k);
+        pulp::Arch::new().dispatch(DepthPass {
+            depth,
+            k,
+            pose,
+            floor_y,
+            free_when_empty: traced_m >= self.config.max_range_m,
+            config: &self.config,
+            geometry: self.geometry,
+            rays: &mut self.scratch_rays,
+            occupancy: &mut self.occupancy,
+            stats: &mut stats,
+        });
         let cam = Vec2::new(pose.position.x, pose.position.z);
-        let range = self.config.max_range_m;
-        let free_when_empty = traced_m >= range;
-        let (hmin, hmax) = (
-            self.config.obstacle_min_height_m,
-            self.config.obstacle_max_height_m,
-        );
-        self.scratch_fan.clear();
-        self.scratch_fan.resize(k.width, None);
-        let g = self.geometry;
-        let rays = &mut self.scratch_rays;
-        rays.prepare(k);
-        let (rx, ry, rz) = (
-            pose.rotation.x_axis,
-            pose.rotation.y_axis,
-            pose.rotation.z_axis,
-        );
-        let pos = pose.position;
-        for v in 0..k.height {
-            let row = &depth[v * k.width..(v + 1) * k.width];
-            // The row's points, branch-free so that it runs on vector lanes;
-            // the operations are those of `Intrinsics::unproject`, glam's
-            // `Mat3 * Vec3 + Vec3`, `Vec2::length` and `cell_of`, in their
-            // order, so every value is the one a pixel-by-pixel loop gets.
-            let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
-            let n = row.len();
-            let (dir_u, px, py, pz) = (
-                &rays.dir_u[..n],
-                &mut rays.px[..n],
-                &mut rays.py[..n],
-                &mut rays.pz[..n],
-            );
-            let (dist, gr, gc) = (&mut rays.dist[..n], &mut rays.gr[..n], &mut rays.gc[..n]);
-            for u in 0..n {
-                // Nothing within the traced depth, which reaches past the
-                // range: any depth beyond the range gives the ray's free
-                // extent (only its direction matters there).
-                let d0 = row[u];
-                let d = if d0 == 0.0 && free_when_empty {
-                    2.0 * range
-                } else {
-                    d0
-                };
-                let (x, y, z) = (dir_u[u] * d, dir_v * d, -d);
-                let wx = rx.x * x + ry.x * y + rz.x * z + pos.x;
-                let wy = rx.y * x + ry.y * y + rz.y * z + pos.y;
-                let wz = rx.z * x + ry.z * y + rz.z * z + pos.z;
-                let (fx, fz) = (wx - cam.x, wz - cam.y);
-                px[u] = wx;
-                py[u] = wy;
-                pz[u] = wz;
-                dist[u] = (fx * fx + fz * fz).sqrt();
-                gr[u] = (wz - g.origin_z) / g.cell_m;
-                gc[u] = (wx - g.origin_x) / g.cell_m;
-            }
-            for u in 0..n {
-                let d0 = row[u];
-                let d = if d0 == 0.0 && free_when_empty {
-                    2.0 * range
-                } else {
-                    d0
-                };
-                let r = dist[u];
-                // A depth so large that its point overflows `f32` (`r` is
-                // then infinite or NaN) has no usable direction either.
-                if !(d.is_finite() && d > 0.0 && r.is_finite()) {
-                    continue;
-                }
-                stats.valid_pixels += 1;
-                let p = Vec2::new(px[u], pz[u]);
-                let end = if r > range {
-                    cam + (p - cam) * (range / r)
-                } else {
-                    let h = py[u] - floor_y;
-                    if h >= hmin
-                        && h <= hmax
-                        && self
-                            .occupancy
-                            .set_checked(floor_i64(gr[u]), floor_i64(gc[u]))
-                    {
-                        stats.obstacle_points += 1;
-                    }
-                    p
-                };
-                let slot = &mut self.scratch_fan[u];
-                match slot {
-                    Some(e) if (*e - cam).length_squared() >= (end - cam).length_squared() => {}
-                    _ => *slot = Some(end),
-                }
-            }
-        }
         self.fill_fan(cam);
         stats.newly_explored = self.explored.count_ones() - before;
         self.update_frontier();
@@ -432,16 +497,16 @@ impl MapState {
         let g = self.geometry;
         let to_grid = |p: Vec2| g.to_grid(p.x, p.y);
         let c = to_grid(cam);
-        let fan = std::mem::take(&mut self.scratch_fan);
-        for w in fan.windows(2) {
-            if let [Some(a), Some(b)] = w {
-                fill_triangle(&mut self.explored, c, to_grid(*a), to_grid(*b));
+        let rays = &self.scratch_rays;
+        let n = rays.fan_d2.len();
+        for u in 1..n {
+            if let (Some(a), Some(b)) = (rays.fan_end(u - 1), rays.fan_end(u)) {
+                fill_triangle(&mut self.explored, c, to_grid(a), to_grid(b));
             }
         }
-        for e in fan.iter().flatten() {
-            draw_segment(&mut self.explored, c, to_grid(*e));
+        for e in (0..n).filter_map(|u| rays.fan_end(u)) {
+            draw_segment(&mut self.explored, c, to_grid(e));
         }
-        self.scratch_fan = fan;
     }
 
     /// Marks the agent at world `(x, z)`: its cell joins the trajectory and the

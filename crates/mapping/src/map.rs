@@ -189,10 +189,17 @@ struct RowRays {
     fan_x: Vec<f32>,
     fan_z: Vec<f32>,
     fan_d2: Vec<f32>,
+    /// The same, as the next row leaves it. Each row reads one set and
+    /// writes every lane of the other, so no store is conditional (masked
+    /// stores are slow on some CPUs).
+    next: [Vec<f32>; 3],
     /// The row's obstacle cells: continuous grid row, or -1 for none, and
     /// column.
     cell_r: Vec<f32>,
     cell_c: Vec<f32>,
+    /// One fan triangle's column range per grid row.
+    span_lo: Vec<f32>,
+    span_hi: Vec<f32>,
 }
 
 impl RowRays {
@@ -208,6 +215,9 @@ impl RowRays {
         ] {
             b.clear();
             b.resize(w, fill);
+        }
+        for b in &mut self.next {
+            b.resize(w, 0.0);
         }
         for b in [&mut self.cell_r, &mut self.cell_c] {
             b.resize(w, 0.0);
@@ -277,20 +287,22 @@ impl pulp::WithSimd for DepthPass<'_> {
             fan_x,
             fan_z,
             fan_d2,
+            next,
             cell_r,
             cell_c,
+            ..
         } = rays;
-        let (dir_u, fan_x, fan_z, fan_d2) = (
-            &dir_u[..n],
-            &mut fan_x[..n],
-            &mut fan_z[..n],
-            &mut fan_d2[..n],
-        );
+        let [next_x, next_z, next_d2] = next;
+        let dir_u = &dir_u[..n];
+        let mut held = (&mut fan_x[..n], &mut fan_z[..n], &mut fan_d2[..n]);
+        let mut out = (&mut next_x[..n], &mut next_z[..n], &mut next_d2[..n]);
         let (cell_r, cell_c) = (&mut cell_r[..n], &mut cell_c[..n]);
+        let (mut valid, mut obstacles) = (0u32, 0usize);
         for v in 0..k.height {
             let row = &depth[v * n..(v + 1) * n];
             let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
-            let mut valid = 0u32;
+            let (fan_x, fan_z, fan_d2) = (&*held.0, &*held.1, &*held.2);
+            let (new_x, new_z, new_d2) = (&mut *out.0, &mut *out.1, &mut *out.2);
             for u in 0..n {
                 // Nothing within the traced depth, which reaches past the
                 // range: any depth beyond the range gives the ray's free
@@ -326,9 +338,9 @@ impl pulp::WithSimd for DepthPass<'_> {
                 // The column keeps its farthest end: a new one unless the
                 // held one is at least as far (both are finite where `ok`).
                 let take = ok & (fan_d2[u] < e2);
-                fan_x[u] = if take { ex } else { fan_x[u] };
-                fan_z[u] = if take { ez } else { fan_z[u] };
-                fan_d2[u] = if take { e2 } else { fan_d2[u] };
+                new_x[u] = if take { ex } else { fan_x[u] };
+                new_z[u] = if take { ez } else { fan_z[u] };
+                new_d2[u] = if take { e2 } else { fan_d2[u] };
                 let h = wy - floor_y;
                 // The cell is the floor of the continuous row and column,
                 // inside the map exactly when they lie in `[0, rows)` and
@@ -345,14 +357,22 @@ impl pulp::WithSimd for DepthPass<'_> {
                 cell_r[u] = if cell { gr } else { -1.0 };
                 cell_c[u] = gc;
             }
-            stats.valid_pixels += valid as usize;
             for (&r, &c) in cell_r.iter().zip(cell_c.iter()) {
                 if r >= 0.0 {
                     // Truncation is the floor for these non-negative values.
                     occupancy.set(r as usize, c as usize);
-                    stats.obstacle_points += 1;
+                    obstacles += 1;
                 }
             }
+            std::mem::swap(&mut held, &mut out);
+        }
+        stats.valid_pixels += valid as usize;
+        stats.obstacle_points += obstacles;
+        // The last row wrote the second set.
+        if k.height % 2 == 1 {
+            std::mem::swap(fan_x, next_x);
+            std::mem::swap(fan_z, next_z);
+            std::mem::swap(fan_d2, next_d2);
         }
     }
 }
@@ -494,19 +514,17 @@ impl MapState {
     /// Explores the cells covered by the fan of triangles (camera, end of column
     /// `u`, end of column `u + 1`), plus the cells along every column's ray.
     fn fill_fan(&mut self, cam: Vec2) {
-        let g = self.geometry;
-        let to_grid = |p: Vec2| g.to_grid(p.x, p.y);
-        let c = to_grid(cam);
-        let rays = &self.scratch_rays;
-        let n = rays.fan_d2.len();
-        for u in 1..n {
-            if let (Some(a), Some(b)) = (rays.fan_end(u - 1), rays.fan_end(u)) {
-                fill_triangle(&mut self.explored, c, to_grid(a), to_grid(b));
-            }
+        let rays = &mut self.scratch_rays;
+        let rows = self.geometry.rows;
+        for b in [&mut rays.span_lo, &mut rays.span_hi] {
+            b.resize(rows, 0.0);
         }
-        for e in (0..n).filter_map(|u| rays.fan_end(u)) {
-            draw_segment(&mut self.explored, c, to_grid(e));
-        }
+        pulp::Arch::new().dispatch(FanFill {
+            geometry: self.geometry,
+            cam,
+            rays,
+            explored: &mut self.explored,
+        });
     }
 
     /// Marks the agent at world `(x, z)`: its cell joins the trajectory and the
@@ -687,32 +705,91 @@ impl Coverage {
     }
 }
 
+/// The explored fan of one depth image, run through `pulp` like
+/// [`DepthPass`]: a triangle (camera, end of column `u`, end of column
+/// `u + 1`) for each pair of columns with ends, then the cells along every
+/// column's ray.
+struct FanFill<'a> {
+    geometry: GridGeometry,
+    /// The camera, world `(x, z)`.
+    cam: Vec2,
+    rays: &'a mut RowRays,
+    explored: &'a mut BitGrid,
+}
+
+impl pulp::WithSimd for FanFill<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+        let FanFill {
+            geometry: g,
+            cam,
+            rays,
+            explored,
+        } = self;
+        let to_grid = |p: Vec2| g.to_grid(p.x, p.y);
+        let c = to_grid(cam);
+        let n = rays.fan_d2.len();
+        for u in 1..n {
+            if let (Some(a), Some(b)) = (rays.fan_end(u - 1), rays.fan_end(u)) {
+                let spans = (&mut rays.span_lo[..], &mut rays.span_hi[..]);
+                fill_triangle(explored, c, to_grid(a), to_grid(b), spans);
+            }
+        }
+        for u in 0..n {
+            if let Some(e) = rays.fan_end(u) {
+                draw_segment(explored, c, to_grid(e));
+            }
+        }
+    }
+}
+
 /// Marks the cells whose centres lie in the triangle `(a, b, c)` (continuous
-/// grid coordinates: `x` = row, `y` = column).
-fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
+/// grid coordinates: `x` = row, `y` = column): in each grid row, those from
+/// the least to the greatest column where the row's centre line crosses an
+/// edge. The crossings are found an edge at a time over all the rows, on
+/// vector lanes, into `spans` (at least the grid's rows long).
+#[inline(always)]
+fn fill_triangle(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2, spans: (&mut [f32], &mut [f32])) {
     let rmin = a.x.min(b.x).min(c.x);
     let rmax = a.x.max(b.x).max(c.x);
     let r0 = ceil_i64(rmin - 0.5).max(0);
     let r1 = floor_i64(rmax - 0.5).min(grid.rows() as i64 - 1);
-    let edges = [(a, b), (b, c), (c, a)];
-    for r in r0..=r1 {
-        let y = r as f32 + 0.5;
-        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
-        for (p, q) in edges {
-            if (p.x <= y && q.x >= y) || (q.x <= y && p.x >= y) {
-                if (q.x - p.x).abs() < 1e-12 {
-                    lo = lo.min(p.y.min(q.y));
-                    hi = hi.max(p.y.max(q.y));
-                } else {
-                    let t = (y - p.x) / (q.x - p.x);
-                    let col = p.y + t * (q.y - p.y);
-                    lo = lo.min(col);
-                    hi = hi.max(col);
-                }
-            }
+    if r1 < r0 {
+        return;
+    }
+    // Rows and their indices are below 2^24, so exact in `f32`.
+    let n = (r1 - r0 + 1) as usize;
+    let (lo, hi) = (&mut spans.0[..n], &mut spans.1[..n]);
+    lo.fill(f32::INFINITY);
+    hi.fill(f32::NEG_INFINITY);
+    for (p, q) in [(a, b), (b, c), (c, a)] {
+        let flat = (q.x - p.x).abs() < 1e-12;
+        let (flat_lo, flat_hi) = (p.y.min(q.y), p.y.max(q.y));
+        for i in 0..n {
+            let y = (r0 as i32 + i as i32) as f32 + 0.5;
+            let crosses = ((p.x <= y) & (q.x >= y)) | ((q.x <= y) & (p.x >= y));
+            let t = (y - p.x) / (q.x - p.x);
+            let col = p.y + t * (q.y - p.y);
+            let (l, h) = if flat { (flat_lo, flat_hi) } else { (col, col) };
+            // The crossings are finite, so the order of the minimums does
+            // not matter. `f32::min` rather than a select on the held
+            // value, which would compile to a masked store.
+            lo[i] = lo[i].min(if crosses { l } else { f32::INFINITY });
+            hi[i] = hi[i].max(if crosses { h } else { f32::NEG_INFINITY });
         }
-        if lo <= hi {
-            grid.set_span(r, ceil_i64(lo - 0.5), floor_i64(hi - 0.5));
+    }
+    // The cells whose centres lie in `[lo, hi]`, clipped to the grid, as
+    // `set_span` clips them; a row without crossings gets an empty range.
+    let last = (grid.cols() as f32 - 1.0).max(0.0);
+    for (l, h) in lo.iter_mut().zip(hi.iter_mut()) {
+        *l = (*l - 0.5).ceil().max(0.0);
+        *h = (*h - 0.5).floor().min(last);
+    }
+    for (i, (&l, &h)) in lo.iter().zip(hi.iter()).enumerate() {
+        if l <= h {
+            grid.set_span(r0 + i as i64, l as i64, h as i64);
         }
     }
 }
@@ -766,13 +843,21 @@ fn draw_segment(grid: &mut BitGrid, a: Vec2, b: Vec2) {
         if r == rb && c == cb {
             break;
         }
-        if t_max_r < t_max_c {
-            r = r.wrapping_add(step_r);
-            t_max_r += t_delta_r;
+        // Selects rather than a branch: the choice alternates along a
+        // diagonal and would be mispredicted.
+        let along_r = t_max_r < t_max_c;
+        r = r.wrapping_add(if along_r { step_r } else { 0 });
+        c = c.wrapping_add(if along_r { 0 } else { step_c });
+        t_max_r = if along_r {
+            t_max_r + t_delta_r
         } else {
-            c = c.wrapping_add(step_c);
-            t_max_c += t_delta_c;
-        }
+            t_max_r
+        };
+        t_max_c = if along_r {
+            t_max_c
+        } else {
+            t_max_c + t_delta_c
+        };
     }
 }
 
@@ -819,11 +904,13 @@ mod tests {
     fn triangle_fill_counts_centres() {
         let mut g = BitGrid::new(10, 10);
         // Right triangle with legs of 4 cells: centres strictly inside or on edges.
+        let (mut lo, mut hi) = ([0.0; 10], [0.0; 10]);
         fill_triangle(
             &mut g,
             Vec2::new(0.0, 0.0),
             Vec2::new(4.0, 0.0),
             Vec2::new(0.0, 4.0),
+            (&mut lo, &mut hi),
         );
         let mut want = 0;
         for r in 0..10 {
@@ -835,5 +922,74 @@ mod tests {
             }
         }
         assert_eq!(g.count_ones(), want);
+    }
+
+    /// The row-by-row formula [`fill_triangle`] computes an edge at a time:
+    /// each row's least and greatest crossing of its centre line.
+    fn fill_triangle_by_rows(grid: &mut BitGrid, a: Vec2, b: Vec2, c: Vec2) {
+        let rmin = a.x.min(b.x).min(c.x);
+        let rmax = a.x.max(b.x).max(c.x);
+        let r0 = ceil_i64(rmin - 0.5).max(0);
+        let r1 = floor_i64(rmax - 0.5).min(grid.rows() as i64 - 1);
+        for r in r0..=r1 {
+            let y = r as f32 + 0.5;
+            let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+            for (p, q) in [(a, b), (b, c), (c, a)] {
+                if (p.x <= y && q.x >= y) || (q.x <= y && p.x >= y) {
+                    if (q.x - p.x).abs() < 1e-12 {
+                        lo = lo.min(p.y.min(q.y));
+                        hi = hi.max(p.y.max(q.y));
+                    } else {
+                        let t = (y - p.x) / (q.x - p.x);
+                        let col = p.y + t * (q.y - p.y);
+                        lo = lo.min(col);
+                        hi = hi.max(col);
+                    }
+                }
+            }
+            if lo <= hi {
+                grid.set_span(r, ceil_i64(lo - 0.5), floor_i64(hi - 0.5));
+            }
+        }
+    }
+
+    use proptest::prelude::*;
+
+    proptest! {
+        /// The triangle fill marks the cells of the row-by-row formula, for
+        /// corners inside, on and outside the grid, flat edges and rows on
+        /// cell centres included.
+        #[test]
+        fn the_triangle_fill_is_the_row_by_row_formula(
+            corners in prop::collection::vec(
+                prop_oneof![
+                    3 => -20.0f32..60.0,
+                    1 => (-20i32..60).prop_map(|k| k as f32 + 0.5),
+                    1 => (-20i32..60).prop_map(|k| k as f32),
+                ],
+                6,
+            ),
+            vectorised in prop::bool::ANY,
+        ) {
+            let [a, b, c] = [0, 1, 2].map(|i| Vec2::new(corners[2 * i], corners[2 * i + 1]));
+            let (mut want, mut got) = (BitGrid::new(40, 37), BitGrid::new(40, 37));
+            fill_triangle_by_rows(&mut want, a, b, c);
+            let (mut lo, mut hi) = ([0.0; 40], [0.0; 40]);
+            if vectorised {
+                struct Fill<'a>(&'a mut BitGrid, [Vec2; 3], &'a mut [f32], &'a mut [f32]);
+                impl pulp::WithSimd for Fill<'_> {
+                    type Output = ();
+                    #[inline(always)]
+                    fn with_simd<S: pulp::Simd>(self, _: S) {
+                        let Fill(g, [a, b, c], lo, hi) = self;
+                        fill_triangle(g, a, b, c, (lo, hi));
+                    }
+                }
+                pulp::Arch::new().dispatch(Fill(&mut got, [a, b, c], &mut lo, &mut hi));
+            } else {
+                fill_triangle(&mut got, a, b, c, (&mut lo, &mut hi));
+            }
+            prop_assert_eq!(got, want);
+        }
     }
 }

@@ -45,6 +45,25 @@ pub(crate) struct Bvh {
     pub tris: Vec<Tri>,
 }
 
+impl Bvh {
+    /// Levels below the root to the deepest leaf (0 for a lone root).
+    pub fn depth(&self) -> usize {
+        let mut deepest = 0;
+        let mut stack = vec![(0usize, 0usize)];
+        while let Some((ni, d)) = stack.pop() {
+            let Some(n) = self.nodes.get(ni) else {
+                continue;
+            };
+            deepest = deepest.max(d);
+            if n.count == 0 {
+                let l = n.first as usize;
+                stack.extend([(l, d + 1), (l + 1, d + 1)]);
+            }
+        }
+        deepest
+    }
+}
+
 #[derive(Clone, Copy)]
 struct Bin {
     min: Vec3,

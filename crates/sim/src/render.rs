@@ -151,6 +151,9 @@ pub struct Raycaster {
     /// Trace with the x86-64 baseline's instructions even where wider
     /// vectors exist (for comparisons).
     baseline: bool,
+    /// Levels a tile's frustum walks down: [`CUT_DEPTH`], or fewer so as
+    /// to stay [`CUT_ABOVE_LEAVES`] above the deepest leaf.
+    cut_depth: usize,
 }
 
 /// The per-frame ray basis: direction of pixel `(u, v)` is
@@ -269,6 +272,11 @@ const TILE: usize = 8;
 /// an instrumented build), the cut held about five subtrees and a packet's
 /// box tests fell from 99 to 60.
 const CUT_DEPTH: usize = 10;
+/// The cut stays this many levels above the deepest leaf, so that on a
+/// small scene the packets are not left a cut of near-leaves to test one
+/// by one. On the 1 058-triangle house at 128 x 128 and 3.2 m, 6 and 8
+/// gave 2-4 % over a cut to 10 levels, and 11 lost 18 %.
+const CUT_ABOVE_LEAVES: usize = 6;
 
 /// Bounds on a tile's rays: per axis, the range of the inverse direction
 /// when all rays agree on its sign.
@@ -459,11 +467,14 @@ impl Raycaster {
             Colors::PerTriangle(c) => c.iter().map(|c| c.map(f32::from)).collect(),
             Colors::PerVertex(_) => vec![[0.0; 3]; corners.len()],
         };
+        let bvh = Bvh::build(&corners);
+        let cut_depth = bvh.depth().saturating_sub(CUT_ABOVE_LEAVES).min(CUT_DEPTH);
         Raycaster {
-            bvh: Bvh::build(&corners),
+            bvh,
             normals,
             flat,
             baseline: false,
+            cut_depth,
         }
     }
 
@@ -595,7 +606,7 @@ impl Raycaster {
     }
 
     /// Writes the subtrees a tile's packets start from into `cut` and
-    /// returns their number: the nodes [`CUT_DEPTH`] levels down (or leaves
+    /// returns their number: the nodes `cut_depth` levels down (or leaves
     /// above that) whose boxes the tile's frustum may enter, in the order a
     /// walk nearest first along the tile's first ray meets them. A box no
     /// ray enters holds no hit, so the packets find the hits a walk from
@@ -613,7 +624,7 @@ impl Raycaster {
             sp -= 1;
             let (ni, d) = stack[sp];
             let node = &nodes[ni as usize];
-            if node.count != 0 || d as usize >= CUT_DEPTH {
+            if node.count != 0 || d as usize >= self.cut_depth {
                 cut[len] = ni;
                 len += 1;
                 continue;
@@ -1129,16 +1140,18 @@ mod tests {
 
         /// Every pixel's depth has the bits of the closest hit among all of
         /// the scene's triangles, each tried with the packets' own test:
-        /// the cut, the frustum and the walk below it lose no hit and add
-        /// none.
+        /// the cut, at any depth, the frustum and the walk below it lose no
+        /// hit and add none.
         #[test]
         fn packets_from_the_cut_find_the_closest_of_all_hits(
             seed in 0u64..1000,
             ypr in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
             size in (1usize..90, 1usize..13),
             at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
+            cut_depth in 0usize..=CUT_DEPTH,
         ) {
-            let (scene, caster, camera, pose) = soup_view(seed, ypr, size, at);
+            let (scene, mut caster, camera, pose) = soup_view(seed, ypr, size, at);
+            caster.cut_depth = cut_depth;
             let mut frame = Frame::default();
             caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
             let (mut hits, mut wrong) = (0usize, Vec::new());

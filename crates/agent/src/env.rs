@@ -415,7 +415,17 @@ impl ExploreEnv {
         if !self.cfg.sensor.rgb_every_step {
             self.render_rgb();
         }
-        &self.rgb
+        if self.one_pass() {
+            &self.depth
+        } else {
+            &self.rgb
+        }
+    }
+
+    /// Whether one pass renders both images every step (RGB every step, and
+    /// the two cameras alike): the depth frame then holds the RGB too.
+    fn one_pass(&self) -> bool {
+        self.cfg.sensor.rgb_every_step && self.rgb_cam == self.depth_cam
     }
 
     /// Coverage so far.
@@ -464,7 +474,7 @@ impl ExploreEnv {
         let t = Instant::now();
         let pose = world.camera_pose();
         // One pass serves both images when they share the camera.
-        let shared = self.cfg.sensor.rgb_every_step && self.rgb_cam == self.depth_cam;
+        let shared = self.one_pass();
         let opts = RenderOptions {
             rgb: shared,
             parallel: false,
@@ -485,9 +495,6 @@ impl ExploreEnv {
         scene
             .caster
             .render(&scene.scene, &cam, &pose, opts, &mut self.depth);
-        if shared {
-            self.rgb.clone_from(&self.depth);
-        }
         let t1 = Instant::now();
         self.timings.depth_s += (t1 - t).as_secs_f64();
         let k: Intrinsics = self.depth_cam.intrinsics();

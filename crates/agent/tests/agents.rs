@@ -581,3 +581,57 @@ fn a_stall_snap_sends_fruitless_goals_anywhere_to_the_frontier() {
     assert_ne!(snapped[2].0, kept[2].0, "then it goes elsewhere");
     assert!(snapped[2].1 > 0.0, "and maps more: {snapped:?}");
 }
+
+/// With RGB-D every step from one camera, one pass renders both images:
+/// `rgb()` is the frame an RGB render at the camera's pose gives, and it
+/// follows the agent from step to step.
+#[test]
+fn rgb_every_step_is_the_frame_of_an_rgb_render_at_the_pose() {
+    let asset = box_house();
+    let spec = AgentSpec::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
+    )
+    .expect("urdf");
+    let cfg = EnvConfig {
+        max_steps: 10,
+        sensor: agent::SensorConfig::full_256(),
+        ..Default::default()
+    };
+    let s = cfg.sensor;
+    let mut env = ExploreEnv::new(cfg, spec).expect("env");
+    let start = AgentPose {
+        x: 2.5,
+        z: 2.0,
+        yaw: 0.5,
+    };
+    env.reset(&Episode {
+        scene: asset.clone(),
+        start,
+    })
+    .expect("reset");
+    let camera = sim::Camera {
+        width: s.rgb_width,
+        height: s.rgb_height,
+        hfov_rad: s.hfov_deg.to_radians(),
+        max_depth_m: s.max_depth_m,
+    };
+    let mut seen = Vec::new();
+    for action in [sim::Action::TurnLeft, sim::Action::MoveForward] {
+        env.step(action);
+        let pose = env.camera_pose().expect("a pose");
+        let mut want = sim::Frame::default();
+        let opts = sim::RenderOptions {
+            rgb: true,
+            parallel: false,
+        };
+        asset
+            .caster
+            .render(&asset.scene, &camera, &pose, opts, &mut want);
+        let got = env.rgb();
+        assert_eq!((got.width, got.height), (s.rgb_width, s.rgb_height));
+        assert!(got.rgb == want.rgb, "the RGB of a render at the pose");
+        assert!(got.rgb.iter().any(|&b| b != 0));
+        seen.push(got.rgb.clone());
+    }
+    assert!(seen[0] != seen[1], "the image follows the agent");
+}

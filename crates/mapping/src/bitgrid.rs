@@ -198,6 +198,16 @@ impl BitGrid {
         self.words.iter().map(|w| w.count_ones() as usize).sum()
     }
 
+    /// Number of set bits in rows `r0..=r1` (clipped to the grid).
+    pub fn count_ones_in_rows(&self, r0: usize, r1: usize) -> usize {
+        let end = (r1.saturating_add(1)).min(self.rows) * self.words_per_row;
+        let start = (r0 * self.words_per_row).min(end);
+        self.words[start..end]
+            .iter()
+            .map(|w| w.count_ones() as usize)
+            .sum()
+    }
+
     /// Number of bits set in both `self` and `other`.
     ///
     /// # Panics

@@ -173,6 +173,10 @@ pub struct MapState {
     collision: BitGrid,
     // Scratch for frontier extraction: horizontally dilated unexplored rows.
     scratch_rows: Vec<u64>,
+    // Whether the frontier layer may disagree with the others outside the
+    // rows a depth update touches (after `layer_mut`): the next update then
+    // recomputes all of it.
+    frontier_stale: bool,
     // Scratch for one depth image's pass: per column, the ray slope and the
     // farthest floor-plane point; per pixel of a row, its obstacle cell.
     scratch_rays: RowRays,
@@ -254,10 +258,11 @@ struct DepthPass<'a> {
 }
 
 impl pulp::WithSimd for DepthPass<'_> {
-    type Output = ();
+    /// The least and greatest grid row of an obstacle cell it set.
+    type Output = Option<(usize, usize)>;
 
     #[inline(always)]
-    fn with_simd<S: pulp::Simd>(self, _simd: S) {
+    fn with_simd<S: pulp::Simd>(self, _simd: S) -> Option<(usize, usize)> {
         let DepthPass {
             depth,
             k,
@@ -298,6 +303,7 @@ impl pulp::WithSimd for DepthPass<'_> {
         let mut out = (&mut next_x[..n], &mut next_z[..n], &mut next_d2[..n]);
         let (cell_r, cell_c) = (&mut cell_r[..n], &mut cell_c[..n]);
         let (mut valid, mut obstacles) = (0u32, 0usize);
+        let (mut row_lo, mut row_hi) = (usize::MAX, 0);
         for v in 0..k.height {
             let row = &depth[v * n..(v + 1) * n];
             let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
@@ -360,8 +366,11 @@ impl pulp::WithSimd for DepthPass<'_> {
             for (&r, &c) in cell_r.iter().zip(cell_c.iter()) {
                 if r >= 0.0 {
                     // Truncation is the floor for these non-negative values.
-                    occupancy.set(r as usize, c as usize);
+                    let r = r as usize;
+                    occupancy.set(r, c as usize);
                     obstacles += 1;
+                    row_lo = row_lo.min(r);
+                    row_hi = row_hi.max(r);
                 }
             }
             std::mem::swap(&mut held, &mut out);
@@ -374,6 +383,7 @@ impl pulp::WithSimd for DepthPass<'_> {
             std::mem::swap(fan_z, next_z);
             std::mem::swap(fan_d2, next_d2);
         }
+        (obstacles > 0).then_some((row_lo, row_hi))
     }
 }
 
@@ -395,6 +405,7 @@ impl MapState {
             blacklist: g(),
             collision: g(),
             scratch_rows: vec![0; 4 * n.div_ceil(64)],
+            frontier_stale: false,
             scratch_rays: RowRays::default(),
         })
     }
@@ -414,6 +425,7 @@ impl MapState {
         ] {
             l.clear_all();
         }
+        self.frontier_stale = false;
     }
 
     /// The map's parameters.
@@ -489,10 +501,9 @@ impl MapState {
                 height: k.height,
             });
         }
-        let before = self.explored.count_ones();
         let mut stats = UpdateStats::default();
         self.scratch_rays.prepare(k);
-        pulp::Arch::new().dispatch(DepthPass {
+        let obstacle_rows = pulp::Arch::new().dispatch(DepthPass {
             depth,
             k,
             pose,
@@ -505,14 +516,57 @@ impl MapState {
             stats: &mut stats,
         });
         let cam = Vec2::new(pose.position.x, pose.position.z);
-        self.fill_fan(cam);
-        stats.newly_explored = self.explored.count_ones() - before;
-        self.update_frontier();
+        // Only the frontier rows of the obstacle cells (a cell's own
+        // occupancy) and of the fan and the rows beside it (the explored
+        // cells around) can change.
+        let fan_rows = self.fan_rows(cam);
+        let dirty = match (obstacle_rows, fan_rows) {
+            (Some((a, b)), Some((c, d))) => Some((a.min(c), b.max(d))),
+            (one, other) => one.or(other),
+        };
+        if let Some((r0, r1)) = fan_rows {
+            let before = self.explored.count_ones_in_rows(r0, r1);
+            self.fill_fan(cam);
+            stats.newly_explored = self.explored.count_ones_in_rows(r0, r1) - before;
+        }
+        if self.frontier_stale {
+            self.update_frontier();
+        } else if let Some((r0, r1)) = dirty {
+            self.refresh_frontier(r0, r1);
+        }
         Ok(stats)
     }
 
     /// Explores the cells covered by the fan of triangles (camera, end of column
     /// `u`, end of column `u + 1`), plus the cells along every column's ray.
+    /// The grid rows the fan of the current column ends may mark, and one
+    /// beyond each way, clipped to the grid; `None` when no column has an
+    /// end. The fan marks cells between the camera's row and the ends'
+    /// rows only.
+    fn fan_rows(&self, cam: Vec2) -> Option<(usize, usize)> {
+        let rays = &self.scratch_rays;
+        let g = &self.geometry;
+        let row = |z: f32| (z - g.origin_z) / g.cell_m;
+        let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
+        for (&z, &d2) in rays.fan_z.iter().zip(&rays.fan_d2) {
+            if d2 >= 0.0 {
+                lo = lo.min(row(z));
+                hi = hi.max(row(z));
+            }
+        }
+        if lo > hi || g.rows == 0 {
+            return None;
+        }
+        let c = row(cam.y);
+        let last = (g.rows - 1) as f32;
+        let (lo, hi) = (lo.min(c).floor() - 1.0, hi.max(c).floor() + 1.0);
+        // NaN and rows wholly off the grid mark nothing.
+        if !(lo <= last && hi >= 0.0) {
+            return None;
+        }
+        Some((lo.max(0.0) as usize, hi.min(last) as usize))
+    }
+
     fn fill_fan(&mut self, cam: Vec2) {
         let rays = &mut self.scratch_rays;
         let rows = self.geometry.rows;
@@ -564,6 +618,14 @@ impl MapState {
     /// blocked, not blacklisted, and 8-adjacent to an unexplored cell. Cells
     /// outside the map count as explored (the map edge is no frontier).
     pub fn update_frontier(&mut self) {
+        if self.geometry.rows > 0 {
+            self.refresh_frontier(0, self.geometry.rows - 1);
+        }
+        self.frontier_stale = false;
+    }
+
+    /// [`MapState::update_frontier`] for rows `r0..=r1` only.
+    fn refresh_frontier(&mut self, r0: usize, r1: usize) {
         let n = self.geometry.rows;
         let wpr = self.explored.words_per_row();
         // scratch: three dilated-unexplored rows (a ring indexed by row % 3),
@@ -580,10 +642,11 @@ impl MapState {
             let s = r % 3;
             dilate_row3(inv, &mut ring[s * wpr..(s + 1) * wpr]);
         };
-        if n > 0 {
-            dilate_into(0, ring);
+        if r0 > 0 {
+            dilate_into(r0 - 1, ring);
         }
-        for r in 0..n {
+        dilate_into(r0, ring);
+        for r in r0..=r1.min(n - 1) {
             if r + 1 < n {
                 dilate_into(r + 1, ring);
             }
@@ -643,6 +706,7 @@ impl MapState {
     /// Test and tooling access to the raw layers, mutable.
     #[doc(hidden)]
     pub fn layer_mut(&mut self, layer: Layer) -> &mut BitGrid {
+        self.frontier_stale = true;
         match layer {
             Layer::Occupancy => &mut self.occupancy,
             Layer::Explored => &mut self.explored,

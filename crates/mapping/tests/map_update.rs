@@ -517,3 +517,47 @@ fn a_depth_whose_point_overflows_f32_is_no_return() {
     assert_eq!(stats.valid_pixels, 11);
     assert!(stats.newly_explored > 0);
 }
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(48))]
+
+    /// A depth update recomputes only the frontier rows it can change, and
+    /// counts the new cells in those rows only: after a run of updates from
+    /// anywhere (the camera off the map included), the frontier is the one a
+    /// full recomputation gives, and the counts add up to the explored cells.
+    #[test]
+    fn the_frontier_after_updates_is_the_full_recomputation(
+        steps in prop::collection::vec(
+            (-9.0f32..9.0, -9.0f32..9.0, -3.2f32..3.2, -0.4f32..0.4, 0.5f32..8.0, 0u32..4),
+            1..6,
+        ),
+        (w, h) in (1usize..40, 1usize..30),
+    ) {
+        let k = Intrinsics::from_hfov(w, h, HFOV);
+        let config = MapConfig { size: 256, max_size: 256, ..MapConfig::default() };
+        let mut map = MapState::new(config, 0.3, -0.2).expect("config");
+        let mut counted = 0;
+        for (x, z, yaw, pitch, d, kind) in steps {
+            let pose = CameraPose {
+                rotation: glam::Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, 0.0),
+                position: Vec3::new(x, 1.0, z),
+            };
+            // A wall at `d`, empty rays (free to the range when traced), or
+            // a mix with rays that return nothing.
+            let depth: Vec<f32> = (0..w * h)
+                .map(|i| match kind {
+                    0 => d,
+                    1 => 0.0,
+                    _ => if i % 3 == 0 { f32::NAN } else { d * (1.0 + (i % 7) as f32 * 0.1) },
+                })
+                .collect();
+            let traced = if kind == 1 { config.max_range_m } else { 0.0 };
+            let s = map.integrate_depth_traced(&depth, &k, &pose, 0.0, traced).expect("update");
+            counted += s.newly_explored;
+            let mut full = map.clone();
+            full.update_frontier();
+            prop_assert_eq!(map.layer(Layer::Frontier), full.layer(Layer::Frontier));
+        }
+        prop_assert_eq!(counted, map.layer(Layer::Explored).count_ones());
+    }
+}

@@ -35,7 +35,7 @@ fn check_against_scikit(case: &str, order: u32) {
     assert_eq!(reference.shape, vec![g.rows, g.cols]);
     let mut max_diff: f64 = 0.0;
     let mut reachable = 0;
-    for (i, (&ours, &theirs)) in field.data.iter().zip(&reference.data).enumerate() {
+    for (i, (&ours, &theirs)) in field.data().iter().zip(&reference.data).enumerate() {
         let (r, c) = (i / g.cols, i % g.cols);
         assert_eq!(ours.is_finite(), !theirs.is_nan(), "{case} order {order}: reachability differs at ({r}, {c}): ours {ours}, scikit-fmm {theirs}");
         if theirs.is_nan() {
@@ -93,10 +93,10 @@ fn euclidean_error(data: &[f64], cols: usize) -> (f64, f64) {
 fn obstacle_free_error_no_worse_than_scikit_fmm() {
     for order in [1, 2] {
         let (g, field) = solve("grid_empty_512", order);
-        assert!(field.data.iter().all(|v| v.is_finite()));
+        assert!(field.data().iter().all(|v| v.is_finite()));
         let reference = npy::read(&fixture(&format!("fmm_grid_empty_512_order{order}.npy")))
             .expect("reference");
-        let (our_mean, our_max) = euclidean_error(&field.data, g.cols);
+        let (our_mean, our_max) = euclidean_error(field.data(), g.cols);
         let (ref_mean, ref_max) = euclidean_error(&reference.data, g.cols);
         assert!(
             our_mean <= ref_mean * (1.0 + 1e-9) + 1e-12,

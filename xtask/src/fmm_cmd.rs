@@ -119,7 +119,7 @@ pub fn run(args: &FmmArgs) -> Result<()> {
     }
     if let Some(out) = &args.out {
         let data: Vec<f64> = field
-            .data
+            .data()
             .iter()
             .map(|&v| if v.is_finite() { v } else { f64::NAN })
             .collect();

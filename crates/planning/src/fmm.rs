@@ -262,17 +262,12 @@ impl Fmm {
                 (Order::First, true) => self.march::<false, true>(target, limit, opts.stop),
                 (Order::Second, true) => self.march::<true, true>(target, limit, opts.stop),
             };
-        // Copy the solved window out (one pass when it is the whole grid;
-        // unsolved cells already hold infinity).
-        let whole = win == Window::full(mask.rows, mask.cols);
-        if !(whole && out.rows == mask.rows && out.cols == mask.cols) {
-            out.reset(mask.rows, mask.cols);
-        }
+        // Copy the solved window out (unsolved cells already hold
+        // infinity); outside it, only the last solve's window needs clearing.
+        out.prepare_window(mask.rows, mask.cols, win);
         for r in 0..win.rows {
             let src = (r + PAD) * pc + PAD;
-            let dst = (win.row0 + r) * mask.cols + win.col0;
-            let vals = &self.frozen[src..src + win.cols];
-            out.data[dst..dst + win.cols].copy_from_slice(vals);
+            out.write_window_row(win, r, &self.frozen[src..src + win.cols]);
         }
         Ok(SolveStats {
             frozen,

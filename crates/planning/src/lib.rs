@@ -130,14 +130,22 @@ impl Window {
 /// A solved field, row-major: distance (or travel time) per cell,
 /// `f64::INFINITY` where the cell is blocked, outside the solved window, or
 /// unreachable. Owned by the caller and reused across solves.
-#[derive(Clone, Debug, Default, PartialEq)]
+///
+/// Invariant: every cell outside the window `finite_in` is infinity (every
+/// cell, when it is `None`), so a windowed solve clears that window and
+/// writes its own instead of clearing the whole grid.
+#[derive(Clone, Debug, Default)]
 pub struct DistanceField {
-    /// Rows.
-    pub rows: usize,
-    /// Columns.
-    pub cols: usize,
-    /// Values, `rows * cols`.
-    pub data: Vec<f64>,
+    rows: usize,
+    cols: usize,
+    data: Vec<f64>,
+    finite_in: Option<Window>,
+}
+
+impl PartialEq for DistanceField {
+    fn eq(&self, other: &Self) -> bool {
+        (self.rows, self.cols) == (other.rows, other.cols) && self.data == other.data
+    }
 }
 
 impl DistanceField {
@@ -146,12 +154,56 @@ impl DistanceField {
         Self::default()
     }
 
+    /// Rows.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// Columns.
+    pub fn cols(&self) -> usize {
+        self.cols
+    }
+
+    /// Values, row-major, `rows * cols`.
+    pub fn data(&self) -> &[f64] {
+        &self.data
+    }
+
+    /// The values, row-major, taken out.
+    pub fn into_data(self) -> Vec<f64> {
+        self.data
+    }
+
     /// Resizes to `rows x cols` and sets every cell unreachable.
     pub fn reset(&mut self, rows: usize, cols: usize) {
         self.rows = rows;
         self.cols = cols;
         self.data.clear();
         self.data.resize(rows * cols, f64::INFINITY);
+        self.finite_in = None;
+    }
+
+    /// Makes `rows x cols` cells ready for a solve that writes `win`
+    /// (inside the grid): every cell outside it is infinity afterwards.
+    /// Only the last solve's window is cleared when the shape is the same.
+    pub(crate) fn prepare_window(&mut self, rows: usize, cols: usize, win: Window) {
+        if (self.rows, self.cols) != (rows, cols) || self.data.len() != rows * cols {
+            self.reset(rows, cols);
+        } else if let Some(last) = self.finite_in.take() {
+            if last != win {
+                for r in last.row0..last.row0 + last.rows {
+                    let at = r * cols + last.col0;
+                    self.data[at..at + last.cols].fill(f64::INFINITY);
+                }
+            }
+        }
+    }
+
+    /// Writes row `r` of the solved window `win` (`vals`, `win.cols` long).
+    pub(crate) fn write_window_row(&mut self, win: Window, r: usize, vals: &[f64]) {
+        let at = (win.row0 + r) * self.cols + win.col0;
+        self.data[at..at + win.cols].copy_from_slice(vals);
+        self.finite_in = Some(win);
     }
 
     /// The value at `(r, c)`; `None` outside the grid or where unreachable.

@@ -112,7 +112,7 @@ fn dx_scales_distances() {
             ..Default::default()
         },
     );
-    for (x, y) in a.data.iter().zip(&b.data) {
+    for (x, y) in a.data().iter().zip(b.data()) {
         assert!((x * 0.05 - y).abs() < 1e-9);
     }
 }
@@ -197,6 +197,47 @@ fn window_matches_full_solve_inside_when_walls_enclose_it() {
     );
 }
 
+/// A field reused across solves of different windows, full solves and
+/// reshapes among them, holds what a fresh field gets from each solve:
+/// nothing of an earlier window survives outside the current one.
+#[test]
+fn a_reused_field_holds_only_the_last_solve() {
+    let (rows, cols) = (70, 90);
+    let mut free = open_grid(rows, cols);
+    square_wall(&mut free, cols, 20, 45);
+    let mask = Mask::new(rows, cols, &free).expect("shape");
+    let small = open_grid(30, 40);
+    let small_mask = Mask::new(30, 40, &small).expect("shape");
+    let mut fmm = Fmm::new();
+    let mut reused = DistanceField::new();
+    let windows = [
+        Some(Window::around(&[(5, 5), (15, 30)], 4, rows, cols).expect("window")),
+        Some(Window::around(&[(50, 60), (65, 85)], 3, rows, cols).expect("window")),
+        Some(Window::around(&[(50, 60), (65, 85)], 3, rows, cols).expect("window")),
+        None,
+        Some(Window::around(&[(10, 70), (30, 88)], 2, rows, cols).expect("window")),
+        Some(Window::around(&[(3, 3), (9, 9)], 1, 30, 40).expect("window")),
+        Some(Window::around(&[(12, 50), (14, 52)], 6, rows, cols).expect("window")),
+    ];
+    for (k, window) in windows.into_iter().enumerate() {
+        let (m, goal) = if k == 5 {
+            (&small_mask, (5, 5))
+        } else {
+            let w = window.unwrap_or(Window::full(rows, cols));
+            (&mask, (w.row0 + 1, w.col0 + 1))
+        };
+        let opts = SolveOptions {
+            window,
+            ..Default::default()
+        };
+        let mut fresh = DistanceField::new();
+        fmm.distance(m, &[goal], &opts, &mut fresh).expect("solve");
+        fmm.distance(m, &[goal], &opts, &mut reused).expect("solve");
+        assert!(fresh.data().iter().any(|v| v.is_finite()), "solve {k}");
+        assert_eq!(reused, fresh, "solve {k}");
+    }
+}
+
 #[test]
 fn early_stops_keep_solved_values_exact() {
     let (rows, cols) = (80, 80);
@@ -262,7 +303,7 @@ fn uniform_speed_travel_time_is_distance_over_speed() {
             &mut t,
         )
         .expect("solve");
-    for (a, b) in d.data.iter().zip(&t.data) {
+    for (a, b) in d.data().iter().zip(t.data()) {
         assert!((a / 2.0 - b).abs() < 1e-9, "{a} {b}");
     }
 }

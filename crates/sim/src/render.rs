@@ -290,29 +290,41 @@ struct Frustum {
 }
 
 impl Frustum {
-    /// Inlined into the vector-dispatched band: the bounds are taken lane
-    /// by lane over the packets, then over the lanes. The inverses are
-    /// never NaN, so this is the plain minimum and maximum.
+    /// The frustum of the rays of pixels `u0..=u1` x `v0..=v1`, the pixels a
+    /// tile's lanes trace (those outside the image repeat the nearest).
+    /// Each component of a computed direction `(base + a right) + b down`
+    /// is monotone in `a` and in `b` (rounding is monotone), and `a` and
+    /// `b` are monotone in the pixel, so the tile's components lie between
+    /// those of its four corner rays. Where those are all of one sign, and
+    /// not zero, `safe_inv` is monotone over them: the least and greatest
+    /// inverse are then the corners', bit for bit. Otherwise the axis is
+    /// left unbounded.
     #[inline(always)]
-    fn new(ps: &[Packet], t_max: f32) -> Frustum {
-        let mut lanes_lo = [[f32::INFINITY; LANES]; 3];
-        let mut lanes_hi = [[f32::NEG_INFINITY; LANES]; 3];
-        for p in ps {
-            for (a, inv) in [&p.ix, &p.iy, &p.iz].into_iter().enumerate() {
-                for i in 0..LANES {
-                    lanes_lo[a][i] = min(lanes_lo[a][i], inv[i]);
-                    lanes_hi[a][i] = max(lanes_hi[a][i], inv[i]);
-                }
-            }
+    fn of_tile(
+        basis: &RayBasis,
+        t_max: f32,
+        (u0, u1): (usize, usize),
+        (v0, v1): (usize, usize),
+    ) -> Frustum {
+        let corners =
+            [(u0, v0), (u1, v0), (u0, v1), (u1, v1)].map(|(u, v)| basis.dir(u, v).to_array());
+        let (mut lo, mut hi, mut bounded) = ([0.0; 3], [0.0; 3], [false; 3]);
+        for a in 0..3 {
+            let d = corners.map(|c| c[a]);
+            let (dlo, dhi) = (
+                d.into_iter().fold(f32::INFINITY, min),
+                d.into_iter().fold(f32::NEG_INFINITY, max),
+            );
+            bounded[a] = dlo > 0.0 || dhi < 0.0;
+            let inv = d.map(safe_inv);
+            lo[a] = inv.into_iter().fold(f32::INFINITY, min);
+            hi[a] = inv.into_iter().fold(f32::NEG_INFINITY, max);
         }
-        let lo = lanes_lo.map(|l| l.into_iter().fold(f32::INFINITY, min));
-        let hi = lanes_hi.map(|h| h.into_iter().fold(f32::NEG_INFINITY, max));
-        let bounded = [0, 1, 2].map(|a| (lo[a] > 0.0) == (hi[a] > 0.0) && lo[a] != 0.0);
         Frustum {
             lo,
             hi,
             bounded,
-            first: [ps[0].dx[0], ps[0].dy[0], ps[0].dz[0]],
+            first: corners[0],
             t_max,
         }
     }
@@ -370,6 +382,13 @@ fn fill_tile(
         }
     }
     np
+}
+
+/// The last image column the lanes of a tile of `np` packets from column
+/// `t0` trace (they repeat it past the image's edge).
+#[inline(always)]
+fn tile_end(t0: usize, np: usize, w: usize) -> usize {
+    (t0 + np * TW - 1).min(w - 1)
 }
 
 /// The scene's colours per vertex, when it is coloured so.
@@ -580,7 +599,12 @@ impl Raycaster {
         let mut cut = [0u32; 1 << CUT_DEPTH];
         for t0 in (0..w).step_by(TW * TILE) {
             let np = fill_tile(basis, max_depth, v0, rows, w, t0, &mut ps);
-            let f = Frustum::new(&ps[..np], max_depth);
+            let f = Frustum::of_tile(
+                basis,
+                max_depth,
+                (t0, tile_end(t0, np, w)),
+                (v0, v0 + rows - 1),
+            );
             let roots = self.tile_cut(basis.origin, &f, &mut cut);
             for (j, p) in ps[..np].iter_mut().enumerate() {
                 for &root in &cut[..roots] {
@@ -1083,11 +1107,12 @@ mod tests {
     }
 
     /// Calls `f` with each tile of the image, set up as the renderer sets
-    /// it up: its first row, its rows, its first column and its packets.
+    /// it up: its first row, its rows, its first column, its packets and
+    /// its frustum.
     fn tiles(
         camera: &Camera,
         pose: &CameraPose,
-        mut f: impl FnMut(usize, usize, usize, &mut [Packet]),
+        mut f: impl FnMut(usize, usize, usize, &mut [Packet], &Frustum),
     ) {
         let basis = RayBasis::new(camera, pose);
         let mut ps = [Packet::BLANK; TILE];
@@ -1103,7 +1128,10 @@ mod tests {
                     t0,
                     &mut ps,
                 );
-                f(v0, rows, t0, &mut ps[..np]);
+                let end = tile_end(t0, np, camera.width);
+                let frustum =
+                    Frustum::of_tile(&basis, camera.max_depth_m, (t0, end), (v0, v0 + rows - 1));
+                f(v0, rows, t0, &mut ps[..np], &frustum);
             }
         }
     }
@@ -1111,9 +1139,11 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(12))]
 
-        /// A tile's frustum may enter every box that some lane of its
-        /// packets enters, for every node of the tree: the cut drops no
-        /// subtree that holds a hit.
+        /// A tile's frustum, from its four corner rays, has the bounds of
+        /// all of its lanes' inverse directions, bit for bit, on each axis
+        /// it bounds, and may enter
+        /// every box that some lane of its packets enters, for every node
+        /// of the tree: the cut drops no subtree that holds a hit.
         #[test]
         fn the_tile_frustum_misses_no_box_a_lane_enters(
             seed in 0u64..1000,
@@ -1122,9 +1152,24 @@ mod tests {
             at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
         ) {
             let (_, caster, camera, pose) = soup_view(seed, ypr, size, at);
-            let (mut entered, mut missed) = (0usize, Vec::new());
-            tiles(&camera, &pose, |v0, _, t0, ps| {
-                let f = Frustum::new(ps, camera.max_depth_m);
+            let (mut entered, mut missed, mut bounds) = (0usize, Vec::new(), Vec::new());
+            tiles(&camera, &pose, |v0, _, t0, ps, f| {
+                // The bounds are those of every lane's inverse, bit for bit.
+                let scan = |k: usize| {
+                    let all = ps.iter().flat_map(|p| [&p.ix, &p.iy, &p.iz][k].iter().copied());
+                    let (lo, hi) = all.fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), x| {
+                        (l.min(x), h.max(x))
+                    });
+                    (lo.to_bits(), hi.to_bits())
+                };
+                for k in 0..3 {
+                    if f.bounded[k] && (f.lo[k].to_bits(), f.hi[k].to_bits()) != scan(k) {
+                        bounds.push((k, t0, v0));
+                    }
+                }
+                if f.first != [ps[0].dx[0], ps[0].dy[0], ps[0].dz[0]] {
+                    bounds.push((3, t0, v0));
+                }
                 for (ni, n) in caster.bvh.nodes.iter().enumerate() {
                     if ps.iter().any(|p| caster.packet_hits_box(pose.position, p, ni)) {
                         entered += 1;
@@ -1135,6 +1180,7 @@ mod tests {
                 }
             });
             prop_assert!(entered > 0);
+            prop_assert!(bounds.is_empty(), "(axis or 3 for the first ray, tile column, row): {:?}", bounds);
             prop_assert!(missed.is_empty(), "(node, tile column, row): {:?}", missed);
         }
 
@@ -1155,7 +1201,7 @@ mod tests {
             let mut frame = Frame::default();
             caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
             let (mut hits, mut wrong) = (0usize, Vec::new());
-            tiles(&camera, &pose, |v0, rows, t0, ps| {
+            tiles(&camera, &pose, |v0, rows, t0, ps, _| {
                 for (j, p) in ps.iter_mut().enumerate() {
                     for k in 0..caster.bvh.tris.len() {
                         caster.packet_hits_tri(pose.position, p, k);

@@ -324,9 +324,14 @@ impl FrontierChooser {
     fn grow(&mut self, map: &MapState, agent: (usize, usize), cfg: &ChooserConfig) {
         let g = *map.geometry();
         let (rows, cols) = (g.rows, g.cols);
+        // `MapState::is_blocked`, a row of words at a time.
         self.blocked.clear();
-        self.blocked
-            .extend((0..rows * cols).map(|i| map.is_blocked(i / cols, i % cols)));
+        let (seen, hit) = (map.layer(Layer::Occupancy), map.collision());
+        for r in 0..rows {
+            let (seen, hit) = (seen.row_words(r), hit.row_words(r));
+            self.blocked
+                .extend((0..cols).map(|c| (seen[c / 64] | hit[c / 64]) >> (c % 64) & 1 != 0));
+        }
         self.traversable.resize(rows * cols, false);
         dilate_disk(
             &self.blocked,
@@ -420,6 +425,40 @@ mod tests {
                 map.layer_mut(Layer::Occupancy).set(r, c);
             }
         }
+    }
+
+    /// The chooser's obstacles are `MapState::is_blocked`, cell by cell,
+    /// on a map whose width is not a multiple of 64 (the rows' last words
+    /// partly padding).
+    #[test]
+    fn the_grown_obstacles_start_from_the_blocked_cells() {
+        let cfg = mapping::MapConfig {
+            size: 100,
+            max_size: 100,
+            ..mapping::MapConfig::default()
+        };
+        let mut map = MapState::new(cfg, 0.0, 0.0).expect("map");
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut cells = Vec::new();
+        for _ in 0..900 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let (r, c) = ((x % 100) as usize, ((x >> 20) % 100) as usize);
+            if x >> 40 & 1 == 0 {
+                map.layer_mut(Layer::Occupancy).set(r, c);
+            } else {
+                cells.push((r as i64, c as i64));
+            }
+        }
+        map.mark_collision(cells);
+        let mut chooser = FrontierChooser::default();
+        chooser.grow(&map, (50, 50), &cfg_r1());
+        let want: Vec<bool> = (0..100 * 100)
+            .map(|i| map.is_blocked(i / 100, i % 100))
+            .collect();
+        assert!(want.iter().any(|&b| b) && map.collision().count_ones() > 0);
+        assert_eq!(chooser.blocked, want);
     }
 
     #[test]

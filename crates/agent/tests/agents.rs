@@ -316,13 +316,18 @@ fn box_house() -> Arc<SceneAsset> {
     Arc::new(SceneAsset::new(scene, &Footprint::default(), 0.05).expect("asset"))
 }
 
+/// The bundled agent's body and camera.
+fn bundled_spec() -> AgentSpec {
+    AgentSpec::from_file(
+        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
+    )
+    .expect("urdf")
+}
+
 #[test]
 fn frontier_agent_finishes_a_small_simulated_house() {
     let asset = box_house();
-    let spec = AgentSpec::from_file(
-        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
-    )
-    .expect("urdf");
+    let spec = bundled_spec();
     let mut env = ExploreEnv::new(cfg(1000), spec).expect("env");
     let start = AgentPose {
         x: 2.5,
@@ -588,10 +593,7 @@ fn a_stall_snap_sends_fruitless_goals_anywhere_to_the_frontier() {
 #[test]
 fn rgb_every_step_is_the_frame_of_an_rgb_render_at_the_pose() {
     let asset = box_house();
-    let spec = AgentSpec::from_file(
-        &Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
-    )
-    .expect("urdf");
+    let spec = bundled_spec();
     let cfg = EnvConfig {
         max_steps: 10,
         sensor: agent::SensorConfig::full_256(),

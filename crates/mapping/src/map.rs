@@ -537,8 +537,6 @@ impl MapState {
         Ok(stats)
     }
 
-    /// Explores the cells covered by the fan of triangles (camera, end of column
-    /// `u`, end of column `u + 1`), plus the cells along every column's ray.
     /// The grid rows the fan of the current column ends may mark, and one
     /// beyond each way, clipped to the grid; `None` when no column has an
     /// end. The fan marks cells between the camera's row and the ends'
@@ -550,8 +548,9 @@ impl MapState {
         let (mut lo, mut hi) = (f32::INFINITY, f32::NEG_INFINITY);
         for (&z, &d2) in rays.fan_z.iter().zip(&rays.fan_d2) {
             if d2 >= 0.0 {
-                lo = lo.min(row(z));
-                hi = hi.max(row(z));
+                let r = row(z);
+                lo = lo.min(r);
+                hi = hi.max(r);
             }
         }
         if lo > hi || g.rows == 0 {
@@ -567,6 +566,8 @@ impl MapState {
         Some((lo.max(0.0) as usize, hi.min(last) as usize))
     }
 
+    /// Explores the cells covered by the fan of triangles (camera, end of column
+    /// `u`, end of column `u + 1`), plus the cells along every column's ray.
     fn fill_fan(&mut self, cam: Vec2) {
         let rays = &mut self.scratch_rays;
         let rows = self.geometry.rows;

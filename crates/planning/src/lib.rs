@@ -183,27 +183,26 @@ impl DistanceField {
         self.finite_in = None;
     }
 
-    /// Makes `rows x cols` cells ready for a solve that writes `win`
-    /// (inside the grid): every cell outside it is infinity afterwards.
-    /// Only the last solve's window is cleared when the shape is the same.
+    /// Makes `rows x cols` cells ready for a solve that then writes every
+    /// row of `win` (inside the grid) with [`DistanceField::write_window_row`]:
+    /// every cell outside it is infinity. Only the last solve's window is
+    /// cleared when the shape is the same.
     pub(crate) fn prepare_window(&mut self, rows: usize, cols: usize, win: Window) {
         if (self.rows, self.cols) != (rows, cols) || self.data.len() != rows * cols {
             self.reset(rows, cols);
-        } else if let Some(last) = self.finite_in.take() {
-            if last != win {
-                for r in last.row0..last.row0 + last.rows {
-                    let at = r * cols + last.col0;
-                    self.data[at..at + last.cols].fill(f64::INFINITY);
-                }
+        } else if let Some(last) = self.finite_in.filter(|&last| last != win) {
+            for r in last.row0..last.row0 + last.rows {
+                let at = r * cols + last.col0;
+                self.data[at..at + last.cols].fill(f64::INFINITY);
             }
         }
+        self.finite_in = Some(win);
     }
 
     /// Writes row `r` of the solved window `win` (`vals`, `win.cols` long).
     pub(crate) fn write_window_row(&mut self, win: Window, r: usize, vals: &[f64]) {
         let at = (win.row0 + r) * self.cols + win.col0;
         self.data[at..at + win.cols].copy_from_slice(vals);
-        self.finite_in = Some(win);
     }
 
     /// The value at `(r, c)`; `None` outside the grid or where unreachable.

@@ -230,8 +230,8 @@ impl MacroRunner {
                     let cmd = match cached {
                         Some(cmd) => cmd,
                         None => {
-                            let plan = match self.planner.plan_with(
-                                |r, c| map.is_blocked(r, c),
+                            let plan = match self.planner.plan_rows(
+                                |r, c0, out: &mut [bool]| map.blocked_row(r, c0, out),
                                 g.rows,
                                 g.cols,
                                 agent,

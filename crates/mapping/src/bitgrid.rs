@@ -111,6 +111,28 @@ impl BitGrid {
         (self.words[r * self.words_per_row + c / 64] >> (c % 64)) & 1 == 1
     }
 
+    /// The 64 bits of row `r` from column `c` on: bit `k` holds column
+    /// `c + k`, and columns past the row's end read as zero.
+    ///
+    /// # Panics
+    /// If `r` is not a row or `c` is past the row's end.
+    #[inline]
+    pub fn bits_from(&self, r: usize, c: usize) -> u64 {
+        assert!(
+            r < self.rows && c < self.cols,
+            "bits_from({r}, {c}) on {}x{}",
+            self.rows,
+            self.cols
+        );
+        let row = self.row_words(r);
+        let (w, s) = (c / 64, c % 64);
+        let lo = row[w] >> s;
+        match row.get(w + 1) {
+            Some(&hi) if s > 0 => lo | (hi << (64 - s)),
+            _ => lo,
+        }
+    }
+
     /// The bit at signed `(r, c)`; `None` outside the grid.
     #[inline]
     pub fn get_checked(&self, r: i64, c: i64) -> Option<bool> {

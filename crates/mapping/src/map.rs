@@ -155,6 +155,21 @@ pub struct UpdateStats {
     pub newly_explored: usize,
 }
 
+/// Each byte's eight bits as cells, lowest bit first.
+const BYTE_CELLS: [[bool; 8]; 256] = {
+    let mut t = [[false; 8]; 256];
+    let mut b = 0;
+    while b < 256 {
+        let mut j = 0;
+        while j < 8 {
+            t[b][j] = (b >> j) & 1 == 1;
+            j += 1;
+        }
+        b += 1;
+    }
+    t
+};
+
 /// The exploration map of one episode.
 ///
 /// Invariants: every layer has the shape of `geometry`; `frontier` is only
@@ -459,6 +474,28 @@ impl MapState {
     #[inline]
     pub fn is_blocked(&self, r: usize, c: usize) -> bool {
         self.occupancy.get(r, c) || self.collision.get(r, c)
+    }
+
+    /// The planning obstacles of a run of row `r`'s cells:
+    /// `out[k] = self.is_blocked(r, c0 + k)`, read 64 cells at a time.
+    ///
+    /// # Panics
+    /// If the run leaves the grid.
+    pub fn blocked_row(&self, r: usize, c0: usize, out: &mut [bool]) {
+        assert!(
+            c0 + out.len() <= self.geometry.cols,
+            "blocked_row: columns {c0}..{} past {}",
+            c0 + out.len(),
+            self.geometry.cols
+        );
+        for (k, chunk) in out.chunks_mut(64).enumerate() {
+            let c = c0 + 64 * k;
+            let bits = self.occupancy.bits_from(r, c) | self.collision.bits_from(r, c);
+            for (j, eight) in chunk.chunks_mut(8).enumerate() {
+                let byte = (bits >> (8 * j)) as u8;
+                eight.copy_from_slice(&BYTE_CELLS[usize::from(byte)][..eight.len()]);
+            }
+        }
     }
 
     /// Integrates one depth image (planar depth, metres, row-major, 0 or

@@ -348,6 +348,25 @@ fn grid_strategy(n: usize, p: f64) -> impl Strategy<Value = Vec<bool>> {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
 
+    /// A row's obstacles read 64 cells at a time are the cell-by-cell ones,
+    /// for runs starting anywhere (a 150-cell row spans three words).
+    #[test]
+    fn blocked_row_is_is_blocked_cell_by_cell(
+        occupied in grid_strategy(150, 0.2), collided in grid_strategy(150, 0.1),
+        r in 0usize..150, c0 in 0usize..150, len in 0usize..150,
+    ) {
+        let mut map = MapState::new(MapConfig { size: 150, ..Default::default() }, 0.0, 0.0).expect("config");
+        *map.layer_mut(Layer::Occupancy) = BitGrid::from_bools(150, 150, &occupied);
+        map.mark_collision(
+            (0..150 * 150).filter(|&i| collided[i]).map(|i| ((i / 150) as i64, (i % 150) as i64)),
+        );
+        let len = len.min(150 - c0);
+        let mut out = vec![false; len];
+        map.blocked_row(r, c0, &mut out);
+        let want: Vec<bool> = (c0..c0 + len).map(|c| map.is_blocked(r, c)).collect();
+        prop_assert_eq!(out, want);
+    }
+
     /// Frontier cells are always explored, free and next to unknown, and
     /// every such cell is a frontier (70 x 70 crosses a word boundary).
     #[test]

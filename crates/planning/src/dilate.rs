@@ -3,9 +3,8 @@
 /// Reusable buffers of [`dilate_disk`].
 #[derive(Default, Debug)]
 pub struct DilateScratch {
-    /// Per cell: horizontal distance to the nearest blocked cell of its row
-    /// (saturating), in cells.
-    run: Vec<u16>,
+    /// The blocked cells grown along their rows by the current half-width.
+    wide: Vec<bool>,
 }
 
 /// Grows the blocked cells by a disk of `radius` cells: `out[i]` becomes true
@@ -13,8 +12,15 @@ pub struct DilateScratch {
 /// to cell centre) of cell `i`. Unknown cells should be passed as not blocked
 /// (optimistic planning). `blocked` and `out` are row-major `rows x cols`.
 ///
-/// Cost: `O(rows * cols * (2 * radius + 1))`, no allocation once `scratch`
-/// has grown.
+/// The disk is a stack of row segments: the row `dr` away from the centre
+/// spans `floor(sqrt(radius^2 - dr^2))` cells to each side. The blocked
+/// cells are grown along their rows one cell at a time, and each time the
+/// width reaches a row offset's half-width, the grown rows are ORed into the
+/// output shifted by that offset up and down. Every pass is a run of whole
+/// slices ORed together, with no branch per cell.
+///
+/// Cost: `O(rows * cols * (2 * radius + 1))` byte operations, no allocation
+/// once `scratch` has grown.
 ///
 /// # Panics
 /// If the slices do not have `rows * cols` entries.
@@ -39,52 +45,43 @@ pub fn dilate_disk(
         "dilate_disk: out has {} cells for {rows}x{cols}",
         out.len()
     );
+    out.fill(false);
+    if rows == 0 || cols == 0 {
+        return;
+    }
     let rad = radius.max(0.0);
-    let ri = rad.floor() as usize;
-    let run = &mut scratch.run;
-    run.clear();
-    run.resize(rows * cols, u16::MAX);
-    for r in 0..rows {
-        let b = &blocked[r * cols..(r + 1) * cols];
-        let h = &mut run[r * cols..(r + 1) * cols];
-        let mut last: Option<usize> = None;
-        for c in 0..cols {
-            if b[c] {
-                last = Some(c);
-            }
-            if let Some(l) = last {
-                h[c] = (c - l).min(u16::MAX as usize) as u16;
-            }
-        }
-        let mut next: Option<usize> = None;
-        for c in (0..cols).rev() {
-            if b[c] {
-                next = Some(c);
-            }
-            if let Some(n) = next {
-                h[c] = h[c].min((n - c).min(u16::MAX as usize) as u16);
-            }
-        }
-    }
-    // Half-widths of the disk per row offset.
     let r2 = rad * rad;
-    let mut half = [0u16; 257];
-    let ri = ri.min(256);
-    for (dr, hw) in half.iter_mut().enumerate().take(ri + 1) {
-        *hw = (r2 - (dr * dr) as f32).max(0.0).sqrt().floor() as u16;
-    }
-    for r in 0..rows {
-        let lo = r.saturating_sub(ri);
-        let hi = (r + ri).min(rows - 1);
-        let o = &mut out[r * cols..(r + 1) * cols];
-        o.fill(false);
-        for rr in lo..=hi {
-            let hw = half[r.abs_diff(rr)];
-            let h = &run[rr * cols..(rr + 1) * cols];
-            for (oc, &hc) in o.iter_mut().zip(h) {
-                *oc |= hc <= hw;
+    // Row offsets past the grid reach no cell.
+    let ri = (rad.floor() as usize).min(256).min(rows - 1);
+    let half = |dr: usize| (r2 - (dr * dr) as f32).max(0.0).sqrt().floor() as usize;
+    let wide = &mut scratch.wide;
+    wide.clear();
+    wide.extend_from_slice(blocked);
+    let mut width = 0;
+    // Half-widths grow as the offset shrinks, so the rows are grown once.
+    for dr in (0..=ri).rev() {
+        // Past the row's length, a wider segment covers nothing more.
+        let hw = half(dr).min(cols - 1);
+        while width < hw {
+            width += 1;
+            for (w, b) in wide.chunks_exact_mut(cols).zip(blocked.chunks_exact(cols)) {
+                or_into(&mut w[width..], &b[..cols - width]);
+                or_into(&mut w[..cols - width], &b[width..]);
             }
         }
+        let shift = dr * cols;
+        or_into(&mut out[shift..], &wide[..rows * cols - shift]);
+        if dr > 0 {
+            or_into(&mut out[..rows * cols - shift], &wide[shift..]);
+        }
+    }
+}
+
+/// `dst[i] |= src[i]`, over slices of the same length.
+#[inline]
+fn or_into(dst: &mut [bool], src: &[bool]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d |= s;
     }
 }
 
@@ -116,6 +113,22 @@ mod tests {
             let (rows, cols) = (17, 13);
             let mut out = vec![false; rows * cols];
             dilate_disk(&cells, rows, cols, radius, &mut DilateScratch::default(), &mut out);
+            prop_assert_eq!(out, naive(&cells, rows, cols, radius));
+        }
+
+        /// Any shape, thin ones included, and disks wider than the grid.
+        #[test]
+        fn matches_brute_force_at_any_shape(
+            (rows, cols, cells) in (1usize..12, 1usize..12).prop_flat_map(|(r, c)| {
+                (Just(r), Just(c), proptest::collection::vec(proptest::bool::weighted(0.05), r * c))
+            }),
+            radius in 0.0f32..14.0,
+        ) {
+            let mut scratch = DilateScratch::default();
+            // Stale contents in the output and the scratch must not matter.
+            let mut out = vec![true; rows * cols];
+            dilate_disk(&vec![true; rows * cols], rows, cols, radius, &mut scratch, &mut out);
+            dilate_disk(&cells, rows, cols, radius, &mut scratch, &mut out);
             prop_assert_eq!(out, naive(&cells, rows, cols, radius));
         }
     }

@@ -228,9 +228,15 @@ impl Fmm {
         }
         for r in 0..win.rows {
             let dst = (r + PAD) * pc + PAD;
-            for c in 0..win.cols {
-                if free_at(win.row0 + r, win.col0 + c) {
-                    self.heap.mark(dst + c, FAR);
+            let src = (win.row0 + r) * mask.cols + win.col0;
+            match speed {
+                None => self.heap.mark_row(dst, &mask.free[src..src + win.cols]),
+                Some(_) => {
+                    for c in 0..win.cols {
+                        if free_at(win.row0 + r, win.col0 + c) {
+                            self.heap.mark(dst + c, FAR);
+                        }
+                    }
                 }
             }
         }

@@ -62,6 +62,16 @@ impl CellHeap {
         self.pos[cell] = state;
     }
 
+    /// Marks the cells from `start` on [`FAR`] where `free` holds and
+    /// [`MASKED`] elsewhere (none of them may be queued).
+    #[inline]
+    pub(crate) fn mark_row(&mut self, start: usize, free: &[bool]) {
+        for (p, &f) in self.pos[start..start + free.len()].iter_mut().zip(free) {
+            debug_assert!(*p >= FAR);
+            *p = if f { FAR } else { MASKED };
+        }
+    }
+
     /// The cell with the smallest key.
     #[inline]
     pub(crate) fn peek_cell(&self) -> Option<usize> {

@@ -103,16 +103,19 @@ impl Planner {
                 want: rows * cols,
             });
         }
-        self.plan_with(|r, c| blocked[r * cols + c], rows, cols, agent, goal)
+        self.plan_rows(
+            |r, c0, out: &mut [bool]| {
+                out.copy_from_slice(&blocked[r * cols + c0..r * cols + c0 + out.len()]);
+            },
+            rows,
+            cols,
+            agent,
+            goal,
+        )
     }
 
-    /// Like [`Planner::plan`], with obstacles given by a predicate. With
-    /// [`PlannerConfig::window_margin`] set, only the cells of the solve
-    /// window (grown by the agent radius) are queried and dilated, so a
-    /// plan costs in proportion to the window, not the map; the
-    /// [`Planner::traversable`] mask is then valid inside that window only.
-    /// The window never changes reachability: when no path exists inside
-    /// it (the way round leaves the window), the whole grid is solved.
+    /// Like [`Planner::plan`], with obstacles given by a predicate. See
+    /// [`Planner::plan_rows`].
     ///
     /// # Errors
     /// A goal or agent outside the grid.
@@ -124,17 +127,50 @@ impl Planner {
         agent: (usize, usize),
         goal: (usize, usize),
     ) -> Result<Plan, PlanError> {
+        self.plan_rows(
+            |r, c0, out: &mut [bool]| {
+                for (k, o) in out.iter_mut().enumerate() {
+                    *o = blocked(r, c0 + k);
+                }
+            },
+            rows,
+            cols,
+            agent,
+            goal,
+        )
+    }
+
+    /// Like [`Planner::plan`], with obstacles read a run of cells at a
+    /// time: `blocked_row(r, c0, out)` sets `out[k]` to whether cell
+    /// `(r, c0 + k)` is blocked. With [`PlannerConfig::window_margin`] set,
+    /// only the cells of the solve window (grown by the agent radius) are
+    /// read and dilated, so a plan costs in proportion to the window, not
+    /// the map; the [`Planner::traversable`] mask is then valid inside that
+    /// window only. The window never changes reachability: when no path
+    /// exists inside it (the way round leaves the window), the whole grid is
+    /// solved.
+    ///
+    /// # Errors
+    /// A goal or agent outside the grid.
+    pub fn plan_rows(
+        &mut self,
+        blocked_row: impl Fn(usize, usize, &mut [bool]),
+        rows: usize,
+        cols: usize,
+        agent: (usize, usize),
+        goal: (usize, usize),
+    ) -> Result<Plan, PlanError> {
         let margin = self.config.window_margin;
-        let plan = self.plan_in(&blocked, rows, cols, agent, goal, margin)?;
+        let plan = self.plan_in(&blocked_row, rows, cols, agent, goal, margin)?;
         if plan.distance.is_none() && margin.is_some() {
-            return self.plan_in(&blocked, rows, cols, agent, goal, None);
+            return self.plan_in(&blocked_row, rows, cols, agent, goal, None);
         }
         Ok(plan)
     }
 
     fn plan_in(
         &mut self,
-        blocked: &impl Fn(usize, usize) -> bool,
+        blocked_row: &impl Fn(usize, usize, &mut [bool]),
         rows: usize,
         cols: usize,
         agent: (usize, usize),
@@ -167,11 +203,9 @@ impl Planner {
             None => Window::full(rows, cols),
         };
         let n = region.rows * region.cols;
-        self.sub_blocked.clear();
-        for r in region.row0..region.row0 + region.rows {
-            for c in region.col0..region.col0 + region.cols {
-                self.sub_blocked.push(blocked(r, c));
-            }
+        self.sub_blocked.resize(n, false);
+        for (k, row) in self.sub_blocked.chunks_exact_mut(region.cols).enumerate() {
+            blocked_row(region.row0 + k, region.col0, row);
         }
         self.sub_dilated.resize(n, false);
         dilate_disk(
@@ -183,9 +217,14 @@ impl Planner {
             &mut self.sub_dilated,
         );
         self.traversable.resize(rows * cols, false);
-        for (k, &d) in self.sub_dilated.iter().enumerate() {
-            let (r, c) = (region.row0 + k / region.cols, region.col0 + k % region.cols);
-            self.traversable[r * cols + c] = !d;
+        for (k, row) in self.sub_dilated.chunks_exact(region.cols).enumerate() {
+            let start = (region.row0 + k) * cols + region.col0;
+            for (t, &d) in self.traversable[start..start + region.cols]
+                .iter_mut()
+                .zip(row)
+            {
+                *t = !d;
+            }
         }
         let fr = self.config.free_radius_cells;
         let fri = fr.ceil() as i64;
@@ -198,9 +237,16 @@ impl Planner {
                     && (r as usize) < rows
                     && (c as usize) < cols
                 {
-                    let i = r as usize * cols + c as usize;
-                    if !blocked(r as usize, c as usize) {
-                        self.traversable[i] = true;
+                    let (r, c) = (r as usize, c as usize);
+                    let blocked = if region.contains(r, c) {
+                        self.sub_blocked[(r - region.row0) * region.cols + c - region.col0]
+                    } else {
+                        let mut cell = [false];
+                        blocked_row(r, c, &mut cell);
+                        cell[0]
+                    };
+                    if !blocked {
+                        self.traversable[r * cols + c] = true;
                     }
                 }
             }

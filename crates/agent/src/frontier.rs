@@ -11,7 +11,9 @@
 use crate::macros::{MacroConfig, MacroRunner};
 use mapping::{Layer, MapState};
 use planning::PlannerConfig;
-use planning::{dilate_disk, DilateScratch, DistanceField, Fmm, Mask, Order, SolveOptions, Stop};
+use planning::{
+    dilate_disk, DilateScratch, DistanceField, Fmm, Mask, Order, SolveOptions, Stop, Window,
+};
 
 /// Chooses frontier goals; keeps its buffers between calls.
 #[derive(Debug, Default)]
@@ -140,6 +142,7 @@ impl FrontierChooser {
             let opts = SolveOptions {
                 order: Order::First,
                 stop: Stop::Narrow(band),
+                window: Window::narrow_reach(agent, band, 1.0, rows, cols),
                 ..Default::default()
             };
             self.fmm
@@ -324,13 +327,9 @@ impl FrontierChooser {
     fn grow(&mut self, map: &MapState, agent: (usize, usize), cfg: &ChooserConfig) {
         let g = *map.geometry();
         let (rows, cols) = (g.rows, g.cols);
-        // `MapState::is_blocked`, a row of words at a time.
-        self.blocked.clear();
-        let (seen, hit) = (map.layer(Layer::Occupancy), map.collision());
-        for r in 0..rows {
-            let (seen, hit) = (seen.row_words(r), hit.row_words(r));
-            self.blocked
-                .extend((0..cols).map(|c| (seen[c / 64] | hit[c / 64]) >> (c % 64) & 1 != 0));
+        self.blocked.resize(rows * cols, false);
+        for (r, row) in self.blocked.chunks_exact_mut(cols).enumerate() {
+            map.blocked_row(r, 0, row);
         }
         self.traversable.resize(rows * cols, false);
         dilate_disk(
@@ -365,8 +364,12 @@ impl FrontierChooser {
     fn label_regions(&mut self, map: &MapState) {
         let f = map.layer(Layer::Frontier);
         let (rows, cols) = (f.rows(), f.cols());
-        self.region.clear();
+        // Labels are read at frontier cells only, so only those need
+        // clearing of the last call's labels.
         self.region.resize(rows * cols, 0);
+        for (r, c) in f.iter_ones() {
+            self.region[r * cols + c] = 0;
+        }
         self.sizes.clear();
         self.sizes.push(0);
         for (r, c) in f.iter_ones() {

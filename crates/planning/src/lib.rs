@@ -109,6 +109,36 @@ impl Window {
         .clipped(rows, cols)
     }
 
+    /// The window that holds every cell a first-order solve from `source`
+    /// with [`Stop::Narrow`]`(band)` and cell size `dx` can freeze, clipped
+    /// to a `rows x cols` grid (`None` if `source` is outside it). Such a
+    /// solve gives the same field with this window as without one.
+    ///
+    /// Why: a first-order update exceeds the smaller of the frozen values
+    /// it reads by at least `dx / sqrt(2)` (the two-term update with equal
+    /// values), so a frozen value of at most `band` lies at most
+    /// `sqrt(2) band / dx` steps from the source. Cells outside that reach
+    /// are never frozen and enter no frozen cell's update.
+    pub fn narrow_reach(
+        source: (usize, usize),
+        band: f64,
+        dx: f64,
+        rows: usize,
+        cols: usize,
+    ) -> Option<Self> {
+        if source.0 >= rows || source.1 >= cols {
+            return None;
+        }
+        let steps = std::f64::consts::SQRT_2 * band / dx;
+        // Two cells more than the bound, against rounding.
+        let reach = if steps.is_finite() && steps < (rows + cols) as f64 {
+            steps.max(0.0).ceil() as usize + 2
+        } else {
+            rows + cols
+        };
+        Window::around(&[source], reach, rows, cols)
+    }
+
     /// This window clipped to a `rows x cols` grid; `None` if nothing is left.
     pub fn clipped(self, rows: usize, cols: usize) -> Option<Self> {
         let r1 = (self.row0 + self.rows).min(rows);

@@ -464,3 +464,31 @@ fn planner_goes_around_dilated_obstacles() {
     );
     assert!(out[33 * cols + 20] && !out[34 * cols + 20]);
 }
+
+proptest::proptest! {
+    /// A first-order narrow-band solve inside `Window::narrow_reach` gives
+    /// the field of the same solve over the whole grid, value for value, on
+    /// grids with and without obstacles and at any cell size.
+    #[test]
+    fn a_narrow_solve_in_its_reach_is_the_full_one(
+        cells in proptest::collection::vec(proptest::bool::weighted(0.85), 41 * 53),
+        source in (0usize..41, 0usize..53),
+        band in 0.0f64..40.0,
+        dx in proptest::sample::select(vec![0.5f64, 1.0, 1.7]),
+        open in proptest::bool::ANY,
+    ) {
+        let (rows, cols) = (41, 53);
+        let mut free = if open { open_grid(rows, cols) } else { cells };
+        free[source.0 * cols + source.1] = true;
+        let opts = SolveOptions { order: Order::First, dx, stop: Stop::Narrow(band), ..Default::default() };
+        let full = solve(&free, rows, cols, &[source], opts);
+        let window = Window::narrow_reach(source, band, dx, rows, cols);
+        proptest::prop_assert!(window.is_some());
+        let windowed = solve(&free, rows, cols, &[source], SolveOptions { window, ..opts });
+        for r in 0..rows {
+            for c in 0..cols {
+                proptest::prop_assert_eq!(windowed.get(r, c), full.get(r, c), "cell ({}, {})", r, c);
+            }
+        }
+    }
+}

@@ -368,12 +368,23 @@ impl ExploreEnv {
         };
         let map = MapState::new(cfg.map, 0.0, 0.0)?;
         let n = cfg.map.size;
+        let (depth_cam, rgb_cam) = (
+            cam(s.depth_width, s.depth_height),
+            cam(s.rgb_width, s.rgb_height),
+        );
+        // When one pass renders both images, the depth frame is the RGB one
+        // and the RGB frame stays empty (a render would size it).
+        let rgb = if s.rgb_every_step && rgb_cam == depth_cam {
+            Frame::default()
+        } else {
+            Frame::new(s.rgb_width, s.rgb_height)
+        };
         Ok(ExploreEnv {
             timings: EnvTimings::default(),
-            depth_cam: cam(s.depth_width, s.depth_height),
-            rgb_cam: cam(s.rgb_width, s.rgb_height),
+            depth_cam,
+            rgb_cam,
             depth: Frame::new(s.depth_width, s.depth_height),
-            rgb: Frame::new(s.rgb_width, s.rgb_height),
+            rgb,
             cfg,
             scene: None,
             world: None,
@@ -671,5 +682,34 @@ impl Env for ExploreEnv {
 
     fn config(&self) -> &EnvConfig {
         &self.cfg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// With one pass for both images, no second frame is held; with two
+    /// cameras, the RGB frame has the RGB camera's size.
+    #[test]
+    fn the_rgb_frame_is_held_only_when_it_is_rendered_apart() {
+        let spec = sim::AgentSpec::from_file(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/agents/agent.urdf"),
+        )
+        .expect("urdf");
+        let one = ExploreEnv::new(
+            EnvConfig {
+                sensor: SensorConfig::full_256(),
+                ..Default::default()
+            },
+            spec.clone(),
+        )
+        .expect("env");
+        assert!(one.one_pass());
+        assert_eq!((one.rgb.depth.len(), one.rgb.rgb.len()), (0, 0));
+        let two = ExploreEnv::new(EnvConfig::default(), spec).expect("env");
+        assert!(!two.one_pass());
+        let s = SensorConfig::default();
+        assert_eq!(two.rgb.rgb.len(), 3 * s.rgb_width * s.rgb_height);
     }
 }

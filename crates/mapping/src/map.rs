@@ -324,6 +324,7 @@ impl pulp::WithSimd for DepthPass<'_> {
             let dir_v = -(v as f32 + 0.5 - k.cy) / k.fy;
             let (fan_x, fan_z, fan_d2) = (&*held.0, &*held.1, &*held.2);
             let (new_x, new_z, new_d2) = (&mut *out.0, &mut *out.1, &mut *out.2);
+            let mut row_obstacles = 0u32;
             for u in 0..n {
                 // Nothing within the traced depth, which reaches past the
                 // range: any depth beyond the range gives the ray's free
@@ -358,10 +359,13 @@ impl pulp::WithSimd for DepthPass<'_> {
                 let e2 = ecx * ecx + ecz * ecz;
                 // The column keeps its farthest end: a new one unless the
                 // held one is at least as far (both are finite where `ok`).
-                let take = ok & (fan_d2[u] < e2);
-                new_x[u] = if take { ex } else { fan_x[u] };
-                new_z[u] = if take { ez } else { fan_z[u] };
-                new_d2[u] = if take { e2 } else { fan_d2[u] };
+                // The held values are read whatever `take` says, so the
+                // selects compile to blends, not masked loads and stores.
+                let (hx, hz, hd2) = (fan_x[u], fan_z[u], fan_d2[u]);
+                let take = ok & (hd2 < e2);
+                new_x[u] = if take { ex } else { hx };
+                new_z[u] = if take { ez } else { hz };
+                new_d2[u] = if take { e2 } else { hd2 };
                 let h = wy - floor_y;
                 // The cell is the floor of the continuous row and column,
                 // inside the map exactly when they lie in `[0, rows)` and
@@ -377,13 +381,14 @@ impl pulp::WithSimd for DepthPass<'_> {
                     & (gc < cols);
                 cell_r[u] = if cell { gr } else { -1.0 };
                 cell_c[u] = gc;
+                row_obstacles += u32::from(cell);
             }
+            obstacles += row_obstacles as usize;
             for (&r, &c) in cell_r.iter().zip(cell_c.iter()) {
                 if r >= 0.0 {
                     // Truncation is the floor for these non-negative values.
                     let r = r as usize;
                     occupancy.set(r, c as usize);
-                    obstacles += 1;
                     row_lo = row_lo.min(r);
                     row_hi = row_hi.max(r);
                 }

@@ -496,9 +496,16 @@ impl MapState {
         for (k, chunk) in out.chunks_mut(64).enumerate() {
             let c = c0 + 64 * k;
             let bits = self.occupancy.bits_from(r, c) | self.collision.bits_from(r, c);
-            for (j, eight) in chunk.chunks_mut(8).enumerate() {
-                let byte = (bits >> (8 * j)) as u8;
-                eight.copy_from_slice(&BYTE_CELLS[usize::from(byte)][..eight.len()]);
+            // Whole bytes as 8-byte moves (a slice of unknown length would
+            // be a call to `memcpy`), then the last few cells bit by bit.
+            let done = chunk.len() / 8 * 8;
+            let mut eights = chunk.chunks_exact_mut(8);
+            for (j, eight) in (&mut eights).enumerate() {
+                let eight: &mut [bool; 8] = eight.try_into().expect("chunks of 8");
+                *eight = BYTE_CELLS[usize::from((bits >> (8 * j)) as u8)];
+            }
+            for (i, cell) in eights.into_remainder().iter_mut().enumerate() {
+                *cell = (bits >> (done + i)) & 1 == 1;
             }
         }
     }

@@ -217,17 +217,15 @@ impl BitGrid {
 
     /// Number of set bits.
     pub fn count_ones(&self) -> usize {
-        self.words.iter().map(|w| w.count_ones() as usize).sum()
+        count_words(&self.words, &self.words, |a, _| a)
     }
 
     /// Number of set bits in rows `r0..=r1` (clipped to the grid).
     pub fn count_ones_in_rows(&self, r0: usize, r1: usize) -> usize {
         let end = (r1.saturating_add(1)).min(self.rows) * self.words_per_row;
         let start = (r0 * self.words_per_row).min(end);
-        self.words[start..end]
-            .iter()
-            .map(|w| w.count_ones() as usize)
-            .sum()
+        let words = &self.words[start..end];
+        count_words(words, words, |a, _| a)
     }
 
     /// Number of bits set in both `self` and `other`.
@@ -237,22 +235,14 @@ impl BitGrid {
     #[track_caller]
     pub fn count_and(&self, other: &BitGrid) -> usize {
         self.assert_same_shape(other, "count_and");
-        self.words
-            .iter()
-            .zip(&other.words)
-            .map(|(a, b)| (a & b).count_ones() as usize)
-            .sum()
+        count_words(&self.words, &other.words, |a, b| a & b)
     }
 
     /// Number of cells set in `self` or in `other`.
     #[track_caller]
     pub fn count_or(&self, other: &BitGrid) -> usize {
         self.assert_same_shape(other, "count_or");
-        self.words
-            .iter()
-            .zip(&other.words)
-            .map(|(a, b)| (a | b).count_ones() as usize)
-            .sum()
+        count_words(&self.words, &other.words, |a, b| a | b)
     }
 
     /// `self |= other`.
@@ -321,6 +311,31 @@ pub(crate) fn dilate_row3(src: &[u64], dst: &mut [u64]) {
         let from_right = if w + 1 < n { src[w + 1] << 63 } else { 0 };
         dst[w] = x | (x << 1) | from_left | (x >> 1) | from_right;
     }
+}
+
+/// The set bits of `op(a[i], b[i])` over the words, counted in code
+/// compiled for the CPU's vector and `popcnt` instructions (`pulp`); the
+/// x86-64 baseline has no `popcnt`.
+#[inline]
+fn count_words(a: &[u64], b: &[u64], op: impl Fn(u64, u64) -> u64) -> usize {
+    struct Count<'a, F> {
+        a: &'a [u64],
+        b: &'a [u64],
+        op: F,
+    }
+    impl<F: Fn(u64, u64) -> u64> pulp::WithSimd for Count<'_, F> {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) -> usize {
+            let op = &self.op;
+            self.a
+                .iter()
+                .zip(self.b)
+                .map(|(&a, &b)| op(a, b).count_ones() as usize)
+                .sum()
+        }
+    }
+    pulp::Arch::new().dispatch(Count { a, b, op })
 }
 
 #[cfg(test)]

@@ -348,6 +348,19 @@ fn grid_strategy(n: usize, p: f64) -> impl Strategy<Value = Vec<bool>> {
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(64))]
 
+    /// The word-wise counts are the cell-by-cell ones (70 columns: a row
+    /// of two words, the second partly padding).
+    #[test]
+    fn bit_counts_are_cell_counts(a in grid_strategy(70, 0.3), b in grid_strategy(70, 0.6), r0 in 0usize..80, len in 0usize..80) {
+        let (ga, gb) = (BitGrid::from_bools(70, 70, &a), BitGrid::from_bools(70, 70, &b));
+        let count = |f: &dyn Fn(usize) -> bool| (0..70 * 70).filter(|&i| f(i)).count();
+        prop_assert_eq!(ga.count_ones(), count(&|i| a[i]));
+        prop_assert_eq!(ga.count_and(&gb), count(&|i| a[i] && b[i]));
+        prop_assert_eq!(ga.count_or(&gb), count(&|i| a[i] || b[i]));
+        let r1 = r0 + len;
+        prop_assert_eq!(ga.count_ones_in_rows(r0, r1), count(&|i| a[i] && i / 70 >= r0 && i / 70 <= r1));
+    }
+
     /// A row's obstacles read 64 cells at a time are the cell-by-cell ones,
     /// for runs starting anywhere (a 150-cell row spans three words).
     #[test]

@@ -592,6 +592,37 @@ fn bench_render_dense(
             "render", case, threads, "Mrays/s", summary, peer,
         ));
     }
+    // Embree's two-core figure is two workers, each tracing every pose on
+    // its own core, their rays counted together over the wall time of
+    // both; here, two threads, each rendering every pose into its own
+    // frame (as environments do, one frame per thread).
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build()?;
+    let opts = sim::RenderOptions {
+        rgb: false,
+        parallel: false,
+    };
+    let mut frames = [frame.clone(), frame];
+    let s = pool.install(|| {
+        timer.time_ms(|| {
+            let [a, b] = &mut frames;
+            let all = |f: &mut sim::Frame| {
+                for p in &poses {
+                    caster.render(&scene, &camera, p, opts, f);
+                }
+            };
+            rayon::join(|| all(a), || all(b));
+        })
+    });
+    let summary = rate(s, 2 * rays);
+    let peer = embree_peer(|e| &e.mrays, 2, &|m| summary.median / m);
+    let case = format!(
+        "{} ({tris} triangles) {}x{} depth, {} poses, a frame per thread (Embree's two-core method)",
+        scene.name(),
+        camera.width,
+        camera.height,
+        poses.len()
+    );
+    records.push(Record::new("render", case, 2, "Mrays/s", summary, peer));
     for n in [100_000usize, 500_000, 1_000_000] {
         let big = repeated(&scene, n)?;
         let mut bytes = 0;

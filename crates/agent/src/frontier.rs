@@ -139,19 +139,47 @@ impl FrontierChooser {
         let a = i64::from(cfg.approach_cells);
         let mut band = 60.0f64;
         loop {
+            let reach = Window::narrow_reach(agent, band, 1.0, rows, cols);
             let opts = SolveOptions {
                 order: Order::First,
                 stop: Stop::Narrow(band),
-                window: Window::narrow_reach(agent, band, 1.0, rows, cols),
+                window: reach,
                 ..Default::default()
             };
             self.fmm
                 .distance(&mask, &[agent], &opts, &mut self.field)
                 .ok()?;
+            // The field is infinite outside the reach, so a frontier cell
+            // farther than `a` from it has no approach cell with a
+            // distance: the pass skips those, and looks at them again for
+            // an open cell only if it finds no goal.
+            let near_reach = |fr: usize, fc: usize| {
+                reach.is_none_or(|w| {
+                    let a = a as usize;
+                    fr + a >= w.row0
+                        && fr < w.row0 + w.rows + a
+                        && fc + a >= w.col0
+                        && fc < w.col0 + w.cols + a
+                })
+            };
+            let open_near = |fr: usize, fc: usize| {
+                (-a..=a).any(|dr| {
+                    (-a..=a).any(|dc| {
+                        let (r, c) = (fr as i64 + dr, fc as i64 + dc);
+                        dr * dr + dc * dc <= a * a
+                            && g.contains(r, c)
+                            && self.traversable[r as usize * cols + c as usize]
+                    })
+                })
+            };
             let mut best: Option<FrontierGoal> = None;
-            let mut any_open = false;
+            let (mut any_open, mut skipped) = (false, false);
             for (fr, fc) in frontier.iter_ones() {
                 if self.sizes[self.region[fr * cols + fc] as usize] < cfg.min_region_cells {
+                    continue;
+                }
+                if !near_reach(fr, fc) {
+                    skipped = true;
                     continue;
                 }
                 for dr in -a..=a {
@@ -176,6 +204,13 @@ impl FrontierChooser {
                         }
                     }
                 }
+            }
+            if best.is_none() && !any_open && skipped {
+                any_open = frontier.iter_ones().any(|(fr, fc)| {
+                    self.sizes[self.region[fr * cols + fc] as usize] >= cfg.min_region_cells
+                        && !near_reach(fr, fc)
+                        && open_near(fr, fc)
+                });
             }
             if best.is_some() || !any_open || band > (rows + cols) as f64 * 2.0 {
                 return best;
@@ -462,6 +497,51 @@ mod tests {
             .collect();
         assert!(want.iter().any(|&b| b) && map.collision().count_ones() > 0);
         assert_eq!(chooser.blocked, want);
+    }
+
+    /// A frontier past the first band's reach: the first pass skips it,
+    /// finds no goal and, the frontier being open, widens the band until
+    /// the goal is found, at the distance of a full solve. A closed one
+    /// nearer by is passed over.
+    #[test]
+    fn a_frontier_beyond_the_first_band_is_found() {
+        let cfg = mapping::MapConfig {
+            size: 300,
+            max_size: 300,
+            ..mapping::MapConfig::default()
+        };
+        let mut map = MapState::new(cfg, 0.0, 0.0).expect("map");
+        let agent = (10, 10);
+        for c in 136..144 {
+            map.layer_mut(Layer::Frontier).set(250, c);
+        }
+        // The same, with a closed box near the agent around a second
+        // frontier region.
+        let mut boxed = map.clone();
+        wall_square(&mut boxed, 30, 50);
+        for c in 36..44 {
+            boxed.layer_mut(Layer::Frontier).set(40, c);
+        }
+        let cfg = cfg_r1();
+        let mut chooser = FrontierChooser::default();
+        for map in [map, boxed] {
+            let g = chooser
+                .nearest(&map, agent, &cfg)
+                .expect("the far frontier");
+            assert_eq!(g.frontier.0, 250, "{g:?}");
+            assert!(g.distance > 2.0 * 60.0, "{g:?}");
+            // The full solve's distance to the chosen approach cell.
+            let mask = Mask::new(300, 300, &chooser.traversable).expect("mask");
+            let mut full = DistanceField::new();
+            let opts = SolveOptions {
+                order: Order::First,
+                ..Default::default()
+            };
+            Fmm::new()
+                .distance(&mask, &[agent], &opts, &mut full)
+                .expect("solve");
+            assert_eq!(full.get(g.approach.0, g.approach.1), Some(g.distance));
+        }
     }
 
     #[test]

@@ -261,12 +261,34 @@ impl Fmm {
             Stop::Narrow(v) => v,
             _ => f64::INFINITY,
         };
+        let arch = pulp::Arch::new();
+        let stop = opts.stop;
         let frozen = goals.len()
             + match (opts.order, speed.is_some()) {
-                (Order::First, false) => self.march::<false, false>(target, limit, opts.stop),
-                (Order::Second, false) => self.march::<true, false>(target, limit, opts.stop),
-                (Order::First, true) => self.march::<false, true>(target, limit, opts.stop),
-                (Order::Second, true) => self.march::<true, true>(target, limit, opts.stop),
+                (Order::First, false) => arch.dispatch(March::<false, false> {
+                    fmm: self,
+                    target,
+                    limit,
+                    stop,
+                }),
+                (Order::Second, false) => arch.dispatch(March::<true, false> {
+                    fmm: self,
+                    target,
+                    limit,
+                    stop,
+                }),
+                (Order::First, true) => arch.dispatch(March::<false, true> {
+                    fmm: self,
+                    target,
+                    limit,
+                    stop,
+                }),
+                (Order::Second, true) => arch.dispatch(March::<true, true> {
+                    fmm: self,
+                    target,
+                    limit,
+                    stop,
+                }),
             };
         // Copy the solved window out (unsolved cells already hold
         // infinity); outside it, only the last solve's window needs clearing.
@@ -285,6 +307,7 @@ impl Fmm {
     /// entry), pops the smallest open cell and every cell tied with it, freezes
     /// them, and repeats. Returns the number of cells frozen after the goals.
     /// Tentative values live only in the heap.
+    #[inline(always)]
     fn march<const O2: bool, const TT: bool>(
         &mut self,
         target: Option<usize>,
@@ -379,7 +402,7 @@ impl Fmm {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn freeze(&mut self, i: usize, value: f64) {
         self.frozen[i] = value;
     }
@@ -490,6 +513,24 @@ impl Fmm {
         } else {
             0.0
         }
+    }
+}
+
+/// The march compiled for the CPU's instruction set (`pulp`): the same
+/// operations, so the same bits, with the encodings of the widest set the
+/// CPU has.
+struct March<'a, const O2: bool, const TT: bool> {
+    fmm: &'a mut Fmm,
+    target: Option<usize>,
+    limit: f64,
+    stop: Stop,
+}
+
+impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {
+    type Output = usize;
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) -> usize {
+        self.fmm.march::<O2, TT>(self.target, self.limit, self.stop)
     }
 }
 

@@ -50,13 +50,13 @@ impl CellHeap {
     }
 
     /// The cell's slot if it is queued (a value below [`FAR`]), else its state.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn state(&self, cell: usize) -> u32 {
         self.pos[cell]
     }
 
     /// Sets the state of a cell that is not queued.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn mark(&mut self, cell: usize, state: u32) {
         debug_assert!(state >= FAR && self.pos[cell] >= FAR);
         self.pos[cell] = state;
@@ -64,7 +64,7 @@ impl CellHeap {
 
     /// Marks the cells from `start` on [`FAR`] where `free` holds and
     /// [`MASKED`] elsewhere (none of them may be queued).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn mark_row(&mut self, start: usize, free: &[bool]) {
         for (p, &f) in self.pos[start..start + free.len()].iter_mut().zip(free) {
             debug_assert!(*p >= FAR);
@@ -73,7 +73,7 @@ impl CellHeap {
     }
 
     /// The cell with the smallest key.
-    #[inline]
+    #[inline(always)]
     pub(crate) fn peek_cell(&self) -> Option<usize> {
         self.entries.first().map(|e| e.cell as usize)
     }
@@ -85,12 +85,12 @@ impl CellHeap {
         crate::prefetch(self.pos.get(cell));
     }
 
-    #[inline]
+    #[inline(always)]
     pub(crate) fn peek_key(&self) -> Option<f64> {
         self.entries.first().map(|e| f64::from_bits(e.key))
     }
 
-    #[inline]
+    #[inline(always)]
     pub(crate) fn push(&mut self, cell: u32, key: f64) {
         let slot = self.entries.len();
         let e = Entry {
@@ -102,7 +102,7 @@ impl CellHeap {
     }
 
     /// Changes the key of the cell queued at `slot` (its [`CellHeap::state`]).
-    #[inline]
+    #[inline(always)]
     pub(crate) fn set(&mut self, slot: u32, cell: u32, key: f64) {
         let slot = slot as usize;
         debug_assert!(slot < self.entries.len() && self.entries[slot].cell == cell);
@@ -119,7 +119,7 @@ impl CellHeap {
     }
 
     /// Removes the smallest key; its cell becomes [`FROZEN`].
-    #[inline]
+    #[inline(always)]
     pub(crate) fn pop(&mut self) -> Option<(u32, f64)> {
         let top = *self.entries.first()?;
         self.pos[top.cell as usize] = FROZEN;
@@ -131,7 +131,7 @@ impl CellHeap {
         Some((top.cell, f64::from_bits(top.key)))
     }
 
-    #[inline]
+    #[inline(always)]
     fn sift_up(&mut self, mut slot: usize, e: Entry) {
         while slot > 0 {
             let parent = (slot - 1) / ARITY;
@@ -173,7 +173,7 @@ impl CellHeap {
         }
     }
 
-    #[inline]
+    #[inline(always)]
     fn sift_down(&mut self, mut slot: usize, e: Entry) {
         let n = self.entries.len();
         loop {

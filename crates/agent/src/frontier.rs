@@ -162,15 +162,18 @@ impl FrontierChooser {
                         && fc < w.col0 + w.cols + a
                 })
             };
-            let open_near = |fr: usize, fc: usize| {
-                (-a..=a).any(|dr| {
-                    (-a..=a).any(|dc| {
-                        let (r, c) = (fr as i64 + dr, fc as i64 + dc);
-                        dr * dr + dc * dc <= a * a
-                            && g.contains(r, c)
-                            && self.traversable[r as usize * cols + c as usize]
+            // The traversable cells within `a` of a frontier cell, rows
+            // then columns.
+            let traversable = &self.traversable;
+            let approach = |fr: usize, fc: usize| {
+                (-a..=a)
+                    .flat_map(move |dr| (-a..=a).map(move |dc| (dr, dc)))
+                    .filter(move |&(dr, dc)| dr * dr + dc * dc <= a * a)
+                    .map(move |(dr, dc)| (fr as i64 + dr, fc as i64 + dc))
+                    .filter(move |&(r, c)| {
+                        g.contains(r, c) && traversable[r as usize * cols + c as usize]
                     })
-                })
+                    .map(|(r, c)| (r as usize, c as usize))
             };
             let mut best: Option<FrontierGoal> = None;
             let (mut any_open, mut skipped) = (false, false);
@@ -182,25 +185,15 @@ impl FrontierChooser {
                     skipped = true;
                     continue;
                 }
-                for dr in -a..=a {
-                    for dc in -a..=a {
-                        let (r, c) = (fr as i64 + dr, fc as i64 + dc);
-                        if dr * dr + dc * dc > a * a || !g.contains(r, c) {
-                            continue;
-                        }
-                        let (r, c) = (r as usize, c as usize);
-                        if !self.traversable[r * cols + c] {
-                            continue;
-                        }
-                        any_open = true;
-                        if let Some(d) = self.field.get(r, c) {
-                            if best.is_none_or(|b| d < b.distance) {
-                                best = Some(FrontierGoal {
-                                    frontier: (fr, fc),
-                                    approach: (r, c),
-                                    distance: d,
-                                });
-                            }
+                for (r, c) in approach(fr, fc) {
+                    any_open = true;
+                    if let Some(d) = self.field.get(r, c) {
+                        if best.is_none_or(|b| d < b.distance) {
+                            best = Some(FrontierGoal {
+                                frontier: (fr, fc),
+                                approach: (r, c),
+                                distance: d,
+                            });
                         }
                     }
                 }
@@ -209,7 +202,7 @@ impl FrontierChooser {
                 any_open = frontier.iter_ones().any(|(fr, fc)| {
                     self.sizes[self.region[fr * cols + fc] as usize] >= cfg.min_region_cells
                         && !near_reach(fr, fc)
-                        && open_near(fr, fc)
+                        && approach(fr, fc).next().is_some()
                 });
             }
             if best.is_some() || !any_open || band > (rows + cols) as f64 * 2.0 {

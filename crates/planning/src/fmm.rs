@@ -261,34 +261,13 @@ impl Fmm {
             Stop::Narrow(v) => v,
             _ => f64::INFINITY,
         };
-        let arch = pulp::Arch::new();
         let stop = opts.stop;
         let frozen = goals.len()
             + match (opts.order, speed.is_some()) {
-                (Order::First, false) => arch.dispatch(March::<false, false> {
-                    fmm: self,
-                    target,
-                    limit,
-                    stop,
-                }),
-                (Order::Second, false) => arch.dispatch(March::<true, false> {
-                    fmm: self,
-                    target,
-                    limit,
-                    stop,
-                }),
-                (Order::First, true) => arch.dispatch(March::<false, true> {
-                    fmm: self,
-                    target,
-                    limit,
-                    stop,
-                }),
-                (Order::Second, true) => arch.dispatch(March::<true, true> {
-                    fmm: self,
-                    target,
-                    limit,
-                    stop,
-                }),
+                (Order::First, false) => March::<false, false>::run(self, target, limit, stop),
+                (Order::Second, false) => March::<true, false>::run(self, target, limit, stop),
+                (Order::First, true) => March::<false, true>::run(self, target, limit, stop),
+                (Order::Second, true) => March::<true, true>::run(self, target, limit, stop),
             };
         // Copy the solved window out (unsolved cells already hold
         // infinity); outside it, only the last solve's window needs clearing.
@@ -524,6 +503,18 @@ struct March<'a, const O2: bool, const TT: bool> {
     target: Option<usize>,
     limit: f64,
     stop: Stop,
+}
+
+impl<'a, const O2: bool, const TT: bool> March<'a, O2, TT> {
+    /// [`Fmm::march`] through `pulp`'s dispatch.
+    fn run(fmm: &'a mut Fmm, target: Option<usize>, limit: f64, stop: Stop) -> usize {
+        pulp::Arch::new().dispatch(March::<O2, TT> {
+            fmm,
+            target,
+            limit,
+            stop,
+        })
+    }
 }
 
 impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {

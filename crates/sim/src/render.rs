@@ -1,12 +1,14 @@
 //! The RGB-D renderer: a pinhole camera raycast through a BVH in 4 x 4 ray
-//! packets.
+//! packets, 8 x 4 packets to a tile.
 //!
 //! Camera rays of one frame share their origin and are coherent, so a packet
-//! of 16 neighbouring rays walks the hierarchy together: each node's box is
-//! tested against all 16 rays at once (plain arrays that the compiler turns
-//! into SIMD), a subtree is skipped when no ray of the packet can hit it
-//! closer than its current hit, and the triangle test hoists everything that
-//! depends only on the shared origin out of the per-ray loop. The lane loops
+//! of 16 neighbouring rays is tested against a node's box at once (plain
+//! arrays that the compiler turns into SIMD), and a tile's 32 packets walk
+//! the hierarchy together: a node is visited once for the packets that
+//! enter its box, and a subtree is skipped for a packet when no ray of it
+//! can hit it closer than its current hit. The triangle test hoists
+//! everything that depends only on the shared origin out of the per-ray
+//! loop, once per triangle for all of the tile's packets. The lane loops
 //! are branch-free and compiled for the CPU's widest vectors at run time
 //! (16 lanes are one AVX-512 register). Rays are not
 //! normalised: the direction of pixel `(u, v)` has unit component along the
@@ -265,10 +267,55 @@ impl Packet {
     };
 }
 
-/// Packets side by side in a tile, traced from one cut of the hierarchy.
-const TILE: usize = 8;
+/// A triangle's terms for rays from one origin (see
+/// [`Raycaster::prepare_tri`]).
+#[derive(Clone, Copy)]
+struct PreparedTri {
+    e1: Vec3,
+    e2: Vec3,
+    /// Origin minus the first corner.
+    s: Vec3,
+    /// `s x e1`.
+    q: Vec3,
+    /// `e2 . q`: the hit distance times the determinant.
+    t_num: f32,
+    id: u32,
+}
+
+/// The set bits of `mask`, lowest first.
+#[inline(always)]
+fn bits(mut mask: Mask) -> impl Iterator<Item = usize> {
+    std::iter::from_fn(move || {
+        (mask != 0).then(|| {
+            let j = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            j
+        })
+    })
+}
+
+/// A tile's packets across and down, traced together from one cut of the
+/// hierarchy: packet `j` is column `j % TILE_COLS`, row `j / TILE_COLS`.
+const TILE_COLS: usize = 8;
+const TILE_ROWS: usize = 4;
+const TILE: usize = TILE_COLS * TILE_ROWS;
+/// A set of a tile's packets, one bit each.
+type Mask = u32;
+const _: () = assert!(TILE <= Mask::BITS as usize);
+/// Image rows a band holds: one row of tiles.
+const BAND_ROWS: usize = TH * TILE_ROWS;
+
+/// Pixel of lane `lane` of packet `j` of a tile, from the tile's first
+/// column and the band's first row.
+#[inline(always)]
+fn lane_pixel(j: usize, lane: usize) -> (usize, usize) {
+    (
+        (j % TILE_COLS) * TW + lane % TW,
+        (j / TILE_COLS) * TH + lane / TW,
+    )
+}
 /// Levels the tile's frustum walks down before its packets take over. With
-/// tiles of four packets on the dense office (437 824 triangles, one pose,
+/// tiles of four packets in a row on the dense office (437 824 triangles, one pose,
 /// an instrumented build), the cut held about five subtrees and a packet's
 /// box tests fell from 99 to 60.
 const CUT_DEPTH: usize = 10;
@@ -350,9 +397,10 @@ impl Frustum {
 }
 
 /// Sets up the packets of the tile whose first column is `t0`, in a band of
-/// `rows` rows from image row `v0`, and returns how many the image holds.
-/// Lanes outside the image start beyond reach (`t` of -1) with the ray of
-/// the nearest pixel, so they hit nothing and keep the tile's bounds tight.
+/// `rows` rows from image row `v0`, and returns the mask of those with a
+/// lane in the image. Lanes outside the image start beyond reach (`t` of
+/// -1) with the ray of the nearest pixel, so they hit nothing and keep the
+/// tile's bounds tight.
 #[inline(always)]
 fn fill_tile(
     basis: &RayBasis,
@@ -362,15 +410,14 @@ fn fill_tile(
     w: usize,
     t0: usize,
     ps: &mut [Packet; TILE],
-) -> usize {
-    let np = (w - t0).div_ceil(TW).min(TILE);
-    for (j, p) in ps[..np].iter_mut().enumerate() {
-        let u0 = t0 + j * TW;
+) -> Mask {
+    let mut inside_any: Mask = 0;
+    for (j, p) in ps.iter_mut().enumerate() {
         for lane in 0..LANES {
-            let (du, dv) = (lane % TW, lane / TW);
-            let (u, v) = (u0 + du, v0 + dv);
+            let (du, dv) = lane_pixel(j, lane);
+            let u = t0 + du;
             let inside = u < w && dv < rows;
-            let d = basis.dir(u.min(w - 1), v.min(v0 + rows - 1));
+            let d = basis.dir(u.min(w - 1), (v0 + dv).min(v0 + rows - 1));
             p.dx[lane] = d.x;
             p.dy[lane] = d.y;
             p.dz[lane] = d.z;
@@ -379,16 +426,17 @@ fn fill_tile(
             p.iz[lane] = safe_inv(d.z);
             p.t[lane] = if inside { max_depth } else { -1.0 };
             p.tri[lane] = NO_HIT;
+            inside_any |= Mask::from(inside) << j;
         }
     }
-    np
+    inside_any
 }
 
-/// The last image column the lanes of a tile of `np` packets from column
-/// `t0` trace (they repeat it past the image's edge).
+/// The last image column the lanes of the tile from column `t0` trace
+/// (they repeat it past the image's edge).
 #[inline(always)]
-fn tile_end(t0: usize, np: usize, w: usize) -> usize {
-    (t0 + np * TW - 1).min(w - 1)
+fn tile_end(t0: usize, w: usize) -> usize {
+    (t0 + TILE_COLS * TW - 1).min(w - 1)
 }
 
 /// The scene's colours per vertex, when it is coloured so.
@@ -534,14 +582,14 @@ impl Raycaster {
         frame.resize(camera.width, camera.height);
         let basis = RayBasis::new(camera, pose);
         let w = camera.width;
-        let band = TH * w;
+        let band = BAND_ROWS * w;
         let max_depth = camera.max_depth_m;
         let work = |(bi, (((depth, tri), bary), rgb)): (usize, BandBufs<'_>)| {
             let band = TraceBand {
                 caster: self,
                 basis: &basis,
                 max_depth,
-                v0: bi * TH,
+                v0: bi * BAND_ROWS,
                 w,
                 depth,
                 tri,
@@ -580,7 +628,7 @@ impl Raycaster {
         }
     }
 
-    /// Traces one band of up to `TH` rows starting at image row `v0`.
+    /// Traces one band of up to `BAND_ROWS` rows starting at image row `v0`.
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn trace_band(
@@ -597,25 +645,16 @@ impl Raycaster {
         let mut ps = [Packet::BLANK; TILE];
         // At most one node of a cut lies on each path from the root.
         let mut cut = [0u32; 1 << CUT_DEPTH];
-        for t0 in (0..w).step_by(TW * TILE) {
-            let np = fill_tile(basis, max_depth, v0, rows, w, t0, &mut ps);
-            let f = Frustum::of_tile(
-                basis,
-                max_depth,
-                (t0, tile_end(t0, np, w)),
-                (v0, v0 + rows - 1),
-            );
+        for t0 in (0..w).step_by(TW * TILE_COLS) {
+            let live = fill_tile(basis, max_depth, v0, rows, w, t0, &mut ps);
+            let f = Frustum::of_tile(basis, max_depth, (t0, tile_end(t0, w)), (v0, v0 + rows - 1));
             let roots = self.tile_cut(basis.origin, &f, &mut cut);
-            for (j, p) in ps[..np].iter_mut().enumerate() {
-                for &root in &cut[..roots] {
-                    if self.packet_hits_box(basis.origin, p, root as usize) {
-                        self.trace_packet(basis.origin, p, root as usize);
-                    }
-                }
-                let u0 = t0 + j * TW;
+            self.trace_tile(basis.origin, &mut ps, live, &cut[..roots]);
+            for j in bits(live) {
+                let p = &ps[j];
                 for lane in 0..LANES {
-                    let (du, dv) = (lane % TW, lane / TW);
-                    let u = u0 + du;
+                    let (du, dv) = lane_pixel(j, lane);
+                    let u = t0 + du;
                     if u >= w || dv >= rows {
                         continue;
                     }
@@ -666,63 +705,86 @@ impl Raycaster {
         len
     }
 
-    /// Walks the subtree at `root`, whose box the packet enters, keeping
-    /// each lane's closest hit.
+    /// Walks the subtrees at `roots` in turn with all of a tile's packets
+    /// together, keeping each lane's closest hit. A node is visited once
+    /// for every packet that enters its box (the set is a bit mask), and
+    /// its children are tested for those packets only: a box none of a
+    /// packet's lanes enters before its current closest hit holds no
+    /// closer hit for it. Each node's load, its order and its stack entry
+    /// are shared by the tile, and the packets' tests at a node are
+    /// independent of each other.
     #[inline(always)]
-    fn trace_packet(&self, o: Vec3, p: &mut Packet, root: usize) {
+    fn trace_tile(&self, o: Vec3, ps: &mut [Packet; TILE], live: Mask, roots: &[u32]) {
         let nodes = &self.bvh.nodes;
-        let mut stack = [0u32; 2 * MAX_DEPTH + 2];
-        let mut sp = 0usize;
-        let mut ni = root;
-        loop {
-            let node = &nodes[ni];
-            if node.count == 0 {
-                let l = node.first as usize;
-                self.prefetch_below(l);
-                self.prefetch_below(l + 1);
-                let hl = self.packet_hits_box(o, p, l);
-                let hr = self.packet_hits_box(o, p, l + 1);
-                // Near child first, by the packet's direction along the split
-                // axis (first lane; rays of a packet almost always agree).
-                let axis = node.axis as usize;
-                let neg = [p.dx[0], p.dy[0], p.dz[0]][axis] < 0.0;
-                let (near, far, hn, hf) = if neg {
-                    (l + 1, l, hr, hl)
-                } else {
-                    (l, l + 1, hl, hr)
-                };
-                match (hn, hf) {
-                    (true, true) => {
-                        stack[sp] = far as u32;
-                        sp += 1;
-                        ni = near;
-                        continue;
-                    }
-                    (true, false) => {
-                        ni = near;
-                        continue;
-                    }
-                    (false, true) => {
-                        ni = far;
-                        continue;
-                    }
-                    (false, false) => {}
-                }
-            } else {
-                let first = node.first as usize;
-                for k in first..first + node.count as usize {
-                    self.packet_hits_tri(o, p, k);
-                }
+        // Near child first, by the tile's first ray along the split axis
+        // (the rays of a tile almost always agree).
+        let first = [ps[0].dx[0], ps[0].dy[0], ps[0].dz[0]];
+        let entering = |ps: &[Packet], mask: Mask, ni: usize| {
+            let mut m: Mask = 0;
+            for j in bits(mask) {
+                m |= Mask::from(self.packet_hits_box(o, &ps[j], ni)) << j;
             }
-            // Pop the next node that some lane can still reach.
-            loop {
-                if sp == 0 {
-                    return;
+            m
+        };
+        let mut stack: [(u32, Mask); 2 * MAX_DEPTH + 2] = [(0, 0); 2 * MAX_DEPTH + 2];
+        for &root in roots {
+            let mut mask = entering(ps, live, root as usize);
+            if mask == 0 {
+                continue;
+            }
+            let mut ni = root as usize;
+            let mut sp = 0usize;
+            'walk: loop {
+                let node = &nodes[ni];
+                if node.count == 0 {
+                    let l = node.first as usize;
+                    self.prefetch_below(l);
+                    self.prefetch_below(l + 1);
+                    let ml = entering(ps, mask, l);
+                    let mr = entering(ps, mask, l + 1);
+                    let (near, far, mn, mf) = if first[node.axis as usize] < 0.0 {
+                        (l + 1, l, mr, ml)
+                    } else {
+                        (l, l + 1, ml, mr)
+                    };
+                    match (mn != 0, mf != 0) {
+                        (true, true) => {
+                            stack[sp] = (far as u32, mf);
+                            sp += 1;
+                            (ni, mask) = (near, mn);
+                            continue;
+                        }
+                        (true, false) => {
+                            (ni, mask) = (near, mn);
+                            continue;
+                        }
+                        (false, true) => {
+                            (ni, mask) = (far, mf);
+                            continue;
+                        }
+                        (false, false) => {}
+                    }
+                } else {
+                    let first = node.first as usize;
+                    for k in first..first + node.count as usize {
+                        let tri = self.prepare_tri(o, k);
+                        for j in bits(mask) {
+                            Self::packet_hits(&tri, &mut ps[j]);
+                        }
+                    }
                 }
-                sp -= 1;
-                ni = stack[sp] as usize;
-                if self.packet_hits_box(o, p, ni) {
-                    break;
+                // Pop the next node that some packet can still reach.
+                loop {
+                    if sp == 0 {
+                        break 'walk;
+                    }
+                    sp -= 1;
+                    let (n, m) = stack[sp];
+                    let m = entering(ps, m, n as usize);
+                    if m != 0 {
+                        (ni, mask) = (n as usize, m);
+                        break;
+                    }
                 }
             }
         }
@@ -771,14 +833,40 @@ impl Raycaster {
     }
 
     /// Möller-Trumbore against all lanes, with the origin-only terms hoisted.
-    #[inline(always)]
+    #[cfg(test)]
     fn packet_hits_tri(&self, o: Vec3, p: &mut Packet, k: usize) {
+        Self::packet_hits(&self.prepare_tri(o, k), p);
+    }
+
+    /// Triangle `k`'s terms that depend on the origin only, shared by
+    /// every ray from it.
+    #[inline(always)]
+    fn prepare_tri(&self, o: Vec3, k: usize) -> PreparedTri {
         let tr = &self.bvh.tris[k];
         let e1 = Vec3::from(tr.e1);
-        let e2 = Vec3::from(tr.e2);
         let s = o - Vec3::from(tr.v0);
         let q = s.cross(e1);
-        let t_num = e2.dot(q);
+        PreparedTri {
+            e1,
+            e2: Vec3::from(tr.e2),
+            s,
+            q,
+            t_num: Vec3::from(tr.e2).dot(q),
+            id: tr.id,
+        }
+    }
+
+    /// Möller-Trumbore of a prepared triangle against all lanes.
+    #[inline(always)]
+    fn packet_hits(tr: &PreparedTri, p: &mut Packet) {
+        let PreparedTri {
+            e1,
+            e2,
+            s,
+            q,
+            t_num,
+            ..
+        } = *tr;
         // The tests first, into locals; the packet only where some lane
         // hits, which most tests miss.
         let (mut tt, mut uu, mut vv) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
@@ -1116,10 +1204,10 @@ mod tests {
     ) {
         let basis = RayBasis::new(camera, pose);
         let mut ps = [Packet::BLANK; TILE];
-        for v0 in (0..camera.height).step_by(TH) {
-            let rows = (camera.height - v0).min(TH);
-            for t0 in (0..camera.width).step_by(TW * TILE) {
-                let np = fill_tile(
+        for v0 in (0..camera.height).step_by(BAND_ROWS) {
+            let rows = (camera.height - v0).min(BAND_ROWS);
+            for t0 in (0..camera.width).step_by(TW * TILE_COLS) {
+                fill_tile(
                     &basis,
                     camera.max_depth_m,
                     v0,
@@ -1128,10 +1216,10 @@ mod tests {
                     t0,
                     &mut ps,
                 );
-                let end = tile_end(t0, np, camera.width);
+                let end = tile_end(t0, camera.width);
                 let frustum =
                     Frustum::of_tile(&basis, camera.max_depth_m, (t0, end), (v0, v0 + rows - 1));
-                f(v0, rows, t0, &mut ps[..np], &frustum);
+                f(v0, rows, t0, &mut ps, &frustum);
             }
         }
     }
@@ -1148,7 +1236,7 @@ mod tests {
         fn the_tile_frustum_misses_no_box_a_lane_enters(
             seed in 0u64..1000,
             ypr in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
-            size in (1usize..90, 1usize..13),
+            size in (1usize..90, 1usize..40),
             at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
         ) {
             let (_, caster, camera, pose) = soup_view(seed, ypr, size, at);
@@ -1186,13 +1274,14 @@ mod tests {
 
         /// Every pixel's depth has the bits of the closest hit among all of
         /// the scene's triangles, each tried with the packets' own test:
-        /// the cut, at any depth, the frustum and the walk below it lose no
-        /// hit and add none.
+        /// the cut, at any depth, the frustum and the tile's shared walk
+        /// below it lose no hit and add none, over tiles cut by the
+        /// image's edges and bands of several packet rows.
         #[test]
         fn packets_from_the_cut_find_the_closest_of_all_hits(
             seed in 0u64..1000,
             ypr in (-3.2f32..3.2, -1.5f32..1.5, -0.5f32..0.5),
-            size in (1usize..90, 1usize..13),
+            size in (1usize..90, 1usize..40),
             at in (-4.0f32..4.0, -4.0f32..4.0, -4.0f32..4.0),
             cut_depth in 0usize..=CUT_DEPTH,
         ) {
@@ -1207,7 +1296,8 @@ mod tests {
                         caster.packet_hits_tri(pose.position, p, k);
                     }
                     for lane in 0..LANES {
-                        let (u, dv) = (t0 + j * TW + lane % TW, lane / TW);
+                        let (du, dv) = lane_pixel(j, lane);
+                        let u = t0 + du;
                         if u >= camera.width || dv >= rows {
                             continue;
                         }

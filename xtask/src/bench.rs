@@ -8,7 +8,7 @@
 
 use std::time::{Duration, Instant};
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use glam::Vec3;
 use mapping::{synthetic::BoxRoom, CameraPose, Intrinsics, MapConfig, MapState, Pool};
 use planning::{DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions};
@@ -35,9 +35,10 @@ pub struct BenchArgs {
     #[arg(long, value_name = "FILE")]
     pub peer_fmm: Option<std::path::PathBuf>,
     /// A dense mesh folder (`office_dense.ply` and `poses.json`, the format
-    /// of the peers' dense-mesh folder) for the render group's dense cases:
-    /// throughput over its poses and BVH build time and memory at 0.1, 0.5
-    /// and 1 M triangles.
+    /// of the peers' dense-mesh folder) for the render group's dense cases
+    /// (throughput over its poses; BVH build time and memory at 0.1, 0.5
+    /// and 1 M triangles) and the env group's (the environment step in its
+    /// mesh, 8 environments at the training sensor settings).
     #[arg(long, value_name = "DIR")]
     pub dense: Option<std::path::PathBuf>,
     /// Embree's figures on the dense mesh measured in the same session (the
@@ -119,7 +120,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 }
                 r
             }
-            "env" => bench_env(args.quick)?,
+            "env" => bench_env(args.quick, args.dense.as_deref())?,
             "nn" => crate::bench_nn::bench_nn(args.quick, args.peer_nn.as_deref())?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
@@ -449,7 +450,6 @@ struct EmbreeRay {
 }
 
 fn read_embree_ray(path: &std::path::Path) -> Result<EmbreeRay> {
-    use anyhow::Context;
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let json: serde_json::Value =
@@ -474,7 +474,6 @@ fn read_embree_ray(path: &std::path::Path) -> Result<EmbreeRay> {
 /// The poses of a dense-mesh folder's `poses.json` (Y up; yaw 0 looks along
 /// -Z) and its image size and field of view.
 fn dense_poses(path: &std::path::Path) -> Result<(Vec<CameraPose>, sim::Camera)> {
-    use anyhow::Context;
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     let json: serde_json::Value =
@@ -643,112 +642,154 @@ fn bench_render_dense(
 
 /// Whole environment steps driven by the frontier agent (render + physics +
 /// map update + planning) on procedural small houses, 512 map.
-fn bench_env(quick: bool) -> Result<Vec<Record>> {
-    use agent::{
-        run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroConfig, Recorder, SensorConfig,
-    };
-    use rayon::prelude::*;
-    use std::sync::Arc;
+fn bench_env(quick: bool, dense: Option<&std::path::Path>) -> Result<Vec<Record>> {
+    use agent::{EnvConfig, SensorConfig};
     let spec = crate::bundled_agent()?;
     let ds = sim::Dataset::builtin("procgen-small", &workspace_root().join("data"))?;
     let assets = crate::load_assets(&ds, sim::Split::Test, &spec, &EnvConfig::default())?;
     let steps = if quick { 200 } else { 1000 };
+    let training = "training sensors: 128x128 depth every step, 128x128 RGB per decision";
     let mut records = Vec::new();
     for (label, sensor) in [
-        (
-            "training sensors: 128x128 depth every step, 128x128 RGB per decision",
-            SensorConfig::default(),
-        ),
+        (training, SensorConfig::default()),
         ("full 256x256 RGB-D every step", SensorConfig::full_256()),
     ] {
         for n_envs in [1usize, 2, 4, 8] {
             if quick && n_envs > 2 {
                 continue;
             }
-            let threads = n_envs.min(2);
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()?;
-            let cfg = EnvConfig {
-                max_steps: steps,
-                sensor,
-                ..Default::default()
-            };
-            let jobs: Vec<(Arc<sim::SceneAsset>, sim::AgentPose)> = (0..n_envs)
+            let jobs = (0..n_envs)
                 .map(|i| {
                     let a = assets[i % assets.len()].clone();
                     let start = a.start_poses(7, 1)[0];
                     (a, start)
                 })
                 .collect();
-            let t0 = Instant::now();
-            let per_env: Vec<Result<(usize, f64, agent::EnvTimings)>> = pool.install(|| {
-                jobs.par_iter()
-                    .map(|(asset, start)| {
-                        let mut env = ExploreEnv::new(cfg, spec.clone())?;
-                        env.reset(&Episode {
-                            scene: asset.clone(),
-                            start: *start,
-                        })?;
-                        let t = Instant::now();
-                        let mut rec = Recorder::default();
-                        let mut last: Option<agent::MacroAction> = None;
-                        run_frontier(&mut env, &MacroConfig::default(), &mut rec, |e, _, m| {
-                            // A policy reads RGB once per decision.
-                            if last != Some(*m) && !e.config().sensor.rgb_every_step {
-                                let _ = e.rgb();
-                            }
-                            last = Some(*m);
-                        });
-                        Ok((env.steps(), t.elapsed().as_secs_f64(), env.timings()))
-                    })
-                    .collect()
-            });
-            let wall = t0.elapsed().as_secs_f64();
-            let per_env = per_env.into_iter().collect::<Result<Vec<_>>>()?;
-            let total_steps: usize = per_env.iter().map(|p| p.0).sum();
-            let cpu: f64 = per_env.iter().map(|p| p.1).sum();
-            let sum =
-                |f: fn(&agent::EnvTimings) -> f64| per_env.iter().map(|p| f(&p.2)).sum::<f64>();
-            let (physics, depth, rgb, map) = (
-                sum(|t| t.physics_s),
-                sum(|t| t.depth_s),
-                sum(|t| t.rgb_s),
-                sum(|t| t.map_s),
-            );
-            let planning = cpu - physics - depth - rgb - map;
-            let sps = total_steps as f64 / wall;
-            let one = |v: f64| Summary {
-                median: v,
-                min: v,
-                max: v,
-            };
-            records.push(Record {
-                bench: "env".into(),
-                case: format!("{label}; {n_envs} env(s)"),
-                threads,
-                figure: "steps/s".into(),
-                summary: one(sps),
-                peer: None,
-            });
-            let ms = |v: f64| 1e3 * v / total_steps as f64;
-            for (part, v) in [
-                ("depth render", depth),
-                ("RGB render", rgb),
-                ("map update", map),
-                ("physics", physics),
-                ("planning + decisions", planning),
-            ] {
-                records.push(Record {
-                    bench: "env".into(),
-                    case: format!("  {part} ({n_envs} env(s), {label})"),
-                    threads,
-                    figure: "ms/step (per env)".into(),
-                    summary: one(ms(v)),
-                    peer: None,
-                });
-            }
+            records.extend(env_case(&spec, label, sensor, steps, jobs)?);
         }
+    }
+    // The same step on a dense scan: every environment in the one scene,
+    // each from its own start.
+    if let Some(dir) = dense {
+        let path = dir.join("office_dense.ply");
+        let scene = sim::mesh::load_ply(&path, sim::UpAxis::Y)?;
+        let triangles = scene.triangles().len();
+        let fp = sim::Footprint {
+            radius_m: spec.radius_m,
+            height_m: spec.height_m,
+            step_m: EnvConfig::default().step_m,
+        };
+        let asset = std::sync::Arc::new(
+            sim::SceneAsset::new(scene, &fp, EnvConfig::default().map.cell_m)
+                .with_context(|| format!("{}: no environment", path.display()))?,
+        );
+        let n_envs = if quick { 2 } else { 8 };
+        let jobs = asset
+            .start_poses(7, n_envs)
+            .into_iter()
+            .map(|start| (asset.clone(), start))
+            .collect();
+        let label = format!("dense office ({triangles} triangles), {training}");
+        records.extend(env_case(
+            &spec,
+            &label,
+            SensorConfig::default(),
+            steps,
+            jobs,
+        )?);
+    }
+    Ok(records)
+}
+
+/// One case of [`bench_env`]: the frontier agent through one episode of
+/// `steps` steps in each of the jobs' scenes, from their starts, all at
+/// once on up to two threads; the steps per second of the wall time and
+/// each part's time per step.
+fn env_case(
+    spec: &sim::AgentSpec,
+    label: &str,
+    sensor: agent::SensorConfig,
+    steps: usize,
+    jobs: Vec<(std::sync::Arc<sim::SceneAsset>, sim::AgentPose)>,
+) -> Result<Vec<Record>> {
+    use agent::{run_frontier, Env, EnvConfig, Episode, ExploreEnv, MacroConfig, Recorder};
+    use rayon::prelude::*;
+    let n_envs = jobs.len();
+    let threads = n_envs.min(2);
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()?;
+    let cfg = EnvConfig {
+        max_steps: steps,
+        sensor,
+        ..Default::default()
+    };
+    let mut records = Vec::new();
+    let t0 = Instant::now();
+    let per_env: Vec<Result<(usize, f64, agent::EnvTimings)>> = pool.install(|| {
+        jobs.par_iter()
+            .map(|(asset, start)| {
+                let mut env = ExploreEnv::new(cfg, spec.clone())?;
+                env.reset(&Episode {
+                    scene: asset.clone(),
+                    start: *start,
+                })?;
+                let t = Instant::now();
+                let mut rec = Recorder::default();
+                let mut last: Option<agent::MacroAction> = None;
+                run_frontier(&mut env, &MacroConfig::default(), &mut rec, |e, _, m| {
+                    // A policy reads RGB once per decision.
+                    if last != Some(*m) && !e.config().sensor.rgb_every_step {
+                        let _ = e.rgb();
+                    }
+                    last = Some(*m);
+                });
+                Ok((env.steps(), t.elapsed().as_secs_f64(), env.timings()))
+            })
+            .collect()
+    });
+    let wall = t0.elapsed().as_secs_f64();
+    let per_env = per_env.into_iter().collect::<Result<Vec<_>>>()?;
+    let total_steps: usize = per_env.iter().map(|p| p.0).sum();
+    let cpu: f64 = per_env.iter().map(|p| p.1).sum();
+    let sum = |f: fn(&agent::EnvTimings) -> f64| per_env.iter().map(|p| f(&p.2)).sum::<f64>();
+    let (physics, depth, rgb, map) = (
+        sum(|t| t.physics_s),
+        sum(|t| t.depth_s),
+        sum(|t| t.rgb_s),
+        sum(|t| t.map_s),
+    );
+    let planning = cpu - physics - depth - rgb - map;
+    let sps = total_steps as f64 / wall;
+    let one = |v: f64| Summary {
+        median: v,
+        min: v,
+        max: v,
+    };
+    records.push(Record {
+        bench: "env".into(),
+        case: format!("{label}; {n_envs} env(s)"),
+        threads,
+        figure: "steps/s".into(),
+        summary: one(sps),
+        peer: None,
+    });
+    let ms = |v: f64| 1e3 * v / total_steps as f64;
+    for (part, v) in [
+        ("depth render", depth),
+        ("RGB render", rgb),
+        ("map update", map),
+        ("physics", physics),
+        ("planning + decisions", planning),
+    ] {
+        records.push(Record {
+            bench: "env".into(),
+            case: format!("  {part} ({n_envs} env(s), {label})"),
+            threads,
+            figure: "ms/step (per env)".into(),
+            summary: one(ms(v)),
+            peer: None,
+        });
     }
     Ok(records)
 }

@@ -645,8 +645,9 @@ fn bench_render_dense(
 fn bench_env(quick: bool, dense: Option<&std::path::Path>) -> Result<Vec<Record>> {
     use agent::{EnvConfig, SensorConfig};
     let spec = crate::bundled_agent()?;
+    let env = EnvConfig::default();
     let ds = sim::Dataset::builtin("procgen-small", &workspace_root().join("data"))?;
-    let assets = crate::load_assets(&ds, sim::Split::Test, &spec, &EnvConfig::default())?;
+    let assets = crate::load_assets(&ds, sim::Split::Test, &spec, &env)?;
     let steps = if quick { 200 } else { 1000 };
     let training = "training sensors: 128x128 depth every step, 128x128 RGB per decision";
     let mut records = Vec::new();
@@ -674,13 +675,9 @@ fn bench_env(quick: bool, dense: Option<&std::path::Path>) -> Result<Vec<Record>
         let path = dir.join("office_dense.ply");
         let scene = sim::mesh::load_ply(&path, sim::UpAxis::Y)?;
         let triangles = scene.triangles().len();
-        let fp = sim::Footprint {
-            radius_m: spec.radius_m,
-            height_m: spec.height_m,
-            step_m: EnvConfig::default().step_m,
-        };
+        let fp = crate::footprint(&spec, &env);
         let asset = std::sync::Arc::new(
-            sim::SceneAsset::new(scene, &fp, EnvConfig::default().map.cell_m)
+            sim::SceneAsset::new(scene, &fp, env.map.cell_m)
                 .with_context(|| format!("{}: no environment", path.display()))?,
         );
         let n_envs = if quick { 2 } else { 8 };

@@ -92,6 +92,16 @@ pub fn bundled_agent() -> Result<AgentSpec> {
     )?)
 }
 
+/// The agent's footprint for the ground truth: the body of `spec`, the
+/// step height of `env`.
+pub fn footprint(spec: &AgentSpec, env: &EnvConfig) -> Footprint {
+    Footprint {
+        radius_m: spec.radius_m,
+        height_m: spec.height_m,
+        step_m: env.step_m,
+    }
+}
+
 /// Loads the scenes of a split with their ground truth (at the map cell
 /// and step height of `env`), in parallel.
 pub fn load_assets(
@@ -100,10 +110,5 @@ pub fn load_assets(
     spec: &AgentSpec,
     env: &EnvConfig,
 ) -> Result<Vec<Arc<SceneAsset>>> {
-    let fp = Footprint {
-        radius_m: spec.radius_m,
-        height_m: spec.height_m,
-        step_m: env.step_m,
-    };
-    Ok(ds.load_assets(split, &fp, env.map.cell_m)?)
+    Ok(ds.load_assets(split, &footprint(spec, env), env.map.cell_m)?)
 }

@@ -29,7 +29,7 @@ use image::ImageEncoder;
 use mapping::Layer;
 use serde_json::{json, Value};
 use sim::dataset::{Dataset, SceneAsset};
-use sim::{Footprint, LoadOptions, UpAxis};
+use sim::{LoadOptions, UpAxis};
 
 use crate::bundled_agent;
 use crate::workspace_root;
@@ -147,11 +147,7 @@ impl Out {
 
 fn load_scene(a: &RecordArgs) -> Result<Arc<SceneAsset>> {
     let spec = bundled_agent()?;
-    let fp = Footprint {
-        radius_m: spec.radius_m,
-        height_m: spec.height_m,
-        step_m: EnvConfig::default().step_m,
-    };
+    let fp = crate::footprint(&spec, &EnvConfig::default());
     let data = workspace_root().join("data");
     let scene = match a.scene.split_once(':') {
         Some((ds, id)) if sim::dataset::BUILTIN.contains(&ds) => {

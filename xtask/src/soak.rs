@@ -33,7 +33,7 @@ use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 use sim::dataset::{Dataset, SceneAsset, BUILTIN};
-use sim::{AgentSpec, Footprint, LoadOptions};
+use sim::{AgentSpec, LoadOptions};
 
 use crate::record_cmd::RecordArgs;
 use crate::{bundled_agent, workspace_root, write_atomic};
@@ -407,11 +407,7 @@ pub fn soak(a: &SoakArgs, stop: &AtomicBool, live: Option<fn() -> u64>) -> Resul
                     max_steps: a.steps,
                     ..agent.env()
                 };
-                let fp = Footprint {
-                    radius_m: spec.radius_m,
-                    height_m: spec.height_m,
-                    step_m: env_cfg.step_m,
-                };
+                let fp = crate::footprint(&spec, &env_cfg);
                 let scene = ds
                     .load(entry)
                     .with_context(|| format!("{}: scene {}", ds.name, entry.id))?;

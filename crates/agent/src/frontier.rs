@@ -440,6 +440,16 @@ mod tests {
         MapState::new(cfg, 0.0, 0.0).expect("map")
     }
 
+    /// A `size` x `size` map that cannot grow.
+    fn fixed_map(size: usize) -> MapState {
+        let cfg = mapping::MapConfig {
+            size,
+            max_size: size,
+            ..mapping::MapConfig::default()
+        };
+        MapState::new(cfg, 0.0, 0.0).expect("map")
+    }
+
     /// Obstacles grown by one cell, approach within 3, regions of 6.
     fn cfg_r1() -> ChooserConfig {
         ChooserConfig {
@@ -463,12 +473,7 @@ mod tests {
     /// partly padding).
     #[test]
     fn the_grown_obstacles_start_from_the_blocked_cells() {
-        let cfg = mapping::MapConfig {
-            size: 100,
-            max_size: 100,
-            ..mapping::MapConfig::default()
-        };
-        let mut map = MapState::new(cfg, 0.0, 0.0).expect("map");
+        let mut map = fixed_map(100);
         let mut x = 0x2545_f491_4f6c_dd1du64;
         let mut cells = Vec::new();
         for _ in 0..900 {
@@ -498,12 +503,7 @@ mod tests {
     /// nearer by is passed over.
     #[test]
     fn a_frontier_beyond_the_first_band_is_found() {
-        let cfg = mapping::MapConfig {
-            size: 300,
-            max_size: 300,
-            ..mapping::MapConfig::default()
-        };
-        let mut map = MapState::new(cfg, 0.0, 0.0).expect("map");
+        let mut map = fixed_map(300);
         let agent = (10, 10);
         for c in 136..144 {
             map.layer_mut(Layer::Frontier).set(250, c);

@@ -747,22 +747,17 @@ impl Raycaster {
                     } else {
                         (l, l + 1, ml, mr)
                     };
-                    match (mn != 0, mf != 0) {
-                        (true, true) => {
+                    if mn != 0 {
+                        if mf != 0 {
                             stack[sp] = (far as u32, mf);
                             sp += 1;
-                            (ni, mask) = (near, mn);
-                            continue;
                         }
-                        (true, false) => {
-                            (ni, mask) = (near, mn);
-                            continue;
-                        }
-                        (false, true) => {
-                            (ni, mask) = (far, mf);
-                            continue;
-                        }
-                        (false, false) => {}
+                        (ni, mask) = (near, mn);
+                        continue;
+                    }
+                    if mf != 0 {
+                        (ni, mask) = (far, mf);
+                        continue;
                     }
                 } else {
                     let first = node.first as usize;
@@ -843,15 +838,15 @@ impl Raycaster {
     #[inline(always)]
     fn prepare_tri(&self, o: Vec3, k: usize) -> PreparedTri {
         let tr = &self.bvh.tris[k];
-        let e1 = Vec3::from(tr.e1);
+        let (e1, e2) = (Vec3::from(tr.e1), Vec3::from(tr.e2));
         let s = o - Vec3::from(tr.v0);
         let q = s.cross(e1);
         PreparedTri {
             e1,
-            e2: Vec3::from(tr.e2),
+            e2,
             s,
             q,
-            t_num: Vec3::from(tr.e2).dot(q),
+            t_num: e2.dot(q),
             id: tr.id,
         }
     }

@@ -15,6 +15,21 @@ pub(crate) const MAX_DEPTH: usize = 48;
 const BINS: usize = 16;
 /// Cost of one node visit relative to one triangle test.
 const TRAVERSAL_COST: f32 = 1.0;
+/// How far each triangle's box reaches past its corners, relative to the
+/// triangle's size and distance from the origin; see [`padding`].
+const PAD_REL: f32 = 1e-5;
+
+/// The margin by which a triangle's box is widened on every side. The
+/// triangle test accepts hits slightly outside a triangle (its barycentric
+/// slack, a millionth of the edges), and the box test rounds its slab
+/// distances at the ulps of the coordinates. A box that reaches past both
+/// holds every hit the triangle test accepts, so whether a ray finds a hit
+/// does not depend on which boxes the traversal happens to open.
+fn padding(c: &[Vec3; 3]) -> f32 {
+    let size = (c[1] - c[0]).length() + (c[2] - c[0]).length();
+    let far = c[0].abs().max(c[1].abs()).max(c[2].abs()).max_element();
+    PAD_REL * (size + far + 1.0)
+}
 
 /// One node. Interior: `count == 0`, children at `first` and `first + 1`,
 /// `axis` is the split axis. Leaf: triangles `first .. first + count` of
@@ -101,8 +116,9 @@ impl Bvh {
         for c in corners {
             let a = c[0].min(c[1]).min(c[2]);
             let b = c[0].max(c[1]).max(c[2]);
-            lo.push(a);
-            hi.push(b);
+            let pad = Vec3::splat(padding(c));
+            lo.push(a - pad);
+            hi.push(b + pad);
             centre.push((a + b) * 0.5);
         }
         let mut order: Vec<u32> = (0..n as u32).collect();

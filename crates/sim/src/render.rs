@@ -1310,6 +1310,118 @@ mod tests {
         }
     }
 
+    /// A wall's end as floor plans make it: two axis-aligned triangles
+    /// whose edges at `x = 0` and `y = 0` lie on the faces of their boxes.
+    fn wall_end() -> Scene {
+        let vertices = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(1.0, 0.0, 0.0),
+            Vec3::new(0.0, 1.0, 0.0),
+            Vec3::new(1.0, 1.0, 0.0),
+        ];
+        let colors = Colors::PerTriangle(vec![[90, 90, 90]; 2]);
+        Scene::new(
+            Path::new("wall end"),
+            vertices,
+            vec![[0, 1, 2], [1, 3, 2]],
+            colors,
+        )
+        .expect("a valid wall")
+    }
+
+    /// Renders the wall's end from `dist` metres, looking at the point
+    /// `along` its edge at `x = 0` (or at `y = 0`) turned by yaw and pitch,
+    /// with a field of view a few micrometres wide at the wall, and
+    /// compares each pixel with the closest hit of every triangle tried
+    /// with the packets' own test. Returns the pixels whose reference hit
+    /// lies outside the triangles (in the slack) and the pixels that
+    /// differ (column, row, depth, reference).
+    fn edge_view(
+        along: f32,
+        edge_y: bool,
+        (yaw, pitch): (f32, f32),
+        dist: f32,
+        (width, height): (usize, usize),
+    ) -> (usize, Vec<(usize, usize, f32, f32)>) {
+        let scene = wall_end();
+        let caster = Raycaster::new(&scene);
+        let aim = if edge_y {
+            Vec3::new(along, 0.0, 0.0)
+        } else {
+            Vec3::new(0.0, along, 0.0)
+        };
+        let rotation = Mat3::from_euler(glam::EulerRot::YXZ, yaw, pitch, 0.0);
+        let pose = CameraPose {
+            rotation,
+            position: aim + rotation.z_axis * dist,
+        };
+        let camera = Camera {
+            width,
+            height,
+            hfov_rad: 4e-6 / dist,
+            max_depth_m: 100.0,
+        };
+        let mut frame = Frame::default();
+        caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
+        let (mut outside, mut wrong) = (0usize, Vec::new());
+        tiles(&camera, &pose, |v0, rows, t0, ps, _| {
+            for (j, p) in ps.iter_mut().enumerate() {
+                for k in 0..caster.bvh.tris.len() {
+                    caster.packet_hits_tri(pose.position, p, k);
+                }
+                for lane in 0..LANES {
+                    let (du, dv) = lane_pixel(j, lane);
+                    let u = t0 + du;
+                    if u >= camera.width || dv >= rows {
+                        continue;
+                    }
+                    let hit = p.tri[lane] != NO_HIT;
+                    outside += usize::from(hit && (p.u[lane] < 0.0 || p.v[lane] < 0.0));
+                    let got = frame.depth[(v0 + dv) * camera.width + u];
+                    let want = if hit { p.t[lane] } else { 0.0 };
+                    if got.to_bits() != want.to_bits() {
+                        wrong.push((u, v0 + dv, got, want));
+                    }
+                }
+            }
+        });
+        (outside, wrong)
+    }
+
+    /// Head-on at a wall's end, the pixels within the triangle test's
+    /// slack past the edge (outside the triangles' own bounds) see the
+    /// wall, as trying every triangle does: the boxes reach past the
+    /// slack, so no accepted hit is lost to a box test.
+    #[test]
+    fn hits_in_the_edge_slack_are_found() {
+        for edge_y in [false, true] {
+            let (outside, wrong) = edge_view(0.5, edge_y, (0.1, -0.05), 1.0, (24, 8));
+            assert!(outside > 0, "no pixel reached into the slack");
+            assert!(
+                wrong.is_empty(),
+                "(column, row, depth, closest hit): {wrong:?}"
+            );
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(48))]
+
+        /// As `hits_in_the_edge_slack_are_found`, from any side and
+        /// distance, at any image size.
+        #[test]
+        fn edge_views_find_the_closest_of_all_hits(
+            along in 0.05f32..0.95,
+            edge_y in any::<bool>(),
+            turn in (-1.2f32..1.2, -1.2f32..1.2),
+            dist in 0.2f32..6.0,
+            size in (1usize..24, 1usize..12),
+        ) {
+            let (_, wrong) = edge_view(along, edge_y, turn, dist, size);
+            prop_assert!(wrong.is_empty(), "(column, row, depth, closest hit): {:?}", wrong);
+        }
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
 

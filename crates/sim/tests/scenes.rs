@@ -119,8 +119,10 @@ fn raycaster_matches_the_analytic_box_room() {
 fn scalar_cast_agrees_with_packets() {
     let scene = scene_of(&BoxRoom::furnished());
     let caster = Raycaster::new(&scene);
+    // Above the desk: at y = 1 the ray would graze the desk top's edge,
+    // which the triangle test's slack counts as a hit on the desk's side.
     let hit = caster
-        .cast(Vec3::new(0.0, 1.0, 0.0), Vec3::new(1.0, 0.0, 0.0), 100.0)
+        .cast(Vec3::new(0.0, 1.25, 0.0), Vec3::new(1.0, 0.0, 0.0), 100.0)
         .expect("wall");
     assert!(
         (hit.t - 6.0).abs() < 1e-5,
@@ -137,7 +139,7 @@ fn scalar_cast_agrees_with_packets() {
     );
     assert!(
         caster
-            .cast(Vec3::new(0.0, 1.0, 0.0), Vec3::X, 5.0)
+            .cast(Vec3::new(0.0, 1.25, 0.0), Vec3::X, 5.0)
             .is_none(),
         "beyond t_max"
     );

@@ -1282,29 +1282,8 @@ mod tests {
         ) {
             let (scene, mut caster, camera, pose) = soup_view(seed, ypr, size, at);
             caster.cut_depth = cut_depth;
-            let mut frame = Frame::default();
-            caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
-            let (mut hits, mut wrong) = (0usize, Vec::new());
-            tiles(&camera, &pose, |v0, rows, t0, ps, _| {
-                for (j, p) in ps.iter_mut().enumerate() {
-                    for k in 0..caster.bvh.tris.len() {
-                        caster.packet_hits_tri(pose.position, p, k);
-                    }
-                    for lane in 0..LANES {
-                        let (du, dv) = lane_pixel(j, lane);
-                        let u = t0 + du;
-                        if u >= camera.width || dv >= rows {
-                            continue;
-                        }
-                        let got = frame.depth[(v0 + dv) * camera.width + u];
-                        let want = if p.tri[lane] == NO_HIT { 0.0 } else { p.t[lane] };
-                        hits += usize::from(p.tri[lane] != NO_HIT);
-                        if got.to_bits() != want.to_bits() {
-                            wrong.push((u, v0 + dv, got, want));
-                        }
-                    }
-                }
-            });
+            let found = against_every_triangle(&scene, &caster, &camera, &pose);
+            let (hits, wrong) = (found.hits, found.wrong);
             prop_assert!(hits > 0 || camera.width * camera.height < 64);
             prop_assert!(wrong.is_empty(), "(column, row, depth, closest hit): {:?}", wrong);
         }
@@ -1361,10 +1340,38 @@ mod tests {
             hfov_rad: 4e-6 / dist,
             max_depth_m: 100.0,
         };
+        let found = against_every_triangle(&scene, &caster, &camera, &pose);
+        (found.outside, found.wrong)
+    }
+
+    /// A frame compared with the closest hits of every triangle.
+    struct Found {
+        /// Pixels whose reference hit something.
+        hits: usize,
+        /// Pixels whose reference hit lies outside its triangle (in the
+        /// triangle test's slack).
+        outside: usize,
+        /// Pixels whose depth differs: (column, row, depth, reference).
+        wrong: Vec<(usize, usize, f32, f32)>,
+    }
+
+    /// Renders the view and compares each pixel's depth bits with the
+    /// closest hit among all of the scene's triangles, each tried with
+    /// the packets' own test.
+    fn against_every_triangle(
+        scene: &Scene,
+        caster: &Raycaster,
+        camera: &Camera,
+        pose: &CameraPose,
+    ) -> Found {
         let mut frame = Frame::default();
-        caster.render(&scene, &camera, &pose, RenderOptions::default(), &mut frame);
-        let (mut outside, mut wrong) = (0usize, Vec::new());
-        tiles(&camera, &pose, |v0, rows, t0, ps, _| {
+        caster.render(scene, camera, pose, RenderOptions::default(), &mut frame);
+        let mut found = Found {
+            hits: 0,
+            outside: 0,
+            wrong: Vec::new(),
+        };
+        tiles(camera, pose, |v0, rows, t0, ps, _| {
             for (j, p) in ps.iter_mut().enumerate() {
                 for k in 0..caster.bvh.tris.len() {
                     caster.packet_hits_tri(pose.position, p, k);
@@ -1376,16 +1383,17 @@ mod tests {
                         continue;
                     }
                     let hit = p.tri[lane] != NO_HIT;
-                    outside += usize::from(hit && (p.u[lane] < 0.0 || p.v[lane] < 0.0));
+                    found.hits += usize::from(hit);
+                    found.outside += usize::from(hit && (p.u[lane] < 0.0 || p.v[lane] < 0.0));
                     let got = frame.depth[(v0 + dv) * camera.width + u];
                     let want = if hit { p.t[lane] } else { 0.0 };
                     if got.to_bits() != want.to_bits() {
-                        wrong.push((u, v0 + dv, got, want));
+                        found.wrong.push((u, v0 + dv, got, want));
                     }
                 }
             }
         });
-        (outside, wrong)
+        found
     }
 
     /// Head-on at a wall's end, the pixels within the triangle test's

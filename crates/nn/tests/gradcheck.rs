@@ -131,17 +131,66 @@ fn convolution_gradients() {
     });
 }
 
+/// `x` `[N, C, H, W]` moved so that no value's batch-normalised
+/// pre-activation lies within `margin` of ReLU's kink, where a central
+/// difference of step `h` would straddle it (batch statistics in training
+/// mode, `rm` and `rv` otherwise).
+fn off_the_kink(
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    stats: (&Tensor, &Tensor),
+    train: bool,
+) -> Tensor {
+    let margin = 0.1;
+    let s = x.shape().to_vec();
+    let (n, c, hw) = (s[0], s[1], s[2] * s[3]);
+    let mut v: Vec<f64> = x.data().iter().map(|&a| f64::from(a)).collect();
+    for _ in 0..20 {
+        let mut moved = false;
+        for ch in 0..c {
+            let at = |i: usize| (i / hw) * c * hw + ch * hw + i % hw;
+            let (mean, var) = if train {
+                let m = (0..n * hw).map(|i| v[at(i)]).sum::<f64>() / (n * hw) as f64;
+                let q = (0..n * hw).map(|i| (v[at(i)] - m).powi(2)).sum::<f64>() / (n * hw) as f64;
+                (m, q)
+            } else {
+                (f64::from(stats.0.data()[ch]), f64::from(stats.1.data()[ch]))
+            };
+            let k = f64::from(w.data()[ch]) / (var + 1e-5).sqrt();
+            for i in 0..n * hw {
+                let pre = (v[at(i)] - mean) * k + f64::from(b.data()[ch]);
+                if pre.abs() < margin {
+                    v[at(i)] += 3.0 * margin / k * if pre < 0.0 { -1.0 } else { 1.0 };
+                    moved = true;
+                }
+            }
+        }
+        if !moved {
+            return Tensor::new(&s, v.iter().map(|&a| a as f32).collect()).expect("shape");
+        }
+    }
+    panic!("no input off the kink");
+}
+
+/// Batch norm alone and followed by a ReLU (fused where a graph records
+/// nothing, as the finite differences' evaluations do).
 #[test]
 fn batch_norm_gradients_train_and_eval() {
-    for train in [true, false] {
-        let mut r = Rng::new(2);
+    for (train, relu) in [(true, false), (false, false), (true, true), (false, true)] {
+        let mut r = Rng::new(if relu { 4 } else { 2 });
         let x = rand(&mut r, &[3, 2, 4, 5], -2.0, 2.0);
         let w = rand(&mut r, &[2], 0.5, 1.5);
         let b = rand(&mut r, &[2], -0.5, 0.5);
         let rm = rand(&mut r, &[2], -0.2, 0.2);
         let rv = rand(&mut r, &[2], 0.5, 1.5);
+        let x = if relu {
+            off_the_kink(&x, &w, &b, (&rm, &rv), train)
+        } else {
+            x
+        };
         check_with(
-            &format!("batch_norm train={train}"),
+            &format!("batch_norm train={train} relu={relu}"),
             vec![x, w, b],
             vec![("rm", rm), ("rv", rv)],
             train,
@@ -149,9 +198,62 @@ fn batch_norm_gradients_train_and_eval() {
             |g, v| {
                 let s = g.params();
                 let (rm, rv) = (s.id("rm").expect("rm"), s.id("rv").expect("rv"));
-                g.batch_norm(v[0], v[1], v[2], rm, rv, None).expect("bn")
+                if relu {
+                    g.batch_norm_relu(v[0], v[1], v[2], rm, rv, None)
+                } else {
+                    g.batch_norm(v[0], v[1], v[2], rm, rv, None)
+                }
+                .expect("bn")
             },
         );
+    }
+}
+
+/// The fused batch norm and ReLU of a graph that records nothing has the
+/// bits of the two ops, in both modes, and so has the recorded pair.
+#[test]
+fn fused_batch_norm_relu_has_the_bits_of_the_two_ops() {
+    let mut r = Rng::new(5);
+    let mut store = ParamStore::new();
+    let x = rand(&mut r, &[2, 3, 7, 9], -2.0, 2.0);
+    let params = [
+        ("w", rand(&mut r, &[3], 0.5, 1.5)),
+        ("b", rand(&mut r, &[3], -0.5, 0.5)),
+    ];
+    for (name, t) in params {
+        store.add(name, Kind::Param, t).expect("param");
+    }
+    let rm = store
+        .add("rm", Kind::Buffer, rand(&mut r, &[3], -0.2, 0.2))
+        .expect("rm");
+    let rv = store
+        .add("rv", Kind::Buffer, rand(&mut r, &[3], 0.5, 1.5))
+        .expect("rv");
+    let ids = [store.id("w").expect("w"), store.id("b").expect("b"), rm, rv];
+    for train in [false, true] {
+        for record in [false, true] {
+            let run = |fused: bool| -> Vec<u32> {
+                let mut g = if record {
+                    Graph::new(&store, Workspace::new())
+                } else {
+                    Graph::no_grad(&store, Workspace::new())
+                };
+                g.set_train(train);
+                let xv = g.input(x.clone());
+                let (w, b) = (g.param(ids[0]), g.param(ids[1]));
+                let y = if fused {
+                    g.batch_norm_relu(xv, w, b, ids[2], ids[3], None)
+                        .expect("fused")
+                } else {
+                    let y = g.batch_norm(xv, w, b, ids[2], ids[3], None).expect("bn");
+                    g.relu(y)
+                };
+                g.value(y).data().iter().map(|v| v.to_bits()).collect()
+            };
+            let (fused, pair) = (run(true), run(false));
+            assert!(fused.contains(&0), "some values clipped");
+            assert_eq!(fused, pair, "train {train}, record {record}");
+        }
     }
 }
 

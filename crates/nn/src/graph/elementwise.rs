@@ -12,9 +12,9 @@ impl<'p> Graph<'p> {
         self.push(y, op, grad)
     }
 
-    /// `max(x, 0)`.
+    /// `max(x, 0)` ([`relu_value`]).
     pub fn relu(&mut self, x: Var) -> Var {
-        self.unary(x, |v| v.max(0.0), Op::Relu(x))
+        self.unary(x, relu_value, Op::Relu(x))
     }
 
     /// Logistic sigmoid.

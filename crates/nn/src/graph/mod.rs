@@ -151,6 +151,13 @@ pub struct Graph<'p> {
     leaf_grads: Vec<(Var, Tensor)>,
 }
 
+/// ReLU of one value, `max(v, 0)`, as [`Graph::relu`] and
+/// [`Graph::batch_norm_relu`] compute it.
+#[inline(always)]
+fn relu_value(v: f32) -> f32 {
+    v.max(0.0)
+}
+
 fn val<'a>(nodes: &'a [Node], params: &'a ParamStore, v: Var) -> &'a Tensor {
     match &nodes[v.0].val {
         Val::Own(t) => t,

@@ -25,6 +25,38 @@ impl<'p> Graph<'p> {
         running_var: ParamId,
         counter: Option<ParamId>,
     ) -> Result<Var, NnError> {
+        self.batch_norm_then(x, w, b, [running_mean, running_var], counter, false)
+    }
+
+    /// [`Graph::batch_norm`] followed by [`Graph::relu`], with the same
+    /// values. Where no gradient flows back through it (a graph that does
+    /// not record, or inputs that need none), both are one pass over the
+    /// planes, `max(x k1 + k0, 0)`, and one output; otherwise they are the
+    /// two ops.
+    ///
+    /// # Errors
+    /// As [`Graph::batch_norm`].
+    pub fn batch_norm_relu(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Var,
+        running_mean: ParamId,
+        running_var: ParamId,
+        counter: Option<ParamId>,
+    ) -> Result<Var, NnError> {
+        self.batch_norm_then(x, w, b, [running_mean, running_var], counter, true)
+    }
+
+    fn batch_norm_then(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Var,
+        [running_mean, running_var]: [ParamId; 2],
+        counter: Option<ParamId>,
+        relu: bool,
+    ) -> Result<Var, NnError> {
         let xs = self.dims4("batch_norm", x)?;
         let c = xs[1];
         for v in [w, b] {
@@ -125,6 +157,14 @@ impl<'p> Graph<'p> {
                         *d = (v - mu) * is * wc + bc;
                     }
                 });
+            } else if relu {
+                for_planes(y.data_mut(), hw, |nc, dst| {
+                    let (mu, is, wc, bc) = coef(nc);
+                    let (k1, k0) = (is * wc, bc - mu * is * wc);
+                    for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
+                        *d = relu_value(v * k1 + k0);
+                    }
+                });
             } else {
                 for_planes(y.data_mut(), hw, |nc, dst| {
                     let (mu, is, wc, bc) = coef(nc);
@@ -135,8 +175,13 @@ impl<'p> Graph<'p> {
                 });
             }
         }
+        if relu && !keep {
+            // Fused above; nothing flows back.
+            self.pool.push(inv_std);
+            return Ok(self.push(y, Op::Leaf, false));
+        }
         let train = self.train;
-        Ok(self.push(
+        let y = self.push(
             y,
             Op::Bn {
                 x,
@@ -147,7 +192,8 @@ impl<'p> Graph<'p> {
                 train,
             },
             grad,
-        ))
+        );
+        Ok(if relu { self.relu(y) } else { y })
     }
 }
 

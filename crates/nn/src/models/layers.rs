@@ -153,16 +153,30 @@ impl BatchNorm2d {
     /// # Errors
     /// Shapes that do not fit.
     pub fn forward(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
-        let w = g.param(self.weight);
-        let b = g.param(self.bias);
-        g.batch_norm(
-            x,
-            w,
-            b,
+        self.apply(g, x, false)
+    }
+
+    /// The layer followed by a ReLU ([`Graph::batch_norm_relu`]: one pass
+    /// where nothing flows back).
+    ///
+    /// # Errors
+    /// Shapes that do not fit.
+    pub fn forward_relu(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
+        self.apply(g, x, true)
+    }
+
+    fn apply(&self, g: &mut Graph<'_>, x: Var, relu: bool) -> Result<Var, NnError> {
+        let (w, b) = (g.param(self.weight), g.param(self.bias));
+        let (rm, rv, n) = (
             self.running_mean,
             self.running_var,
             Some(self.num_batches_tracked),
-        )
+        );
+        if relu {
+            g.batch_norm_relu(x, w, b, rm, rv, n)
+        } else {
+            g.batch_norm(x, w, b, rm, rv, n)
+        }
     }
 }
 

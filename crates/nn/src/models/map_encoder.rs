@@ -122,8 +122,7 @@ impl MapEncoder {
         let mut y = x;
         for (conv, bn) in &self.convs {
             y = conv.forward(g, y)?;
-            y = bn.forward(g, y)?;
-            y = g.relu(y);
+            y = bn.forward_relu(g, y)?;
         }
         let y = g.flatten(y)?;
         let y = self.fc1.forward(g, y)?;

@@ -17,8 +17,7 @@ struct Block {
 impl Block {
     fn forward(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
         let y = self.conv1.forward(g, x)?;
-        let y = self.bn1.forward(g, y)?;
-        let y = g.relu(y);
+        let y = self.bn1.forward_relu(g, y)?;
         let y = self.conv2.forward(g, y)?;
         let y = self.bn2.forward(g, y)?;
         let skip = match &self.downsample {
@@ -127,8 +126,7 @@ impl ResNet18 {
     /// An input that is not `[N, in_channels, H, W]` or too small.
     pub fn features(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
         let y = self.conv1.forward(g, x)?;
-        let y = self.bn1.forward(g, y)?;
-        let y = g.relu(y);
+        let y = self.bn1.forward_relu(g, y)?;
         let mut y = g.max_pool2d(y, 3, 2, 1)?;
         for b in &self.layers {
             y = b.forward(g, y)?;

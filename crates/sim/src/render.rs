@@ -44,6 +44,16 @@ const EDGE_EPS: f32 = 1e-6;
 /// Triangle id of a pixel that hit nothing.
 pub const NO_HIT: u32 = u32::MAX;
 
+/// Whether a hit at `t` on triangle `id` replaces `best`: it is closer, or
+/// as close and of a lower id. So among hits at the same distance (a ray
+/// through a shared edge) the lowest id wins, whichever the walk meets
+/// first, and the whole hit, not only its depth, is independent of the
+/// walk's order. The packet test applies the same rule lane by lane.
+#[inline(always)]
+fn closer(t: f32, id: u32, best: &Hit) -> bool {
+    t < best.t || (t == best.t && id < best.triangle && best.triangle != NO_HIT)
+}
+
 /// Camera model: image size, field of view and depth range.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Camera {
@@ -865,7 +875,7 @@ impl Raycaster {
         // The tests first, into locals; the packet only where some lane
         // hits, which most tests miss.
         let (mut tt, mut uu, mut vv) = ([0.0f32; LANES], [0.0f32; LANES], [0.0f32; LANES]);
-        let mut ok = [false; LANES];
+        let (mut ok, mut tie) = ([false; LANES], [false; LANES]);
         for i in 0..LANES {
             let (dx, dy, dz) = (p.dx[i], p.dy[i], p.dz[i]);
             // pv = d x e2
@@ -878,21 +888,28 @@ impl Raycaster {
             let v = (dx * q.x + dy * q.y + dz * q.z) * inv;
             let t = t_num * inv;
             // Bitwise `&`, not `&&`: no branch per lane, so the loop vectorises.
-            ok[i] = (det != 0.0)
+            let inside = (det != 0.0)
                 & (u >= -EDGE_EPS)
                 & (v >= -EDGE_EPS)
                 & (u + v <= 1.0 + EDGE_EPS)
-                & (t > NEAR)
-                & (t < p.t[i]);
+                & (t > NEAR);
+            ok[i] = inside & (t < p.t[i]);
+            tie[i] = inside & (t == p.t[i]);
             (tt[i], uu[i], vv[i]) = (t, u, v);
         }
-        if !ok.iter().fold(false, |a, &b| a | b) {
+        if !ok.iter().chain(&tie).fold(false, |a, &b| a | b) {
             return;
+        }
+        // A hit as close as the held one replaces it where its id is lower
+        // ([`closer`]). Ties are rare: the lane loop above stays in floats.
+        for i in 0..LANES {
+            let held = p.tri[i];
+            ok[i] |= tie[i] & (tr.id < held) & (held != NO_HIT);
         }
         for i in 0..LANES {
             let ok = ok[i];
             // The closest hit as a minimum rather than a select on the
-            // held value, the same bits: where `ok`, `t < p.t[i]`.
+            // held value, the same bits: where `ok`, `t <= p.t[i]`.
             p.t[i] = min(if ok { tt[i] } else { f32::INFINITY }, p.t[i]);
             p.u[i] = if ok { uu[i] } else { p.u[i] };
             p.v[i] = if ok { vv[i] } else { p.v[i] };
@@ -1054,7 +1071,7 @@ impl Raycaster {
                     && v >= -EDGE_EPS
                     && u + v <= 1.0 + EDGE_EPS
                     && t > NEAR
-                    && t < best.t
+                    && closer(t, tr.id, &best)
                 {
                     best = Hit {
                         t,
@@ -1285,12 +1302,14 @@ mod tests {
             let found = against_every_triangle(&scene, &caster, &camera, &pose);
             let (hits, wrong) = (found.hits, found.wrong);
             prop_assert!(hits > 0 || camera.width * camera.height < 64);
-            prop_assert!(wrong.is_empty(), "(column, row, depth, closest hit): {:?}", wrong);
+            prop_assert!(wrong.is_empty(), "(column, row, depth, closest, triangle, closest's): {:?}", wrong);
         }
     }
 
     /// A wall's end as floor plans make it: two axis-aligned triangles
-    /// whose edges at `x = 0` and `y = 0` lie on the faces of their boxes.
+    /// whose edges at `x = 0` and `y = 0` lie on the faces of their boxes,
+    /// each given twice (as scans and merged plans do), so that every hit
+    /// is tied with another at the same distance.
     fn wall_end() -> Scene {
         let vertices = vec![
             Vec3::new(0.0, 0.0, 0.0),
@@ -1298,14 +1317,9 @@ mod tests {
             Vec3::new(0.0, 1.0, 0.0),
             Vec3::new(1.0, 1.0, 0.0),
         ];
-        let colors = Colors::PerTriangle(vec![[90, 90, 90]; 2]);
-        Scene::new(
-            Path::new("wall end"),
-            vertices,
-            vec![[0, 1, 2], [1, 3, 2]],
-            colors,
-        )
-        .expect("a valid wall")
+        let triangles = vec![[0, 1, 2], [1, 3, 2], [0, 1, 2], [1, 3, 2]];
+        let colors = Colors::PerTriangle(vec![[90, 90, 90]; 4]);
+        Scene::new(Path::new("wall end"), vertices, triangles, colors).expect("a valid wall")
     }
 
     /// Renders the wall's end from `dist` metres, looking at the point
@@ -1321,7 +1335,7 @@ mod tests {
         (yaw, pitch): (f32, f32),
         dist: f32,
         (width, height): (usize, usize),
-    ) -> (usize, Vec<(usize, usize, f32, f32)>) {
+    ) -> (usize, Vec<Mismatch>) {
         let scene = wall_end();
         let caster = Raycaster::new(&scene);
         let aim = if edge_y {
@@ -1351,13 +1365,17 @@ mod tests {
         /// Pixels whose reference hit lies outside its triangle (in the
         /// triangle test's slack).
         outside: usize,
-        /// Pixels whose depth differs: (column, row, depth, reference).
-        wrong: Vec<(usize, usize, f32, f32)>,
+        /// Pixels whose depth or triangle differs.
+        wrong: Vec<Mismatch>,
     }
 
-    /// Renders the view and compares each pixel's depth bits with the
-    /// closest hit among all of the scene's triangles, each tried with
-    /// the packets' own test.
+    /// A pixel that differs from the reference: (column, row, depth,
+    /// reference depth, triangle, reference triangle).
+    type Mismatch = (usize, usize, f32, f32, u32, u32);
+
+    /// Renders the view and compares each pixel's depth bits and
+    /// triangle with the closest hit among all of the scene's triangles,
+    /// each tried with the packets' own test.
     fn against_every_triangle(
         scene: &Scene,
         caster: &Raycaster,
@@ -1373,7 +1391,9 @@ mod tests {
         };
         tiles(camera, pose, |v0, rows, t0, ps, _| {
             for (j, p) in ps.iter_mut().enumerate() {
-                for k in 0..caster.bvh.tris.len() {
+                // Last to first: the reverse of the order a walk meets
+                // them in, so that a hit that depends on the order shows.
+                for k in (0..caster.bvh.tris.len()).rev() {
                     caster.packet_hits_tri(pose.position, p, k);
                 }
                 for lane in 0..LANES {
@@ -1385,10 +1405,13 @@ mod tests {
                     let hit = p.tri[lane] != NO_HIT;
                     found.hits += usize::from(hit);
                     found.outside += usize::from(hit && (p.u[lane] < 0.0 || p.v[lane] < 0.0));
-                    let got = frame.depth[(v0 + dv) * camera.width + u];
+                    let at = (v0 + dv) * camera.width + u;
+                    let (got, got_tri) = (frame.depth[at], frame.triangle[at]);
                     let want = if hit { p.t[lane] } else { 0.0 };
-                    if got.to_bits() != want.to_bits() {
-                        found.wrong.push((u, v0 + dv, got, want));
+                    // Beyond the depth range the frame keeps no triangle.
+                    let want_tri = if want > 0.0 { p.tri[lane] } else { got_tri };
+                    if got.to_bits() != want.to_bits() || got_tri != want_tri {
+                        found.wrong.push((u, v0 + dv, got, want, got_tri, want_tri));
                     }
                 }
             }
@@ -1407,8 +1430,25 @@ mod tests {
             assert!(outside > 0, "no pixel reached into the slack");
             assert!(
                 wrong.is_empty(),
-                "(column, row, depth, closest hit): {wrong:?}"
+                "(column, row, depth, closest, triangle, closest's): {wrong:?}"
             );
+        }
+    }
+
+    /// A ray onto a triangle given twice gets the lower id from a single
+    /// cast, from either side (the packets' rule is checked against every
+    /// triangle above).
+    #[test]
+    fn ties_go_to_the_lowest_id() {
+        let scene = wall_end();
+        let caster = Raycaster::new(&scene);
+        for (at, want) in [((0.25, 0.25), 0), ((0.75, 0.75), 1)] {
+            for side in [1.0f32, -1.0] {
+                let aim = Vec3::new(at.0, at.1, 0.0);
+                let origin = aim + Vec3::new(0.3, -0.2, side);
+                let hit = caster.cast(origin, aim - origin, 10.0).expect("the wall");
+                assert_eq!(hit.triangle, want, "at {at:?} from z = {side}");
+            }
         }
     }
 
@@ -1426,7 +1466,7 @@ mod tests {
             size in (1usize..24, 1usize..12),
         ) {
             let (_, wrong) = edge_view(along, edge_y, turn, dist, size);
-            prop_assert!(wrong.is_empty(), "(column, row, depth, closest hit): {:?}", wrong);
+            prop_assert!(wrong.is_empty(), "(column, row, depth, closest, triangle, closest's): {:?}", wrong);
         }
     }
 

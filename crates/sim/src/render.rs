@@ -770,8 +770,8 @@ impl Raycaster {
                         continue;
                     }
                 } else {
-                    let first = node.first as usize;
-                    for k in first..first + node.count as usize {
+                    let start = node.first as usize;
+                    for k in start..start + node.count as usize {
                         let tri = self.prepare_tri(o, k);
                         for j in bits(mask) {
                             Self::packet_hits(&tri, &mut ps[j]);
@@ -1300,9 +1300,8 @@ mod tests {
             let (scene, mut caster, camera, pose) = soup_view(seed, ypr, size, at);
             caster.cut_depth = cut_depth;
             let found = against_every_triangle(&scene, &caster, &camera, &pose);
-            let (hits, wrong) = (found.hits, found.wrong);
-            prop_assert!(hits > 0 || camera.width * camera.height < 64);
-            prop_assert!(wrong.is_empty(), "(column, row, depth, closest, triangle, closest's): {:?}", wrong);
+            prop_assert!(found.hits > 0 || camera.width * camera.height < 64);
+            prop_assert!(found.wrong.is_empty(), "(column, row, depth, closest, triangle, closest's): {:?}", found.wrong);
         }
     }
 

@@ -157,20 +157,14 @@ impl<'p> Graph<'p> {
                         *d = (v - mu) * is * wc + bc;
                     }
                 });
-            } else if relu {
-                for_planes(y.data_mut(), hw, |nc, dst| {
-                    let (mu, is, wc, bc) = coef(nc);
-                    let (k1, k0) = (is * wc, bc - mu * is * wc);
-                    for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
-                        *d = relu_value(v * k1 + k0);
-                    }
-                });
             } else {
+                // The ReLU fused in where it is asked for (see below).
+                let act = |v: f32| if relu { relu_value(v) } else { v };
                 for_planes(y.data_mut(), hw, |nc, dst| {
                     let (mu, is, wc, bc) = coef(nc);
                     let (k1, k0) = (is * wc, bc - mu * is * wc);
                     for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
-                        *d = v * k1 + k0;
+                        *d = act(v * k1 + k0);
                     }
                 });
             }

@@ -9,6 +9,11 @@ medians. Optional: the project itself never needs Python.
     pip install torch torchvision
     MALLOC_MMAP_THRESHOLD_=33554432 python xtask/peers/torch_nn.py > target/bench/torch_nn.jsonl
 
+or, timed case by case between our own figures (the bench starts this
+script with `--serve` and sets the malloc threshold itself):
+
+    cargo xtask bench nn --peer-python PATH/TO/python
+
 LEXO_BENCH_NN_ONLY=NAME keeps the cases whose name contains NAME, as it
 does for `cargo xtask bench nn`.
 
@@ -75,25 +80,28 @@ def oc_inputs(batch, rgb_side):
     return (maps, rgb, state)
 
 
-def time_ms(f, quick):
-    samples, min_time = (2, 0.05) if quick else (5, 2.0)
+def samples(f, min_samples, min_time):
+    """One warm-up call, then timed calls until there are `min_samples` of
+    them and `min_time` seconds have passed (as `xtask/src/bench_nn.rs`)."""
     f()
     out, start = [], time.perf_counter()
-    while len(out) < samples or time.perf_counter() - start < min_time:
+    while len(out) < min_samples or time.perf_counter() - start < min_time:
         t = time.perf_counter()
         f()
         out.append((time.perf_counter() - t) * 1e3)
-    out.sort()
+    return out
+
+
+def summary(out):
+    out = sorted(out)
     n = len(out)
     median = out[n // 2] if n % 2 else 0.5 * (out[n // 2 - 1] + out[n // 2])
     return {"median": median, "min": out[0], "max": out[-1]}
 
 
-def case(name, model, x, threads, adam, quick, train_mode=True):
-    # As `cargo xtask bench nn`: LEXO_BENCH_NN_ONLY keeps the cases whose
-    # name contains it.
-    if os.environ.get("LEXO_BENCH_NN_ONLY", "") not in name:
-        return
+def figures(model, x, adam, train_mode=True):
+    """The case's two timed steps by figure name: "fwd" (eval mode, no
+    gradient) and "train" (with an Adam step) or "fwd_bwd" (without)."""
     model.eval()
 
     def fwd():
@@ -110,34 +118,77 @@ def case(name, model, x, threads, adam, quick, train_mode=True):
         if opt is not None:
             opt.step()
 
-    for figure, f in [("fwd", fwd), ("train" if adam else "fwd_bwd", train)]:
-        s = time_ms(f, quick)
-        print(json.dumps({"case": name, "threads": threads, "figure": figure, **s}), flush=True)
+    return {"fwd": fwd, ("train" if adam else "fwd_bwd"): train}
+
+
+def cases():
+    """Every case, in the bench's order, by name: a function building its
+    figures (models and inputs are built only when asked for)."""
+    out = {}
+    for size in [128, 256]:
+        for batch in [1, 8]:
+            out[f"resnet18_{size}_b{batch}"] = lambda size=size, batch=batch: figures(
+                torchvision.models.resnet18(weights=None), torch.randn(batch, 3, size, size), True
+            )
+    for batch in [1, 8]:
+        out[f"map_encoder_512_b{batch}"] = lambda batch=batch: figures(
+            map_encoder(), torch.rand(batch, 5, 512, 512), False
+        )
+    cin, side = 5, 512
+    for k, cout in enumerate([32, 64, 128, 128, 256, 256, 256]):
+        out[f"map_conv{k}_{cin}x{cout}_{side}"] = lambda cin=cin, cout=cout, side=side: figures(
+            torch.nn.Conv2d(cin, cout, 3, 2, 1), torch.rand(1, cin, side, side), False
+        )
+        cin, side = cout, (side + 1) // 2
+    for rgb_side in [64, 128]:
+        out[f"oc_rgb_trainable_{rgb_side}_b32"] = lambda rgb_side=rgb_side: figures(
+            OptionCritic(), oc_inputs(32, rgb_side), True, False
+        )
+    return out
+
+
+def serve():
+    """`--serve`: one JSON request a line on stdin (`case`, `threads`,
+    `figure`, `min_samples`, `min_time_s`), one JSON answer a line on
+    stdout: `{"samples": [ms, ...]}`, or `{"error": "..."}`. This is how
+    `cargo xtask bench nn --peer-python PY` times PyTorch between its own
+    figures, case by case."""
+    known, built = cases(), {}
+    for line in sys.stdin:
+        if not line.strip():
+            continue
+        try:
+            req = json.loads(line)
+            name = req["case"]
+            if name not in known:
+                raise KeyError(f"unknown case {name!r}")
+            if name not in built:
+                built[name] = known[name]()
+            torch.set_num_threads(int(req["threads"]))
+            f = built[name][req["figure"]]
+            answer = {"samples": samples(f, int(req["min_samples"]), float(req["min_time_s"]))}
+        except Exception as e:  # the answer names it; the bench stops with it
+            answer = {"error": f"{type(e).__name__}: {e}"}
+        print(json.dumps(answer), flush=True)
 
 
 def main():
-    quick = "--quick" in sys.argv
+    if "--serve" in sys.argv:
+        serve()
+        return
+    min_samples, min_time = (2, 0.05) if "--quick" in sys.argv else (5, 2.0)
+    # As `cargo xtask bench nn`: LEXO_BENCH_NN_ONLY keeps the cases whose
+    # name contains it.
+    only = os.environ.get("LEXO_BENCH_NN_ONLY", "")
     torch.manual_seed(0)
     for threads in [1, 2]:
         torch.set_num_threads(threads)
-        net = torchvision.models.resnet18(weights=None)
-        for size in [128, 256]:
-            for batch in [1, 8]:
-                x = torch.randn(batch, 3, size, size)
-                case(f"resnet18_{size}_b{batch}", net, x, threads, True, quick)
-        net = map_encoder()
-        for batch in [1, 8]:
-            x = torch.rand(batch, 5, 512, 512)
-            case(f"map_encoder_512_b{batch}", net, x, threads, False, quick)
-        cin, side = 5, 512
-        for k, cout in enumerate([32, 64, 128, 128, 256, 256, 256]):
-            conv = torch.nn.Conv2d(cin, cout, 3, 2, 1)
-            x = torch.rand(1, cin, side, side)
-            case(f"map_conv{k}_{cin}x{cout}_{side}", conv, x, threads, False, quick)
-            cin, side = cout, (side + 1) // 2
-        for rgb_side in [64, 128]:
-            net = OptionCritic()
-            case(f"oc_rgb_trainable_{rgb_side}_b32", net, oc_inputs(32, rgb_side), threads, True, quick, False)
+        for name, build in cases().items():
+            if only not in name:
+                continue
+            for figure, f in build().items():
+                s = summary(samples(f, min_samples, min_time))
+                print(json.dumps({"case": name, "threads": threads, "figure": figure, **s}), flush=True)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ use glam::Vec3;
 use mapping::{synthetic::BoxRoom, CameraPose, Intrinsics, MapConfig, MapState, Pool};
 use planning::{DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions};
 
+use crate::bench_live::{Interleaved, LivePeer, PeerArgs, PeerSource};
 use crate::bench_record::{Peer, Record, Summary};
 use crate::{grid, workspace_root};
 
@@ -34,6 +35,17 @@ pub struct BenchArgs {
     /// in place of the built-in medians of `data/peers/RESULTS.md`.
     #[arg(long, value_name = "FILE")]
     pub peer_fmm: Option<std::path::PathBuf>,
+    /// Times the nn and fmm groups' peers in the same run, case by case
+    /// between ours: this Python (with torch and torchvision, or numpy and
+    /// scikit-fmm) runs `xtask/peers/torch_nn.py` or
+    /// `xtask/peers/skfmm_fmm.py` with `--serve`. In place of `--peer-nn`
+    /// and `--peer-fmm`.
+    #[arg(long, value_name = "PYTHON", conflicts_with_all = ["peer_nn", "peer_fmm"])]
+    pub peer_python: Option<std::path::PathBuf>,
+    /// With `--peer-python`: rounds a case, each timing ours and the peer's,
+    /// who goes first alternating.
+    #[arg(long, default_value_t = 2, requires = "peer_python")]
+    pub rounds: usize,
     /// A dense mesh folder (`office_dense.ply` and `poses.json`, the format
     /// of the peers' dense-mesh folder) for the render group's dense cases
     /// (throughput over its poses; BVH build time and memory at 0.1, 0.5
@@ -60,13 +72,32 @@ fn skfmm_ms(case: &str, order: u32) -> Option<f64> {
     })
 }
 
+impl BenchArgs {
+    /// A group's peer source: the live script, its file, or the built-in
+    /// medians.
+    fn peer_args<'a>(&'a self, file: Option<&'a std::path::Path>) -> PeerArgs<'a> {
+        match (&self.peer_python, file) {
+            (Some(python), _) => PeerArgs::Live {
+                python,
+                rounds: self.rounds,
+            },
+            (None, Some(f)) => PeerArgs::File(f),
+            (None, None) => PeerArgs::Builtin,
+        }
+    }
+}
+
 struct Timer {
     min_samples: usize,
     min_time: Duration,
 }
 
 impl Timer {
-    fn time_ms(&self, mut f: impl FnMut()) -> Summary {
+    fn time_ms(&self, f: impl FnMut()) -> Summary {
+        Summary::of(&self.samples(f))
+    }
+
+    fn samples(&self, mut f: impl FnMut()) -> Vec<f64> {
         f(); // warm-up: buffers grow, caches fill
         let mut samples = Vec::new();
         let start = Instant::now();
@@ -78,7 +109,7 @@ impl Timer {
                 break;
             }
         }
-        Summary::of(&samples)
+        samples
     }
 }
 
@@ -107,8 +138,19 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let records = match g {
             "fmm" => {
                 // A bad peer file fails before anything is timed.
-                let peers = args.peer_fmm.as_deref().map(read_skfmm).transpose()?;
-                bench_fmm(&timer, peers.as_ref())?
+                let mut peers = match args.peer_args(args.peer_fmm.as_deref()) {
+                    PeerArgs::Builtin => PeerSource::Builtin,
+                    PeerArgs::File(p) => PeerSource::File(read_skfmm(p)?),
+                    PeerArgs::Live { python, rounds } => PeerSource::Live {
+                        peer: LivePeer::spawn(
+                            python,
+                            &workspace_root().join("xtask/peers/skfmm_fmm.py"),
+                            &[],
+                        )?,
+                        rounds,
+                    },
+                };
+                bench_fmm(&timer, &mut peers)?
             }
             "mapping" => bench_mapping(&timer)?,
             "render" => {
@@ -121,7 +163,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 r
             }
             "env" => bench_env(args.quick, args.dense.as_deref())?,
-            "nn" => crate::bench_nn::bench_nn(args.quick, args.peer_nn.as_deref())?,
+            "nn" => crate::bench_nn::bench_nn(args.quick, args.peer_args(args.peer_nn.as_deref()))?,
             other => bail!("unknown bench group {other:?}; known: {}", all.join(", ")),
         };
         print_table(g, &records);
@@ -141,7 +183,17 @@ fn print_table(group: &str, records: &[Record]) {
             Some(p) => (
                 p.tool.to_string(),
                 format!("{:.3}", p.median),
-                format!("{:.2}x", p.speedup),
+                match p.rounds.as_slice() {
+                    [] => format!("{:.2}x", p.speedup),
+                    r => format!(
+                        "{:.2}x (rounds {})",
+                        p.speedup,
+                        r.iter()
+                            .map(|x| format!("{x:.2}"))
+                            .collect::<Vec<_>>()
+                            .join(" / ")
+                    ),
+                },
             ),
             None => ("-".into(), "-".into(), "-".into()),
         };
@@ -195,7 +247,7 @@ fn read_skfmm(path: &std::path::Path) -> Result<SkfmmTable> {
         .collect())
 }
 
-fn bench_fmm(timer: &Timer, peers: Option<&SkfmmTable>) -> Result<Vec<Record>> {
+fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Record>> {
     let dir = workspace_root().join("data/peers/fmm");
     let house = grid::load(&dir.join("grid_house_512.pgm"))?;
     let empty = grid::load(&dir.join("grid_empty_512.pgm"))?;
@@ -215,22 +267,38 @@ fn bench_fmm(timer: &Timer, peers: Option<&SkfmmTable>) -> Result<Vec<Record>> {
                 order: Order::from_number(order).expect("1 or 2"),
                 ..Default::default()
             };
-            let s = timer.time_ms(|| {
-                fmm.distance(&mask, &[goal], &opts, &mut field)
-                    .expect("solve");
-            });
-            let (tool, median) = match peers {
-                Some(t) => (
-                    "scikit-fmm (same session)",
-                    t.get(&(case.to_string(), order)).copied(),
-                ),
-                None => ("scikit-fmm", skfmm_ms(case, order)),
+            let mut ours = || -> Result<Vec<f64>> {
+                Ok(timer.samples(|| {
+                    fmm.distance(&mask, &[goal], &opts, &mut field)
+                        .expect("solve");
+                }))
             };
-            let peer = median.map(|m| Peer {
-                tool,
-                median: m,
-                speedup: m / s.median,
-            });
+            let (s, peer) = match peers {
+                PeerSource::Live { peer, rounds } => {
+                    let request = serde_json::json!({
+                        "case": case,
+                        "order": order,
+                        "min_samples": timer.min_samples,
+                        "min_time_s": timer.min_time.as_secs_f64(),
+                    });
+                    let r = Interleaved::run(*rounds, &mut ours, || peer.samples(&request))?;
+                    let (s, p) = r.summaries("scikit-fmm, interleaved");
+                    (s, Some(p))
+                }
+                PeerSource::File(t) => {
+                    let s = Summary::of(&ours()?);
+                    let m = t.get(&(case.to_string(), order));
+                    (
+                        s,
+                        m.map(|&m| Peer::of_time("scikit-fmm (same session)", m, s.median)),
+                    )
+                }
+                PeerSource::Builtin => {
+                    let s = Summary::of(&ours()?);
+                    let m = skfmm_ms(case, order);
+                    (s, m.map(|m| Peer::of_time("scikit-fmm", m, s.median)))
+                }
+            };
             records.push(Record::new(
                 "fmm",
                 format!("{case} order {order}"),
@@ -410,6 +478,7 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
                         tool: "Embree 4 (embreex)",
                         median: m,
                         speedup: r.median / m,
+                        rounds: Vec::new(),
                     });
                 records.push(Record {
                     bench: "render".into(),
@@ -556,6 +625,7 @@ fn bench_render_dense(
                 tool: "Embree 4 (embreex), same session",
                 median,
                 speedup: speedup(median),
+                rounds: Vec::new(),
             })
         };
     let caster = sim::Raycaster::new(&scene);

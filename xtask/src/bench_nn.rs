@@ -11,6 +11,7 @@ use anyhow::Result;
 use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
 
+use crate::bench_live::{Interleaved, LivePeer, PeerArgs, PeerSource};
 use crate::bench_record::{Peer, Record, Summary};
 
 /// PyTorch 2.15 CPU medians, ms (`data/peers/RESULTS.md`): (case, threads,
@@ -74,11 +75,11 @@ pub fn read_peer_file(path: &Path) -> Result<PeerTable> {
         .collect())
 }
 
-fn time_ms(
+fn time_samples(
     min_samples: usize,
     min_time: Duration,
     mut f: impl FnMut() -> Result<()>,
-) -> Result<Summary> {
+) -> Result<Vec<f64>> {
     f()?; // warm-up: the workspace fills
     let mut samples = Vec::new();
     let start = Instant::now();
@@ -87,7 +88,7 @@ fn time_ms(
         f()?;
         samples.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    Ok(Summary::of(&samples))
+    Ok(samples)
 }
 
 enum Net {
@@ -173,7 +174,7 @@ fn bench_case(
     threads: usize,
     adam: bool,
     quick: bool,
-    peers: Option<&PeerTable>,
+    peers: &mut PeerSource<PeerTable>,
     out: &mut Vec<Record>,
 ) -> Result<()> {
     let (samples, min_time) = if quick {
@@ -190,55 +191,67 @@ fn bench_case(
     // holding its batch would: no copy in the timed step (PyTorch reads its
     // input in place).
     let mut held = Some(x.clone());
-    let fwd = pool.install(|| {
-        time_ms(samples, min_time, || {
+    let mut opt = Adam::new(AdamConfig::default());
+    let mut grads = Grads::new();
+    // Forward without a tape, or (`train`) the training step.
+    let mut step = |train: bool| -> Result<()> {
+        if !train {
             let mut g = Graph::no_grad(store, ws.take().unwrap_or_default());
             let xv = g.input(held.take().unwrap_or_else(|| x.clone()));
             net.forward(&mut g, xv)?;
             let (back, w) = g.into_workspace_keeping(Some(xv));
             (held, ws) = (back, Some(w));
-            Ok(())
-        })
-    })?;
-    let mut opt = Adam::new(AdamConfig::default());
-    let mut grads = Grads::new();
-    let train = pool.install(|| {
-        time_ms(samples, min_time, || {
-            grads.zero();
-            let updates = {
-                let mut g = Graph::new(store, ws.take().unwrap_or_default());
-                g.set_train(net.train_mode());
-                let xv = g.input(held.take().unwrap_or_else(|| x.clone()));
-                let y = net.forward(&mut g, xv)?;
-                let l = g.mean(y);
-                g.backward(l, &mut grads)?;
-                let u = g.take_buffer_updates();
-                let (back, w) = g.into_workspace_keeping(Some(xv));
-                (held, ws) = (back, Some(w));
-                u
-            };
-            store.apply_updates(updates);
-            if adam {
-                opt.step(store, &grads);
-            }
-            Ok(())
-        })
-    })?;
-    let train_fig = if adam { "train" } else { "fwd_bwd" };
-    for (figure, s) in [("fwd", fwd), (train_fig, train)] {
-        let (tool, median) = match peers {
-            Some(t) => (
-                "PyTorch, side by side",
-                t.get(&(name.to_string(), threads, figure.to_string()))
-                    .copied(),
-            ),
-            None => ("PyTorch 2.15 CPU", torch_ms(name, threads, figure)),
+            return Ok(());
+        }
+        grads.zero();
+        let updates = {
+            let mut g = Graph::new(store, ws.take().unwrap_or_default());
+            g.set_train(net.train_mode());
+            let xv = g.input(held.take().unwrap_or_else(|| x.clone()));
+            let y = net.forward(&mut g, xv)?;
+            let l = g.mean(y);
+            g.backward(l, &mut grads)?;
+            let u = g.take_buffer_updates();
+            let (back, w) = g.into_workspace_keeping(Some(xv));
+            (held, ws) = (back, Some(w));
+            u
         };
-        let peer = median.map(|m| Peer {
-            tool,
-            median: m,
-            speedup: m / s.median,
-        });
+        store.apply_updates(updates);
+        if adam {
+            opt.step(store, &grads);
+        }
+        Ok(())
+    };
+    let mut ours = |train: bool| pool.install(|| time_samples(samples, min_time, || step(train)));
+    let train_fig = if adam { "train" } else { "fwd_bwd" };
+    for (train, figure) in [(false, "fwd"), (true, train_fig)] {
+        let (s, peer) = match peers {
+            PeerSource::Live { peer, rounds } => {
+                let request = serde_json::json!({
+                    "case": name,
+                    "threads": threads,
+                    "figure": figure,
+                    "min_samples": samples,
+                    "min_time_s": min_time.as_secs_f64(),
+                });
+                let r = Interleaved::run(*rounds, || ours(train), || peer.samples(&request))?;
+                let (s, p) = r.summaries("PyTorch, interleaved");
+                (s, Some(p))
+            }
+            PeerSource::File(t) => {
+                let s = Summary::of(&ours(train)?);
+                let m = t.get(&(name.to_string(), threads, figure.to_string()));
+                (
+                    s,
+                    m.map(|&m| Peer::of_time("PyTorch, side by side", m, s.median)),
+                )
+            }
+            PeerSource::Builtin => {
+                let s = Summary::of(&ours(train)?);
+                let m = torch_ms(name, threads, figure);
+                (s, m.map(|m| Peer::of_time("PyTorch 2.15 CPU", m, s.median)))
+            }
+        };
         println!("{name} {figure} {threads} thr: {:.1} ms", s.median);
         out.push(Record {
             bench: "nn".into(),
@@ -255,10 +268,23 @@ fn bench_case(
 /// Runs the group.
 ///
 /// # Errors
-/// An unreadable `peer_file`, or a model that fails to build or run.
-pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
-    let peers = peer_file.map(read_peer_file).transpose()?;
-    let peers = peers.as_ref();
+/// An unreadable peer file, a peer script that fails, or a model that
+/// fails to build or run.
+pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
+    let mut peers = match peers {
+        PeerArgs::Builtin => PeerSource::Builtin,
+        PeerArgs::File(p) => PeerSource::File(read_peer_file(p)?),
+        PeerArgs::Live { python, rounds } => PeerSource::Live {
+            // glibc's dynamic mmap threshold otherwise returns PyTorch's
+            // large buffers to the kernel after each step.
+            peer: LivePeer::spawn(
+                python,
+                &crate::workspace_root().join("xtask/peers/torch_nn.py"),
+                &[("MALLOC_MMAP_THRESHOLD_", "33554432")],
+            )?,
+            rounds,
+        },
+    };
     let mut out = Vec::new();
     let mut rng = Rng::new(0);
     let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();
@@ -284,7 +310,7 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
                     (0..n).map(|_| rng.normal()).collect(),
                 )?;
                 bench_case(
-                    &name, &net, &mut store, &x, threads, true, quick, peers, &mut out,
+                    &name, &net, &mut store, &x, threads, true, quick, &mut peers, &mut out,
                 )?;
             }
         }
@@ -306,7 +332,7 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
                 (0..n).map(|_| rng.uniform()).collect(),
             )?;
             bench_case(
-                &name, &net, &mut store, &x, threads, false, quick, peers, &mut out,
+                &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,
             )?;
         }
         // The map encoder's convolutions one by one (batch 1), to see
@@ -336,7 +362,7 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
                 )?;
                 let net = Net::Conv(conv);
                 bench_case(
-                    &name, &net, &mut store, &x, threads, false, quick, peers, &mut out,
+                    &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,
                 )?;
             }
             cin = cout;
@@ -358,7 +384,7 @@ pub fn bench_nn(quick: bool, peer_file: Option<&Path>) -> Result<Vec<Record>> {
             let (case, maps, mut store) = oc_case(config, 32, &mut rng)?;
             let net = Net::Oc(Box::new(case));
             bench_case(
-                &name, &net, &mut store, &maps, threads, true, quick, peers, &mut out,
+                &name, &net, &mut store, &maps, threads, true, quick, &mut peers, &mut out,
             )?;
         }
     }

@@ -92,6 +92,22 @@ pub struct Peer {
     pub median: f64,
     /// How many times faster we are (peer time / our time, or our rate / peer rate).
     pub speedup: f64,
+    /// The speed-up of each round, when the peer was timed in rounds
+    /// alternating with ours (`bench_live`); empty otherwise.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub rounds: Vec<f64>,
+}
+
+impl Peer {
+    /// A peer's time beside ours (`speedup` = peer / ours).
+    pub fn of_time(tool: &'static str, peer_ms: f64, our_ms: f64) -> Self {
+        Self {
+            tool,
+            median: peer_ms,
+            speedup: peer_ms / our_ms,
+            rounds: Vec::new(),
+        }
+    }
 }
 
 /// Reads a peer's figures: one JSON object per line (blank lines skipped),

@@ -3,6 +3,7 @@
 //! the command line.
 
 pub mod bench;
+pub mod bench_live;
 pub mod bench_nn;
 pub mod bench_record;
 pub mod distributed;

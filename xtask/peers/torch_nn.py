@@ -20,7 +20,8 @@ does for `cargo xtask bench nn`.
 ResNet18 = torchvision resnet18(weights=None); "fwd" = eval mode under
 no_grad; "train" = train-mode forward, backward of the mean output and an
 Adam step. Map encoder = 7 x (conv 3x3 s2 p1, batch norm, ReLU), channels
-5-32-64-128-128-256-256-256, Linear(4096, 256), ReLU, Linear(256, 256);
+5-32-64-128-128-256-256-256, Linear(256 (side / 128)^2, 256), ReLU,
+Linear(256, 256), at 128 (batch 2 and 8), 256 and 512 (batch 1 and 8);
 "fwd_bwd" = train-mode forward and backward of the mean output; the
 map encoder's convolutions are also timed one by one (batch 1).
 Option-critic = `agent::oc::OptionCriticNet` at its defaults with ResNet18
@@ -125,15 +126,18 @@ def cases():
     """Every case, in the bench's order, by name: a function building its
     figures (models and inputs are built only when asked for)."""
     out = {}
-    for size in [128, 256]:
+    for size in [64, 128, 256]:
         for batch in [1, 8]:
             out[f"resnet18_{size}_b{batch}"] = lambda size=size, batch=batch: figures(
                 torchvision.models.resnet18(weights=None), torch.randn(batch, 3, size, size), True
             )
-    for batch in [1, 8]:
-        out[f"map_encoder_512_b{batch}"] = lambda batch=batch: figures(
-            map_encoder(), torch.rand(batch, 5, 512, 512), False
-        )
+    for side in [128, 256, 512]:
+        # At 128 the last layer's output is one cell: batch norm in train
+        # mode needs two images.
+        for batch in [2 if side == 128 else 1, 8]:
+            out[f"map_encoder_{side}_b{batch}"] = lambda side=side, batch=batch: figures(
+                map_encoder(side), torch.rand(batch, 5, side, side), False
+            )
     cin, side = 5, 512
     for k, cout in enumerate([32, 64, 128, 128, 256, 256, 256]):
         out[f"map_conv{k}_{cin}x{cout}_{side}"] = lambda cin=cin, cout=cout, side=side: figures(

@@ -252,7 +252,11 @@ fn bench_case(
                 (s, m.map(|m| Peer::of_time("PyTorch 2.15 CPU", m, s.median)))
             }
         };
-        println!("{name} {figure} {threads} thr: {:.1} ms", s.median);
+        let beside = peer
+            .as_ref()
+            .map(|p| format!(", {} {:.1} ms ({:.2}x)", p.tool, p.median, p.speedup))
+            .unwrap_or_default();
+        println!("{name} {figure} {threads} thr: {:.1} ms{beside}", s.median);
         out.push(Record {
             bench: "nn".into(),
             case: format!("{name} {figure}"),
@@ -298,7 +302,7 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
     for threads in thread_counts {
         let mut store = ParamStore::new();
         let net = Net::Resnet(ResNet18::new(&mut store, "", 3, Some(1000), &mut rng)?);
-        for size in [128usize, 256] {
+        for size in [64usize, 128, 256] {
             for batch in [1usize, 8] {
                 let name = format!("resnet18_{size}_b{batch}");
                 if !wanted(&name) {
@@ -314,26 +318,34 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
                 )?;
             }
         }
-        let mut store = ParamStore::new();
-        let net = Net::Map(MapEncoder::new(
-            &mut store,
-            "",
-            MapEncoderConfig::default(),
-            &mut rng,
-        )?);
-        for batch in [1usize, 8] {
-            let name = format!("map_encoder_512_b{batch}");
-            if !wanted(&name) {
-                continue;
+        for side in [128usize, 256, 512] {
+            let mut store = ParamStore::new();
+            let net = Net::Map(MapEncoder::new(
+                &mut store,
+                "",
+                MapEncoderConfig {
+                    input_size: side,
+                    ..MapEncoderConfig::default()
+                },
+                &mut rng,
+            )?);
+            // At 128 the last layer's output is one cell: batch norm in
+            // train mode needs two images (PyTorch's too).
+            let small = if side == 128 { 2 } else { 1 };
+            for batch in [small, 8] {
+                let name = format!("map_encoder_{side}_b{batch}");
+                if !wanted(&name) {
+                    continue;
+                }
+                let n = batch * 5 * side * side;
+                let x = Tensor::new(
+                    &[batch, 5, side, side],
+                    (0..n).map(|_| rng.uniform()).collect(),
+                )?;
+                bench_case(
+                    &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,
+                )?;
             }
-            let n = batch * 5 * 512 * 512;
-            let x = Tensor::new(
-                &[batch, 5, 512, 512],
-                (0..n).map(|_| rng.uniform()).collect(),
-            )?;
-            bench_case(
-                &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,
-            )?;
         }
         // The map encoder's convolutions one by one (batch 1), to see
         // which layers the gap to the peer comes from.

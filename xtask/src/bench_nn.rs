@@ -91,6 +91,15 @@ fn time_samples(
     Ok(samples)
 }
 
+/// A tensor of `shape` whose values `f` draws, in order.
+fn drawn(shape: &[usize], f: impl FnMut() -> f32) -> Result<Tensor> {
+    let n = shape.iter().product();
+    Ok(Tensor::new(
+        shape,
+        std::iter::repeat_with(f).take(n).collect(),
+    )?)
+}
+
 enum Net {
     Resnet(ResNet18),
     Map(MapEncoder),
@@ -308,11 +317,7 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
                 if !wanted(&name) {
                     continue;
                 }
-                let n = batch * 3 * size * size;
-                let x = Tensor::new(
-                    &[batch, 3, size, size],
-                    (0..n).map(|_| rng.normal()).collect(),
-                )?;
+                let x = drawn(&[batch, 3, size, size], || rng.normal())?;
                 bench_case(
                     &name, &net, &mut store, &x, threads, true, quick, &mut peers, &mut out,
                 )?;
@@ -337,11 +342,7 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
                 if !wanted(&name) {
                     continue;
                 }
-                let n = batch * 5 * side * side;
-                let x = Tensor::new(
-                    &[batch, 5, side, side],
-                    (0..n).map(|_| rng.uniform()).collect(),
-                )?;
+                let x = drawn(&[batch, 5, side, side], || rng.uniform())?;
                 bench_case(
                     &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,
                 )?;
@@ -367,11 +368,7 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
                     Init::Default,
                     &mut rng,
                 )?;
-                let n = cin * side * side;
-                let x = Tensor::new(
-                    &[1, cin, side, side],
-                    (0..n).map(|_| rng.uniform()).collect(),
-                )?;
+                let x = drawn(&[1, cin, side, side], || rng.uniform())?;
                 let net = Net::Conv(conv);
                 bench_case(
                     &name, &net, &mut store, &x, threads, false, quick, &mut peers, &mut out,

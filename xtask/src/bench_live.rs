@@ -100,16 +100,20 @@ impl LivePeer {
     /// something other than positive samples; the error names the script.
     pub fn samples(&mut self, request: &serde_json::Value) -> Result<Vec<f64>> {
         let name = self.script.display().to_string();
-        writeln!(self.stdin, "{request}")
-            .and_then(|()| self.stdin.flush())
-            .with_context(|| format!("{name}: sending {request}"))?;
+        let exited = || format!("{name} exited before answering {request} (its errors are above)");
+        match writeln!(self.stdin, "{request}").and_then(|()| self.stdin.flush()) {
+            Ok(()) => {}
+            // Its end of the pipe is closed: it has exited.
+            Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => bail!(exited()),
+            Err(e) => return Err(e).with_context(|| format!("{name}: sending {request}")),
+        }
         let mut line = String::new();
         let n = self
             .stdout
             .read_line(&mut line)
             .with_context(|| format!("{name}: reading the answer to {request}"))?;
         if n == 0 {
-            bail!("{name} exited before answering {request} (its errors are above)");
+            bail!(exited());
         }
         parse_answer(&line).with_context(|| format!("{name}: the answer to {request}"))
     }

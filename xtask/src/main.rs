@@ -1,12 +1,17 @@
 //! `cargo xtask <command>`: see `cargo xtask --help`.
 
-use std::alloc::{GlobalAlloc, Layout, System};
+use std::alloc::{GlobalAlloc, Layout};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 
 use clap::{Parser, Subcommand};
 
-/// The system allocator, metered on demand: once [`METERING`] is on (only
+/// The allocator under [`Metered`]: mimalloc. With glibc's malloc, the
+/// network's layers ran 5-10 % slower once the large cases had run before
+/// them (`docs/benchmarks.md`, "mimalloc under the binaries").
+static INNER: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// The allocator ([`INNER`]), metered on demand: once [`METERING`] is on (only
 /// `fuzz` turns it on), each thread adds up the bytes it asks for, so the
 /// fuzzer can hold every input to an allocation cap; once [`LIVE`] is on
 /// (only `soak`), the process's live bytes are kept. Off, each costs one
@@ -45,14 +50,14 @@ fn live_bytes() -> u64 {
     LIVE_BYTES.load(Ordering::Relaxed).max(0) as u64
 }
 
-// SAFETY: every call forwards to the system allocator with the caller's
+// SAFETY: every call forwards to the inner allocator with the caller's
 // arguments; the meter only adds to a thread-local counter.
 #[allow(unsafe_code)]
 unsafe impl GlobalAlloc for Metered {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         meter(layout.size());
         // SAFETY: same contract as the caller's.
-        let p = unsafe { System.alloc(layout) };
+        let p = unsafe { INNER.alloc(layout) };
         if !p.is_null() {
             live(layout.size() as i64);
         }
@@ -61,7 +66,7 @@ unsafe impl GlobalAlloc for Metered {
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         meter(layout.size());
         // SAFETY: same contract as the caller's.
-        let p = unsafe { System.alloc_zeroed(layout) };
+        let p = unsafe { INNER.alloc_zeroed(layout) };
         if !p.is_null() {
             live(layout.size() as i64);
         }
@@ -70,12 +75,12 @@ unsafe impl GlobalAlloc for Metered {
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         live(-(layout.size() as i64));
         // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
+        unsafe { INNER.dealloc(ptr, layout) }
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         meter(new_size.saturating_sub(layout.size()));
         // SAFETY: same contract as the caller's.
-        let p = unsafe { System.realloc(ptr, layout, new_size) };
+        let p = unsafe { INNER.realloc(ptr, layout, new_size) };
         if !p.is_null() {
             live(new_size as i64 - layout.size() as i64);
         }

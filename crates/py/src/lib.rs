@@ -7,6 +7,11 @@
 
 mod slot;
 
+/// The module's Rust allocations through mimalloc, as the `xtask` binary's
+/// (Python's own memory is untouched).
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 

@@ -121,7 +121,7 @@ impl LivePeer {
 
 impl Drop for LivePeer {
     fn drop(&mut self) {
-        // Closing stdin ends the script's loop; kill in case it is stuck.
+        // The script keeps nothing that a stop would lose.
         let _ = self.child.kill();
         let _ = self.child.wait();
     }

@@ -13,7 +13,7 @@ use glam::Vec3;
 use mapping::{synthetic::BoxRoom, CameraPose, Intrinsics, MapConfig, MapState, Pool};
 use planning::{DistanceField, Fmm, Mask, Order, Planner, PlannerConfig, SolveOptions};
 
-use crate::bench_live::{Interleaved, LivePeer, PeerArgs, PeerSource};
+use crate::bench_live::{Interleaved, PeerArgs, PeerSource};
 use crate::bench_record::{Peer, Record, Summary};
 use crate::{grid, workspace_root};
 
@@ -138,18 +138,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let records = match g {
             "fmm" => {
                 // A bad peer file fails before anything is timed.
-                let mut peers = match args.peer_args(args.peer_fmm.as_deref()) {
-                    PeerArgs::Builtin => PeerSource::Builtin,
-                    PeerArgs::File(p) => PeerSource::File(read_skfmm(p)?),
-                    PeerArgs::Live { python, rounds } => PeerSource::Live {
-                        peer: LivePeer::spawn(
-                            python,
-                            &workspace_root().join("xtask/peers/skfmm_fmm.py"),
-                            &[],
-                        )?,
-                        rounds,
-                    },
-                };
+                let mut peers = PeerSource::start(
+                    args.peer_args(args.peer_fmm.as_deref()),
+                    read_skfmm,
+                    "skfmm_fmm.py",
+                    &[],
+                )?;
                 bench_fmm(&timer, &mut peers)?
             }
             "mapping" => bench_mapping(&timer)?,

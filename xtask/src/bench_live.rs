@@ -44,6 +44,33 @@ pub enum PeerSource<T> {
     },
 }
 
+impl<T> PeerSource<T> {
+    /// Makes `args` ready: a file read with `read`, or
+    /// `xtask/peers/<script>` started with `envs` set for it.
+    ///
+    /// # Errors
+    /// `read`'s, or the interpreter cannot be started.
+    pub fn start(
+        args: PeerArgs<'_>,
+        read: impl FnOnce(&Path) -> Result<T>,
+        script: &str,
+        envs: &[(&str, &str)],
+    ) -> Result<Self> {
+        Ok(match args {
+            PeerArgs::Builtin => Self::Builtin,
+            PeerArgs::File(p) => Self::File(read(p)?),
+            PeerArgs::Live { python, rounds } => Self::Live {
+                peer: LivePeer::spawn(
+                    python,
+                    &crate::workspace_root().join("xtask/peers").join(script),
+                    envs,
+                )?,
+                rounds,
+            },
+        })
+    }
+}
+
 /// A running peer script.
 pub struct LivePeer {
     script: PathBuf,

@@ -11,7 +11,7 @@ use anyhow::Result;
 use nn::models::{Conv2d, Init, MapEncoder, MapEncoderConfig, ResNet18};
 use nn::{Adam, AdamConfig, Grads, Graph, ParamStore, Rng, Tensor, Workspace};
 
-use crate::bench_live::{Interleaved, LivePeer, PeerArgs, PeerSource};
+use crate::bench_live::{Interleaved, PeerArgs, PeerSource};
 use crate::bench_record::{Peer, Record, Summary};
 
 /// PyTorch 2.15 CPU medians, ms (`data/peers/RESULTS.md`): (case, threads,
@@ -284,20 +284,14 @@ fn bench_case(
 /// An unreadable peer file, a peer script that fails, or a model that
 /// fails to build or run.
 pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
-    let mut peers = match peers {
-        PeerArgs::Builtin => PeerSource::Builtin,
-        PeerArgs::File(p) => PeerSource::File(read_peer_file(p)?),
-        PeerArgs::Live { python, rounds } => PeerSource::Live {
-            // glibc's dynamic mmap threshold otherwise returns PyTorch's
-            // large buffers to the kernel after each step.
-            peer: LivePeer::spawn(
-                python,
-                &crate::workspace_root().join("xtask/peers/torch_nn.py"),
-                &[("MALLOC_MMAP_THRESHOLD_", "33554432")],
-            )?,
-            rounds,
-        },
-    };
+    // glibc's dynamic mmap threshold otherwise returns PyTorch's large
+    // buffers to the kernel after each step.
+    let mut peers = PeerSource::start(
+        peers,
+        read_peer_file,
+        "torch_nn.py",
+        &[("MALLOC_MMAP_THRESHOLD_", "33554432")],
+    )?;
     let mut out = Vec::new();
     let mut rng = Rng::new(0);
     let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();

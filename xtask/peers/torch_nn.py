@@ -14,8 +14,8 @@ script with `--serve` and sets the malloc threshold itself):
 
     cargo xtask bench nn --peer-python PATH/TO/python
 
-LEXO_BENCH_NN_ONLY=NAME keeps the cases whose name contains NAME, as it
-does for `cargo xtask bench nn`.
+LEXO_BENCH_NN_ONLY=NAME[,NAME...] keeps the cases whose name contains any
+of the NAMEs, as it does for `cargo xtask bench nn`.
 
 ResNet18 = torchvision resnet18(weights=None); "fwd" = eval mode under
 no_grad; "train" = train-mode forward, backward of the mean output and an
@@ -182,13 +182,13 @@ def main():
         return
     min_samples, min_time = (2, 0.05) if "--quick" in sys.argv else (5, 2.0)
     # As `cargo xtask bench nn`: LEXO_BENCH_NN_ONLY keeps the cases whose
-    # name contains it.
-    only = os.environ.get("LEXO_BENCH_NN_ONLY", "")
+    # name contains any of its comma-separated parts.
+    only = [p.strip() for p in os.environ.get("LEXO_BENCH_NN_ONLY", "").split(",") if p.strip()]
     torch.manual_seed(0)
     for threads in [1, 2]:
         torch.set_num_threads(threads)
         for name, build in cases().items():
-            if only not in name:
+            if only and not any(p in name for p in only):
                 continue
             for figure, f in build().items():
                 s = summary(samples(f, min_samples, min_time))

@@ -278,6 +278,19 @@ fn bench_case(
     Ok(())
 }
 
+/// Whether the case `name` runs under `LEXO_BENCH_NN_ONLY=only`: every case
+/// when it is unset or names nothing, else those whose name holds any of
+/// its comma-separated parts.
+fn selected(only: Option<&str>, name: &str) -> bool {
+    let mut parts = only
+        .into_iter()
+        .flat_map(|o| o.split(','))
+        .map(str::trim)
+        .filter(|p| !p.is_empty())
+        .peekable();
+    parts.peek().is_none() || parts.any(|p| name.contains(p))
+}
+
 /// Runs the group.
 ///
 /// # Errors
@@ -295,7 +308,7 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
     let mut out = Vec::new();
     let mut rng = Rng::new(0);
     let only = std::env::var("LEXO_BENCH_NN_ONLY").ok();
-    let wanted = |name: &str| only.as_deref().is_none_or(|o| name.contains(o));
+    let wanted = |name: &str| selected(only.as_deref(), name);
     let thread_counts: Vec<usize> = match std::env::var("LEXO_BENCH_NN_THREADS") {
         Ok(t) => vec![t
             .parse()
@@ -398,6 +411,22 @@ pub fn bench_nn(quick: bool, peers: PeerArgs<'_>) -> Result<Vec<Record>> {
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
+    use super::selected;
+
+    #[test]
+    fn case_filter_takes_a_comma_separated_list() {
+        assert!(selected(None, "map_encoder_512_b1"));
+        assert!(selected(Some(""), "map_encoder_512_b1"));
+        assert!(selected(Some(" , "), "map_encoder_512_b1"));
+        assert!(selected(Some("map_encoder_512"), "map_encoder_512_b1"));
+        assert!(!selected(Some("resnet18"), "map_encoder_512_b1"));
+        let list = Some("resnet18_256_b8, map_encoder_512_b1");
+        assert!(selected(list, "resnet18_256_b8"));
+        assert!(selected(list, "map_encoder_512_b1"));
+        assert!(!selected(list, "map_encoder_512_b8"));
+        assert!(!selected(Some("resnet18_256_b8,"), "map_encoder_512_b1"));
+    }
+
     use super::*;
 
     fn write(name: &str, text: &str) -> std::path::PathBuf {

@@ -12,8 +12,10 @@
 //! (Measured on the 512 x 512 house grid, order 2: a lazy-deletion heap
 //! without the position table took 25 ms against 15 ms per solve. Slower
 //! than this layout and dropped: Floyd's bottom-up pop, keys and cells in
-//! separate arrays, each node's children on one aligned 64-byte line, and a
-//! bucket queue of equal-width buckets; see `docs/benchmarks.md`.)
+//! separate arrays, each node's children on one aligned 64-byte line, a
+//! bucket queue of equal-width buckets, and a radix heap over the keys'
+//! bits (1.7x the time: nearly one redistribution a pop); see
+//! `docs/benchmarks.md`.)
 
 /// Not yet reached (and not queued).
 pub(crate) const FAR: u32 = u32::MAX - 2;

@@ -926,6 +926,29 @@ fn zip3(out: &mut [f32], a: &[f32], b: &[f32], g: impl Fn(&mut f32, f32, f32) + 
     }
 }
 
+/// `dst (cols x rows) = srcᵀ`, `src` row-major `rows x cols`, in square
+/// blocks whose rows on both sides stay in L1 while they are read and
+/// written. (One pass down `src`'s rows writes `dst` one value per cache
+/// line, `rows` values apart.)
+///
+/// # Panics
+/// Slices shorter than the shapes say.
+pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut [f32]) {
+    const BLOCK: usize = 16;
+    let (src, dst) = (&src[..rows * cols], &mut dst[..rows * cols]);
+    for r0 in (0..rows).step_by(BLOCK) {
+        let r1 = (r0 + BLOCK).min(rows);
+        for c0 in (0..cols).step_by(BLOCK) {
+            for c in c0..(c0 + BLOCK).min(cols) {
+                let out = &mut dst[c * rows + r0..c * rows + r1];
+                for (r, v) in (r0..r1).zip(out) {
+                    *v = src[r * cols + c];
+                }
+            }
+        }
+    }
+}
+
 /// PyTorch's adaptive pooling bins: `[start, end)` of output `i` of `o`
 /// over `n` inputs.
 pub(crate) fn adaptive_bin(i: usize, o: usize, n: usize) -> (usize, usize) {
@@ -953,6 +976,34 @@ mod tests {
 
     fn same_bits(a: &[f32], b: &[f32]) -> bool {
         a.len() == b.len() && a.iter().zip(b).all(|(a, b)| a.to_bits() == b.to_bits())
+    }
+
+    /// The blocked transpose against the plain definition, at shapes
+    /// below, at and across the block's size.
+    #[test]
+    fn transpose_matches_its_definition() {
+        for (rows, cols) in [
+            (1, 1),
+            (1, 37),
+            (37, 1),
+            (16, 16),
+            (17, 33),
+            (64, 288),
+            (256, 45),
+        ] {
+            let src: Vec<f32> = (0..rows * cols).map(|i| i as f32 * 0.5 - 3.0).collect();
+            let mut dst = vec![f32::NAN; rows * cols];
+            transpose(&src, rows, cols, &mut dst);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(
+                        dst[c * rows + r].to_bits(),
+                        src[r * cols + c].to_bits(),
+                        "{rows} x {cols}"
+                    );
+                }
+            }
+        }
     }
 
     /// The phase-plane im2col against the row-by-row one, on whole images

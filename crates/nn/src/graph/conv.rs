@@ -363,12 +363,7 @@ fn conv_backward_per_image(
     let sequential_products = groups > 1 || crate::kernel_threads() == 1;
     let wt = (nx && o <= crate::small_k::MAX_K && sequential_products).then(|| {
         let mut t = alloc_dirty(pool, &[ckk, o]);
-        let td = t.data_mut();
-        for (oc, row) in wv.chunks(ckk).enumerate() {
-            for (q, &v) in row.iter().enumerate() {
-                td[q * o + oc] = v;
-            }
-        }
+        crate::kernels::transpose(wv, o, ckk, t.data_mut());
         t
     });
     let mut dws: Vec<Tensor> = if nw {

@@ -271,6 +271,28 @@ fn conv_gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]
     gemm(dst, m, n, k, a, false, b, false, false);
 }
 
+/// The fewest output positions for which one image's input-gradient
+/// product on several threads splits its rows over the short-reduction
+/// kernel (whose register block is 48 columns wide); smaller ones keep
+/// faer's product, split inside.
+const SPLIT_ROWS_COLS: usize = 256;
+
+/// [`conv_gemm`] on the kernel threads, each taking an equal share of
+/// `dst`'s rows (in multiples of 8, the short-reduction kernel's row
+/// block) as one sequential product. Each value is formed as in the
+/// sequential product.
+fn gemm_split_rows(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) {
+    use rayon::prelude::*;
+    let rows = m
+        .div_ceil(crate::kernel_threads())
+        .next_multiple_of(8)
+        .max(8);
+    dst[..m * n]
+        .par_chunks_mut(rows * n)
+        .zip(a[..m * k].par_chunks(rows * k))
+        .for_each(|(d, a)| crate::sequential(|| conv_gemm(d, d.len() / n, n, k, a, b)));
+}
+
 /// One image (`win.n == 1`) of a convolution on several threads: tiles of
 /// `tile` output rows are dealt round-robin to the column buffers in
 /// `cols` (one per thread), each tile's im2col and product run
@@ -358,10 +380,13 @@ fn conv_backward_per_image(
     let (nw, nx) = (nodes[w.0].grad, nodes[x.0].grad);
     let mut cols: Vec<Tensor> = (0..groups).map(|_| alloc_dirty(pool, &[ckk, l])).collect();
     // The weight transposed (`ckk x o`) for the short-reduction kernel of
-    // the input gradient's product, when it applies (sequential products:
-    // one thread, or groups of images each on its own).
+    // the input gradient's product, when it applies: sequential products
+    // (one thread, or groups of images each on its own), or one group on
+    // several threads splitting the product's rows (outputs of at least
+    // [`SPLIT_ROWS_COLS`] positions).
     let sequential_products = groups > 1 || crate::kernel_threads() == 1;
-    let wt = (nx && o <= crate::small_k::MAX_K && sequential_products).then(|| {
+    let split_rows = !sequential_products && l >= SPLIT_ROWS_COLS && crate::small_k::available();
+    let wt = (nx && o <= crate::small_k::MAX_K && (sequential_products || split_rows)).then(|| {
         let mut t = alloc_dirty(pool, &[ckk, o]);
         crate::kernels::transpose(wv, o, ckk, t.data_mut());
         t
@@ -402,7 +427,8 @@ fn conv_backward_per_image(
                 }
                 if let Some(dxg) = dxp.as_deref_mut() {
                     match &wt {
-                        Some(t) => conv_gemm(c.data_mut(), ckk, l, o, t.data(), dy),
+                        Some(t) if !split_rows => conv_gemm(c.data_mut(), ckk, l, o, t.data(), dy),
+                        Some(t) => gemm_split_rows(c.data_mut(), ckk, l, o, t.data(), dy),
                         None => gemm(c.data_mut(), ckk, l, o, wv, true, dy, false, false),
                     }
                     col2im_add(c.data(), &one, &mut dxg[(n - first) * chw..][..chw]);

@@ -279,8 +279,7 @@ const SPLIT_ROWS_COLS: usize = 256;
 
 /// [`conv_gemm`] on the kernel threads, each taking an equal share of
 /// `dst`'s rows (in multiples of 8, the short-reduction kernel's row
-/// block) as one sequential product. Each value is formed as in the
-/// sequential product.
+/// block) as one sequential product.
 fn gemm_split_rows(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: &[f32]) {
     use rayon::prelude::*;
     let rows = m

@@ -123,6 +123,28 @@ impl RowsMut for Each<'_, '_> {
     }
 }
 
+/// Vectors of columns in the register block with AVX-512 and with AVX2.
+const VECS_512: usize = 3;
+const VECS_256: usize = 4;
+
+/// Columns of the kernel's register block on this CPU (48 with AVX-512,
+/// 32 with AVX2); a product's last block of columns is computed whole.
+pub(crate) fn block_cols() -> usize {
+    struct Cols;
+    impl WithSimd for Cols {
+        type Output = usize;
+        #[inline(always)]
+        fn with_simd<S: Simd>(self, _: S) -> usize {
+            match S::F32_LANES {
+                16 => VECS_512 * 16,
+                8 => VECS_256 * 8,
+                l => l,
+            }
+        }
+    }
+    pulp::Arch::new().dispatch(Cols)
+}
+
 /// Whether the kernel runs on this CPU (AVX-512, or AVX2 with FMA).
 pub(crate) fn available() -> bool {
     struct Lanes;
@@ -181,8 +203,8 @@ impl<R: RowStart, D: RowsMut> WithSimd for Product<'_, R, D> {
         // leaves the compiler none and it spills, and measured slowest of
         // 4 x 3, 6 x 2, 3 x 3, 4 x 2, 5 x 2, 2 x 4 and 3 x 4).
         match S::F32_LANES {
-            16 => self.run::<S, 8, 3>(simd),
-            8 => self.run::<S, 2, 4>(simd),
+            16 => self.run::<S, 8, VECS_512>(simd),
+            8 => self.run::<S, 2, VECS_256>(simd),
             _ => return false,
         }
         true

@@ -185,7 +185,12 @@ impl Direct {
     }
 
     /// Output rows `rows` of channels `chans` from the band's planes
-    /// (formed from row `rows.start`) into `out`.
+    /// (formed from row `rows.start`) into `out`. Rows `pw` apart in the
+    /// planes, a run of [`Direct::joined`] output rows is one product over
+    /// the span from the first's first column to the last's last, the
+    /// `pw - ow` columns between two rows computed and dropped: a row
+    /// narrower than a few of the kernel's column blocks would leave most
+    /// of its last block empty. The values are those of one product a row.
     fn product(
         &self,
         planes: &[f32],
@@ -201,11 +206,30 @@ impl Direct {
         let b = bias.map(|b| &b[chans]);
         let planes = &planes[..self.need];
         let mut at = self.off.clone();
-        for oi in rows.clone() {
+        let joined = self.joined(ow, rows.len());
+        let mut oi = rows.start;
+        while oi < rows.end {
             let shift = (oi - rows.start) * self.pw;
             at.iter_mut()
                 .zip(&self.off)
                 .for_each(|(r, &f)| *r = f + shift);
+            let run = joined.min(rows.end - oi);
+            if run > 1 {
+                let span = (run - 1) * self.pw + ow;
+                with_span_buffer(m * span, |t| {
+                    let dst = Strided { data: t, ldd: span };
+                    let done = gemm_rows(dst, m, span, a, planes, &at, b);
+                    debug_assert!(done);
+                    for (c, sums) in t.chunks_exact(span).enumerate() {
+                        for q in 0..run {
+                            let src = &sums[q * self.pw..][..ow];
+                            out.row(c, oi + q, ow)[..ow].copy_from_slice(src);
+                        }
+                    }
+                });
+                oi += run;
+                continue;
+            }
             let done = match &mut out {
                 Out::Strided(y, ldd) => {
                     let data = &mut y[oi * ow..];
@@ -217,9 +241,41 @@ impl Direct {
                 }
             };
             debug_assert!(done);
+            oi += 1;
         }
     }
+
+    /// Output rows of width `ow` one product takes together (of at most
+    /// `most`): the run whose span, rounded up to the kernel's column
+    /// blocks, wastes the smallest share of its columns, within
+    /// [`SPAN_COLS`] columns; one row where a row alone uses at least
+    /// [`ONE_ROW_USE`] of its blocks' columns (there the copy out of the
+    /// span costs what the columns save: measured even at widths 128 and
+    /// 256, and 25-40 % faster at 32 and 64).
+    fn joined(&self, ow: usize, most: usize) -> usize {
+        let nb = crate::small_k::block_cols();
+        let used = |r: usize| {
+            let span = (r - 1) * self.pw + ow;
+            (r * ow) as f64 / span.next_multiple_of(nb) as f64
+        };
+        if used(1) >= ONE_ROW_USE {
+            return 1;
+        }
+        let most = most
+            .min((SPAN_COLS.saturating_sub(ow) / self.pw) + 1)
+            .max(1);
+        (1..=most).fold(1, |best, r| if used(r) > used(best) { r } else { best })
+    }
 }
+
+/// The most columns of one product over several output rows' span in
+/// [`Direct::product`]: its sums, a few hundred columns of every output
+/// channel, stay in L2 until they are copied out.
+const SPAN_COLS: usize = 512;
+
+/// The share of its blocks' columns a row alone must use for
+/// [`Direct::product`] to take it alone.
+const ONE_ROW_USE: f64 = 0.8;
 
 /// Where [`Direct::product`] puts output row `i` of channel `c`.
 enum Out<'a, 'b> {
@@ -230,17 +286,43 @@ enum Out<'a, 'b> {
     Each(&'a mut [&'b mut [f32]], usize),
 }
 
+impl Out<'_, '_> {
+    /// Output row `i` (rows `ow` wide) of channel `c`, from its first
+    /// value on.
+    fn row(&mut self, c: usize, i: usize, ow: usize) -> &mut [f32] {
+        match self {
+            Out::Strided(y, ldd) => &mut y[c * *ldd + i * ow..],
+            Out::Each(y, first) => &mut y[c][(i - *first) * ow..],
+        }
+    }
+}
+
 /// Runs `f` on this thread's buffer for [`conv_image_direct`], at least
 /// `len` values (kept from call to call; `f` writes every value it reads).
 /// Taken out while in use: `f` may wait on other threads' work, which may
 /// convolve on this thread.
 fn with_direct_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
-    let mut buf = DIRECT_BUFFER.take();
+    with_buffer(&DIRECT_BUFFER, len, f)
+}
+
+/// [`with_direct_buffer`] for the sums of [`Direct::product`] over a span
+/// of output rows (`f` reads only values it wrote).
+fn with_span_buffer<R>(len: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+    with_buffer(&SPAN_BUFFER, len, f)
+}
+
+/// Runs `f` on at least `len` values of this thread's buffer `key`.
+fn with_buffer<R>(
+    key: &'static std::thread::LocalKey<std::cell::RefCell<Vec<f32>>>,
+    len: usize,
+    f: impl FnOnce(&mut [f32]) -> R,
+) -> R {
+    let mut buf = key.take();
     if buf.len() < len {
         buf.resize(len, 0.0);
     }
     let r = f(&mut buf[..len]);
-    DIRECT_BUFFER.set(buf);
+    key.set(buf);
     r
 }
 
@@ -551,6 +633,8 @@ thread_local! {
     /// [`conv_image_direct`]'s phase planes, kept per thread from call to
     /// call.
     static DIRECT_BUFFER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// [`Direct::product`]'s sums over a span of output rows, likewise.
+    static SPAN_BUFFER: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Values of the column matrix per forward tile (1 MiB of f32, half of
@@ -812,7 +896,8 @@ mod tests {
 
     /// The direct form gives the bits of im2col, the same kernel and the
     /// bias added after, over strides 1-4, paddings 0-3 (stride 2 at each),
-    /// kernels 2-7 and channel counts with partial row blocks.
+    /// kernels 2-7, channel counts with partial row blocks, and output
+    /// rows taken alone and joined.
     #[test]
     fn the_direct_form_has_the_bits_of_the_unfolded_one() {
         let mut rng = Rng::new(11);
@@ -834,6 +919,11 @@ mod tests {
             // Several bands of output rows, the last one partial.
             (32, 200, 190, 8, 3, 2, 1),
             (3, 301, 300, 16, 7, 2, 3),
+            // Rows narrow enough to be joined into one product: split
+            // between threads, at stride 1, and over several bands.
+            (3, 128, 64, 16, 3, 2, 1),
+            (4, 40, 20, 8, 3, 1, 1),
+            (32, 200, 60, 8, 3, 2, 1),
         ];
         for &(c, h, w, o, k, stride, pad) in &geoms {
             let win =

@@ -102,17 +102,21 @@ def summary(out):
 
 def figures(model, x, adam, train_mode=True):
     """The case's two timed steps by figure name: "fwd" (eval mode, no
-    gradient) and "train" (with an Adam step) or "fwd_bwd" (without)."""
-    model.eval()
+    gradient) and "train" (with an Adam step) or "fwd_bwd" (without).
+    Each sets its own mode (the bench alternates them round by round),
+    walking the modules only when the mode changes."""
 
     def fwd():
+        if model.training:
+            model.eval()
         with torch.no_grad():
             model(x)
 
     opt = torch.optim.Adam(model.parameters()) if adam else None
 
     def train():
-        model.train(train_mode)
+        if model.training != train_mode:
+            model.train(train_mode)
         for p in model.parameters():
             p.grad = None
         model(x).mean().backward()

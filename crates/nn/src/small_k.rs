@@ -39,6 +39,7 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
         b: &b[..k * n],
         rows: Dense(n),
         bias: None,
+        in_place: false,
     })
 }
 
@@ -79,6 +80,7 @@ pub(crate) fn gemm_rows(
         b,
         rows,
         bias,
+        in_place: true,
     })
 }
 
@@ -122,6 +124,15 @@ impl RowsMut for Each<'_, '_> {
         self.rows.len() >= m && self.rows[..m].iter().all(|r| r.len() >= self.from + n)
     }
 }
+
+/// The most bytes of `b` one column block may span for a product over a
+/// table of rows to read them where they lie: two thirds of this machine
+/// kind's 48 KiB L1, so the block stays in it while every row block reads
+/// it (up to 170 rows at 48 columns). Packing a panel there costs more
+/// than it saves: reading in place was 2-19 % faster at 45 rows (the map
+/// encoder's first layer) and 6-9 % at 147 (ResNet18's stem); at 288
+/// packing was 3-8 % faster.
+const IN_PLACE_BYTES: usize = 32 << 10;
 
 /// Vectors of columns in the register block with AVX-512 and with AVX2.
 const VECS_512: usize = 3;
@@ -190,6 +201,9 @@ struct Product<'a, R, D> {
     b: &'a [f32],
     rows: R,
     bias: Option<&'a [f32]>,
+    /// Whether full column blocks of `b` may be read where they lie (a
+    /// table of rows: a convolution's phase planes), not packed first.
+    in_place: bool,
 }
 
 impl<R: RowStart, D: RowsMut> WithSimd for Product<'_, R, D> {
@@ -227,9 +241,20 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
         }
         let mut panel = PANEL.take();
         panel.resize(self.k * nb, 0.0);
+        let in_place = self.in_place && self.k * nb * 4 <= IN_PLACE_BYTES;
         let mut j = 0;
         while j < self.n {
             let w = (self.n - j).min(nb);
+            if in_place && w == nb {
+                let mut r = 0;
+                while r + RB <= self.m {
+                    self.block::<S, RB, V, true>(simd, &[], r, j, w);
+                    r += RB;
+                }
+                self.rest::<S, RB, V, true>(simd, &[], r, j, w);
+                j += nb;
+                continue;
+            }
             for (p, dst) in panel.chunks_exact_mut(nb).enumerate() {
                 let src = &self.b[self.rows.at(p) + j..];
                 if w == nb {
@@ -243,31 +268,47 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
             }
             let mut r = 0;
             while r + RB <= self.m {
-                self.block::<S, RB, V>(simd, &panel, r, j, w);
+                self.block::<S, RB, V, false>(simd, &panel, r, j, w);
                 r += RB;
             }
-            match self.m - r {
-                0 => {}
-                1 => self.block::<S, 1, V>(simd, &panel, r, j, w),
-                2 => self.block::<S, 2, V>(simd, &panel, r, j, w),
-                3 => self.block::<S, 3, V>(simd, &panel, r, j, w),
-                4 => self.block::<S, 4, V>(simd, &panel, r, j, w),
-                _ => {
-                    while r < self.m {
-                        self.block::<S, 1, V>(simd, &panel, r, j, w);
-                        r += 1;
-                    }
-                }
-            }
+            self.rest::<S, RB, V, false>(simd, &panel, r, j, w);
             j += nb;
         }
         PANEL.set(panel);
     }
 
-    /// Rows `r..r + RB`, columns `j..j + w` of `dst`, from the packed
-    /// panel of `b`'s columns `j..j + w` (`k x V` vectors, zero past `w`).
+    /// Rows `r..m` (fewer than `RB`) of the column block at `j`, as
+    /// [`Product::block`].
     #[inline(always)]
-    fn block<S: Simd, const RB: usize, const V: usize>(
+    fn rest<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
+        &mut self,
+        simd: S,
+        panel: &[f32],
+        mut r: usize,
+        j: usize,
+        w: usize,
+    ) {
+        match self.m - r {
+            0 => {}
+            1 => self.block::<S, 1, V, IN_PLACE>(simd, panel, r, j, w),
+            2 => self.block::<S, 2, V, IN_PLACE>(simd, panel, r, j, w),
+            3 => self.block::<S, 3, V, IN_PLACE>(simd, panel, r, j, w),
+            4 => self.block::<S, 4, V, IN_PLACE>(simd, panel, r, j, w),
+            _ => {
+                while r < self.m {
+                    self.block::<S, 1, V, IN_PLACE>(simd, panel, r, j, w);
+                    r += 1;
+                }
+            }
+        }
+    }
+
+    /// Rows `r..r + RB`, columns `j..j + w` of `dst`, from the packed
+    /// panel of `b`'s columns `j..j + w` (`k x V` vectors, zero past `w`),
+    /// or (`IN_PLACE`, a full block: `w` is `V` vectors) from `b`'s rows
+    /// where they lie, `panel` unused.
+    #[inline(always)]
+    fn block<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
         &mut self,
         simd: S,
         panel: &[f32],
@@ -279,13 +320,25 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
         let a = self.a;
         let rows: [&[f32]; RB] = std::array::from_fn(|i| &a[(r + i) * k..][..k]);
         let mut acc = [[simd.splat_f32s(0.0); V]; RB];
-        let (panel, _) = S::as_simd_f32s(&panel[..k * V * lanes]);
-        for (p, bv) in panel.chunks_exact(V).enumerate() {
+        let mut step = |p: usize, bv: &[S::f32s]| {
             for (row, ar) in acc.iter_mut().zip(&rows) {
                 let av = simd.splat_f32s(ar[p]);
                 for (c, v) in row.iter_mut().zip(bv) {
                     *c = simd.mul_add_e_f32s(av, *v, *c);
                 }
+            }
+        };
+        if IN_PLACE {
+            for p in 0..k {
+                step(
+                    p,
+                    S::as_simd_f32s(&self.b[self.rows.at(p) + j..][..V * lanes]).0,
+                );
+            }
+        } else {
+            let (panel, _) = S::as_simd_f32s(&panel[..k * V * lanes]);
+            for (p, bv) in panel.chunks_exact(V).enumerate() {
+                step(p, bv);
             }
         }
         for (i, row) in acc.iter().enumerate() {
@@ -347,7 +400,8 @@ mod tests {
     }
 
     /// The AVX2 path (4 rows of accumulators), which a CPU with AVX-512
-    /// never takes through `gemm`, against faer.
+    /// never takes through `gemm`, against faer: the right-hand matrix
+    /// packed, and read in place.
     #[test]
     #[cfg(target_arch = "x86_64")]
     fn the_avx2_path_matches_faer() {
@@ -358,31 +412,34 @@ mod tests {
         for &(m, n, k) in &[(13, 101, 45), (4, 24, 7), (9, 50, 288)] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.normal()).collect();
             let b: Vec<f32> = (0..k * n).map(|_| rng.normal()).collect();
-            let mut d = vec![0.0; m * n];
-            let applied = pulp::Simd::vectorize(
-                v3,
-                Product {
-                    dst: Strided {
-                        data: &mut d,
-                        ldd: n,
-                    },
-                    m,
-                    n,
-                    k,
-                    a: &a,
-                    b: &b,
-                    rows: Dense(n),
-                    bias: None,
-                },
-            );
-            assert!(applied);
             let mut want = vec![0.0; m * n];
             crate::kernels::gemm(&mut want, m, n, k, &a, false, &b, false, false);
-            for (g, w) in d.iter().zip(&want) {
-                assert!(
-                    (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
-                    "{m}x{n}x{k}: {g} vs {w}"
+            for in_place in [false, true] {
+                let mut d = vec![0.0; m * n];
+                let applied = pulp::Simd::vectorize(
+                    v3,
+                    Product {
+                        dst: Strided {
+                            data: &mut d,
+                            ldd: n,
+                        },
+                        m,
+                        n,
+                        k,
+                        a: &a,
+                        b: &b,
+                        rows: Dense(n),
+                        bias: None,
+                        in_place,
+                    },
                 );
+                assert!(applied);
+                for (g, w) in d.iter().zip(&want) {
+                    assert!(
+                        (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                        "{m}x{n}x{k}, in place {in_place}: {g} vs {w}"
+                    );
+                }
             }
         }
     }

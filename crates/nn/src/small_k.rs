@@ -5,14 +5,18 @@
 //! Each column block of `b` is packed into one contiguous panel, which
 //! every row block then reads; faer's general kernel is far from its peak
 //! at these shapes (k = 45 and 288 in the map encoder's first two layers,
-//! 147 in ResNet18's stem). Sequential: callers parallelise over tiles or images.
+//! 147 in ResNet18's stem). Over a table of rows (a convolution without a
+//! column matrix) a longer reduction runs in parts of [`MAX_K`], each
+//! part's sums added to those before. Sequential: callers parallelise
+//! over tiles or images.
 //! Written once over `pulp`'s vector types: AVX-512 and AVX2 + FMA from
 //! one source, chosen at run time.
 
 use pulp::{Simd, WithSimd};
 
-/// Reductions up to this length take the kernel (when the CPU has
-/// AVX-512 or AVX2 with FMA); longer ones go to faer.
+/// Reductions up to this length take the dense product [`gemm`] (when
+/// the CPU has AVX-512 or AVX2 with FMA; longer ones go to faer), and
+/// [`gemm_rows`] in one part; its longer ones run in parts of this length.
 pub(crate) const MAX_K: usize = 320;
 
 /// `dst = a * b` through the kernel. Returns `false`, leaving `dst`
@@ -49,9 +53,11 @@ pub(crate) fn gemm(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
 /// `dst.row(i)[..n]` (rows `ldd` apart in one slice, or each in a slice of
 /// its own); `bias[i]` is added to row `i` after the product (the bits of
 /// adding it to the product's values). Returns `false`, leaving `dst`
-/// untouched, where the kernel does not apply.
+/// untouched, where the kernel does not apply (no vector unit it is
+/// written for, or an empty product).
 ///
-/// The reduction's length is `rows.len()`.
+/// The reduction's length is `rows.len()`, of any length: beyond
+/// [`MAX_K`], in parts.
 ///
 /// # Panics
 /// Slices shorter than the shapes say, a row of `b` past its end.
@@ -65,7 +71,7 @@ pub(crate) fn gemm_rows(
     bias: Option<&[f32]>,
 ) -> bool {
     let k = rows.len();
-    if m == 0 || n == 0 || k == 0 || k > MAX_K {
+    if m == 0 || n == 0 || k == 0 || !available() {
         return false;
     }
     assert!(dst.holds(m, n) && a.len() >= m * k);
@@ -240,38 +246,50 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
             static PANEL: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
         }
         let mut panel = PANEL.take();
-        panel.resize(self.k * nb, 0.0);
-        let in_place = self.in_place && self.k * nb * 4 <= IN_PLACE_BYTES;
+        let most = self.k.min(MAX_K);
+        panel.resize(most * nb, 0.0);
+        let in_place = self.in_place && most * nb * 4 <= IN_PLACE_BYTES;
         let mut j = 0;
         while j < self.n {
             let w = (self.n - j).min(nb);
-            if in_place && w == nb {
+            let mut k0 = 0;
+            while k0 < self.k {
+                let kc = (self.k - k0).min(MAX_K);
+                let part = Part {
+                    k0,
+                    kc,
+                    first: k0 == 0,
+                    last: k0 + kc == self.k,
+                };
+                k0 += kc;
+                if in_place && w == nb {
+                    let mut r = 0;
+                    while r + RB <= self.m {
+                        self.block::<S, RB, V, true>(simd, &[], part, r, j, w);
+                        r += RB;
+                    }
+                    self.rest::<S, RB, V, true>(simd, &[], part, r, j, w);
+                    continue;
+                }
+                let panel = &mut panel[..kc * nb];
+                for (p, dst) in panel.chunks_exact_mut(nb).enumerate() {
+                    let src = &self.b[self.rows.at(part.k0 + p) + j..];
+                    if w == nb {
+                        // A copy of known length, as vector moves: a call to
+                        // `memmove` costs more than the copy at this size.
+                        dst.copy_from_slice(&src[..nb]);
+                    } else {
+                        dst[..w].copy_from_slice(&src[..w]);
+                        dst[w..].fill(0.0);
+                    }
+                }
                 let mut r = 0;
                 while r + RB <= self.m {
-                    self.block::<S, RB, V, true>(simd, &[], r, j, w);
+                    self.block::<S, RB, V, false>(simd, panel, part, r, j, w);
                     r += RB;
                 }
-                self.rest::<S, RB, V, true>(simd, &[], r, j, w);
-                j += nb;
-                continue;
+                self.rest::<S, RB, V, false>(simd, panel, part, r, j, w);
             }
-            for (p, dst) in panel.chunks_exact_mut(nb).enumerate() {
-                let src = &self.b[self.rows.at(p) + j..];
-                if w == nb {
-                    // A copy of known length, as vector moves: a call to
-                    // `memmove` costs more than the copy at this size.
-                    dst.copy_from_slice(&src[..nb]);
-                } else {
-                    dst[..w].copy_from_slice(&src[..w]);
-                    dst[w..].fill(0.0);
-                }
-            }
-            let mut r = 0;
-            while r + RB <= self.m {
-                self.block::<S, RB, V, false>(simd, &panel, r, j, w);
-                r += RB;
-            }
-            self.rest::<S, RB, V, false>(simd, &panel, r, j, w);
             j += nb;
         }
         PANEL.set(panel);
@@ -280,23 +298,25 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
     /// Rows `r..m` (fewer than `RB`) of the column block at `j`, as
     /// [`Product::block`].
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn rest<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
         &mut self,
         simd: S,
         panel: &[f32],
+        part: Part,
         mut r: usize,
         j: usize,
         w: usize,
     ) {
         match self.m - r {
             0 => {}
-            1 => self.block::<S, 1, V, IN_PLACE>(simd, panel, r, j, w),
-            2 => self.block::<S, 2, V, IN_PLACE>(simd, panel, r, j, w),
-            3 => self.block::<S, 3, V, IN_PLACE>(simd, panel, r, j, w),
-            4 => self.block::<S, 4, V, IN_PLACE>(simd, panel, r, j, w),
+            1 => self.block::<S, 1, V, IN_PLACE>(simd, panel, part, r, j, w),
+            2 => self.block::<S, 2, V, IN_PLACE>(simd, panel, part, r, j, w),
+            3 => self.block::<S, 3, V, IN_PLACE>(simd, panel, part, r, j, w),
+            4 => self.block::<S, 4, V, IN_PLACE>(simd, panel, part, r, j, w),
             _ => {
                 while r < self.m {
-                    self.block::<S, 1, V, IN_PLACE>(simd, panel, r, j, w);
+                    self.block::<S, 1, V, IN_PLACE>(simd, panel, part, r, j, w);
                     r += 1;
                 }
             }
@@ -308,17 +328,19 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
     /// or (`IN_PLACE`, a full block: `w` is `V` vectors) from `b`'s rows
     /// where they lie, `panel` unused.
     #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
     fn block<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
         &mut self,
         simd: S,
         panel: &[f32],
+        part: Part,
         r: usize,
         j: usize,
         w: usize,
     ) {
-        let (k, lanes) = (self.k, S::F32_LANES);
+        let (k, kc, lanes) = (self.k, part.kc, S::F32_LANES);
         let a = self.a;
-        let rows: [&[f32]; RB] = std::array::from_fn(|i| &a[(r + i) * k..][..k]);
+        let rows: [&[f32]; RB] = std::array::from_fn(|i| &a[(r + i) * k + part.k0..][..kc]);
         let mut acc = [[simd.splat_f32s(0.0); V]; RB];
         let mut step = |p: usize, bv: &[S::f32s]| {
             for (row, ar) in acc.iter_mut().zip(&rows) {
@@ -329,34 +351,60 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
             }
         };
         if IN_PLACE {
-            for p in 0..k {
-                step(
-                    p,
-                    S::as_simd_f32s(&self.b[self.rows.at(p) + j..][..V * lanes]).0,
-                );
+            for p in 0..kc {
+                let at = self.rows.at(part.k0 + p) + j;
+                step(p, S::as_simd_f32s(&self.b[at..][..V * lanes]).0);
             }
         } else {
-            let (panel, _) = S::as_simd_f32s(&panel[..k * V * lanes]);
+            let (panel, _) = S::as_simd_f32s(&panel[..kc * V * lanes]);
             for (p, bv) in panel.chunks_exact(V).enumerate() {
                 step(p, bv);
             }
         }
         for (i, row) in acc.iter().enumerate() {
             let d = &mut self.dst.row(r + i)[j..][..w];
-            let add = self.bias.map(|v| simd.splat_f32s(v[r + i]));
+            let add = self
+                .bias
+                .filter(|_| part.last)
+                .map(|v| simd.splat_f32s(v[r + i]));
             for (q, v) in row.iter().enumerate() {
-                let v = match add {
-                    Some(bv) => simd.add_f32s(*v, bv),
-                    None => *v,
+                let full = (q + 1) * lanes <= w;
+                let Some(out) = d.get_mut(q * lanes..) else {
+                    continue;
                 };
-                if (q + 1) * lanes <= w {
-                    S::as_mut_simd_f32s(&mut d[q * lanes..][..lanes]).0[0] = v;
-                } else if let Some(part) = d.get_mut(q * lanes..) {
-                    simd.partial_store_f32s(part, v);
+                let mut v = *v;
+                if !part.first {
+                    // The parts before's sum, then this part's.
+                    let before = if full {
+                        S::as_simd_f32s(&out[..lanes]).0[0]
+                    } else {
+                        simd.partial_load_f32s(out)
+                    };
+                    v = simd.add_f32s(before, v);
+                }
+                if let Some(bv) = add {
+                    v = simd.add_f32s(v, bv);
+                }
+                if full {
+                    S::as_mut_simd_f32s(&mut out[..lanes]).0[0] = v;
+                } else {
+                    simd.partial_store_f32s(out, v);
                 }
             }
         }
     }
+}
+
+/// One part of the reduction, of at most [`MAX_K`] rows of `b`
+/// (`k0..k0 + kc`): the first one's sums replace the destination's
+/// values, each later one's are added to them, and the bias follows the
+/// last.
+#[derive(Clone, Copy)]
+struct Part {
+    k0: usize,
+    kc: usize,
+    first: bool,
+    last: bool,
 }
 
 #[cfg(test)]
@@ -463,7 +511,15 @@ mod tests {
     #[test]
     fn takes_rows_from_a_table() {
         let mut rng = Rng::new(5);
-        for &(m, n, k, ldd) in &[(13, 101, 45, 130), (8, 24, 7, 24), (3, 5, 30, 9)] {
+        // The last two in parts of the reduction (MAX_K + MAX_K + 60; and
+        // two parts ending in a column block narrower than a vector).
+        for &(m, n, k, ldd) in &[
+            (13, 101, 45, 130),
+            (8, 24, 7, 24),
+            (3, 5, 30, 9),
+            (13, 101, 2 * MAX_K + 60, 130),
+            (9, 53, 576, 60),
+        ] {
             let a: Vec<f32> = (0..m * k).map(|_| rng.normal()).collect();
             let b: Vec<f32> = (0..3 * n + k).map(|_| rng.normal()).collect();
             let rows: Vec<usize> = (0..k).map(|p| (p * 7919) % (2 * n + k)).collect();

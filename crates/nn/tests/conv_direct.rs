@@ -184,6 +184,28 @@ fn convolution_matches_the_direct_loops_on_every_path() {
             stride: 2,
             pad: 0,
         },
+        // Without a column matrix, a reduction of two parts (40 x 9):
+        // a batch, and one image whose rows split between threads.
+        Case {
+            n: 2,
+            c: 40,
+            h: 66,
+            w: 64,
+            o: 9,
+            k: 3,
+            stride: 2,
+            pad: 1,
+        },
+        Case {
+            n: 1,
+            c: 40,
+            h: 34,
+            w: 40,
+            o: 11,
+            k: 3,
+            stride: 1,
+            pad: 1,
+        },
         // Without a column matrix (short reductions): strides 3 and 4,
         // an even kernel, padding wider than the stride, channel counts
         // that leave partial row blocks when split over threads.

@@ -45,14 +45,26 @@ fn conv_image(
 }
 
 /// Whether [`conv_image_direct`] takes a convolution: a kernel of more
-/// than one offset whose reduction the short-reduction kernel takes (on a
-/// CPU it is written for), at strides up to 4.
+/// than one offset at strides up to 4, on a CPU the short-reduction
+/// kernel is written for, whose reduction is one part of that kernel's
+/// ([`crate::small_k::MAX_K`]), or two on output rows at least
+/// [`LONG_DIRECT_OW`] wide.
 fn direct(win: &Window) -> bool {
+    let k = win.ckk();
     win.kh * win.kw > 1
         && win.stride <= 4
-        && win.ckk() <= crate::small_k::MAX_K
+        && (k <= crate::small_k::MAX_K
+            || (k <= 2 * crate::small_k::MAX_K && win.ow >= LONG_DIRECT_OW))
         && crate::small_k::available()
 }
+
+/// The narrowest output rows for which a reduction of two parts of the
+/// short-reduction kernel (321-640: a 3 x 3 kernel over 64 channels)
+/// goes without a column matrix. From 32 columns on it was 0-17 % faster
+/// than im2col and faer's product (the im2col's 10-22 % saved); at 16 it
+/// was 10 % slower, and three parts or more (1 152 and up) were 1-25 %
+/// slower at every width.
+const LONG_DIRECT_OW: usize = 32;
 
 /// Bytes of one band of [`conv_image_direct`]'s phase planes: half of one
 /// core's L2 on this machine kind, so the band's rows stay in cache while
@@ -896,8 +908,8 @@ mod tests {
 
     /// The direct form gives the bits of im2col, the same kernel and the
     /// bias added after, over strides 1-4, paddings 0-3 (stride 2 at each),
-    /// kernels 2-7, channel counts with partial row blocks, and output
-    /// rows taken alone and joined.
+    /// kernels 2-7, channel counts with partial row blocks, output rows
+    /// taken alone and joined, and reductions of one part and of two.
     #[test]
     fn the_direct_form_has_the_bits_of_the_unfolded_one() {
         let mut rng = Rng::new(11);
@@ -924,6 +936,11 @@ mod tests {
             (3, 128, 64, 16, 3, 2, 1),
             (4, 40, 20, 8, 3, 1, 1),
             (32, 200, 60, 8, 3, 2, 1),
+            // Reductions of two parts (576 and 360), at strides 2 and 1.
+            (64, 64, 64, 9, 3, 2, 1),
+            (40, 34, 40, 8, 3, 1, 1),
+            // Two parts on rows too narrow: im2col.
+            (64, 30, 30, 8, 3, 2, 1),
         ];
         for &(c, h, w, o, k, stride, pad) in &geoms {
             let win =
@@ -939,7 +956,16 @@ mod tests {
             let mut cols = vec![0.0; win.ckk() * l];
             im2col(&x, &win, &mut cols);
             let mut want = vec![0.0; o * l];
-            assert!(crate::small_k::gemm(&mut want, o, l, win.ckk(), &wv, &cols));
+            // The same kernel over the column matrix's rows (in parts of
+            // its reduction where it is long).
+            let rows: Vec<usize> = (0..win.ckk()).map(|p| p * l).collect();
+            let dst = crate::small_k::Strided {
+                data: &mut want,
+                ldd: l,
+            };
+            assert!(crate::small_k::gemm_rows(
+                dst, o, l, &wv, &cols, &rows, None
+            ));
             add_bias(&mut want, &bias, l);
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             // One thread, then the rows or the channels split between two

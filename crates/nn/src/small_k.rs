@@ -71,7 +71,7 @@ pub(crate) fn gemm_rows(
     bias: Option<&[f32]>,
 ) -> bool {
     let k = rows.len();
-    if m == 0 || n == 0 || k == 0 || !available() {
+    if m == 0 || n == 0 || k == 0 {
         return false;
     }
     assert!(dst.holds(m, n) && a.len() >= m * k);
@@ -147,23 +147,20 @@ const VECS_256: usize = 4;
 /// Columns of the kernel's register block on this CPU (48 with AVX-512,
 /// 32 with AVX2); a product's last block of columns is computed whole.
 pub(crate) fn block_cols() -> usize {
-    struct Cols;
-    impl WithSimd for Cols {
-        type Output = usize;
-        #[inline(always)]
-        fn with_simd<S: Simd>(self, _: S) -> usize {
-            match S::F32_LANES {
-                16 => VECS_512 * 16,
-                8 => VECS_256 * 8,
-                l => l,
-            }
-        }
+    match lanes() {
+        16 => VECS_512 * 16,
+        8 => VECS_256 * 8,
+        l => l,
     }
-    pulp::Arch::new().dispatch(Cols)
 }
 
 /// Whether the kernel runs on this CPU (AVX-512, or AVX2 with FMA).
 pub(crate) fn available() -> bool {
+    matches!(lanes(), 8 | 16)
+}
+
+/// f32 lanes of the widest vectors `pulp` finds on this CPU.
+fn lanes() -> usize {
     struct Lanes;
     impl WithSimd for Lanes {
         type Output = usize;
@@ -172,7 +169,7 @@ pub(crate) fn available() -> bool {
             S::F32_LANES
         }
     }
-    matches!(pulp::Arch::new().dispatch(Lanes), 8 | 16)
+    pulp::Arch::new().dispatch(Lanes)
 }
 
 /// Where row `p` of the product's right-hand matrix starts.

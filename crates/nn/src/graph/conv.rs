@@ -62,7 +62,7 @@ fn direct(win: &Window) -> bool {
 /// short-reduction kernel (321-640: a 3 x 3 kernel over 64 channels)
 /// goes without a column matrix. From 32 columns on it was 0-17 % faster
 /// than im2col and faer's product (the im2col's 10-22 % saved); at 16 it
-/// was 10 % slower, and three parts or more (1 152 and up) were 1-25 %
+/// was 10 % slower, and three parts or more (1 152 and up) were 0-25 %
 /// slower at every width.
 const LONG_DIRECT_OW: usize = 32;
 

@@ -260,12 +260,7 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
                 };
                 k0 += kc;
                 if in_place && w == nb {
-                    let mut r = 0;
-                    while r + RB <= self.m {
-                        self.block::<S, RB, V, true>(simd, &[], part, r, j, w);
-                        r += RB;
-                    }
-                    self.rest::<S, RB, V, true>(simd, &[], part, r, j, w);
+                    self.blocks::<S, RB, V, true>(simd, &[], part, j, w);
                     continue;
                 }
                 let panel = &mut panel[..kc * nb];
@@ -280,31 +275,30 @@ impl<R: RowStart, D: RowsMut> Product<'_, R, D> {
                         dst[w..].fill(0.0);
                     }
                 }
-                let mut r = 0;
-                while r + RB <= self.m {
-                    self.block::<S, RB, V, false>(simd, panel, part, r, j, w);
-                    r += RB;
-                }
-                self.rest::<S, RB, V, false>(simd, panel, part, r, j, w);
+                self.blocks::<S, RB, V, false>(simd, panel, part, j, w);
             }
             j += nb;
         }
         PANEL.set(panel);
     }
 
-    /// Rows `r..m` (fewer than `RB`) of the column block at `j`, as
-    /// [`Product::block`].
+    /// Every row of the column block at `j`, as [`Product::block`]: blocks
+    /// of `RB` rows, then the rows left over in one block of their own
+    /// size.
     #[inline(always)]
-    #[allow(clippy::too_many_arguments)]
-    fn rest<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
+    fn blocks<S: Simd, const RB: usize, const V: usize, const IN_PLACE: bool>(
         &mut self,
         simd: S,
         panel: &[f32],
         part: Part,
-        mut r: usize,
         j: usize,
         w: usize,
     ) {
+        let mut r = 0;
+        while r + RB <= self.m {
+            self.block::<S, RB, V, IN_PLACE>(simd, panel, part, r, j, w);
+            r += RB;
+        }
         match self.m - r {
             0 => {}
             1 => self.block::<S, 1, V, IN_PLACE>(simd, panel, part, r, j, w),

@@ -180,7 +180,8 @@ fn print_table(group: &str, records: &[Record]) {
                 match p.rounds.as_slice() {
                     [] => format!("{:.2}x", p.speedup),
                     r => format!(
-                        "{:.2}x (rounds {})",
+                        "{:.2}x paired, {:.2}x pooled (rounds {})",
+                        p.paired.unwrap_or(p.speedup),
                         p.speedup,
                         r.iter()
                             .map(|x| format!("{x:.2}"))
@@ -473,6 +474,7 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
                         median: m,
                         speedup: r.median / m,
                         rounds: Vec::new(),
+                        paired: None,
                     });
                 records.push(Record {
                     bench: "render".into(),
@@ -620,6 +622,7 @@ fn bench_render_dense(
                 median,
                 speedup: speedup(median),
                 rounds: Vec::new(),
+                paired: None,
             })
         };
     let caster = sim::Raycaster::new(&scene);

@@ -220,6 +220,7 @@ impl Interleaved {
             median: p.median,
             speedup: p.median / s.median,
             rounds: self.rounds.clone(),
+            paired: Peer::paired_of(&self.rounds),
         };
         (s, peer)
     }
@@ -268,6 +269,41 @@ mod tests {
         assert_eq!(r.rounds, [2.0, 2.0, 2.0]);
         let (s, p) = r.summaries("peer");
         assert_eq!((s.median, p.median, p.speedup), (2.0, 4.0, 2.0));
+        assert_eq!(p.paired, Some(2.0));
+    }
+
+    /// The machine three times slower in the second round, which gave
+    /// ours fewer samples and the peer more: pooled, the medians compare
+    /// ours in the fast phase with the peer in the slow one; round by
+    /// round, the drift cancels.
+    #[test]
+    fn the_paired_speed_up_is_free_of_a_drift_between_rounds() {
+        let round = std::cell::Cell::new(0);
+        let r = Interleaved::run(
+            2,
+            || {
+                Ok(if round.get() < 2 {
+                    vec![1.0; 3]
+                } else {
+                    vec![3.0]
+                })
+            },
+            || {
+                let s = if round.get() < 2 {
+                    vec![1.2]
+                } else {
+                    vec![3.6; 3]
+                };
+                round.set(round.get() + 2);
+                Ok(s)
+            },
+        )
+        .unwrap();
+        let (s, p) = r.summaries("peer");
+        assert_eq!((s.median, p.median), (1.0, 3.6));
+        assert!((p.speedup - 3.6).abs() < 1e-12, "{}", p.speedup);
+        let paired = p.paired.unwrap();
+        assert!((paired - 1.2).abs() < 1e-12, "{paired}");
     }
 
     /// A script that answers as the peers do, run through a real process

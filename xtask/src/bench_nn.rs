@@ -263,7 +263,13 @@ fn bench_case(
         };
         let beside = peer
             .as_ref()
-            .map(|p| format!(", {} {:.1} ms ({:.2}x)", p.tool, p.median, p.speedup))
+            .map(|p| match p.paired {
+                Some(r) => format!(
+                    ", {} {:.1} ms ({r:.2}x paired, {:.2}x pooled)",
+                    p.tool, p.median, p.speedup
+                ),
+                None => format!(", {} {:.1} ms ({:.2}x)", p.tool, p.median, p.speedup),
+            })
             .unwrap_or_default();
         println!("{name} {figure} {threads} thr: {:.1} ms{beside}", s.median);
         out.push(Record {

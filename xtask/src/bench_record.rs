@@ -96,6 +96,13 @@ pub struct Peer {
     /// alternating with ours (`bench_live`); empty otherwise.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub rounds: Vec<f64>,
+    /// The geometric mean of `rounds` (none without rounds): each round
+    /// times both sides within seconds, so a drift of the machine between
+    /// rounds cancels in its ratio. `speedup` pools every round's samples,
+    /// and where a fast phase gave one side more samples than the other
+    /// it leans toward that phase.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub paired: Option<f64>,
 }
 
 impl Peer {
@@ -106,7 +113,14 @@ impl Peer {
             median: peer_ms,
             speedup: peer_ms / our_ms,
             rounds: Vec::new(),
+            paired: None,
         }
+    }
+
+    /// The geometric mean of per-round speed-ups (none for no rounds).
+    pub fn paired_of(rounds: &[f64]) -> Option<f64> {
+        (!rounds.is_empty())
+            .then(|| (rounds.iter().map(|r| r.ln()).sum::<f64>() / rounds.len() as f64).exp())
     }
 }
 

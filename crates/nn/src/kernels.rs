@@ -224,11 +224,90 @@ pub(crate) fn im2col_rows(
         oh: rows.len(),
         ..*full
     };
+    if g.l() <= TABLE_L {
+        im2col_table(x, g, rows.start, cols);
+        return;
+    }
     if shifted_planes(g) {
         im2col_shifted(x, g, full.oh, rows.start, cols);
         return;
     }
     im2col_by_rows(x, g, rows.start, cols);
+}
+
+/// Output planes (of a tile's rows) of at most this many positions, 8 x
+/// 8 and smaller, are unfolded through a table ([`im2col_table`]): there
+/// the shifted copies and the phase planes are a few values each, and
+/// their calls and bounds cost more than the values.
+const TABLE_L: usize = 64;
+
+/// [`im2col_rows`] through a table: per kernel offset and output
+/// position, the offset of the input value in its channel plane, or the
+/// plane's size where the window reads padding (a zero). Each (channel,
+/// image, kernel offset) is then one gather of `l` values, run under one
+/// vector dispatch per channel. The values are those of
+/// [`im2col_by_rows`].
+fn im2col_table(x: &[f32], g: &Window, row0: usize, cols: &mut [f32]) {
+    let (kk, l, nl, hw) = (g.kh * g.kw, g.l(), g.n * g.l(), g.h * g.w);
+    if kk * nl == 0 || hw == 0 {
+        return;
+    }
+    let mut table = vec![hw; kk * l];
+    for (k, t) in table.chunks_exact_mut(l).enumerate() {
+        let (ki, kj) = (k / g.kw, k % g.kw);
+        let (lo, hi) = valid_range(g.ow, g.stride, kj, g.pad, g.w);
+        for (oi, row) in t.chunks_exact_mut(g.ow).enumerate() {
+            let ih = ((row0 + oi) * g.stride + ki) as isize - g.pad as isize;
+            if ih < 0 || ih >= g.h as isize {
+                continue;
+            }
+            for (oj, v) in row.iter_mut().enumerate().take(hi).skip(lo) {
+                *v = ih as usize * g.w + oj * g.stride + kj - g.pad;
+            }
+        }
+    }
+    struct Gather<'a> {
+        x: &'a [f32],
+        table: &'a [usize],
+        g: &'a Window,
+        c: usize,
+        out: &'a mut [f32],
+    }
+    impl pulp::WithSimd for Gather<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let (g, hw) = (self.g, self.g.h * self.g.w);
+            let (l, nl) = (g.l(), g.n * g.l());
+            for n in 0..g.n {
+                let plane = &self.x[(n * g.c + self.c) * hw..][..hw];
+                for (k, t) in self.table.chunks_exact(l).enumerate() {
+                    let o = &mut self.out[k * nl + n * l..][..l];
+                    for (o, &i) in o.iter_mut().zip(t) {
+                        // `hw` reads padding: the clamped load keeps the
+                        // loop free of branches.
+                        let v = plane[i.min(hw - 1)];
+                        *o = if i < hw { v } else { 0.0 };
+                    }
+                }
+            }
+        }
+    }
+    let run = |(c, out): (usize, &mut [f32])| {
+        pulp::Arch::new().dispatch(Gather {
+            x,
+            table: &table,
+            g,
+            c,
+            out,
+        });
+    };
+    let channels = cols.chunks_mut(kk * nl).enumerate();
+    if crate::threads() == 1 {
+        channels.for_each(run);
+    } else {
+        channels.collect::<Vec<_>>().into_par_iter().for_each(run);
+    }
 }
 
 /// Whether [`im2col_shifted`] applies: each input plane, or each of its
@@ -1028,7 +1107,36 @@ mod tests {
                     };
                     let len = g.ckk() * g.n * t.l();
                     let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
-                    im2col_rows(&x, &g, rows.clone(), &mut a);
+                    im2col_shifted(&x, &t, g.oh, rows.start, &mut a);
+                    im2col_by_rows(&x, &t, rows.start, &mut b);
+                    assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
+                }
+            }
+        }
+    }
+
+    /// The table im2col against the row-by-row one, bit for bit, on
+    /// windows of at most [`TABLE_L`] output positions and on tiles of
+    /// their rows (stride 1-3, paddings past the kernel's half).
+    #[test]
+    fn table_im2col_matches_row_by_row() {
+        let small: Vec<Window> = windows(1..=3)
+            .into_iter()
+            .filter(|g| g.l() <= TABLE_L)
+            .collect();
+        assert!(small.len() > 50, "{} windows took the table", small.len());
+        for g in small {
+            let x: Vec<f32> = (0..g.n * g.c * g.h * g.w).map(|i| i as f32 + 0.5).collect();
+            for tile in [g.oh, 1, 2] {
+                for r0 in (0..g.oh).step_by(tile) {
+                    let rows = r0..(r0 + tile).min(g.oh);
+                    let t = Window {
+                        oh: rows.len(),
+                        ..g
+                    };
+                    let len = g.ckk() * g.n * t.l();
+                    let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
+                    im2col_table(&x, &t, rows.start, &mut a);
                     im2col_by_rows(&x, &t, rows.start, &mut b);
                     assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
                 }

@@ -1085,6 +1085,32 @@ mod tests {
         }
     }
 
+    /// `form(x, tile window, full output height, first row, cols)`
+    /// against the row-by-row im2col, bit for bit, on each window whole
+    /// and in tiles of 1, 2 and 3 output rows.
+    fn matches_row_by_row(
+        windows: Vec<Window>,
+        form: impl Fn(&[f32], &Window, usize, usize, &mut [f32]),
+    ) {
+        for g in windows {
+            let x: Vec<f32> = (0..g.n * g.c * g.h * g.w).map(|i| i as f32 + 0.5).collect();
+            for tile in [g.oh, 1, 2, 3] {
+                for r0 in (0..g.oh).step_by(tile) {
+                    let rows = r0..(r0 + tile).min(g.oh);
+                    let t = Window {
+                        oh: rows.len(),
+                        ..g
+                    };
+                    let len = g.ckk() * g.n * t.l();
+                    let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
+                    form(&x, &t, g.oh, rows.start, &mut a);
+                    im2col_by_rows(&x, &t, rows.start, &mut b);
+                    assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
+                }
+            }
+        }
+    }
+
     /// The phase-plane im2col against the row-by-row one, on whole images
     /// and on tiles of output rows, at strides 1-3, odd and even sizes and
     /// paddings from none to wider than the kernel's half.
@@ -1096,28 +1122,13 @@ mod tests {
             "{} windows took the shifted form",
             shifted.len()
         );
-        for g in shifted {
-            let x: Vec<f32> = (0..g.n * g.c * g.h * g.w).map(|i| i as f32 + 0.5).collect();
-            for tile in [g.oh, 1, 2, 3] {
-                for r0 in (0..g.oh).step_by(tile) {
-                    let rows = r0..(r0 + tile).min(g.oh);
-                    let t = Window {
-                        oh: rows.len(),
-                        ..g
-                    };
-                    let len = g.ckk() * g.n * t.l();
-                    let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
-                    im2col_shifted(&x, &t, g.oh, rows.start, &mut a);
-                    im2col_by_rows(&x, &t, rows.start, &mut b);
-                    assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
-                }
-            }
-        }
+        matches_row_by_row(shifted, |x, t, oh, r0, out| {
+            im2col_shifted(x, t, oh, r0, out)
+        });
     }
 
-    /// The table im2col against the row-by-row one, bit for bit, on
-    /// windows of at most [`TABLE_L`] output positions and on tiles of
-    /// their rows (stride 1-3, paddings past the kernel's half).
+    /// The table im2col against the row-by-row one, likewise, on the
+    /// windows of at most [`TABLE_L`] output positions.
     #[test]
     fn table_im2col_matches_row_by_row() {
         let small: Vec<Window> = windows(1..=3)
@@ -1125,23 +1136,7 @@ mod tests {
             .filter(|g| g.l() <= TABLE_L)
             .collect();
         assert!(small.len() > 50, "{} windows took the table", small.len());
-        for g in small {
-            let x: Vec<f32> = (0..g.n * g.c * g.h * g.w).map(|i| i as f32 + 0.5).collect();
-            for tile in [g.oh, 1, 2] {
-                for r0 in (0..g.oh).step_by(tile) {
-                    let rows = r0..(r0 + tile).min(g.oh);
-                    let t = Window {
-                        oh: rows.len(),
-                        ..g
-                    };
-                    let len = g.ckk() * g.n * t.l();
-                    let (mut a, mut b) = (vec![f32::NAN; len], vec![f32::NAN; len]);
-                    im2col_table(&x, &t, rows.start, &mut a);
-                    im2col_by_rows(&x, &t, rows.start, &mut b);
-                    assert!(same_bits(&a, &b), "{g:?} rows {rows:?}");
-                }
-            }
-        }
+        matches_row_by_row(small, |x, t, _, r0, out| im2col_table(x, t, r0, out));
     }
 
     /// The shifted col2im against the row-by-row one, bit for bit, onto

@@ -245,7 +245,8 @@ const TABLE_L: usize = 64;
 /// position, the offset of the input value in its channel plane, or the
 /// plane's size where the window reads padding (a zero). Each (channel,
 /// image, kernel offset) is then one gather of `l` values, run under one
-/// vector dispatch per channel. The values are those of
+/// vector dispatch per channel (channels in parallel when threads
+/// allow). The values are those of
 /// [`im2col_by_rows`].
 fn im2col_table(x: &[f32], g: &Window, row0: usize, cols: &mut [f32]) {
     let (kk, l, nl, hw) = (g.kh * g.kw, g.l(), g.n * g.l(), g.h * g.w);
@@ -293,7 +294,7 @@ fn im2col_table(x: &[f32], g: &Window, row0: usize, cols: &mut [f32]) {
             }
         }
     }
-    let run = |(c, out): (usize, &mut [f32])| {
+    for_chunks(cols, kk * nl, |c, out| {
         pulp::Arch::new().dispatch(Gather {
             x,
             table: &table,
@@ -301,13 +302,7 @@ fn im2col_table(x: &[f32], g: &Window, row0: usize, cols: &mut [f32]) {
             c,
             out,
         });
-    };
-    let channels = cols.chunks_mut(kk * nl).enumerate();
-    if crate::threads() == 1 {
-        channels.for_each(run);
-    } else {
-        channels.collect::<Vec<_>>().into_par_iter().for_each(run);
-    }
+    });
 }
 
 /// Whether [`im2col_shifted`] applies: each input plane, or each of its

@@ -2,17 +2,19 @@
 //! batch for small outputs), its row-tiled and threaded forms, the form
 //! without a column matrix for short reductions, and its backward.
 
+use super::norm::Folded;
 use super::*;
 
 /// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`),
-/// the weight `wv` and the bias (added while the output is in cache), in tiles of `tile` output rows; `cols` holds
+/// the weight `wv` and the bias (added while the output is in cache, and
+/// then `after`), in tiles of `tile` output rows; `cols` holds
 /// `ckk x tile ow` values, `part` `o x tile ow` (unused when one tile
 /// covers the image).
 #[allow(clippy::too_many_arguments)]
 fn conv_image(
     xn: &[f32],
     wv: &[f32],
-    bias: Option<&[f32]>,
+    (bias, after): (Option<&[f32]>, Option<&Folded>),
     one: &Window,
     o: usize,
     tile: usize,
@@ -27,6 +29,9 @@ fn conv_image(
         if let Some(b) = bias {
             add_bias(yn, b, l);
         }
+        if let Some(f) = after {
+            f.planes(yn, l);
+        }
         return;
     }
     for r0 in (0..one.oh).step_by(tile) {
@@ -39,6 +44,9 @@ fn conv_image(
             match bias {
                 Some(b) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + b[oc]),
                 None => dst.copy_from_slice(src),
+            }
+            if let Some(f) = after {
+                f.apply(oc, dst);
             }
         }
     }
@@ -79,11 +87,12 @@ const PHASE_BAND: usize = 1 << 19;
 /// threads and at least 8 output rows for each, the rows are split between
 /// them (each thread forms its own bands' planes and writes its rows of
 /// every channel plane), else the output channels. The values are those of
-/// im2col and the same kernel, bias added after, whichever the split.
+/// im2col and the same kernel, bias added after, whichever the split;
+/// `after` goes over each band's rows once they are formed.
 fn conv_image_direct(
     xn: &[f32],
     wv: &[f32],
-    bias: Option<&[f32]>,
+    (bias, after): (Option<&[f32]>, Option<&Folded>),
     one: &Window,
     o: usize,
     yn: &mut [f32],
@@ -116,6 +125,12 @@ fn conv_image_direct(
                             crate::kernels::padded_phases(xn, one, b0..b0 + d.bh, ph);
                             let out = Out::Each(&mut planes, r0);
                             d.product(ph, (wv, bias), one, b0..b1, 0..o, out);
+                            if let Some(f) = after {
+                                let band = (b0 - r0) * one.ow..(b1 - r0) * one.ow;
+                                for (c, p) in planes.iter_mut().enumerate() {
+                                    f.apply(c, &mut p[band.clone()]);
+                                }
+                            }
                         }
                     });
                 });
@@ -140,8 +155,13 @@ fn conv_image_direct(
                     one,
                     r0..r1,
                     co..co + m,
-                    Out::Strided(y, l),
+                    Out::Strided(&mut *y, l),
                 );
+                if let Some(f) = after {
+                    for (ci, p) in y.chunks_mut(l).enumerate() {
+                        f.apply(co + ci, &mut p[r0 * one.ow..r1 * one.ow]);
+                    }
+                }
             };
             if parts > 1 {
                 yn.par_chunks_mut(per * l)
@@ -396,7 +416,7 @@ fn gemm_split_rows(dst: &mut [f32], m: usize, n: usize, k: usize, a: &[f32], b: 
 fn conv_image_rows_parallel(
     xn: &[f32],
     wv: &[f32],
-    bias: Option<&[f32]>,
+    (bias, after): (Option<&[f32]>, Option<&Folded>),
     win: &Window,
     o: usize,
     tile: usize,
@@ -438,6 +458,9 @@ fn conv_image_rows_parallel(
             match bias {
                 Some(b) => dst.iter_mut().zip(src).for_each(|(d, &v)| *d = v + b[oc]),
                 None => dst.copy_from_slice(src),
+            }
+            if let Some(f) = after {
+                f.apply(oc, dst);
             }
             off += o * nc;
         }
@@ -677,6 +700,22 @@ impl<'p> Graph<'p> {
         stride: usize,
         pad: usize,
     ) -> Result<Var, NnError> {
+        let (y, win) = self.conv_values(x, w, b, stride, pad, None)?;
+        let grad = self.needs(x) || self.needs(w) || b.is_some_and(|b| self.needs(b));
+        Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
+    }
+
+    /// [`Graph::conv2d`]'s output and window, `after` applied to each
+    /// block of the output once it is formed (bias included).
+    pub(super) fn conv_values(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        stride: usize,
+        pad: usize,
+        after: Option<&Folded>,
+    ) -> Result<(Tensor, Window), NnError> {
         let xs = self.dims4("conv2d", x)?;
         let ws = self.dims4("conv2d", w)?;
         if ws[1] != xs[1] {
@@ -720,7 +759,7 @@ impl<'p> Graph<'p> {
             for_image_groups(y.data_mut(), o * l, &mut none, |n0, yc, ()| {
                 for (j, yn) in yc.chunks_mut(o * l).enumerate() {
                     let n = n0 + j;
-                    conv_image_direct(&xd[n * chw..][..chw], wv, bias, &one, o, yn);
+                    conv_image_direct(&xd[n * chw..][..chw], wv, (bias, after), &one, o, yn);
                 }
             });
             Tensor::default()
@@ -737,7 +776,7 @@ impl<'p> Graph<'p> {
             conv_image_rows_parallel(
                 self.value(x).data(),
                 self.value(w).data(),
-                b.map(|b| self.value(b).data()),
+                (b.map(|b| self.value(b).data()), after),
                 &win,
                 o,
                 tile,
@@ -781,7 +820,7 @@ impl<'p> Graph<'p> {
                         conv_image(
                             &xd[n * chw..][..chw],
                             wv,
-                            bias,
+                            (bias, after),
                             &one,
                             o,
                             tile,
@@ -829,14 +868,16 @@ impl<'p> Graph<'p> {
             if let Some(b) = b {
                 add_bias(yd, self.value(b).data(), l);
             }
+            if let Some(f) = after {
+                f.planes(yd, l);
+            }
             self.free(tmp);
             cols
         };
         if !cols.data().is_empty() {
             self.free(cols);
         }
-        let grad = self.needs(x) || self.needs(w) || b.is_some_and(|b| self.needs(b));
-        Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
+        Ok((y, win))
     }
 }
 
@@ -974,7 +1015,7 @@ mod tests {
                 let mut got = vec![f32::NAN; o * l];
                 let run = || {
                     crate::with_threads(threads, || {
-                        conv_image_direct(&x, &wv, Some(&bias), &win, o, &mut got)
+                        conv_image_direct(&x, &wv, (Some(&bias), None), &win, o, &mut got)
                     })
                 };
                 rayon::ThreadPoolBuilder::new()

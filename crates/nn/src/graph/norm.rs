@@ -6,6 +6,62 @@ use super::*;
 /// Batch-norm numerics.
 const BN_EPS: f32 = 1e-5;
 
+/// A batch norm's inputs, as [`Graph::batch_norm`] takes them, for
+/// [`Graph::conv2d_batch_norm`].
+#[derive(Clone, Copy, Debug)]
+pub struct BnInputs {
+    /// Scale, `[C]`.
+    pub weight: Var,
+    /// Shift, `[C]`.
+    pub bias: Var,
+    /// Running mean buffer.
+    pub running_mean: ParamId,
+    /// Running variance buffer.
+    pub running_var: ParamId,
+    /// `num_batches_tracked`, when kept.
+    pub counter: Option<ParamId>,
+}
+
+/// `1 / sqrt(var + eps)` of evaluation mode.
+fn eval_inv_std(var: f32) -> f32 {
+    1.0 / (var + BN_EPS).sqrt()
+}
+
+/// Batch norm of one channel folded to `(k1, k0)`, `y = x k1 + k0`, from
+/// its mean, `1 / std`, weight and bias.
+fn folded(mu: f32, is: f32, wc: f32, bc: f32) -> (f32, f32) {
+    (is * wc, bc - mu * is * wc)
+}
+
+/// Batch norm's folded affine per channel (then a ReLU, with `relu`), as
+/// a convolution applies it to its output ([`Graph::conv2d_batch_norm`]).
+#[derive(Debug)]
+pub(super) struct Folded {
+    k1: Vec<f32>,
+    k0: Vec<f32>,
+    relu: bool,
+}
+
+impl Folded {
+    /// Applies channel `c`'s affine (and the ReLU) to `vals` in place,
+    /// with batch norm's operations (`max(v k1 + k0, 0)`).
+    pub(super) fn apply(&self, c: usize, vals: &mut [f32]) {
+        let (k1, k0) = (self.k1[c], self.k0[c]);
+        if self.relu {
+            vals.iter_mut().for_each(|v| *v = relu_value(*v * k1 + k0));
+        } else {
+            vals.iter_mut().for_each(|v| *v = *v * k1 + k0);
+        }
+    }
+
+    /// [`Folded::apply`] to every `l`-value channel plane of `y`
+    /// (`[.., C, l]`).
+    pub(super) fn planes(&self, y: &mut [f32], l: usize) {
+        let c = self.k1.len();
+        for_planes(y, l, |i, p| self.apply(i % c, p));
+    }
+}
+
 impl<'p> Graph<'p> {
     /// Batch norm over the channels of `x` `[N, C, H, W]` with weight and
     /// bias `[C]` and running statistics `running_mean`, `running_var`
@@ -48,6 +104,83 @@ impl<'p> Graph<'p> {
         self.batch_norm_then(x, w, b, [running_mean, running_var], counter, true)
     }
 
+    /// [`Graph::conv2d`] followed by [`Graph::batch_norm`] (and with
+    /// `relu`, by [`Graph::relu`]), with the same values. In evaluation
+    /// mode, where no gradient flows back through them, the convolution
+    /// applies batch norm's affine and the ReLU to its output as it stores
+    /// each block of it, while the block is in cache: one output, and no
+    /// pass of its own. Otherwise these are the two (or three) ops.
+    ///
+    /// # Errors
+    /// As [`Graph::conv2d`] and [`Graph::batch_norm`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn conv2d_batch_norm(
+        &mut self,
+        x: Var,
+        (w, b): (Var, Option<Var>),
+        stride: usize,
+        pad: usize,
+        bn: BnInputs,
+        relu: bool,
+    ) -> Result<Var, NnError> {
+        let stats = [bn.running_mean, bn.running_var];
+        let grad = [x, w, bn.weight, bn.bias]
+            .into_iter()
+            .chain(b)
+            .any(|v| self.needs(v));
+        if self.train || (self.record && grad) {
+            let y = self.conv2d(x, w, b, stride, pad)?;
+            let (bw, bb) = (bn.weight, bn.bias);
+            return self.batch_norm_then(y, bw, bb, stats, bn.counter, relu);
+        }
+        let c = self.dims4("conv2d", w)?[0];
+        self.check_bn(&[c], c, [bn.weight, bn.bias], stats)?;
+        let (rm, rv) = (
+            self.params.get(bn.running_mean).data(),
+            self.params.get(bn.running_var).data(),
+        );
+        let (wv, bv) = (self.value(bn.weight).data(), self.value(bn.bias).data());
+        let (k1, k0) = (0..c)
+            .map(|ch| folded(rm[ch], eval_inv_std(rv[ch]), wv[ch], bv[ch]))
+            .unzip();
+        let after = Folded { k1, k0, relu };
+        let (y, _) = self.conv_values(x, w, b, stride, pad, Some(&after))?;
+        Ok(self.push(y, Op::Leaf, false))
+    }
+
+    /// That the weight and bias (`wb`) and the running statistics
+    /// (`stats`) of a batch norm over `c` channels are `[c]`; `xs` is the
+    /// input's shape (or the channel count), for the message.
+    fn check_bn(
+        &self,
+        xs: &[usize],
+        c: usize,
+        wb: [Var; 2],
+        stats: [ParamId; 2],
+    ) -> Result<(), NnError> {
+        for v in wb {
+            if self.shape(v) != [c] {
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "weight and bias must be [channels]",
+                    self.shape(v),
+                    xs,
+                ));
+            }
+        }
+        for id in stats {
+            if self.params.get(id).shape() != [c] {
+                return Err(NnError::shape(
+                    "batch_norm",
+                    "running statistics must be [channels]",
+                    self.params.get(id).shape(),
+                    xs,
+                ));
+            }
+        }
+        Ok(())
+    }
+
     fn batch_norm_then(
         &mut self,
         x: Var,
@@ -59,26 +192,7 @@ impl<'p> Graph<'p> {
     ) -> Result<Var, NnError> {
         let xs = self.dims4("batch_norm", x)?;
         let c = xs[1];
-        for v in [w, b] {
-            if self.shape(v) != [c] {
-                return Err(NnError::shape(
-                    "batch_norm",
-                    "weight and bias must be [channels]",
-                    self.shape(v),
-                    &xs,
-                ));
-            }
-        }
-        for id in [running_mean, running_var] {
-            if self.params.get(id).shape() != [c] {
-                return Err(NnError::shape(
-                    "batch_norm",
-                    "running statistics must be [channels]",
-                    self.params.get(id).shape(),
-                    &xs,
-                ));
-            }
-        }
+        self.check_bn(&xs, c, [w, b], [running_mean, running_var])?;
         let (n, hw) = (xs[0], xs[2] * xs[3]);
         let m = n * hw;
         let mut mean = vec![0.0f32; c];
@@ -131,7 +245,7 @@ impl<'p> Graph<'p> {
             let rv = self.params.get(running_var).data();
             for ch in 0..c {
                 mean[ch] = rm[ch];
-                inv_std[ch] = 1.0 / (rv[ch] + BN_EPS).sqrt();
+                inv_std[ch] = eval_inv_std(rv[ch]);
             }
         }
         let mut y = self.alloc_dirty(&xs);
@@ -162,7 +276,7 @@ impl<'p> Graph<'p> {
                 let act = |v: f32| if relu { relu_value(v) } else { v };
                 for_planes(y.data_mut(), hw, |nc, dst| {
                     let (mu, is, wc, bc) = coef(nc);
-                    let (k1, k0) = (is * wc, bc - mu * is * wc);
+                    let (k1, k0) = folded(mu, is, wc, bc);
                     for (d, &v) in dst.iter_mut().zip(&xv[nc * hw..][..hw]) {
                         *d = act(v * k1 + k0);
                     }

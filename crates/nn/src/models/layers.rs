@@ -2,7 +2,7 @@
 //! `prefix.weight` / `prefix.bias` (and batch norm's buffers), PyTorch's
 //! initialisations.
 
-use crate::{Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Var};
+use crate::{BnInputs, Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Var};
 
 /// Weight initialisation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -98,6 +98,25 @@ impl Conv2d {
         let b = self.bias.map(|b| g.param(b));
         g.conv2d(x, w, b, self.stride, self.pad)
     }
+
+    /// The layer followed by `bn` (and with `relu`, a ReLU):
+    /// [`Graph::conv2d_batch_norm`], one pass over the output where
+    /// nothing flows back.
+    ///
+    /// # Errors
+    /// Shapes that do not fit.
+    pub fn forward_bn(
+        &self,
+        g: &mut Graph<'_>,
+        x: Var,
+        bn: &BatchNorm2d,
+        relu: bool,
+    ) -> Result<Var, NnError> {
+        let w = g.param(self.weight);
+        let b = self.bias.map(|b| g.param(b));
+        let inputs = bn.inputs(g);
+        g.conv2d_batch_norm(x, (w, b), self.stride, self.pad, inputs, relu)
+    }
 }
 
 /// Batch norm over channels, with running statistics (momentum 0.1, eps
@@ -166,16 +185,23 @@ impl BatchNorm2d {
     }
 
     fn apply(&self, g: &mut Graph<'_>, x: Var, relu: bool) -> Result<Var, NnError> {
-        let (w, b) = (g.param(self.weight), g.param(self.bias));
-        let (rm, rv, n) = (
-            self.running_mean,
-            self.running_var,
-            Some(self.num_batches_tracked),
-        );
+        let i = self.inputs(g);
+        let (rm, rv, n) = (i.running_mean, i.running_var, i.counter);
         if relu {
-            g.batch_norm_relu(x, w, b, rm, rv, n)
+            g.batch_norm_relu(x, i.weight, i.bias, rm, rv, n)
         } else {
-            g.batch_norm(x, w, b, rm, rv, n)
+            g.batch_norm(x, i.weight, i.bias, rm, rv, n)
+        }
+    }
+
+    /// The layer's inputs in `g`.
+    fn inputs(&self, g: &mut Graph<'_>) -> BnInputs {
+        BnInputs {
+            weight: g.param(self.weight),
+            bias: g.param(self.bias),
+            running_mean: self.running_mean,
+            running_var: self.running_var,
+            counter: Some(self.num_batches_tracked),
         }
     }
 }

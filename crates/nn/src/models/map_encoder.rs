@@ -121,8 +121,7 @@ impl MapEncoder {
         }
         let mut y = x;
         for (conv, bn) in &self.convs {
-            y = conv.forward(g, y)?;
-            y = bn.forward_relu(g, y)?;
+            y = conv.forward_bn(g, y, bn, true)?;
         }
         let y = g.flatten(y)?;
         let y = self.fc1.forward(g, y)?;

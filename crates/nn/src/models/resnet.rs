@@ -16,15 +16,10 @@ struct Block {
 
 impl Block {
     fn forward(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
-        let y = self.conv1.forward(g, x)?;
-        let y = self.bn1.forward_relu(g, y)?;
-        let y = self.conv2.forward(g, y)?;
-        let y = self.bn2.forward(g, y)?;
+        let y = self.conv1.forward_bn(g, x, &self.bn1, true)?;
+        let y = self.conv2.forward_bn(g, y, &self.bn2, false)?;
         let skip = match &self.downsample {
-            Some((c, b)) => {
-                let s = c.forward(g, x)?;
-                b.forward(g, s)?
-            }
+            Some((c, b)) => c.forward_bn(g, x, b, false)?,
             None => x,
         };
         let y = g.add(y, skip)?;
@@ -125,8 +120,7 @@ impl ResNet18 {
     /// # Errors
     /// An input that is not `[N, in_channels, H, W]` or too small.
     pub fn features(&self, g: &mut Graph<'_>, x: Var) -> Result<Var, NnError> {
-        let y = self.conv1.forward(g, x)?;
-        let y = self.bn1.forward_relu(g, y)?;
+        let y = self.conv1.forward_bn(g, x, &self.bn1, true)?;
         let mut y = g.max_pool2d(y, 3, 2, 1)?;
         for b in &self.layers {
             y = b.forward(g, y)?;

@@ -25,7 +25,7 @@ mod small_k;
 mod tensor;
 
 pub use error::NnError;
-pub use graph::{BnInputs, Graph, Var, Workspace};
+pub use graph::{BnInputs, ConvBn, Graph, Var, Workspace};
 pub use optim::{clip_grad_norm, Adam, AdamConfig, Sgd, SgdConfig};
 pub use params::{
     read_all, read_dtypes, read_metadata, read_view, Grads, Kind, ParamId, ParamStore,

@@ -5,7 +5,9 @@
 //! gradients where a gradient flows back or batch norm runs in training
 //! mode.
 
-use nn::{BnInputs, Grads, Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Workspace};
+use nn::{
+    BnInputs, ConvBn, Grads, Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Workspace,
+};
 
 fn rand(rng: &mut Rng, shape: &[usize], lo: f32, hi: f32) -> Tensor {
     let n = shape.iter().product();
@@ -204,4 +206,139 @@ fn a_batch_norm_of_the_wrong_width_is_an_error_naming_it() {
         .conv2d_batch_norm(xv, (w, None), 1, 1, bn, true)
         .expect_err("a 5-wide weight for 8 channels");
     assert!(e.to_string().contains("batch_norm"), "{e}");
+}
+
+/// One layer of a [`Stack`]: weight, bias, the batch norm's five
+/// entries, stride, pad.
+type StackLayer = (ParamId, Option<ParamId>, [ParamId; 5], usize, usize);
+
+/// Layers of one store, for `Graph::conv_bn_chain`.
+struct Stack {
+    store: ParamStore,
+    layers: Vec<StackLayer>,
+}
+
+impl Stack {
+    /// `(c, o, k, stride, pad)` per layer, every other one without a bias.
+    fn new(rng: &mut Rng, shapes: &[(usize, usize, usize, usize, usize)]) -> Stack {
+        let mut store = ParamStore::new();
+        let mut layers = Vec::new();
+        for (i, &(c, o, k, stride, pad)) in shapes.iter().enumerate() {
+            let mut add =
+                |name: &str, kind, t| store.add(&format!("{i}.{name}"), kind, t).expect("add");
+            let w = add("w", Kind::Param, rand(rng, &[o, c, k, k], -0.3, 0.3));
+            let b = (i % 2 == 0).then(|| add("b", Kind::Param, rand(rng, &[o], -0.5, 0.5)));
+            let bn = [
+                add("bn.weight", Kind::Param, rand(rng, &[o], 0.5, 1.5)),
+                add("bn.bias", Kind::Param, rand(rng, &[o], -0.5, 0.5)),
+                add("bn.running_mean", Kind::Buffer, rand(rng, &[o], -0.5, 0.5)),
+                add("bn.running_var", Kind::Buffer, rand(rng, &[o], 0.2, 3.0)),
+                add("bn.num_batches_tracked", Kind::Counter, Tensor::zeros(&[])),
+            ];
+            layers.push((w, b, bn, stride, pad));
+        }
+        Stack { store, layers }
+    }
+
+    /// The stack's output for `x` (ReLU after every layer but the last):
+    /// `how` 0 through the chain, 1 layer by layer fused, 2 as separate
+    /// ops; and with `record`, the gradients of the output's sum.
+    fn run(&self, x: &Tensor, record: bool, how: usize) -> Run {
+        let mut g = if record {
+            Graph::new(&self.store, Workspace::new())
+        } else {
+            Graph::no_grad(&self.store, Workspace::new())
+        };
+        let xv = g.input(x.clone());
+        let last = self.layers.len() - 1;
+        let layers: Vec<ConvBn> = self
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(i, &(w, b, bn, stride, pad))| ConvBn {
+                weight: g.param(w),
+                bias: b.map(|b| g.param(b)),
+                stride,
+                pad,
+                bn: BnInputs {
+                    weight: g.param(bn[0]),
+                    bias: g.param(bn[1]),
+                    running_mean: bn[2],
+                    running_var: bn[3],
+                    counter: Some(bn[4]),
+                },
+                relu: i < last,
+            })
+            .collect();
+        let y = match how {
+            0 => g.conv_bn_chain(xv, &layers).expect("chain"),
+            _ => layers.iter().fold(xv, |y, l| {
+                if how == 1 {
+                    g.conv2d_batch_norm(y, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)
+                        .expect("fused")
+                } else {
+                    let y = g
+                        .conv2d(y, l.weight, l.bias, l.stride, l.pad)
+                        .expect("conv");
+                    let (b, s) = (l.bn, [l.bn.running_mean, l.bn.running_var]);
+                    if l.relu {
+                        g.batch_norm_relu(y, b.weight, b.bias, s[0], s[1], b.counter)
+                    } else {
+                        g.batch_norm(y, b.weight, b.bias, s[0], s[1], b.counter)
+                    }
+                    .expect("bn")
+                }
+            }),
+        };
+        let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+        let out = bits(g.value(y));
+        let mut grads = Vec::new();
+        if record {
+            let s = g.sum(y);
+            let mut gs = Grads::new();
+            g.backward(s, &mut gs).expect("backward");
+            for &(w, b, bn, _, _) in &self.layers {
+                for id in [Some(w), b, Some(bn[0]), Some(bn[1])].into_iter().flatten() {
+                    grads.push((id, gs.get(id).map(bits).unwrap_or_default()));
+                }
+            }
+        }
+        (out, grads)
+    }
+}
+
+/// Stacks of three or four stride-2 layers (a map encoder's first ones)
+/// whose leading layers take the form without a column matrix and whose
+/// last ones do not (at batch 1 one more layer does than at batch 2+).
+#[test]
+fn the_chain_has_each_layer_s_bits_image_by_image() {
+    let mut rng = Rng::new(44);
+    let stacks = [
+        vec![
+            (5, 16, 3, 2, 1),
+            (16, 32, 3, 2, 1),
+            (32, 64, 3, 2, 1),
+            (64, 64, 3, 2, 1),
+        ],
+        vec![(3, 8, 5, 2, 2), (8, 24, 3, 1, 1), (24, 16, 3, 2, 1)],
+    ];
+    for shapes in &stacks {
+        let stack = Stack::new(&mut rng, shapes);
+        for (n, side) in [(1, 64), (2, 64), (3, 48), (8, 64)] {
+            let x = rand(&mut rng, &[n, shapes[0].0, side, side], 0.0, 1.0);
+            for t in [1, 2] {
+                let [chain, fused, separate] =
+                    [0, 1, 2].map(|how| on_threads(t, || stack.run(&x, false, how)).0);
+                let what = format!("{} layers, {n} x {side}, {t} threads", shapes.len());
+                assert!(chain.iter().any(|&v| v != 0), "{what}: all zero");
+                assert_eq!(chain, fused, "{what}: chain against layer by layer");
+                assert_eq!(chain, separate, "{what}: chain against the separate ops");
+            }
+            // Recording, with gradients to flow back: the separate ops.
+            let [chain, separate] = [0, 2].map(|how| on_threads(2, || stack.run(&x, true, how)));
+            assert_eq!(chain.0, separate.0, "recorded values, {n} x {side}");
+            assert_eq!(chain.1, separate.1, "gradients, {n} x {side}");
+            assert_eq!(chain.1.len(), 4 * shapes.len() - shapes.len() / 2);
+        }
+    }
 }

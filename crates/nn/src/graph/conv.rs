@@ -2,7 +2,7 @@
 //! batch for small outputs), its row-tiled and threaded forms, the form
 //! without a column matrix for short reductions, and its backward.
 
-use super::norm::Folded;
+use super::norm::{BnInputs, Folded};
 use super::*;
 
 /// One image of a convolution: `yn` (`[O, L]`) from `xn` (`[C, H, W]`),
@@ -679,6 +679,31 @@ thread_local! {
 /// was measured slower).
 const COL_TILE: usize = 1 << 18;
 
+/// The largest planes of one image (bytes) that [`Graph::conv_bn_chain`]
+/// hands from one layer to the next image by image: twice one core's L2
+/// on this machine kind. Larger ones would leave the cache before the
+/// next layer reads them, as they do layer by layer.
+const CHAIN_BYTES: usize = 1 << 21;
+
+/// One layer of [`Graph::conv_bn_chain`]: a convolution (weight `[O, C,
+/// kh, kw]`, optional bias `[O]`, stride, zero padding) then batch norm,
+/// and a ReLU with `relu`.
+#[derive(Clone, Copy, Debug)]
+pub struct ConvBn {
+    /// The convolution's weight.
+    pub weight: Var,
+    /// Its bias.
+    pub bias: Option<Var>,
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding on every side.
+    pub pad: usize,
+    /// The batch norm after it.
+    pub bn: BnInputs,
+    /// Whether a ReLU follows.
+    pub relu: bool,
+}
+
 /// Whether a convolution runs image by image (large outputs, where one
 /// product per image is efficient and needs no reordering) or as one
 /// product over the batch (small outputs).
@@ -705,18 +730,114 @@ impl<'p> Graph<'p> {
         Ok(self.push(y, Op::Conv { x, w, b, win }, grad))
     }
 
-    /// [`Graph::conv2d`]'s output and window, `after` applied to each
-    /// block of the output once it is formed (bias included).
-    pub(super) fn conv_values(
-        &mut self,
-        x: Var,
+    /// `layers` one after the other, each a [`Graph::conv2d_batch_norm`],
+    /// with the same values. In evaluation mode, where no gradient flows
+    /// back, the leading layers that take the form without a column
+    /// matrix (two or more of them, each but the last with at most
+    /// [`CHAIN_BYTES`] of output an image) run image by image: each image
+    /// goes through all of them before the next starts, its planes between
+    /// layers in one scratch buffer per layer that stays in cache, and only
+    /// the last layer's output is kept. The rest run as
+    /// [`Graph::conv2d_batch_norm`] does.
+    ///
+    /// # Errors
+    /// As [`Graph::conv2d_batch_norm`].
+    pub fn conv_bn_chain(&mut self, x: Var, layers: &[ConvBn]) -> Result<Var, NnError> {
+        let mut y = x;
+        let mut done = 0;
+        let vars = layers
+            .iter()
+            .flat_map(|l| [l.weight, l.bn.weight, l.bn.bias].into_iter().chain(l.bias));
+        if self.folds_bn(std::iter::once(x).chain(vars)) {
+            let mut xs = self.dims4("conv2d", x)?;
+            let mut run = Vec::new();
+            for l in layers {
+                let (win, o) = self.conv_window(xs, l.weight, l.bias, l.stride, l.pad)?;
+                let fits = run
+                    .last()
+                    .is_none_or(|(w, o, _): &(Window, usize, Folded)| 4 * o * w.l() <= CHAIN_BYTES);
+                if !(per_image(&win) && direct(&win) && fits) {
+                    break;
+                }
+                run.push((win, o, self.folded_bn(&l.bn, o, l.relu)?));
+                xs = [win.n, o, win.oh, win.ow];
+            }
+            if run.len() >= 2 {
+                y = self.chain_direct(x, &layers[..run.len()], &run);
+                done = run.len();
+            }
+        }
+        for l in &layers[done..] {
+            y = self.conv2d_batch_norm(y, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)?;
+        }
+        Ok(y)
+    }
+
+    /// The image-by-image run of [`Graph::conv_bn_chain`]: `run` holds
+    /// each layer's window (checked), output channels and folded batch
+    /// norm. Groups of images on threads as [`Graph::conv2d`] has them, so
+    /// each layer's values are those of its own op.
+    fn chain_direct(&mut self, x: Var, layers: &[ConvBn], run: &[(Window, usize, Folded)]) -> Var {
+        let (last, o) = match run.last() {
+            Some((w, o, _)) => (*w, *o),
+            None => return x,
+        };
+        let out = o * last.l();
+        let mut y = self.alloc_dirty(&[last.n, o, last.oh, last.ow]);
+        let inner = &run[..run.len() - 1];
+        let mut bufs: Vec<Vec<Tensor>> = (0..crate::image_groups(last.n))
+            .map(|_| {
+                inner
+                    .iter()
+                    .map(|(w, o, _)| self.alloc_dirty(&[o * w.l()]))
+                    .collect()
+            })
+            .collect();
+        {
+            let first = &run[0].0;
+            let chw = first.c * first.h * first.w;
+            let xd = self.value(x).data();
+            let weights: Vec<(&[f32], Option<&[f32]>)> = layers
+                .iter()
+                .map(|l| {
+                    let b = l.bias.map(|b| self.value(b).data());
+                    (self.value(l.weight).data(), b)
+                })
+                .collect();
+            let layer = |i: usize, input: &[f32], output: &mut [f32]| {
+                let (win, o, after) = &run[i];
+                let (wv, bias) = weights[i];
+                let one = Window { n: 1, ..*win };
+                conv_image_direct(input, wv, (bias, Some(after)), &one, *o, output);
+            };
+            for_image_groups(y.data_mut(), out, &mut bufs, |n0, yc, scratch| {
+                for (j, yn) in yc.chunks_mut(out).enumerate() {
+                    let xn = &xd[(n0 + j) * chw..][..chw];
+                    for i in 0..scratch.len() {
+                        let (before, rest) = scratch.split_at_mut(i);
+                        let input = before.last().map_or(xn, |t| t.data());
+                        layer(i, input, rest[0].data_mut());
+                    }
+                    layer(scratch.len(), scratch.last().map_or(xn, |t| t.data()), yn);
+                }
+            });
+        }
+        for t in bufs.into_iter().flatten() {
+            self.free(t);
+        }
+        self.push(y, Op::Leaf, false)
+    }
+
+    /// The window of a convolution of an input of shape `xs` by `w` (and
+    /// bias `b`), and its output channels, after checking their shapes.
+    fn conv_window(
+        &self,
+        xs: [usize; 4],
         w: Var,
         b: Option<Var>,
         stride: usize,
         pad: usize,
-        after: Option<&Folded>,
-    ) -> Result<(Tensor, Window), NnError> {
-        let xs = self.dims4("conv2d", x)?;
+    ) -> Result<(Window, usize), NnError> {
         let ws = self.dims4("conv2d", w)?;
         if ws[1] != xs[1] {
             return Err(NnError::shape(
@@ -744,7 +865,23 @@ impl<'p> Graph<'p> {
                 &ws,
             )
         })?;
-        let (o, ckk, l, nl) = (ws[0], win.ckk(), win.l(), win.n * win.l());
+        Ok((win, ws[0]))
+    }
+
+    /// [`Graph::conv2d`]'s output and window, `after` applied to each
+    /// block of the output once it is formed (bias included).
+    pub(super) fn conv_values(
+        &mut self,
+        x: Var,
+        w: Var,
+        b: Option<Var>,
+        stride: usize,
+        pad: usize,
+        after: Option<&Folded>,
+    ) -> Result<(Tensor, Window), NnError> {
+        let xs = self.dims4("conv2d", x)?;
+        let (win, o) = self.conv_window(xs, w, b, stride, pad)?;
+        let (ckk, l, nl) = (win.ckk(), win.l(), win.n * win.l());
         let mut y = self.alloc_dirty(&[win.n, o, win.oh, win.ow]);
         let threads = crate::kernel_threads();
         let cols = if per_image(&win) && direct(&win) {

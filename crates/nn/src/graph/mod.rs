@@ -12,6 +12,7 @@ mod pool;
 mod pooling;
 mod shape;
 
+pub use conv::ConvBn;
 pub use norm::BnInputs;
 pub use pool::Workspace;
 

@@ -124,16 +124,29 @@ impl<'p> Graph<'p> {
         relu: bool,
     ) -> Result<Var, NnError> {
         let stats = [bn.running_mean, bn.running_var];
-        let grad = [x, w, bn.weight, bn.bias]
-            .into_iter()
-            .chain(b)
-            .any(|v| self.needs(v));
-        if self.train || (self.record && grad) {
+        if !self.folds_bn([x, w, bn.weight, bn.bias].into_iter().chain(b)) {
             let y = self.conv2d(x, w, b, stride, pad)?;
             let (bw, bb) = (bn.weight, bn.bias);
             return self.batch_norm_then(y, bw, bb, stats, bn.counter, relu);
         }
         let c = self.dims4("conv2d", w)?[0];
+        let after = self.folded_bn(&bn, c, relu)?;
+        let (y, _) = self.conv_values(x, w, b, stride, pad, Some(&after))?;
+        Ok(self.push(y, Op::Leaf, false))
+    }
+
+    /// Whether a convolution and batch norm over `vars` (their inputs and
+    /// parameters) run as one op: in evaluation mode, with no gradient to
+    /// flow back.
+    pub(super) fn folds_bn(&self, vars: impl IntoIterator<Item = Var>) -> bool {
+        let grad = self.record && vars.into_iter().any(|v| self.needs(v));
+        !(self.train || grad)
+    }
+
+    /// `bn` over `c` channels in evaluation mode, folded to its affine
+    /// (then the ReLU, with `relu`), after checking its shapes.
+    pub(super) fn folded_bn(&self, bn: &BnInputs, c: usize, relu: bool) -> Result<Folded, NnError> {
+        let stats = [bn.running_mean, bn.running_var];
         self.check_bn(&[c], c, [bn.weight, bn.bias], stats)?;
         let (rm, rv) = (
             self.params.get(bn.running_mean).data(),
@@ -143,9 +156,7 @@ impl<'p> Graph<'p> {
         let (k1, k0) = (0..c)
             .map(|ch| folded(rm[ch], eval_inv_std(rv[ch]), wv[ch], bv[ch]))
             .unzip();
-        let after = Folded { k1, k0, relu };
-        let (y, _) = self.conv_values(x, w, b, stride, pad, Some(&after))?;
-        Ok(self.push(y, Op::Leaf, false))
+        Ok(Folded { k1, k0, relu })
     }
 
     /// That the weight and bias (`wb`) and the running statistics

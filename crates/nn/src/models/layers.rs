@@ -2,7 +2,7 @@
 //! `prefix.weight` / `prefix.bias` (and batch norm's buffers), PyTorch's
 //! initialisations.
 
-use crate::{BnInputs, Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Var};
+use crate::{BnInputs, ConvBn, Graph, Kind, NnError, ParamId, ParamStore, Rng, Tensor, Var};
 
 /// Weight initialisation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -112,10 +112,21 @@ impl Conv2d {
         bn: &BatchNorm2d,
         relu: bool,
     ) -> Result<Var, NnError> {
-        let w = g.param(self.weight);
-        let b = self.bias.map(|b| g.param(b));
-        let inputs = bn.inputs(g);
-        g.conv2d_batch_norm(x, (w, b), self.stride, self.pad, inputs, relu)
+        let l = self.with_bn(g, bn, relu);
+        g.conv2d_batch_norm(x, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)
+    }
+
+    /// The layer and `bn` (then a ReLU, with `relu`) as one layer of
+    /// [`Graph::conv_bn_chain`], their parameters taken into `g`.
+    pub fn with_bn(&self, g: &mut Graph<'_>, bn: &BatchNorm2d, relu: bool) -> ConvBn {
+        ConvBn {
+            weight: g.param(self.weight),
+            bias: self.bias.map(|b| g.param(b)),
+            stride: self.stride,
+            pad: self.pad,
+            bn: bn.inputs(g),
+            relu,
+        }
     }
 }
 

@@ -119,10 +119,12 @@ impl MapEncoder {
                 &want,
             ));
         }
-        let mut y = x;
-        for (conv, bn) in &self.convs {
-            y = conv.forward_bn(g, y, bn, true)?;
-        }
+        let layers: Vec<_> = self
+            .convs
+            .iter()
+            .map(|(conv, bn)| conv.with_bn(g, bn, true))
+            .collect();
+        let y = g.conv_bn_chain(x, &layers)?;
         let y = g.flatten(y)?;
         let y = self.fc1.forward(g, y)?;
         let y = g.relu(y);

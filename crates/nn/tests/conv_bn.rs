@@ -17,6 +17,34 @@ fn rand(rng: &mut Rng, shape: &[usize], lo: f32, hi: f32) -> Tensor {
 /// An output's bits, and each parameter's gradient's bits.
 type Run = (Vec<u32>, Vec<(ParamId, Vec<u32>)>);
 
+/// A convolution `c -> o` with kernel `k` (and a bias, with `bias`) and
+/// a batch norm of `o` channels added to `store` under `prefix`, drawn:
+/// weights within `w`, biases and running means within `shift`.
+fn drawn_layer(
+    store: &mut ParamStore,
+    rng: &mut Rng,
+    prefix: &str,
+    (c, o, k, bias): (usize, usize, usize, bool),
+    (w, shift): (f32, f32),
+) -> (ParamId, Option<ParamId>, [ParamId; 5]) {
+    let mut add =
+        |name: &str, kind, t| store.add(&format!("{prefix}{name}"), kind, t).expect("add");
+    let wt = add("w", Kind::Param, rand(rng, &[o, c, k, k], -w, w));
+    let b = bias.then(|| add("b", Kind::Param, rand(rng, &[o], -shift, shift)));
+    let bn = [
+        add("bn.weight", Kind::Param, rand(rng, &[o], 0.5, 1.5)),
+        add("bn.bias", Kind::Param, rand(rng, &[o], -shift, shift)),
+        add(
+            "bn.running_mean",
+            Kind::Buffer,
+            rand(rng, &[o], -shift, shift),
+        ),
+        add("bn.running_var", Kind::Buffer, rand(rng, &[o], 0.2, 3.0)),
+        add("bn.num_batches_tracked", Kind::Counter, Tensor::zeros(&[])),
+    ];
+    (wt, b, bn)
+}
+
 /// A convolution `c -> o` with kernel `k` and a batch norm of `o`
 /// channels, with drawn weights and running statistics.
 struct Layer {
@@ -29,16 +57,7 @@ struct Layer {
 impl Layer {
     fn new(rng: &mut Rng, c: usize, o: usize, k: usize, bias: bool) -> Layer {
         let mut store = ParamStore::new();
-        let mut add = |name: &str, kind, t| store.add(name, kind, t).expect("add");
-        let w = add("w", Kind::Param, rand(rng, &[o, c, k, k], -0.5, 0.5));
-        let b = bias.then(|| add("b", Kind::Param, rand(rng, &[o], -1.0, 1.0)));
-        let bn = [
-            add("bn.weight", Kind::Param, rand(rng, &[o], 0.5, 1.5)),
-            add("bn.bias", Kind::Param, rand(rng, &[o], -1.0, 1.0)),
-            add("bn.running_mean", Kind::Buffer, rand(rng, &[o], -1.0, 1.0)),
-            add("bn.running_var", Kind::Buffer, rand(rng, &[o], 0.2, 3.0)),
-            add("bn.num_batches_tracked", Kind::Counter, Tensor::zeros(&[])),
-        ];
+        let (w, b, bn) = drawn_layer(&mut store, rng, "", (c, o, k, bias), (0.5, 1.0));
         Layer { store, w, b, bn }
     }
 
@@ -78,22 +97,29 @@ impl Layer {
                 g.batch_norm(y, bw, bb, stats[0], stats[1], bn.counter)?
             }
         };
-        let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
-        let out = bits(g.value(y));
-        let mut grads = Vec::new();
-        if record {
-            let s = g.sum(y);
-            let mut gs = Grads::new();
-            g.backward(s, &mut gs)?;
-            for id in [Some(self.w), self.b, Some(self.bn[0]), Some(self.bn[1])]
-                .into_iter()
-                .flatten()
-            {
-                grads.push((id, gs.get(id).map(bits).unwrap_or_default()));
-            }
-        }
-        Ok((out, grads))
+        let ids = [Some(self.w), self.b, Some(self.bn[0]), Some(self.bn[1])];
+        outcome(&mut g, y, record, ids.into_iter().flatten())
     }
+}
+
+/// The bits of `y`'s value, and with `record` those of the gradients of
+/// its sum for the parameters `ids`.
+fn outcome(
+    g: &mut Graph<'_>,
+    y: nn::Var,
+    record: bool,
+    ids: impl Iterator<Item = ParamId>,
+) -> Result<Run, NnError> {
+    let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    let out = bits(g.value(y));
+    let mut grads = Vec::new();
+    if record {
+        let s = g.sum(y);
+        let mut gs = Grads::new();
+        g.backward(s, &mut gs)?;
+        grads.extend(ids.map(|id| (id, gs.get(id).map(bits).unwrap_or_default())));
+    }
+    Ok((out, grads))
 }
 
 /// On threads `t`: the kernels' setting and a pool of that size. The
@@ -224,17 +250,9 @@ impl Stack {
         let mut store = ParamStore::new();
         let mut layers = Vec::new();
         for (i, &(c, o, k, stride, pad)) in shapes.iter().enumerate() {
-            let mut add =
-                |name: &str, kind, t| store.add(&format!("{i}.{name}"), kind, t).expect("add");
-            let w = add("w", Kind::Param, rand(rng, &[o, c, k, k], -0.3, 0.3));
-            let b = (i % 2 == 0).then(|| add("b", Kind::Param, rand(rng, &[o], -0.5, 0.5)));
-            let bn = [
-                add("bn.weight", Kind::Param, rand(rng, &[o], 0.5, 1.5)),
-                add("bn.bias", Kind::Param, rand(rng, &[o], -0.5, 0.5)),
-                add("bn.running_mean", Kind::Buffer, rand(rng, &[o], -0.5, 0.5)),
-                add("bn.running_var", Kind::Buffer, rand(rng, &[o], 0.2, 3.0)),
-                add("bn.num_batches_tracked", Kind::Counter, Tensor::zeros(&[])),
-            ];
+            let prefix = format!("{i}.");
+            let shape = (c, o, k, i % 2 == 0);
+            let (w, b, bn) = drawn_layer(&mut store, rng, &prefix, shape, (0.3, 0.5));
             layers.push((w, b, bn, stride, pad));
         }
         Stack { store, layers }
@@ -290,20 +308,10 @@ impl Stack {
                 }
             }),
         };
-        let bits = |t: &Tensor| t.data().iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
-        let out = bits(g.value(y));
-        let mut grads = Vec::new();
-        if record {
-            let s = g.sum(y);
-            let mut gs = Grads::new();
-            g.backward(s, &mut gs).expect("backward");
-            for &(w, b, bn, _, _) in &self.layers {
-                for id in [Some(w), b, Some(bn[0]), Some(bn[1])].into_iter().flatten() {
-                    grads.push((id, gs.get(id).map(bits).unwrap_or_default()));
-                }
-            }
-        }
-        (out, grads)
+        let ids = self.layers.iter().flat_map(|&(w, b, bn, _, _)| {
+            [Some(w), b, Some(bn[0]), Some(bn[1])].into_iter().flatten()
+        });
+        outcome(&mut g, y, record, ids).expect("backward")
     }
 }
 

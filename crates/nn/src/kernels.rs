@@ -751,6 +751,8 @@ fn col2im_add_by_rows(cols: &[f32], g: &Window, dx: &mut [f32]) {
                     for (d, v) in drow[first..first + (hi - lo)].iter_mut().zip(&srow[lo..hi]) {
                         *d += v;
                     }
+                } else if g.stride == 2 {
+                    add_every_other(&mut drow[first..], &srow[lo..hi]);
                 } else {
                     for (d, v) in drow[first..]
                         .iter_mut()
@@ -763,6 +765,37 @@ fn col2im_add_by_rows(cols: &[f32], g: &Window, dx: &mut [f32]) {
             }
         }
     });
+}
+
+/// `d[2 t] += v[t]` for every `t < v.len()` (`d` at least `2 v.len() - 1`
+/// long), as contiguous vector adds: the values in between get `-0.0`
+/// added, which leaves every value's bits as they are (`-0.0` included),
+/// so the result is that of the strided adds.
+fn add_every_other(d: &mut [f32], v: &[f32]) {
+    struct Every<'a> {
+        d: &'a mut [f32],
+        v: &'a [f32],
+    }
+    impl pulp::WithSimd for Every<'_> {
+        type Output = ();
+        #[inline(always)]
+        fn with_simd<S: pulp::Simd>(self, _: S) {
+            let Some((&last, v)) = self.v.split_last() else {
+                return;
+            };
+            let m = v.len();
+            // Not a constant, or the add of -0.0 would be folded away and
+            // the stores left strided.
+            let nz = std::hint::black_box(-0.0f32);
+            let (pairs, rest) = self.d.split_at_mut(2 * m);
+            for (dd, &x) in pairs.chunks_exact_mut(2).zip(v) {
+                dd[0] += x;
+                dd[1] += nz;
+            }
+            rest[0] += last;
+        }
+    }
+    pulp::Arch::new().dispatch(Every { d, v });
 }
 
 /// Max pooling (padding counts as -inf); writes the flat input index of
@@ -1156,6 +1189,32 @@ mod tests {
             col2im_add_shifted(&cols, &g, &mut a);
             col2im_add_by_rows(&cols, &g, &mut b);
             assert!(same_bits(&a, &b), "{g:?}");
+        }
+    }
+
+    /// The stride-2 adds of `add_every_other` against one strided add a
+    /// value, on rows holding -0.0, NaN and infinities, at every length
+    /// and offset up to 70.
+    #[test]
+    fn every_other_add_has_the_strided_adds_bits() {
+        let value = |i: usize| match i % 13 {
+            3 => -0.0,
+            5 => f32::NAN,
+            7 => f32::NEG_INFINITY,
+            v => ((i * 7 + v) as f32 * 0.31).sin() * 1e2,
+        };
+        for m in 1..=70 {
+            for off in 0..3 {
+                let v: Vec<f32> = (0..m).map(|i| value(i + 3)).collect();
+                let d0: Vec<f32> = (0..off + 2 * m + 2).map(value).collect();
+                let mut want = d0.clone();
+                for (t, &x) in v.iter().enumerate() {
+                    want[off + 2 * t] += x;
+                }
+                let mut got = d0;
+                add_every_other(&mut got[off..], &v);
+                assert!(same_bits(&got, &want), "m {m}, offset {off}");
+            }
         }
     }
 

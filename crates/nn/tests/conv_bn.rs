@@ -88,7 +88,15 @@ impl Layer {
         };
         let (bw, bb, stats) = (bn.weight, bn.bias, [bn.running_mean, bn.running_var]);
         let y = if fused {
-            g.conv2d_batch_norm(xv, (w, b), stride, pad, bn, relu)?
+            let layer = ConvBn {
+                weight: w,
+                bias: b,
+                stride,
+                pad,
+                bn,
+                relu,
+            };
+            g.conv2d_batch_norm(xv, layer)?
         } else {
             let y = g.conv2d(xv, w, b, stride, pad)?;
             if relu {
@@ -229,7 +237,17 @@ fn a_batch_norm_of_the_wrong_width_is_an_error_naming_it() {
         counter: None,
     };
     let e = g
-        .conv2d_batch_norm(xv, (w, None), 1, 1, bn, true)
+        .conv2d_batch_norm(
+            xv,
+            ConvBn {
+                weight: w,
+                bias: None,
+                stride: 1,
+                pad: 1,
+                bn,
+                relu: true,
+            },
+        )
         .expect_err("a 5-wide weight for 8 channels");
     assert!(e.to_string().contains("batch_norm"), "{e}");
 }
@@ -292,8 +310,7 @@ impl Stack {
             0 => g.conv_bn_chain(xv, &layers).expect("chain"),
             _ => layers.iter().fold(xv, |y, l| {
                 if how == 1 {
-                    g.conv2d_batch_norm(y, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)
-                        .expect("fused")
+                    g.conv2d_batch_norm(y, *l).expect("fused")
                 } else {
                     let y = g
                         .conv2d(y, l.weight, l.bias, l.stride, l.pad)

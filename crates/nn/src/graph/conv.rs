@@ -685,7 +685,7 @@ const COL_TILE: usize = 1 << 18;
 /// next layer reads them, as they do layer by layer.
 const CHAIN_BYTES: usize = 1 << 21;
 
-/// One layer of [`Graph::conv_bn_chain`]: a convolution (weight `[O, C,
+/// One layer of [`Graph::conv2d_batch_norm`] or [`Graph::conv_bn_chain`]: a convolution (weight `[O, C,
 /// kh, kw]`, optional bias `[O]`, stride, zero padding) then batch norm,
 /// and a ReLU with `relu`.
 #[derive(Clone, Copy, Debug)]
@@ -768,7 +768,7 @@ impl<'p> Graph<'p> {
             }
         }
         for l in &layers[done..] {
-            y = self.conv2d_batch_norm(y, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)?;
+            y = self.conv2d_batch_norm(y, *l)?;
         }
         Ok(y)
     }

@@ -1,13 +1,14 @@
 //! Batch norm over channels, in training mode (batch statistics, queued
 //! running updates) and evaluation mode, and its backward.
 
+use super::conv::ConvBn;
 use super::*;
 
 /// Batch-norm numerics.
 const BN_EPS: f32 = 1e-5;
 
 /// A batch norm's inputs, as [`Graph::batch_norm`] takes them, for
-/// [`Graph::conv2d_batch_norm`].
+/// [`Graph::conv2d_batch_norm`] (in a [`ConvBn`]).
 #[derive(Clone, Copy, Debug)]
 pub struct BnInputs {
     /// Scale, `[C]`.
@@ -113,16 +114,15 @@ impl<'p> Graph<'p> {
     ///
     /// # Errors
     /// As [`Graph::conv2d`] and [`Graph::batch_norm`].
-    #[allow(clippy::too_many_arguments)]
-    pub fn conv2d_batch_norm(
-        &mut self,
-        x: Var,
-        (w, b): (Var, Option<Var>),
-        stride: usize,
-        pad: usize,
-        bn: BnInputs,
-        relu: bool,
-    ) -> Result<Var, NnError> {
+    pub fn conv2d_batch_norm(&mut self, x: Var, layer: ConvBn) -> Result<Var, NnError> {
+        let ConvBn {
+            weight: w,
+            bias: b,
+            stride,
+            pad,
+            bn,
+            relu,
+        } = layer;
         let stats = [bn.running_mean, bn.running_var];
         if !self.folds_bn([x, w, bn.weight, bn.bias].into_iter().chain(b)) {
             let y = self.conv2d(x, w, b, stride, pad)?;

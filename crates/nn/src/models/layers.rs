@@ -112,12 +112,13 @@ impl Conv2d {
         bn: &BatchNorm2d,
         relu: bool,
     ) -> Result<Var, NnError> {
-        let l = self.with_bn(g, bn, relu);
-        g.conv2d_batch_norm(x, (l.weight, l.bias), l.stride, l.pad, l.bn, l.relu)
+        let layer = self.with_bn(g, bn, relu);
+        g.conv2d_batch_norm(x, layer)
     }
 
-    /// The layer and `bn` (then a ReLU, with `relu`) as one layer of
-    /// [`Graph::conv_bn_chain`], their parameters taken into `g`.
+    /// The layer and `bn` (then a ReLU, with `relu`) as one [`ConvBn`]
+    /// ([`Graph::conv2d_batch_norm`], a layer of [`Graph::conv_bn_chain`]),
+    /// their parameters taken into `g`.
     pub fn with_bn(&self, g: &mut Graph<'_>, bn: &BatchNorm2d, relu: bool) -> ConvBn {
         ConvBn {
             weight: g.param(self.weight),

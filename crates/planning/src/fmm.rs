@@ -294,8 +294,14 @@ impl Fmm {
         stop: Stop,
     ) -> usize {
         let mut frozen = 0;
+        // The cell frozen last when it had no tie (the common case), else
+        // `None` and the cells are in `self.batch` (the goals on entry).
+        let mut single = None;
         loop {
-            self.relax_batch::<O2, TT>();
+            match single {
+                Some(a) => self.relax_cell::<O2, TT>(a),
+                None => self.relax_batch::<O2, TT>(),
+            }
             let Some((addr, value)) = self.heap.pop() else {
                 break;
             };
@@ -303,14 +309,20 @@ impl Fmm {
                 break;
             }
             self.freeze(addr as usize, value);
-            self.batch.clear();
-            self.batch.push(addr);
-            while self.heap.peek_key() == Some(value) {
-                let (a, _) = self.heap.pop().expect("peeked");
-                self.freeze(a as usize, value);
-                self.batch.push(a);
+            if self.heap.peek_key() == Some(value) {
+                self.batch.clear();
+                self.batch.push(addr);
+                while self.heap.peek_key() == Some(value) {
+                    let (a, _) = self.heap.pop().expect("peeked");
+                    self.freeze(a as usize, value);
+                    self.batch.push(a);
+                }
+                frozen += self.batch.len();
+                single = None;
+            } else {
+                frozen += 1;
+                single = Some(addr as usize);
             }
-            frozen += self.batch.len();
             // The next cell to pop is most likely the one now on top: its
             // neighbours' values and states are asked for while this
             // batch's neighbours are relaxed.
@@ -331,35 +343,41 @@ impl Fmm {
     /// (replaced up or down, as scikit-fmm; 0 or non-finite means "no update").
     #[inline(always)]
     fn relax_batch<const O2: bool, const TT: bool>(&mut self) {
-        let pc = self.stride;
         for k in 0..self.batch.len() {
-            let a = self.batch[k] as usize;
-            for nb in [a - pc, a + pc, a - 1, a + 1] {
-                let state = self.heap.state(nb);
-                if state < FAR {
-                    // Queued: `state` is its slot.
-                    let d = self.update::<O2, TT>(nb);
+            self.relax_cell::<O2, TT>(self.batch[k] as usize);
+        }
+    }
+
+    /// Updates the neighbours of the just-frozen cell `a` (see
+    /// [`Fmm::relax_batch`]).
+    #[inline(always)]
+    fn relax_cell<const O2: bool, const TT: bool>(&mut self, a: usize) {
+        let pc = self.stride;
+        for nb in [a - pc, a + pc, a - 1, a + 1] {
+            let state = self.heap.state(nb);
+            if state < FAR {
+                // Queued: `state` is its slot.
+                let d = self.update::<O2, TT>(nb);
+                if d != 0.0 && d.is_finite() {
+                    self.heap.set(state, nb as u32, d);
+                }
+            } else if state == FAR {
+                let d = self.update::<O2, TT>(nb);
+                if d != 0.0 && d.is_finite() {
+                    self.heap.push(nb as u32, d);
+                }
+            } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
+                // Second order: the cell two steps away sees `a` through
+                // its frozen neighbour `nb` ("jump" update, as
+                // scikit-fmm). `a` enters that cell's stencil only as a
+                // second neighbour no larger than `nb`; otherwise its
+                // update would reproduce the value it holds.
+                let nb2 = 2 * nb - a;
+                let state2 = self.heap.state(nb2);
+                if state2 < FAR {
+                    let d = self.update::<O2, TT>(nb2);
                     if d != 0.0 && d.is_finite() {
-                        self.heap.set(state, nb as u32, d);
-                    }
-                } else if state == FAR {
-                    let d = self.update::<O2, TT>(nb);
-                    if d != 0.0 && d.is_finite() {
-                        self.heap.push(nb as u32, d);
-                    }
-                } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
-                    // Second order: the cell two steps away sees `a` through
-                    // its frozen neighbour `nb` ("jump" update, as
-                    // scikit-fmm). `a` enters that cell's stencil only as a
-                    // second neighbour no larger than `nb`; otherwise its
-                    // update would reproduce the value it holds.
-                    let nb2 = 2 * nb - a;
-                    let state2 = self.heap.state(nb2);
-                    if state2 < FAR {
-                        let d = self.update::<O2, TT>(nb2);
-                        if d != 0.0 && d.is_finite() {
-                            self.heap.set(state2, nb2 as u32, d);
-                        }
+                        self.heap.set(state2, nb2 as u32, d);
                     }
                 }
             }

@@ -353,32 +353,41 @@ impl Fmm {
     #[inline(always)]
     fn relax_cell<const O2: bool, const TT: bool>(&mut self, a: usize) {
         let pc = self.stride;
-        for nb in [a - pc, a + pc, a - 1, a + 1] {
-            let state = self.heap.state(nb);
-            if state < FAR {
-                // Queued: `state` is its slot.
-                let d = self.update::<O2, TT>(nb);
-                if d != 0.0 && d.is_finite() {
-                    self.heap.set(state, nb as u32, d);
-                }
-            } else if state == FAR {
-                let d = self.update::<O2, TT>(nb);
-                if d != 0.0 && d.is_finite() {
-                    self.heap.push(nb as u32, d);
-                }
-            } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
-                // Second order: the cell two steps away sees `a` through
-                // its frozen neighbour `nb` ("jump" update, as
-                // scikit-fmm). `a` enters that cell's stencil only as a
-                // second neighbour no larger than `nb`; otherwise its
-                // update would reproduce the value it holds.
-                let nb2 = 2 * nb - a;
-                let state2 = self.heap.state(nb2);
-                if state2 < FAR {
-                    let d = self.update::<O2, TT>(nb2);
-                    if d != 0.0 && d.is_finite() {
-                        self.heap.set(state2, nb2 as u32, d);
-                    }
+        // Written out four times rather than looped: the loop's own
+        // bookkeeping is a measurable share of a cell's instructions.
+        self.relax_neighbour::<O2, TT>(a, a - pc);
+        self.relax_neighbour::<O2, TT>(a, a + pc);
+        self.relax_neighbour::<O2, TT>(a, a - 1);
+        self.relax_neighbour::<O2, TT>(a, a + 1);
+    }
+
+    /// Updates `nb`, a neighbour of the just-frozen cell `a`.
+    #[inline(always)]
+    fn relax_neighbour<const O2: bool, const TT: bool>(&mut self, a: usize, nb: usize) {
+        let state = self.heap.state(nb);
+        if state < FAR {
+            // Queued: `state` is its slot.
+            let d = self.update::<O2, TT>(nb);
+            if usable(d) {
+                self.heap.set(state, nb as u32, d);
+            }
+        } else if state == FAR {
+            let d = self.update::<O2, TT>(nb);
+            if usable(d) {
+                self.heap.push(nb as u32, d);
+            }
+        } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
+            // Second order: the cell two steps away sees `a` through
+            // its frozen neighbour `nb` ("jump" update, as
+            // scikit-fmm). `a` enters that cell's stencil only as a
+            // second neighbour no larger than `nb`; otherwise its
+            // update would reproduce the value it holds.
+            let nb2 = 2 * nb - a;
+            let state2 = self.heap.state(nb2);
+            if state2 < FAR {
+                let d = self.update::<O2, TT>(nb2);
+                if usable(d) {
+                    self.heap.set(state2, nb2 as u32, d);
                 }
             }
         }
@@ -511,6 +520,14 @@ impl Fmm {
             0.0
         }
     }
+}
+
+/// Whether an update's result `d` (never negative) is a value: not 0 ("no
+/// update") and finite. One integer compare: `0 < d < inf` holds exactly
+/// when `d`'s bits less one are below infinity's less one.
+#[inline(always)]
+fn usable(d: f64) -> bool {
+    d.to_bits().wrapping_sub(1) < f64::INFINITY.to_bits() - 1
 }
 
 /// The march compiled for the CPU's instruction set (`pulp`): the same

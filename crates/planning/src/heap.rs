@@ -116,7 +116,7 @@ impl CellHeap {
         if new.key < old {
             self.sift_up(slot, new);
         } else if new.key > old {
-            self.sift_down(slot, new);
+            self.sift_down_cold(slot, new);
         }
     }
 
@@ -175,22 +175,53 @@ impl CellHeap {
         }
     }
 
+    /// [`CellHeap::sift_down`] out of line, for the rare key increase.
+    #[cold]
+    #[inline(never)]
+    fn sift_down_cold(&mut self, slot: usize, e: Entry) {
+        self.sift_down(slot, e);
+    }
+
+    /// One level of a sift down: moves the smallest child of `slot` up
+    /// into it if that is smaller than `e`, and returns the child's slot.
+    #[inline(always)]
+    fn sift_step(&mut self, slot: usize, e: Entry, n: usize) -> Option<usize> {
+        let first = ARITY * slot + 1;
+        if first >= n {
+            return None;
+        }
+        let (child, ck) = self.min_child(first, n);
+        if ck >= e.key {
+            return None;
+        }
+        let c = self.entries[child];
+        self.entries[slot] = c;
+        self.pos[c.cell as usize] = slot as u32;
+        Some(child)
+    }
+
     #[inline(always)]
     fn sift_down(&mut self, mut slot: usize, e: Entry) {
         let n = self.entries.len();
-        loop {
-            let first = ARITY * slot + 1;
-            if first >= n {
-                break;
+        // The first four levels written out (a 512 x 512 solve's heap is
+        // rarely deeper): each level's exit is a branch of its own, which
+        // predicts better than one loop's exit.
+        'levels: {
+            macro_rules! level {
+                () => {
+                    match self.sift_step(slot, e, n) {
+                        Some(child) => slot = child,
+                        None => break 'levels,
+                    }
+                };
             }
-            let (child, ck) = self.min_child(first, n);
-            if ck >= e.key {
-                break;
+            level!();
+            level!();
+            level!();
+            level!();
+            while let Some(child) = self.sift_step(slot, e, n) {
+                slot = child;
             }
-            let c = self.entries[child];
-            self.entries[slot] = c;
-            self.pos[c.cell as usize] = slot as u32;
-            slot = child;
         }
         self.entries[slot] = e;
         self.pos[e.cell as usize] = slot as u32;

@@ -568,3 +568,32 @@ pub struct SolveStats {
     /// The window that was solved (the whole grid if none was given).
     pub window: Window,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::usable;
+
+    /// The one-compare test agrees with `d != 0 && d is finite` on every
+    /// value an update can give (none negative), its edges, and NaN.
+    #[test]
+    fn usable_is_nonzero_and_finite() {
+        let tiny = f64::from_bits(1);
+        let mut values = vec![
+            0.0,
+            -0.0,
+            tiny,
+            f64::MIN_POSITIVE,
+            0.5,
+            1.0,
+            1e300,
+            f64::MAX,
+            f64::INFINITY,
+            f64::NAN,
+            f64::from_bits(f64::INFINITY.to_bits() - 1),
+        ];
+        values.extend((0..2000).map(|k| (k as f64 * 0.37).exp2() * 1e-300));
+        for d in values {
+            assert_eq!(usable(d), d != 0.0 && d.is_finite(), "{d:e}");
+        }
+    }
+}

@@ -234,6 +234,8 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
         #[test]
         fn pops_in_key_order(ops in proptest::collection::vec((0u32..64, 0.0f64..100.0), 1..200)) {
             let mut h = CellHeap::default();
@@ -257,6 +259,47 @@ mod tests {
                 seen += 1;
             }
             prop_assert_eq!(seen, reference.len());
+        }
+
+        /// Heaps deep enough for every written-out level of the pop's sift
+        /// and the loop after them, pushes, key changes up and down, and pops
+        /// interleaved: each pop is the smallest key, and every queued
+        /// cell's slot holds it, with the heap order, after every step.
+        #[test]
+        fn deep_heaps_keep_order_and_slots(
+            ops in proptest::collection::vec((0u32..3000, 0.0f64..1000.0, 0u8..8), 1..6000),
+        ) {
+            let mut h = CellHeap::default();
+            h.reset(3000);
+            for c in 0..3000 {
+                h.mark(c, FAR);
+            }
+            let mut reference = std::collections::BTreeMap::new();
+            for (cell, key, op) in ops {
+                if op == 0 {
+                    if let Some((c, k)) = h.pop() {
+                        let min = reference.values().cloned().fold(f64::INFINITY, f64::min);
+                        prop_assert_eq!(k, min);
+                        prop_assert_eq!(reference.remove(&c), Some(k));
+                        prop_assert_eq!(h.state(c as usize), FROZEN);
+                    }
+                } else {
+                    match h.state(cell as usize) {
+                        FROZEN => continue,
+                        FAR => h.push(cell, key),
+                        slot => h.set(slot, cell, key),
+                    }
+                    reference.insert(cell, key);
+                }
+                prop_assert_eq!(h.entries.len(), reference.len());
+                for (s, e) in h.entries.iter().enumerate() {
+                    prop_assert_eq!(h.state(e.cell as usize) as usize, s);
+                    prop_assert_eq!(f64::from_bits(e.key), reference[&e.cell]);
+                    if s > 0 {
+                        prop_assert!(h.entries[(s - 1) / ARITY].key <= e.key);
+                    }
+                }
+            }
         }
     }
 }

@@ -13,9 +13,11 @@
 //! without the position table took 25 ms against 15 ms per solve. Slower
 //! than this layout and dropped: Floyd's bottom-up pop, keys and cells in
 //! separate arrays, each node's children on one aligned 64-byte line, a
-//! bucket queue of equal-width buckets, and a radix heap over the keys'
-//! bits (1.7x the time: nearly one redistribution a pop); see
-//! `docs/benchmarks.md`.)
+//! bucket queue of equal-width buckets (twice: unordered lists, and
+//! circular lists with a sentinel per bucket, 1.2x), a radix heap over the
+//! keys' bits (1.7x the time: nearly one redistribution a pop), a pop's
+//! sift through a fixed count of levels with selects over sentinel-padded
+//! levels, and an 8-ary heap; see `docs/benchmarks.md`.)
 
 /// Not yet reached (and not queued).
 pub(crate) const FAR: u32 = u32::MAX - 2;

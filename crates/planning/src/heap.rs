@@ -236,8 +236,6 @@ mod tests {
     use proptest::prelude::*;
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(32))]
-
         #[test]
         fn pops_in_key_order(ops in proptest::collection::vec((0u32..64, 0.0f64..100.0), 1..200)) {
             let mut h = CellHeap::default();
@@ -262,6 +260,11 @@ mod tests {
             }
             prop_assert_eq!(seen, reference.len());
         }
+    }
+
+    proptest! {
+        // Each case checks the whole heap after each of up to 6 000 steps.
+        #![proptest_config(ProptestConfig::with_cases(32))]
 
         /// Heaps deep enough for every written-out level of the pop's sift
         /// and the loop after them, pushes, key changes up and down, and pops

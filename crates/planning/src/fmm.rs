@@ -10,13 +10,21 @@
 //! `skfmm.distance(phi, dx, order)` / `skfmm.travel_time` to rounding.
 //!
 //! Internally the solve runs on a copy of the grid (or of a window of it) padded
-//! by two masked cells on every side, so neighbour look-ups need no bounds
-//! checks beyond the slice's own.
+//! by three masked cells on every side. Every cell the march freezes is a
+//! free cell of the window, so everything its relaxation reads (its
+//! neighbours' states, and their stencils two cells out) lies within three
+//! rows and columns of it, inside the padded grid. The relaxation checks
+//! that once a cell and then reads without bounds checks (see
+//! [`Fmm::relax_cell`]); the rare jump update, which reaches further, reads
+//! with them.
 
 use crate::heap::{CellHeap, FAR, FROZEN};
 use crate::{DistanceField, Mask, PlanError, Window};
 
-const PAD: usize = 2;
+const PAD: usize = 3;
+/// How far the relaxation of a cell reads, in rows (`REACH * stride`) and
+/// columns: a neighbour's stencil, two cells past the neighbour.
+const REACH: usize = 3;
 
 /// Accuracy of the upwind finite differences.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
@@ -350,9 +358,18 @@ impl Fmm {
 
     /// Updates the neighbours of the just-frozen cell `a` (see
     /// [`Fmm::relax_batch`]).
+    ///
+    /// Checks once that everything within [`REACH`] rows and columns of
+    /// `a` is inside the padded grid, which the unchecked reads below rely
+    /// on. It always holds: `a` is a free cell of the window.
     #[inline(always)]
     fn relax_cell<const O2: bool, const TT: bool>(&mut self, a: usize) {
         let pc = self.stride;
+        let n = self.frozen.len();
+        assert!(
+            a >= REACH * pc && a + REACH * pc < n && self.heap.cells() == n,
+            "cell {a} too near the padded grid's edge"
+        );
         // Written out four times rather than looped: the loop's own
         // bookkeeping is a measurable share of a cell's instructions.
         self.relax_neighbour::<O2, TT>(a, a - pc);
@@ -361,31 +378,41 @@ impl Fmm {
         self.relax_neighbour::<O2, TT>(a, a + 1);
     }
 
-    /// Updates `nb`, a neighbour of the just-frozen cell `a`.
+    /// Updates `nb`, a neighbour of the just-frozen cell `a`, whose
+    /// surroundings [`Fmm::relax_cell`] checked.
     #[inline(always)]
+    #[allow(unsafe_code)]
     fn relax_neighbour<const O2: bool, const TT: bool>(&mut self, a: usize, nb: usize) {
-        let state = self.heap.state(nb);
+        // SAFETY: `nb` and `nb - (a - nb)` are one and two cells from `a`,
+        // and a stencil of `nb` reaches two cells further: all within
+        // `REACH` of `a`, which `relax_cell` checked to be in the padded
+        // grid, of `frozen.len() == heap.cells()` cells.
+        let state = unsafe { self.heap.state_unchecked(nb) };
         if state < FAR {
             // Queued: `state` is its slot.
-            let d = self.update::<O2, TT>(nb);
+            let d = self.update::<O2, TT>(nb, unsafe { self.stencil_unchecked::<O2>(nb) });
             if usable(d) {
                 self.heap.set(state, nb as u32, d);
             }
         } else if state == FAR {
-            let d = self.update::<O2, TT>(nb);
+            let d = self.update::<O2, TT>(nb, unsafe { self.stencil_unchecked::<O2>(nb) });
             if usable(d) {
                 self.heap.push(nb as u32, d);
             }
-        } else if O2 && state == FROZEN && self.frozen[a] <= self.frozen[nb] {
+        } else if O2
+            && state == FROZEN
+            && unsafe { self.frozen_unchecked(a) <= self.frozen_unchecked(nb) }
+        {
             // Second order: the cell two steps away sees `a` through
             // its frozen neighbour `nb` ("jump" update, as
             // scikit-fmm). `a` enters that cell's stencil only as a
             // second neighbour no larger than `nb`; otherwise its
             // update would reproduce the value it holds.
             let nb2 = 2 * nb - a;
-            let state2 = self.heap.state(nb2);
+            let state2 = unsafe { self.heap.state_unchecked(nb2) };
             if state2 < FAR {
-                let d = self.update::<O2, TT>(nb2);
+                // Its stencil reaches past `REACH`: read with bounds checks.
+                let d = self.update::<O2, TT>(nb2, self.stencil::<O2>(nb2));
                 if usable(d) {
                     self.heap.set(state2, nb2 as u32, d);
                 }
@@ -413,68 +440,69 @@ impl Fmm {
         self.frozen[i] = value;
     }
 
-    /// The upwind update of cell `i` from its frozen neighbours.
+    /// The upwind update of cell `i` from its frozen neighbours, `stencil`
+    /// (from [`Fmm::stencil`]).
     #[inline(always)]
-    fn update<const O2: bool, const TT: bool>(&self, i: usize) -> f64 {
+    fn update<const O2: bool, const TT: bool>(&self, i: usize, stencil: Stencil) -> f64 {
         let terms = if O2 {
-            self.terms_second(i)
+            terms_second(&stencil)
         } else {
-            self.terms_first(i)
+            terms_first(&stencil)
         };
         self.solve_quadratic::<TT>(i, &terms)
     }
 
-    /// Per dimension: `(coefficient, value)` of the upwind term, coefficient
-    /// 0 (no frozen neighbour) or 1 (first order, value = nearest frozen).
+    /// The frozen values around `i` that its update reads, by dimension
+    /// (rows, then columns): two cells back, one back, one on, two on. At
+    /// first order the cells two away are not read (infinity).
     #[inline(always)]
-    fn terms_first(&self, i: usize) -> [(f64, f64); 2] {
-        let mut terms = [(0.0, 0.0); 2];
+    fn stencil<const O2: bool>(&self, i: usize) -> Stencil {
+        let f = &self.frozen;
+        let mut out = [[f64::INFINITY; 4]; 2];
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            // Values are non-negative: no absolute values needed.
-            let value = self.frozen[i - off].min(self.frozen[i + off]);
-            terms[dim] = if value < f64::INFINITY {
-                (1.0, value)
-            } else {
-                (0.0, 0.0)
-            };
+            out[dim][1] = f[i - off];
+            out[dim][2] = f[i + off];
+            if O2 {
+                out[dim][0] = f[i - 2 * off];
+                out[dim][3] = f[i + 2 * off];
+            }
         }
-        terms
+        out
     }
 
-    /// As [`Fmm::terms_first`], with coefficient 9/4 and value
-    /// `(4 v1 - v2) / 3` where two frozen cells line up (second order).
+    /// [`Fmm::stencil`] without bounds checks.
+    ///
+    /// # Safety
+    /// `i - 2 * stride` and `i + 2 * stride` must be cells of the padded grid.
     #[inline(always)]
-    fn terms_second(&self, i: usize) -> [(f64, f64); 2] {
-        const AA: f64 = 9.0 / 4.0;
-        const ONE_THIRD: f64 = 1.0 / 3.0;
-        let mut terms = [(0.0, 0.0); 2];
+    #[allow(unsafe_code)]
+    unsafe fn stencil_unchecked<const O2: bool>(&self, i: usize) -> Stencil {
+        let mut out = [[f64::INFINITY; 4]; 2];
         for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            // As scikit-fmm: side -1 first, then side +1 if strictly nearer;
-            // the second neighbour is taken on the winning side, and kept from
-            // side -1 when side +1 wins without a usable one. Written with
-            // selects: the comparisons are data-dependent and mispredict.
-            // Cells two steps away are inside the padded grid (2 cells of
-            // padding around every real cell).
-            let (a1, a2) = (self.frozen[i - off], self.frozen[i - 2 * off]);
-            let (b1, b2) = (self.frozen[i + off], self.frozen[i + 2 * off]);
-            let mut value1 = a1;
-            let mut value2 = if a1 < f64::INFINITY && a2 <= a1 {
-                a2
-            } else {
-                f64::INFINITY
-            };
-            let take_b = b1 < value1;
-            value1 = if take_b { b1 } else { value1 };
-            value2 = if take_b && b2 <= b1 { b2 } else { value2 };
-            terms[dim] = if value2 < f64::INFINITY {
-                (AA, ONE_THIRD * (4.0 * value1 - value2))
-            } else if value1 < f64::INFINITY {
-                (1.0, value1)
-            } else {
-                (0.0, 0.0)
-            };
+            // SAFETY: within two rows or columns of `i`, as the caller
+            // promises.
+            unsafe {
+                out[dim][1] = self.frozen_unchecked(i - off);
+                out[dim][2] = self.frozen_unchecked(i + off);
+                if O2 {
+                    out[dim][0] = self.frozen_unchecked(i - 2 * off);
+                    out[dim][3] = self.frozen_unchecked(i + 2 * off);
+                }
+            }
         }
-        terms
+        out
+    }
+
+    /// `self.frozen[i]` without the bounds check.
+    ///
+    /// # Safety
+    /// `i < self.frozen.len()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn frozen_unchecked(&self, i: usize) -> f64 {
+        debug_assert!(i < self.frozen.len());
+        // SAFETY: as the caller promises.
+        unsafe { *self.frozen.get_unchecked(i) }
     }
 
     /// Solves `sum_k w_k c_k (t - v_k)^2 = 1 / speed^2` for the larger root,
@@ -558,6 +586,58 @@ impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {
     fn with_simd<S: pulp::Simd>(self, _: S) -> usize {
         self.fmm.march::<O2, TT>(self.target, self.limit, self.stop)
     }
+}
+
+/// A cell's frozen neighbours two either side, by dimension: see
+/// [`Fmm::stencil`].
+type Stencil = [[f64; 4]; 2];
+
+/// Per dimension: `(coefficient, value)` of the upwind term, coefficient
+/// 0 (no frozen neighbour) or 1 (first order, value = nearest frozen).
+#[inline(always)]
+fn terms_first(stencil: &Stencil) -> [(f64, f64); 2] {
+    let mut terms = [(0.0, 0.0); 2];
+    for (dim, &[_, a1, b1, _]) in stencil.iter().enumerate() {
+        // Values are non-negative: no absolute values needed.
+        let value = a1.min(b1);
+        terms[dim] = if value < f64::INFINITY {
+            (1.0, value)
+        } else {
+            (0.0, 0.0)
+        };
+    }
+    terms
+}
+
+/// As [`terms_first`], with coefficient 9/4 and value `(4 v1 - v2) / 3`
+/// where two frozen cells line up (second order).
+#[inline(always)]
+fn terms_second(stencil: &Stencil) -> [(f64, f64); 2] {
+    const AA: f64 = 9.0 / 4.0;
+    const ONE_THIRD: f64 = 1.0 / 3.0;
+    let mut terms = [(0.0, 0.0); 2];
+    for (dim, &[a2, a1, b1, b2]) in stencil.iter().enumerate() {
+        // As scikit-fmm: side -1 first, then side +1 if strictly nearer;
+        // the second neighbour is taken on the winning side, and kept from
+        // side -1 when side +1 wins without a usable one.
+        let mut value1 = a1;
+        let mut value2 = if a1 < f64::INFINITY && a2 <= a1 {
+            a2
+        } else {
+            f64::INFINITY
+        };
+        let take_b = b1 < value1;
+        value1 = if take_b { b1 } else { value1 };
+        value2 = if take_b && b2 <= b1 { b2 } else { value2 };
+        terms[dim] = if value2 < f64::INFINITY {
+            (AA, ONE_THIRD * (4.0 * value1 - value2))
+        } else if value1 < f64::INFINITY {
+            (1.0, value1)
+        } else {
+            (0.0, 0.0)
+        };
+    }
+    terms
 }
 
 /// What a solve did.

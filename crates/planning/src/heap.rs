@@ -59,6 +59,24 @@ impl CellHeap {
         self.pos[cell]
     }
 
+    /// [`CellHeap::state`] without the bounds check.
+    ///
+    /// # Safety
+    /// `cell < self.cells()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    pub(crate) unsafe fn state_unchecked(&self, cell: usize) -> u32 {
+        debug_assert!(cell < self.pos.len());
+        // SAFETY: as the caller promises.
+        unsafe { *self.pos.get_unchecked(cell) }
+    }
+
+    /// How many cells the heap was reset for.
+    #[inline(always)]
+    pub(crate) fn cells(&self) -> usize {
+        self.pos.len()
+    }
+
     /// Sets the state of a cell that is not queued.
     #[inline(always)]
     pub(crate) fn mark(&mut self, cell: usize, state: u32) {
@@ -94,39 +112,59 @@ impl CellHeap {
         self.entries.first().map(|e| f64::from_bits(e.key))
     }
 
+    /// Queues `cell`, which must not be queued, with key `key`.
+    ///
+    /// # Panics
+    /// If `cell` is not below [`CellHeap::cells`].
     #[inline(always)]
+    #[allow(unsafe_code)]
     pub(crate) fn push(&mut self, cell: u32, key: f64) {
+        // The one check of an entry's cell: every cell queued is below
+        // `pos.len()`, which the unchecked writes of slots rely on.
+        assert!(
+            (cell as usize) < self.pos.len(),
+            "cell {cell} outside the heap"
+        );
         let slot = self.entries.len();
         let e = Entry {
             key: bits(key),
             cell,
         };
         self.entries.push(e);
-        self.sift_up(slot, e);
+        // SAFETY: `slot` is the last entry, and `e.cell` was checked above.
+        unsafe { self.sift_up(slot, e) };
     }
 
     /// Changes the key of the cell queued at `slot` (its [`CellHeap::state`]).
+    ///
+    /// # Panics
+    /// If no cell is queued at `slot`.
     #[inline(always)]
+    #[allow(unsafe_code)]
     pub(crate) fn set(&mut self, slot: u32, cell: u32, key: f64) {
         let slot = slot as usize;
-        debug_assert!(slot < self.entries.len() && self.entries[slot].cell == cell);
+        let old = self.entries[slot];
+        debug_assert!(old.cell == cell);
         let new = Entry {
             key: bits(key),
-            cell,
+            cell: old.cell,
         };
-        let old = self.entries[slot].key;
-        if new.key < old {
-            self.sift_up(slot, new);
-        } else if new.key > old {
+        if new.key < old.key {
+            // SAFETY: `slot` was checked above, and the cell is the queued
+            // one's.
+            unsafe { self.sift_up(slot, new) };
+        } else if new.key > old.key {
             self.sift_down_cold(slot, new);
         }
     }
 
     /// Removes the smallest key; its cell becomes [`FROZEN`].
     #[inline(always)]
+    #[allow(unsafe_code)]
     pub(crate) fn pop(&mut self) -> Option<(u32, f64)> {
         let top = *self.entries.first()?;
-        self.pos[top.cell as usize] = FROZEN;
+        // SAFETY: a queued cell is below `pos.len()` (`push`).
+        unsafe { self.set_slot(top.cell, FROZEN) };
         let last = self.entries.pop().expect("non-empty");
         let n = self.entries.len();
         if n > 0 {
@@ -135,39 +173,98 @@ impl CellHeap {
         Some((top.cell, f64::from_bits(top.key)))
     }
 
+    /// `self.entries[slot]` without the bounds check.
+    ///
+    /// # Safety
+    /// `slot < self.entries.len()`.
     #[inline(always)]
-    fn sift_up(&mut self, mut slot: usize, e: Entry) {
+    #[allow(unsafe_code)]
+    unsafe fn entry(&self, slot: usize) -> Entry {
+        debug_assert!(slot < self.entries.len());
+        // SAFETY: as the caller promises.
+        unsafe { *self.entries.get_unchecked(slot) }
+    }
+
+    /// Puts `e` at `slot` and records the slot as its cell's state, without
+    /// bounds checks.
+    ///
+    /// # Safety
+    /// `slot < self.entries.len()` and `e.cell < self.pos.len()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn place(&mut self, slot: usize, e: Entry) {
+        debug_assert!(slot < self.entries.len());
+        // SAFETY: as the caller promises.
+        unsafe {
+            *self.entries.get_unchecked_mut(slot) = e;
+            self.set_slot(e.cell, slot as u32);
+        }
+    }
+
+    /// `self.pos[cell] = state` without the bounds check.
+    ///
+    /// # Safety
+    /// `cell < self.pos.len()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn set_slot(&mut self, cell: u32, state: u32) {
+        debug_assert!((cell as usize) < self.pos.len());
+        // SAFETY: as the caller promises.
+        unsafe { *self.pos.get_unchecked_mut(cell as usize) = state };
+    }
+
+    /// # Safety
+    /// `slot < self.entries.len()` and `e.cell < self.pos.len()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn sift_up(&mut self, mut slot: usize, e: Entry) {
         while slot > 0 {
             let parent = (slot - 1) / ARITY;
-            let p = self.entries[parent];
-            if p.key <= e.key {
-                break;
+            // SAFETY: `parent < slot`, and a queued cell is below
+            // `pos.len()` (`push`); so is `e`'s, as the caller promises.
+            unsafe {
+                let p = self.entry(parent);
+                if p.key <= e.key {
+                    break;
+                }
+                self.place(slot, p);
             }
-            self.entries[slot] = p;
-            self.pos[p.cell as usize] = slot as u32;
             slot = parent;
         }
-        self.entries[slot] = e;
-        self.pos[e.cell as usize] = slot as u32;
+        // SAFETY: as above.
+        unsafe { self.place(slot, e) };
     }
 
     /// Index of the smallest key among the (up to four) children starting
     /// at `first`. Full groups use selects instead of branches: which child
-    /// is smallest is data-dependent and would mispredict about half the time.
+    /// is smallest is data-dependent and would mispredict about half the
+    /// time.
+    ///
+    /// # Safety
+    /// `first < n == self.entries.len()`.
     #[inline(always)]
-    fn min_child(&self, first: usize, n: usize) -> (usize, u64) {
+    #[allow(unsafe_code)]
+    unsafe fn min_child(&self, first: usize, n: usize) -> (usize, u64) {
+        debug_assert!(first < n && n == self.entries.len());
+        // SAFETY (both arms): every slot read is below `n`, the length.
         if first + ARITY <= n {
-            let g = &self.entries[first..first + ARITY];
-            let (k0, k1, k2, k3) = (g[0].key, g[1].key, g[2].key, g[3].key);
+            let (k0, k1, k2, k3) = unsafe {
+                (
+                    self.entry(first).key,
+                    self.entry(first + 1).key,
+                    self.entry(first + 2).key,
+                    self.entry(first + 3).key,
+                )
+            };
             let (m01, i01) = if k1 < k0 { (k1, 1) } else { (k0, 0) };
             let (m23, i23) = if k3 < k2 { (k3, 3) } else { (k2, 2) };
             let (m, i) = if m23 < m01 { (m23, i23) } else { (m01, i01) };
             (first + i, m)
         } else {
             let mut child = first;
-            let mut ck = self.entries[first].key;
+            let mut ck = unsafe { self.entry(first).key };
             for i in first + 1..n {
-                let k = self.entries[i].key;
+                let k = unsafe { self.entry(i).key };
                 if k < ck {
                     ck = k;
                     child = i;
@@ -186,32 +283,46 @@ impl CellHeap {
 
     /// One level of a sift down: moves the smallest child of `slot` up
     /// into it if that is smaller than `e`, and returns the child's slot.
+    ///
+    /// # Safety
+    /// `slot < n == self.entries.len()`.
     #[inline(always)]
-    fn sift_step(&mut self, slot: usize, e: Entry, n: usize) -> Option<usize> {
+    #[allow(unsafe_code)]
+    unsafe fn sift_step(&mut self, slot: usize, e: Entry, n: usize) -> Option<usize> {
         let first = ARITY * slot + 1;
         if first >= n {
             return None;
         }
-        let (child, ck) = self.min_child(first, n);
+        // SAFETY: `first < n == self.entries.len()`, as the caller promises.
+        let (child, ck) = unsafe { self.min_child(first, n) };
         if ck >= e.key {
             return None;
         }
-        let c = self.entries[child];
-        self.entries[slot] = c;
-        self.pos[c.cell as usize] = slot as u32;
+        // SAFETY: `slot < child < n`, the length (`min_child`), and a
+        // queued cell is below `pos.len()` (`push`).
+        unsafe {
+            let c = self.entry(child);
+            self.place(slot, c);
+        }
         Some(child)
     }
 
+    /// Sifts `e` down from `slot`, for `slot < self.entries.len()` and `e`
+    /// a queued cell's entry.
     #[inline(always)]
+    #[allow(unsafe_code)]
     fn sift_down(&mut self, mut slot: usize, e: Entry) {
         let n = self.entries.len();
+        assert!(slot < n && (e.cell as usize) < self.pos.len());
         // The first four levels written out (a 512 x 512 solve's heap is
         // rarely deeper): each level's exit is a branch of its own, which
         // predicts better than one loop's exit.
         'levels: {
+            // SAFETY (every level): `slot` is the start or a child that
+            // `sift_step` returned, below `n`, the length.
             macro_rules! level {
                 () => {
-                    match self.sift_step(slot, e, n) {
+                    match unsafe { self.sift_step(slot, e, n) } {
                         Some(child) => slot = child,
                         None => break 'levels,
                     }
@@ -221,12 +332,13 @@ impl CellHeap {
             level!();
             level!();
             level!();
-            while let Some(child) = self.sift_step(slot, e, n) {
+            while let Some(child) = unsafe { self.sift_step(slot, e, n) } {
                 slot = child;
             }
         }
-        self.entries[slot] = e;
-        self.pos[e.cell as usize] = slot as u32;
+        // SAFETY: `slot` is `slot` or a child returned by `sift_step`, all
+        // below `n`; `e.cell` was checked above.
+        unsafe { self.place(slot, e) };
     }
 }
 

@@ -492,3 +492,89 @@ proptest::proptest! {
         }
     }
 }
+
+/// The cells of `win` that a 4-connected flood from `goals` through free
+/// cells reaches.
+fn flood(free: &[bool], cols: usize, win: Window, goals: &[(usize, usize)]) -> Vec<bool> {
+    let mut seen = vec![false; free.len()];
+    let mut stack: Vec<(usize, usize)> = goals.to_vec();
+    while let Some((r, c)) = stack.pop() {
+        if !win.contains(r, c) || !free[r * cols + c] || seen[r * cols + c] {
+            continue;
+        }
+        seen[r * cols + c] = true;
+        for (dr, dc) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+            let (nr, nc) = (r as i64 + dr, c as i64 + dc);
+            if nr >= 0 && nc >= 0 {
+                stack.push((nr as usize, nc as usize));
+            }
+        }
+    }
+    seen
+}
+
+proptest::proptest! {
+    /// Grids of any shape down to one cell wide, free cells and goals on
+    /// every edge, windows clipped to the grid, both orders, distance and
+    /// travel time (some speeds zero): a cell's value is finite exactly when
+    /// a flood from the goals through free cells of the window reaches it,
+    /// goals are 0, and no value is negative. The solver reads without
+    /// bounds checks near the padded grid's edge; in the tests' builds each
+    /// of those reads is a debug assertion.
+    #[test]
+    fn values_are_finite_exactly_where_a_flood_reaches(
+        rows in 1usize..12,
+        cols in 1usize..12,
+        cells in proptest::collection::vec(proptest::bool::weighted(0.8), 144),
+        speeds in proptest::collection::vec(proptest::sample::select(vec![0.0f64, 0.5, 1.0, 3.0]), 144),
+        goal_picks in proptest::collection::vec((0usize..12, 0usize..12), 1..4),
+        corner in (0usize..12, 0usize..12),
+        size in (1usize..13, 1usize..13),
+        windowed in proptest::bool::ANY,
+        second in proptest::bool::ANY,
+        travel in proptest::bool::ANY,
+    ) {
+        let n = rows * cols;
+        let mut free = cells[..n].to_vec();
+        let speed: Vec<f64> = speeds[..n].to_vec();
+        let goals: Vec<(usize, usize)> = goal_picks.iter().map(|&(r, c)| (r % rows, c % cols)).collect();
+        let win = if windowed {
+            let (r0, c0) = (corner.0 % rows, corner.1 % cols);
+            Window { row0: r0, col0: c0, rows: size.0.min(rows - r0), cols: size.1.min(cols - c0) }
+        } else {
+            Window::full(rows, cols)
+        };
+        let goals: Vec<(usize, usize)> = goals.into_iter().filter(|&(r, c)| win.contains(r, c)).collect();
+        proptest::prop_assume!(!goals.is_empty());
+        for &(r, c) in &goals {
+            free[r * cols + c] = true;
+        }
+        // A travel-time obstacle is a zero speed as well as a blocked cell.
+        let open: Vec<bool> = (0..n).map(|i| free[i] && (!travel || speed[i] > 0.0 || goals.contains(&(i / cols, i % cols)))).collect();
+        let speed: Vec<f64> = (0..n).map(|i| if open[i] { speed[i].max(0.5) } else { speed[i] }).collect();
+        let opts = SolveOptions {
+            order: if second { Order::Second } else { Order::First },
+            window: windowed.then_some(win),
+            ..Default::default()
+        };
+        let mask = Mask::new(rows, cols, &free).expect("shape");
+        let mut field = DistanceField::new();
+        let mut fmm = Fmm::new();
+        if travel {
+            fmm.travel_time(&mask, &speed, &goals, &opts, &mut field).expect("solve");
+        } else {
+            fmm.distance(&mask, &goals, &opts, &mut field).expect("solve");
+        }
+        let reached = flood(if travel { &open } else { &free }, cols, win, &goals);
+        for r in 0..rows {
+            for c in 0..cols {
+                let v = field.at(r as i64, c as i64);
+                proptest::prop_assert_eq!(v.is_finite(), reached[r * cols + c], "cell ({}, {}): {}", r, c, v);
+                proptest::prop_assert!(v >= 0.0);
+            }
+        }
+        for &(r, c) in &goals {
+            proptest::prop_assert_eq!(field.get(r, c), Some(0.0));
+        }
+    }
+}

@@ -46,6 +46,12 @@ pub struct BenchArgs {
     /// who goes first alternating.
     #[arg(long, default_value_t = 2, requires = "peer_python")]
     pub rounds: usize,
+    /// With `--peer-python`: each side takes exactly this many samples a
+    /// round, after its warm-up, with no minimum time (in place of the
+    /// group's protocol). Rounds of one or a few samples keep each pair of
+    /// figures within one phase of a machine that drifts; give many rounds.
+    #[arg(long, value_name = "N", requires = "peer_python", value_parser = clap::value_parser!(u64).range(1..))]
+    pub round_samples: Option<u64>,
     /// A dense mesh folder (`office_dense.ply` and `poses.json`, the format
     /// of the peers' dense-mesh folder) for the render group's dense cases
     /// (throughput over its poses; BVH build time and memory at 0.1, 0.5
@@ -80,6 +86,7 @@ impl BenchArgs {
             (Some(python), _) => PeerArgs::Live {
                 python,
                 rounds: self.rounds,
+                round_samples: self.round_samples.map(|n| n as usize),
             },
             (None, Some(f)) => PeerArgs::File(f),
             (None, None) => PeerArgs::Builtin,
@@ -87,6 +94,7 @@ impl BenchArgs {
     }
 }
 
+#[derive(Clone, Copy)]
 struct Timer {
     min_samples: usize,
     min_time: Duration,
@@ -179,15 +187,23 @@ fn print_table(group: &str, records: &[Record]) {
                 format!("{:.3}", p.median),
                 match p.rounds.as_slice() {
                     [] => format!("{:.2}x", p.speedup),
-                    r => format!(
-                        "{:.2}x paired, {:.2}x pooled (rounds {})",
-                        p.paired.unwrap_or(p.speedup),
-                        p.speedup,
-                        r.iter()
-                            .map(|x| format!("{x:.2}"))
-                            .collect::<Vec<_>>()
-                            .join(" / ")
-                    ),
+                    r => {
+                        let [q1, q2, q3] = p.round_quartiles.unwrap_or([p.speedup; 3]);
+                        // Long runs' rounds are in the JSON only.
+                        let each = if r.len() <= 40 {
+                            r.iter()
+                                .map(|x| format!("{x:.2}"))
+                                .collect::<Vec<_>>()
+                                .join(" / ")
+                        } else {
+                            format!("{} of them, in the JSON", r.len())
+                        };
+                        format!(
+                            "{:.2}x paired, {:.2}x pooled; rounds' median {q2:.2}x, quartiles {q1:.2}-{q3:.2} (rounds {each})",
+                            p.paired.unwrap_or(p.speedup),
+                            p.speedup,
+                        )
+                    }
                 },
             ),
             None => ("-".into(), "-".into(), "-".into()),
@@ -262,6 +278,17 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
                 order: Order::from_number(order).expect("1 or 2"),
                 ..Default::default()
             };
+            // A live peer's rounds may ask for their own sample count.
+            let timer = match peers {
+                PeerSource::Live {
+                    round_samples: Some(n),
+                    ..
+                } => Timer {
+                    min_samples: *n,
+                    min_time: Duration::ZERO,
+                },
+                _ => *timer,
+            };
             let mut ours = || -> Result<Vec<f64>> {
                 Ok(timer.samples(|| {
                     fmm.distance(&mask, &[goal], &opts, &mut field)
@@ -269,7 +296,7 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
                 }))
             };
             let (s, peer) = match peers {
-                PeerSource::Live { peer, rounds } => {
+                PeerSource::Live { peer, rounds, .. } => {
                     let request = serde_json::json!({
                         "case": case,
                         "order": order,
@@ -475,6 +502,7 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
                         speedup: r.median / m,
                         rounds: Vec::new(),
                         paired: None,
+                        round_quartiles: None,
                     });
                 records.push(Record {
                     bench: "render".into(),
@@ -623,6 +651,7 @@ fn bench_render_dense(
                 speedup: speedup(median),
                 rounds: Vec::new(),
                 paired: None,
+                round_quartiles: None,
             })
         };
     let caster = sim::Raycaster::new(&scene);

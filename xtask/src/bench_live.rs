@@ -26,6 +26,8 @@ pub enum PeerArgs<'a> {
         python: &'a Path,
         /// Rounds a case.
         rounds: usize,
+        /// Samples a round for each side, if not the group's protocol.
+        round_samples: Option<usize>,
     },
 }
 
@@ -41,6 +43,8 @@ pub enum PeerSource<T> {
         peer: LivePeer,
         /// Rounds a case.
         rounds: usize,
+        /// Samples a round for each side, if not the group's protocol.
+        round_samples: Option<usize>,
     },
 }
 
@@ -59,13 +63,18 @@ impl<T> PeerSource<T> {
         Ok(match args {
             PeerArgs::Builtin => Self::Builtin,
             PeerArgs::File(p) => Self::File(read(p)?),
-            PeerArgs::Live { python, rounds } => Self::Live {
+            PeerArgs::Live {
+                python,
+                rounds,
+                round_samples,
+            } => Self::Live {
                 peer: LivePeer::spawn(
                     python,
                     &crate::workspace_root().join("xtask/peers").join(script),
                     envs,
                 )?,
                 rounds,
+                round_samples,
             },
         })
     }
@@ -221,6 +230,7 @@ impl Interleaved {
             speedup: p.median / s.median,
             rounds: self.rounds.clone(),
             paired: Peer::paired_of(&self.rounds),
+            round_quartiles: Peer::quartiles_of(&self.rounds),
         };
         (s, peer)
     }
@@ -270,6 +280,7 @@ mod tests {
         let (s, p) = r.summaries("peer");
         assert_eq!((s.median, p.median, p.speedup), (2.0, 4.0, 2.0));
         assert_eq!(p.paired, Some(2.0));
+        assert_eq!(p.round_quartiles, Some([2.0; 3]));
     }
 
     /// The machine three times slower in the second round, which gave

@@ -186,10 +186,14 @@ fn bench_case(
     peers: &mut PeerSource<PeerTable>,
     out: &mut Vec<Record>,
 ) -> Result<()> {
-    let (samples, min_time) = if quick {
-        (2, Duration::from_millis(50))
-    } else {
-        (5, Duration::from_secs(2))
+    let (samples, min_time) = match peers {
+        // A live peer's rounds may ask for their own sample count.
+        PeerSource::Live {
+            round_samples: Some(n),
+            ..
+        } => (*n, Duration::ZERO),
+        _ if quick => (2, Duration::from_millis(50)),
+        _ => (5, Duration::from_secs(2)),
     };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -235,7 +239,7 @@ fn bench_case(
     let train_fig = if adam { "train" } else { "fwd_bwd" };
     for (train, figure) in [(false, "fwd"), (true, train_fig)] {
         let (s, peer) = match peers {
-            PeerSource::Live { peer, rounds } => {
+            PeerSource::Live { peer, rounds, .. } => {
                 let request = serde_json::json!({
                     "case": name,
                     "threads": threads,

@@ -103,6 +103,11 @@ pub struct Peer {
     /// it leans toward that phase.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub paired: Option<f64>,
+    /// The first quartile, median and third quartile of `rounds` (none
+    /// without rounds): a round in which the machine's phase changed
+    /// between the two sides moves the mean but hardly the median.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub round_quartiles: Option<[f64; 3]>,
 }
 
 impl Peer {
@@ -114,7 +119,25 @@ impl Peer {
             speedup: peer_ms / our_ms,
             rounds: Vec::new(),
             paired: None,
+            round_quartiles: None,
         }
+    }
+
+    /// The quartiles of per-round speed-ups, interpolated between order
+    /// statistics as NumPy's default `quantile` does (none for no rounds).
+    pub fn quartiles_of(rounds: &[f64]) -> Option<[f64; 3]> {
+        if rounds.is_empty() {
+            return None;
+        }
+        let mut s = rounds.to_vec();
+        s.sort_by(f64::total_cmp);
+        let at = |q: f64| {
+            let h = q * (s.len() - 1) as f64;
+            let (lo, frac) = (h.floor() as usize, h - h.floor());
+            let hi = (lo + 1).min(s.len() - 1);
+            s[lo] + frac * (s[hi] - s[lo])
+        };
+        Some([at(0.25), at(0.5), at(0.75)])
     }
 
     /// The geometric mean of per-round speed-ups (none for no rounds).
@@ -157,4 +180,29 @@ pub fn read_peer_lines<T: serde::de::DeserializeOwned>(
         out.push(p);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Peer;
+
+    /// Against `numpy.quantile(r, [0.25, 0.5, 0.75])` (NumPy 2, its default
+    /// linear method), computed once by hand in that Python.
+    #[test]
+    fn round_quartiles_are_numpy_s() {
+        assert_eq!(
+            Peer::quartiles_of(&[1.0, 2.0, 3.0, 4.0]),
+            Some([1.75, 2.5, 3.25])
+        );
+        assert_eq!(
+            Peer::quartiles_of(&[5.0, 1.0, 3.0, 2.0, 4.0]),
+            Some([2.0, 3.0, 4.0])
+        );
+        assert_eq!(
+            Peer::quartiles_of(&[2.0, 9.0, 4.5]),
+            Some([3.25, 4.5, 6.75])
+        );
+        assert_eq!(Peer::quartiles_of(&[7.0]), Some([7.0; 3]));
+        assert_eq!(Peer::quartiles_of(&[]), None);
+    }
 }

@@ -17,7 +17,9 @@
 //! circular lists with a sentinel per bucket, 1.2x), a radix heap over the
 //! keys' bits (1.7x the time: nearly one redistribution a pop), a pop's
 //! sift through a fixed count of levels with selects over sentinel-padded
-//! levels, and an 8-ary heap; see `docs/benchmarks.md`.)
+//! levels, an 8-ary heap, and a heap of the keys below a split over an
+//! unordered list of the rest, refilled as the split moves (1.06-1.19x);
+//! see `docs/benchmarks.md`.)
 
 /// Not yet reached (and not queued).
 pub(crate) const FAR: u32 = u32::MAX - 2;

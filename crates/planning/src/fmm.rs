@@ -422,7 +422,9 @@ impl Fmm {
 
     /// Asks the cache for the rows above and below cell `i` that its
     /// relaxation reads: the neighbours' states and the frozen values of
-    /// their stencils (two rows each way at second order).
+    /// their stencils (two rows each way at second order, and the frozen
+    /// values three rows away, where the vertical neighbours' stencils
+    /// end).
     #[inline(always)]
     fn prefetch_around<const O2: bool>(&self, i: usize) {
         let pc = self.stride;
@@ -431,6 +433,11 @@ impl Fmm {
             for c in [i.wrapping_sub(k * pc), i + k * pc] {
                 crate::prefetch(self.frozen.get(c));
                 self.heap.prefetch_state(c);
+            }
+        }
+        if O2 {
+            for c in [i.wrapping_sub(REACH * pc), i + REACH * pc] {
+                crate::prefetch(self.frozen.get(c));
             }
         }
     }

@@ -420,18 +420,24 @@ impl Fmm {
         }
     }
 
-    /// Asks the cache for the rows above and below cell `i` that its
-    /// relaxation reads: the neighbours' states and the frozen values of
-    /// their stencils (two rows each way at second order, and the frozen
-    /// values three rows away, where the vertical neighbours' stencils
-    /// end).
+    /// Asks the cache for the rows around cell `i` that its relaxation
+    /// reads: the neighbours' states and the frozen values of their
+    /// stencils (two rows each way at second order, and the frozen values
+    /// three rows away, where the vertical neighbours' stencils end). A
+    /// stencil's five values in a row can straddle two cache lines, so
+    /// both ends are asked for; in `i`'s own row, the ends the horizontal
+    /// neighbours' stencils reach.
     #[inline(always)]
     fn prefetch_around<const O2: bool>(&self, i: usize) {
         let pc = self.stride;
         let reach = if O2 { 2 } else { 1 };
+        let ends = reach + 1;
+        crate::prefetch(self.frozen.get(i.wrapping_sub(ends)));
+        crate::prefetch(self.frozen.get(i + ends));
         for k in 1..=reach {
             for c in [i.wrapping_sub(k * pc), i + k * pc] {
-                crate::prefetch(self.frozen.get(c));
+                crate::prefetch(self.frozen.get(c.wrapping_sub(2)));
+                crate::prefetch(self.frozen.get(c + 2));
                 self.heap.prefetch_state(c);
             }
         }

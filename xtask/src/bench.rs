@@ -278,17 +278,10 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
                 order: Order::from_number(order).expect("1 or 2"),
                 ..Default::default()
             };
-            // A live peer's rounds may ask for their own sample count.
-            let timer = match peers {
-                PeerSource::Live {
-                    round_samples: Some(n),
-                    ..
-                } => Timer {
-                    min_samples: *n,
-                    min_time: Duration::ZERO,
-                },
-                _ => *timer,
-            };
+            let timer = peers.round_samples().map_or(*timer, |n| Timer {
+                min_samples: n,
+                min_time: Duration::ZERO,
+            });
             let mut ours = || -> Result<Vec<f64>> {
                 Ok(timer.samples(|| {
                     fmm.distance(&mask, &[goal], &opts, &mut field)
@@ -496,14 +489,7 @@ fn bench_render(timer: &Timer) -> Result<Vec<Record>> {
                 let peer = (!rgb)
                     .then(|| embree_mrays(size, threads))
                     .flatten()
-                    .map(|m| Peer {
-                        tool: "Embree 4 (embreex)",
-                        median: m,
-                        speedup: r.median / m,
-                        rounds: Vec::new(),
-                        paired: None,
-                        round_quartiles: None,
-                    });
+                    .map(|m| Peer::single("Embree 4 (embreex)", m, r.median / m));
                 records.push(Record {
                     bench: "render".into(),
                     case: format!(
@@ -645,14 +631,11 @@ fn bench_render_dense(
         |table: fn(&EmbreeRay) -> &Table, key: usize, speedup: &dyn Fn(f64) -> f64| {
             let e = embree?;
             let &median = table(e).get(&key.to_string())?;
-            Some(Peer {
-                tool: "Embree 4 (embreex), same session",
+            Some(Peer::single(
+                "Embree 4 (embreex), same session",
                 median,
-                speedup: speedup(median),
-                rounds: Vec::new(),
-                paired: None,
-                round_quartiles: None,
-            })
+                speedup(median),
+            ))
         };
     let caster = sim::Raycaster::new(&scene);
     let mut frame = sim::Frame::new(camera.width, camera.height);

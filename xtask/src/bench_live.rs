@@ -49,6 +49,16 @@ pub enum PeerSource<T> {
 }
 
 impl<T> PeerSource<T> {
+    /// The samples a side takes a round when a live peer's rounds ask for
+    /// their own count (`--round-samples`), in place of the group's
+    /// protocol.
+    pub fn round_samples(&self) -> Option<usize> {
+        match self {
+            Self::Live { round_samples, .. } => *round_samples,
+            _ => None,
+        }
+    }
+
     /// Makes `args` ready: a file read with `read`, or
     /// `xtask/peers/<script>` started with `envs` set for it.
     ///

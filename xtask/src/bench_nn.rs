@@ -186,14 +186,10 @@ fn bench_case(
     peers: &mut PeerSource<PeerTable>,
     out: &mut Vec<Record>,
 ) -> Result<()> {
-    let (samples, min_time) = match peers {
-        // A live peer's rounds may ask for their own sample count.
-        PeerSource::Live {
-            round_samples: Some(n),
-            ..
-        } => (*n, Duration::ZERO),
-        _ if quick => (2, Duration::from_millis(50)),
-        _ => (5, Duration::from_secs(2)),
+    let (samples, min_time) = match peers.round_samples() {
+        Some(n) => (n, Duration::ZERO),
+        None if quick => (2, Duration::from_millis(50)),
+        None => (5, Duration::from_secs(2)),
     };
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)

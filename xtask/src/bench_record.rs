@@ -111,16 +111,21 @@ pub struct Peer {
 }
 
 impl Peer {
-    /// A peer's time beside ours (`speedup` = peer / ours).
-    pub fn of_time(tool: &'static str, peer_ms: f64, our_ms: f64) -> Self {
+    /// A peer's figure, not timed in rounds, and our speed-up over it.
+    pub fn single(tool: &'static str, median: f64, speedup: f64) -> Self {
         Self {
             tool,
-            median: peer_ms,
-            speedup: peer_ms / our_ms,
+            median,
+            speedup,
             rounds: Vec::new(),
             paired: None,
             round_quartiles: None,
         }
+    }
+
+    /// A peer's time beside ours (`speedup` = peer / ours).
+    pub fn of_time(tool: &'static str, peer_ms: f64, our_ms: f64) -> Self {
+        Self::single(tool, peer_ms, peer_ms / our_ms)
     }
 
     /// The quartiles of per-round speed-ups, interpolated between order

@@ -470,17 +470,7 @@ impl Fmm {
     /// first order the cells two away are not read (infinity).
     #[inline(always)]
     fn stencil<const O2: bool>(&self, i: usize) -> Stencil {
-        let f = &self.frozen;
-        let mut out = [[f64::INFINITY; 4]; 2];
-        for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            out[dim][1] = f[i - off];
-            out[dim][2] = f[i + off];
-            if O2 {
-                out[dim][0] = f[i - 2 * off];
-                out[dim][3] = f[i + 2 * off];
-            }
-        }
-        out
+        stencil_from::<O2>(i, self.stride, |j| self.frozen[j])
     }
 
     /// [`Fmm::stencil`] without bounds checks.
@@ -490,20 +480,9 @@ impl Fmm {
     #[inline(always)]
     #[allow(unsafe_code)]
     unsafe fn stencil_unchecked<const O2: bool>(&self, i: usize) -> Stencil {
-        let mut out = [[f64::INFINITY; 4]; 2];
-        for (dim, off) in [self.stride, 1].into_iter().enumerate() {
-            // SAFETY: within two rows or columns of `i`, as the caller
-            // promises.
-            unsafe {
-                out[dim][1] = self.frozen_unchecked(i - off);
-                out[dim][2] = self.frozen_unchecked(i + off);
-                if O2 {
-                    out[dim][0] = self.frozen_unchecked(i - 2 * off);
-                    out[dim][3] = self.frozen_unchecked(i + 2 * off);
-                }
-            }
-        }
-        out
+        // SAFETY: every index read is within two rows or columns of `i`,
+        // as the caller promises.
+        stencil_from::<O2>(i, self.stride, |j| unsafe { self.frozen_unchecked(j) })
     }
 
     /// `self.frozen[i]` without the bounds check.
@@ -604,6 +583,22 @@ impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {
 /// A cell's frozen neighbours two either side, by dimension: see
 /// [`Fmm::stencil`].
 type Stencil = [[f64; 4]; 2];
+
+/// The stencil of `i` in a grid of width `stride`, each value read with
+/// `at` (see [`Fmm::stencil`]).
+#[inline(always)]
+fn stencil_from<const O2: bool>(i: usize, stride: usize, at: impl Fn(usize) -> f64) -> Stencil {
+    let mut out = [[f64::INFINITY; 4]; 2];
+    for (dim, off) in [stride, 1].into_iter().enumerate() {
+        out[dim][1] = at(i - off);
+        out[dim][2] = at(i + off);
+        if O2 {
+            out[dim][0] = at(i - 2 * off);
+            out[dim][3] = at(i + 2 * off);
+        }
+    }
+    out
+}
 
 /// Per dimension: `(coefficient, value)` of the upwind term, coefficient
 /// 0 (no frozen neighbour) or 1 (first order, value = nearest frozen).

@@ -215,7 +215,7 @@ impl Fmm {
         let coef = [1.0, 9.0 / 4.0];
         for (k0, c0) in coef.into_iter().enumerate() {
             for (k1, c1) in coef.into_iter().enumerate() {
-                let a = 0.0 + self.idx2[0] * c0 + self.idx2[1] * c1;
+                let a = self.idx2[0] * c0 + self.idx2[1] * c1;
                 self.inv_2a[k0][k1] = 1.0 / (2.0 * a);
             }
         }
@@ -428,24 +428,46 @@ impl Fmm {
     /// both ends are asked for; in `i`'s own row, the ends the horizontal
     /// neighbours' stencils reach.
     #[inline(always)]
+    #[allow(unsafe_code)]
     fn prefetch_around<const O2: bool>(&self, i: usize) {
         let pc = self.stride;
+        let n = self.frozen.len();
+        // One test for all of them: everything asked for is within `REACH`
+        // rows and columns of `i`.
+        if !(i >= REACH * (pc + 1) && i + REACH * (pc + 1) < n && self.heap.cells() == n) {
+            return;
+        }
         let reach = if O2 { 2 } else { 1 };
         let ends = reach + 1;
-        crate::prefetch(self.frozen.get(i.wrapping_sub(ends)));
-        crate::prefetch(self.frozen.get(i + ends));
-        for k in 1..=reach {
-            for c in [i.wrapping_sub(k * pc), i + k * pc] {
-                crate::prefetch(self.frozen.get(c.wrapping_sub(2)));
-                crate::prefetch(self.frozen.get(c + 2));
-                self.heap.prefetch_state(c);
+        // SAFETY (every call): the cell is within `REACH` rows and columns
+        // of `i`, in the grid by the test above.
+        unsafe {
+            self.prefetch_frozen(i - ends);
+            self.prefetch_frozen(i + ends);
+            for k in 1..=reach {
+                for c in [i - k * pc, i + k * pc] {
+                    self.prefetch_frozen(c - 2);
+                    self.prefetch_frozen(c + 2);
+                    self.heap.prefetch_state(c);
+                }
+            }
+            if O2 {
+                self.prefetch_frozen(i - REACH * pc);
+                self.prefetch_frozen(i + REACH * pc);
             }
         }
-        if O2 {
-            for c in [i.wrapping_sub(REACH * pc), i + REACH * pc] {
-                crate::prefetch(self.frozen.get(c));
-            }
-        }
+    }
+
+    /// Asks the cache for `self.frozen[i]`.
+    ///
+    /// # Safety
+    /// `i < self.frozen.len()`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn prefetch_frozen(&self, i: usize) {
+        debug_assert!(i < self.frozen.len());
+        // SAFETY: as the caller promises.
+        crate::prefetch(Some(unsafe { self.frozen.get_unchecked(i) }));
     }
 
     #[inline(always)]
@@ -525,15 +547,22 @@ impl Fmm {
             1.0
         };
         let [w0, w1] = self.idx2;
-        let a = 0.0 + w0 * c0 + w1 * c1;
+        // scikit-fmm sums `a` and `c` from 0 and forms `b = 0 - p0 - p1`.
+        // Here `a` and `c` start from their first product, which is never
+        // negative, so adding it to 0 changes no bit; and `minus_b` is
+        // `p0 + p1`, the exact negation of `b` but for the sign of a zero
+        // `b`, which neither `b * b` nor `-b + sqrt(det)` with `det > 0`
+        // can see (nor `det == 0`, where both give `+0`). One addition
+        // fewer on the path to the result.
+        let a = w0 * c0 + w1 * c1;
         let inv_2a = self.inv_2a[(c0 != 1.0) as usize][(c1 != 1.0) as usize];
-        let b = 0.0 - w0 * 2.0 * c0 * v0 - w1 * 2.0 * c1 * v1;
-        let c = 0.0 + w0 * c0 * (v0 * v0) + w1 * c1 * (v1 * v1) - rhs;
-        let det = b * b - 4.0 * a * c;
+        let minus_b = w0 * 2.0 * c0 * v0 + w1 * 2.0 * c1 * v1;
+        let c = w0 * c0 * (v0 * v0) + w1 * c1 * (v1 * v1) - rhs;
+        let det = minus_b * minus_b - 4.0 * a * c;
         // scikit-fmm divides by 2 and by a; multiplying by the precomputed
         // reciprocal differs from it by at most one rounding.
         if det > 0.0 || (TT && det == 0.0) {
-            (-b + det.sqrt()) * inv_2a
+            (minus_b + det.sqrt()) * inv_2a
         } else if TT {
             one_term(c0, v0, 0).min(one_term(c1, v1, 1))
         } else {

@@ -102,11 +102,16 @@ impl CellHeap {
         self.entries.first().map(|e| e.cell as usize)
     }
 
-    /// Asks the cache for `cell`'s entry in the position table (no effect
-    /// past its end).
+    /// Asks the cache for `cell`'s entry in the position table.
+    ///
+    /// # Safety
+    /// `cell < self.cells()`.
     #[inline(always)]
-    pub(crate) fn prefetch_state(&self, cell: usize) {
-        crate::prefetch(self.pos.get(cell));
+    #[allow(unsafe_code)]
+    pub(crate) unsafe fn prefetch_state(&self, cell: usize) {
+        debug_assert!(cell < self.pos.len());
+        // SAFETY: as the caller promises.
+        crate::prefetch(Some(unsafe { self.pos.get_unchecked(cell) }));
     }
 
     #[inline(always)]

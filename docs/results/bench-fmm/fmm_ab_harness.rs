@@ -61,6 +61,36 @@ fn main() {
         }
         return;
     }
+    if std::env::var("TT_CHECK").is_ok() {
+        // Travel time with a varying speed: the two solvers' bits compared.
+        let speed: Vec<f64> = (0..rows * cols)
+            .map(|i| {
+                0.3 + 0.7
+                    * ((i % cols) as f64 * 0.05).sin().abs()
+                    * ((i / cols) as f64 * 0.031).cos().abs()
+            })
+            .collect();
+        for order in [Order::Second, Order::First] {
+            let opts = SolveOptions {
+                order,
+                ..Default::default()
+            };
+            let (mut a, mut b) = (fmm_base::Fmm::new(), Fmm::new());
+            let (mut fa, mut fb) = (DistanceField::new(), DistanceField::new());
+            a.travel_time(&mask, &speed, &[goal], &opts, &mut fa)
+                .unwrap();
+            b.travel_time(&mask, &speed, &[goal], &opts, &mut fb)
+                .unwrap();
+            let same = fa
+                .data()
+                .iter()
+                .zip(fb.data())
+                .all(|(x, y)| x.to_bits() == y.to_bits());
+            let finite = fb.data().iter().filter(|x| x.is_finite()).count();
+            println!("{rows} {order:?} travel time: bit-identical {same}, {finite} finite");
+        }
+        return;
+    }
     for order in [Order::Second, Order::First] {
         let opts = SolveOptions {
             order,

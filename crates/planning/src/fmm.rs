@@ -112,6 +112,11 @@ pub struct Fmm {
     batch: Vec<u32>,
     /// Padded width.
     stride: usize,
+    /// The cells `i` with everything within [`REACH`] rows and columns in
+    /// the padded grid are those with `i - inner.0 < inner.1` (wrapping):
+    /// set by [`Fmm::march`] from the buffers' length, which it does not
+    /// change.
+    inner: (usize, usize),
     idx2: [f64; 2],
 }
 
@@ -301,6 +306,10 @@ impl Fmm {
         mut limit: f64,
         stop: Stop,
     ) -> usize {
+        let n = self.frozen.len();
+        assert_eq!(n, self.heap.cells());
+        let margin = REACH * (self.stride + 1);
+        self.inner = (margin, n.saturating_sub(2 * margin));
         let mut frozen = 0;
         // The cell frozen last when it had no tie (the common case), else
         // `None` and the cells are in `self.batch` (the goals on entry).
@@ -365,11 +374,7 @@ impl Fmm {
     #[inline(always)]
     fn relax_cell<const O2: bool, const TT: bool>(&mut self, a: usize) {
         let pc = self.stride;
-        let n = self.frozen.len();
-        assert!(
-            a >= REACH * pc && a + REACH * pc < n && self.heap.cells() == n,
-            "cell {a} too near the padded grid's edge"
-        );
+        assert!(self.is_inner(a), "cell {a} too near the padded grid's edge");
         // Written out four times rather than looped: the loop's own
         // bookkeeping is a measurable share of a cell's instructions.
         self.relax_neighbour::<O2, TT>(a, a - pc);
@@ -431,10 +436,9 @@ impl Fmm {
     #[allow(unsafe_code)]
     fn prefetch_around<const O2: bool>(&self, i: usize) {
         let pc = self.stride;
-        let n = self.frozen.len();
         // One test for all of them: everything asked for is within `REACH`
         // rows and columns of `i`.
-        if !(i >= REACH * (pc + 1) && i + REACH * (pc + 1) < n && self.heap.cells() == n) {
+        if !self.is_inner(i) {
             return;
         }
         let reach = if O2 { 2 } else { 1 };
@@ -468,6 +472,14 @@ impl Fmm {
         debug_assert!(i < self.frozen.len());
         // SAFETY: as the caller promises.
         crate::prefetch(Some(unsafe { self.frozen.get_unchecked(i) }));
+    }
+
+    /// Whether everything within [`REACH`] rows and columns of cell `i`
+    /// is in the padded grid, of `frozen.len() == heap.cells()` cells
+    /// (during [`Fmm::march`]).
+    #[inline(always)]
+    fn is_inner(&self, i: usize) -> bool {
+        i.wrapping_sub(self.inner.0) < self.inner.1
     }
 
     #[inline(always)]

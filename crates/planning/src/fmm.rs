@@ -408,19 +408,25 @@ impl Fmm {
             && state == FROZEN
             && unsafe { self.frozen_unchecked(a) <= self.frozen_unchecked(nb) }
         {
-            // Second order: the cell two steps away sees `a` through
-            // its frozen neighbour `nb` ("jump" update, as
-            // scikit-fmm). `a` enters that cell's stencil only as a
-            // second neighbour no larger than `nb`; otherwise its
-            // update would reproduce the value it holds.
-            let nb2 = 2 * nb - a;
-            let state2 = unsafe { self.heap.state_unchecked(nb2) };
-            if state2 < FAR {
-                // Its stencil reaches past `REACH`: read with bounds checks.
-                let d = self.update::<O2, TT>(nb2, self.stencil::<O2>(nb2));
-                if usable(d) {
-                    self.heap.set(state2, nb2 as u32, d);
-                }
+            self.jump_update::<O2, TT>(a, nb);
+        }
+    }
+
+    /// Second order: the cell two steps from `a` sees `a` through its
+    /// frozen neighbour `nb` ("jump" update, as scikit-fmm). `a` enters
+    /// that cell's stencil only as a second neighbour no larger than
+    /// `nb`; otherwise its update would reproduce the value it holds, so
+    /// the caller tests that first. Rare (about 3 000 a solve on the
+    /// 512 house): out of line.
+    #[cold]
+    #[inline(never)]
+    fn jump_update<const O2: bool, const TT: bool>(&mut self, a: usize, nb: usize) {
+        let nb2 = 2 * nb - a;
+        let state2 = self.heap.state(nb2);
+        if state2 < FAR {
+            let d = self.update::<O2, TT>(nb2, self.stencil::<O2>(nb2));
+            if usable(d) {
+                self.heap.set(state2, nb2 as u32, d);
             }
         }
     }

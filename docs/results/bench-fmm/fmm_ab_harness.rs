@@ -22,6 +22,37 @@ fn read_pgm(path: &str) -> (usize, usize, Vec<bool>) {
     (h, w, b[i..i + w * h].iter().map(|&v| v != 0).collect())
 }
 
+/// The options of one order, the base and working solvers, and their fields.
+fn pair(
+    order: Order,
+) -> (
+    SolveOptions,
+    fmm_base::Fmm,
+    Fmm,
+    DistanceField,
+    DistanceField,
+) {
+    let opts = SolveOptions {
+        order,
+        ..Default::default()
+    };
+    (
+        opts,
+        fmm_base::Fmm::new(),
+        Fmm::new(),
+        DistanceField::new(),
+        DistanceField::new(),
+    )
+}
+
+/// Whether every value of the two fields has the same bits.
+fn same_bits(a: &DistanceField, b: &DistanceField) -> bool {
+    a.data()
+        .iter()
+        .zip(b.data())
+        .all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let pairs: usize = args.get(1).map_or(200, |s| s.parse().unwrap());
@@ -71,33 +102,19 @@ fn main() {
             })
             .collect();
         for order in [Order::Second, Order::First] {
-            let opts = SolveOptions {
-                order,
-                ..Default::default()
-            };
-            let (mut a, mut b) = (fmm_base::Fmm::new(), Fmm::new());
-            let (mut fa, mut fb) = (DistanceField::new(), DistanceField::new());
+            let (opts, mut a, mut b, mut fa, mut fb) = pair(order);
             a.travel_time(&mask, &speed, &[goal], &opts, &mut fa)
                 .unwrap();
             b.travel_time(&mask, &speed, &[goal], &opts, &mut fb)
                 .unwrap();
-            let same = fa
-                .data()
-                .iter()
-                .zip(fb.data())
-                .all(|(x, y)| x.to_bits() == y.to_bits());
+            let same = same_bits(&fa, &fb);
             let finite = fb.data().iter().filter(|x| x.is_finite()).count();
             println!("{rows} {order:?} travel time: bit-identical {same}, {finite} finite");
         }
         return;
     }
     for order in [Order::Second, Order::First] {
-        let opts = SolveOptions {
-            order,
-            ..Default::default()
-        };
-        let (mut a, mut b) = (fmm_base::Fmm::new(), Fmm::new());
-        let (mut fa, mut fb) = (DistanceField::new(), DistanceField::new());
+        let (opts, mut a, mut b, mut fa, mut fb) = pair(order);
         let (mut ta, mut tb, mut ratio) = (vec![], vec![], vec![]);
         for k in 0..pairs + 2 {
             let mut run_a = || {
@@ -124,11 +141,7 @@ fn main() {
                 ratio.push(db / da);
             }
         }
-        let same = fa
-            .data()
-            .iter()
-            .zip(fb.data())
-            .all(|(x, y)| x.to_bits() == y.to_bits());
+        let same = same_bits(&fa, &fb);
         let med = |v: &mut Vec<f64>| {
             v.sort_by(f64::total_cmp);
             v[v.len() / 2]

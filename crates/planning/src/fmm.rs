@@ -115,7 +115,7 @@ pub struct Fmm {
     /// The cells `i` with everything within [`REACH`] rows and columns in
     /// the padded grid are those with `i - inner.0 < inner.1` (wrapping):
     /// set by [`Fmm::march`] from the buffers' length, which it does not
-    /// change.
+    /// change, and emptied when it returns.
     inner: (usize, usize),
     idx2: [f64; 2],
 }
@@ -352,6 +352,9 @@ impl Fmm {
                 }
             }
         }
+        // No cell is inner outside a march: the bounds hold only for the
+        // buffers this march ran on.
+        self.inner = (0, 0);
         frozen
     }
 

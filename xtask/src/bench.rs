@@ -267,6 +267,11 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
     let mut records = Vec::new();
     let mut fmm = Fmm::new();
     let mut field = DistanceField::new();
+    // Each case's protocol: the group's, or `--round-samples` a round.
+    let case_timer = peers.round_samples().map_or(*timer, |n| Timer {
+        min_samples: n,
+        min_time: Duration::ZERO,
+    });
     for (case, g, goal) in [
         ("grid_house_512", &house, goal),
         ("grid_empty_512", &empty, goal),
@@ -278,12 +283,8 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
                 order: Order::from_number(order).expect("1 or 2"),
                 ..Default::default()
             };
-            let timer = peers.round_samples().map_or(*timer, |n| Timer {
-                min_samples: n,
-                min_time: Duration::ZERO,
-            });
             let mut ours = || -> Result<Vec<f64>> {
-                Ok(timer.samples(|| {
+                Ok(case_timer.samples(|| {
                     fmm.distance(&mask, &[goal], &opts, &mut field)
                         .expect("solve");
                 }))
@@ -293,8 +294,8 @@ fn bench_fmm(timer: &Timer, peers: &mut PeerSource<SkfmmTable>) -> Result<Vec<Re
                     let request = serde_json::json!({
                         "case": case,
                         "order": order,
-                        "min_samples": timer.min_samples,
-                        "min_time_s": timer.min_time.as_secs_f64(),
+                        "min_samples": case_timer.min_samples,
+                        "min_time_s": case_timer.min_time.as_secs_f64(),
                     });
                     let r = Interleaved::run(*rounds, &mut ours, || peer.samples(&request))?;
                     let (s, p) = r.summaries("scikit-fmm, interleaved");

@@ -115,7 +115,9 @@ pub struct Fmm {
     /// The cells `i` with everything within [`REACH`] rows and columns in
     /// the padded grid are those with `i - inner.0 < inner.1` (wrapping):
     /// set by [`Fmm::march`] from the buffers' length, which it does not
-    /// change, and emptied when it returns.
+    /// change, and emptied when it returns. Derivable from `stride` and
+    /// the length, but kept: deriving it in each test took 1.02-1.04x the
+    /// solve's time (`docs/benchmarks.md`).
     inner: (usize, usize),
     idx2: [f64; 2],
 }

@@ -197,6 +197,8 @@ pub struct Interleaved {
     pub peer: Vec<f64>,
     /// Each round's speed-up: the peer's median over ours.
     pub rounds: Vec<f64>,
+    /// Each round's medians, ours then the peer's.
+    pub round_medians: Vec<[f64; 2]>,
 }
 
 impl Interleaved {
@@ -213,6 +215,7 @@ impl Interleaved {
             ours: Vec::new(),
             peer: Vec::new(),
             rounds: Vec::new(),
+            round_medians: Vec::new(),
         };
         for r in 0..rounds.max(1) {
             let (o, p) = if r % 2 == 0 {
@@ -222,8 +225,9 @@ impl Interleaved {
                 let p = peer()?;
                 (ours()?, p)
             };
-            out.rounds
-                .push(Summary::of(&p).median / Summary::of(&o).median);
+            let m = [Summary::of(&o).median, Summary::of(&p).median];
+            out.rounds.push(m[1] / m[0]);
+            out.round_medians.push(m);
             out.ours.extend(o);
             out.peer.extend(p);
         }
@@ -239,6 +243,7 @@ impl Interleaved {
             median: p.median,
             speedup: p.median / s.median,
             rounds: self.rounds.clone(),
+            round_medians: self.round_medians.clone(),
             paired: Peer::paired_of(&self.rounds),
             round_quartiles: Peer::quartiles_of(&self.rounds),
         };
@@ -287,6 +292,7 @@ mod tests {
         .unwrap();
         assert_eq!(order.into_inner(), ['o', 'p', 'p', 'o', 'o', 'p']);
         assert_eq!(r.rounds, [2.0, 2.0, 2.0]);
+        assert_eq!(r.round_medians, [[2.0, 4.0]; 3]);
         let (s, p) = r.summaries("peer");
         assert_eq!((s.median, p.median, p.speedup), (2.0, 4.0, 2.0));
         assert_eq!(p.paired, Some(2.0));

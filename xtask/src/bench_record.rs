@@ -96,6 +96,10 @@ pub struct Peer {
     /// alternating with ours (`bench_live`); empty otherwise.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub rounds: Vec<f64>,
+    /// Each round's two medians, ours then the peer's, of which `rounds`
+    /// are the ratios: they show which side a slow round's time moved.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub round_medians: Vec<[f64; 2]>,
     /// The geometric mean of `rounds` (none without rounds): each round
     /// times both sides within seconds, so a drift of the machine between
     /// rounds cancels in its ratio. `speedup` pools every round's samples,
@@ -118,6 +122,7 @@ impl Peer {
             median,
             speedup,
             rounds: Vec::new(),
+            round_medians: Vec::new(),
             paired: None,
             round_quartiles: None,
         }

@@ -326,8 +326,10 @@ mod tests {
             },
         )
         .unwrap();
+        assert_eq!(r.round_medians, [[1.0, 1.2], [3.0, 3.6]]);
         let (s, p) = r.summaries("peer");
         assert_eq!((s.median, p.median), (1.0, 3.6));
+        assert_eq!(p.round_medians, r.round_medians);
         assert!((p.speedup - 3.6).abs() < 1e-12, "{}", p.speedup);
         let paired = p.paired.unwrap();
         assert!((paired - 1.2).abs() < 1e-12, "{paired}");

@@ -17,6 +17,11 @@
 //! that once a cell and then reads without bounds checks (see
 //! [`Fmm::relax_cell`]); the rare jump update, which reaches further, reads
 //! with them.
+//!
+//! A far neighbour of a cell frozen without a tie has that cell as its one
+//! frozen neighbour (every cell frozen before it was relaxed, and queued
+//! its far neighbours), so its update reads two cells, not its stencil
+//! ([`Fmm::far_update`]): the same value, with a quarter of the reads.
 
 use crate::heap::{CellHeap, FAR, FROZEN};
 use crate::{DistanceField, Mask, PlanError, Window};
@@ -120,6 +125,14 @@ pub struct Fmm {
     /// solve's time (`docs/benchmarks.md`).
     inner: (usize, usize),
     idx2: [f64; 2],
+    /// Whether every far cell next to a frozen one is far only because
+    /// that frozen cell has not been relaxed yet: true until an update of
+    /// a far cell gives no value (see [`Fmm::far_update`]).
+    far_fresh: bool,
+    /// Tests only: every far cell's update from its whole stencil, the
+    /// reference for [`Fmm::far_update`].
+    #[cfg(test)]
+    far_from_stencil: bool,
 }
 
 impl Fmm {
@@ -312,13 +325,18 @@ impl Fmm {
         assert_eq!(n, self.heap.cells());
         let margin = REACH * (self.stride + 1);
         self.inner = (margin, n.saturating_sub(2 * margin));
+        self.far_fresh = true;
+        #[cfg(test)]
+        {
+            self.far_fresh = !self.far_from_stencil;
+        }
         let mut frozen = 0;
         // The cell frozen last when it had no tie (the common case), else
         // `None` and the cells are in `self.batch` (the goals on entry).
         let mut single = None;
         loop {
             match single {
-                Some(a) => self.relax_cell::<O2, TT>(a),
+                Some(a) => self.relax_cell::<O2, TT, true>(a),
                 None => self.relax_batch::<O2, TT>(),
             }
             let Some((addr, value)) = self.heap.pop() else {
@@ -366,7 +384,7 @@ impl Fmm {
     #[inline(always)]
     fn relax_batch<const O2: bool, const TT: bool>(&mut self) {
         for k in 0..self.batch.len() {
-            self.relax_cell::<O2, TT>(self.batch[k] as usize);
+            self.relax_cell::<O2, TT, false>(self.batch[k] as usize);
         }
     }
 
@@ -377,22 +395,28 @@ impl Fmm {
     /// `a` is inside the padded grid, which the unchecked reads below rely
     /// on. It always holds: `a` is a free cell of the window.
     #[inline(always)]
-    fn relax_cell<const O2: bool, const TT: bool>(&mut self, a: usize) {
+    fn relax_cell<const O2: bool, const TT: bool, const LONE: bool>(&mut self, a: usize) {
         let pc = self.stride;
         assert!(self.is_inner(a), "cell {a} too near the padded grid's edge");
         // Written out four times rather than looped: the loop's own
         // bookkeeping is a measurable share of a cell's instructions.
-        self.relax_neighbour::<O2, TT>(a, a - pc);
-        self.relax_neighbour::<O2, TT>(a, a + pc);
-        self.relax_neighbour::<O2, TT>(a, a - 1);
-        self.relax_neighbour::<O2, TT>(a, a + 1);
+        self.relax_neighbour::<O2, TT, LONE>(a, a - pc);
+        self.relax_neighbour::<O2, TT, LONE>(a, a + pc);
+        self.relax_neighbour::<O2, TT, LONE>(a, a - 1);
+        self.relax_neighbour::<O2, TT, LONE>(a, a + 1);
     }
 
     /// Updates `nb`, a neighbour of the just-frozen cell `a`, whose
-    /// surroundings [`Fmm::relax_cell`] checked.
+    /// surroundings [`Fmm::relax_cell`] checked. `LONE`: `a` is the one
+    /// frozen cell not yet relaxed (it was frozen without a tie), so a far
+    /// `nb` takes [`Fmm::far_update`].
     #[inline(always)]
     #[allow(unsafe_code)]
-    fn relax_neighbour<const O2: bool, const TT: bool>(&mut self, a: usize, nb: usize) {
+    fn relax_neighbour<const O2: bool, const TT: bool, const LONE: bool>(
+        &mut self,
+        a: usize,
+        nb: usize,
+    ) {
         // SAFETY: `nb` and `nb - (a - nb)` are one and two cells from `a`,
         // and a stencil of `nb` reaches two cells further: all within
         // `REACH` of `a`, which `relax_cell` checked to be in the padded
@@ -405,9 +429,17 @@ impl Fmm {
                 self.heap.set(state, nb as u32, d);
             }
         } else if state == FAR {
-            let d = self.update::<O2, TT>(nb, unsafe { self.stencil_unchecked::<O2>(nb) });
+            let d = if LONE && self.far_fresh {
+                // SAFETY: it reads `a` and the cell one past it, within
+                // `REACH` of `a` as above.
+                unsafe { self.far_update::<O2, TT>(a, nb) }
+            } else {
+                self.update::<O2, TT>(nb, unsafe { self.stencil_unchecked::<O2>(nb) })
+            };
             if usable(d) {
                 self.heap.push(nb as u32, d);
+            } else {
+                self.far_fresh = false;
             }
         } else if O2
             && state == FROZEN
@@ -434,6 +466,36 @@ impl Fmm {
                 self.heap.set(state2, nb2 as u32, d);
             }
         }
+    }
+
+    /// The update of `nb`, a far neighbour of `a`, the one frozen cell not
+    /// yet relaxed: the same value as [`Fmm::update`] from `nb`'s stencil,
+    /// read from two cells.
+    ///
+    /// Every other frozen cell has been relaxed, and a relaxed cell's far
+    /// neighbours were queued, unless their update gave no value (then
+    /// `far_fresh` is false and this is not called). So `a` is `nb`'s one
+    /// frozen neighbour: in the other dimension `nb` has no term, and in
+    /// `a`'s the term is `a`'s, of the second order where the cell past `a`
+    /// is frozen and no larger (as [`terms_second`] picks it).
+    ///
+    /// # Safety
+    /// As for [`Fmm::relax_neighbour`]: `2 a - nb` is within [`REACH`] of `a`.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    unsafe fn far_update<const O2: bool, const TT: bool>(&self, a: usize, nb: usize) -> f64 {
+        let va = unsafe { self.frozen_unchecked(a) };
+        let (v, step) = if O2 {
+            let va2 = unsafe { self.frozen_unchecked(2 * a - nb) };
+            if va2 <= va {
+                (ONE_THIRD * (4.0 * va - va2), self.step[0][1])
+            } else {
+                (va, self.step[0][0])
+            }
+        } else {
+            (va, self.step[0][0])
+        };
+        v + if TT { step * self.inv_speed[nb] } else { step }
     }
 
     /// Asks the cache for the rows around cell `i` that its relaxation
@@ -632,6 +694,9 @@ impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {
     }
 }
 
+/// The second-order term's weight of the cell past the nearest.
+const ONE_THIRD: f64 = 1.0 / 3.0;
+
 /// A cell's frozen neighbours two either side, by dimension: see
 /// [`Fmm::stencil`].
 type Stencil = [[f64; 4]; 2];
@@ -674,7 +739,6 @@ fn terms_first(stencil: &Stencil) -> [(f64, f64); 2] {
 #[inline(always)]
 fn terms_second(stencil: &Stencil) -> [(f64, f64); 2] {
     const AA: f64 = 9.0 / 4.0;
-    const ONE_THIRD: f64 = 1.0 / 3.0;
     let mut terms = [(0.0, 0.0); 2];
     for (dim, &[a2, a1, b1, b2]) in stencil.iter().enumerate() {
         // As scikit-fmm: side -1 first, then side +1 if strictly nearer;
@@ -711,7 +775,96 @@ pub struct SolveStats {
 
 #[cfg(test)]
 mod tests {
-    use super::usable;
+    use super::{usable, Fmm, Order, SolveOptions, Stop};
+    use crate::{DistanceField, Mask, Window};
+    use proptest::prelude::*;
+
+    /// One solve's field and stats, with far cells updated by
+    /// [`Fmm::far_update`] or from their whole stencil.
+    fn solve_with(
+        from_stencil: bool,
+        mask: &Mask<'_>,
+        speed: Option<&[f64]>,
+        goals: &[(usize, usize)],
+        opts: &SolveOptions,
+    ) -> (Vec<u64>, usize) {
+        let mut fmm = Fmm {
+            far_from_stencil: from_stencil,
+            ..Fmm::default()
+        };
+        let mut out = DistanceField::new();
+        let stats = match speed {
+            Some(s) => fmm.travel_time(mask, s, goals, opts, &mut out),
+            None => fmm.distance(mask, goals, opts, &mut out),
+        }
+        .expect("a valid solve");
+        let bits = out.data().iter().map(|v| v.to_bits()).collect();
+        (bits, stats.frozen)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(400))]
+        /// The far cells' two-cell update gives every field the bits of
+        /// the update from the whole stencil: both orders, distance and
+        /// travel time, ties (open grids, several goals, unit speeds),
+        /// windows, early stops, and updates that give no value (cells of
+        /// 1e307 overflow; speeds of 1e-310 have an infinite inverse),
+        /// after which the whole stencil is read again.
+        #[test]
+        fn far_updates_match_the_whole_stencil(
+            (rows, cols) in (3usize..24, 3usize..24),
+            wall_share in prop::sample::select(vec![0.0f64, 0.15, 0.4]),
+            walls in prop::collection::vec(0.0f64..1.0, 24 * 24),
+            goals in prop::collection::vec((0usize..24, 0usize..24), 1..4),
+            second in any::<bool>(),
+            dx in prop::sample::select(vec![1.0f64, 0.05, 1.7, 1e307]),
+            speeds in prop::option::of(prop::collection::vec(
+                prop::sample::select(vec![1.0f64, 0.5, 2.0, 0.37, 1e-310, 1e300]),
+                24 * 24,
+            )),
+            window in prop::option::of((0usize..12, 0usize..12, 3usize..24, 3usize..24)),
+            narrow in prop::option::of(0.0f64..30.0),
+        ) {
+            let mut free: Vec<bool> = (0..rows * cols)
+                .map(|i| walls[i] >= wall_share)
+                .collect();
+            let window = window.map(|(row0, col0, r, c)| Window { row0, col0, rows: r, cols: c });
+            let win = window
+                .and_then(|w| w.clipped(rows, cols))
+                .unwrap_or(Window::full(rows, cols));
+            let goals: Vec<(usize, usize)> = goals
+                .into_iter()
+                .map(|(r, c)| (win.row0 + r % win.rows, win.col0 + c % win.cols))
+                .collect();
+            for &(r, c) in &goals {
+                free[r * cols + c] = true;
+            }
+            let speed: Option<Vec<f64>> = speeds.map(|s| {
+                let mut s = s[..rows * cols].to_vec();
+                for &(r, c) in &goals {
+                    s[r * cols + c] = 1.0;
+                }
+                s
+            });
+            let mask = Mask::new(rows, cols, &free).expect("mask");
+            let opts = SolveOptions {
+                order: if second { Order::Second } else { Order::First },
+                dx,
+                window: Some(win),
+                stop: narrow.map_or(Stop::Complete, |v| Stop::Narrow(v * dx)),
+            };
+            let two_cells = solve_with(false, &mask, speed.as_deref(), &goals, &opts);
+            let stencil = solve_with(true, &mask, speed.as_deref(), &goals, &opts);
+            prop_assert_eq!(two_cells.1, stencil.1, "cells frozen");
+            for (i, (a, b)) in two_cells.0.iter().zip(&stencil.0).enumerate() {
+                prop_assert_eq!(
+                    a, b,
+                    "cell ({}, {}): {} against {}",
+                    i / cols, i % cols, f64::from_bits(*a), f64::from_bits(*b)
+                );
+            }
+        }
+    }
 
     /// The one-compare test agrees with `d != 0 && d is finite` on every
     /// value an update can give (none negative), its edges, and NaN.

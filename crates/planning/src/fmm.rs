@@ -485,17 +485,19 @@ impl Fmm {
     #[allow(unsafe_code)]
     unsafe fn far_update<const O2: bool, const TT: bool>(&self, a: usize, nb: usize) -> f64 {
         let va = unsafe { self.frozen_unchecked(a) };
-        let (v, step) = if O2 {
-            let va2 = unsafe { self.frozen_unchecked(2 * a - nb) };
-            if va2 <= va {
-                (ONE_THIRD * (4.0 * va - va2), self.step[0][1])
-            } else {
-                (va, self.step[0][0])
-            }
+        let va2 = if O2 {
+            unsafe { self.frozen_unchecked(2 * a - nb) }
+        } else {
+            f64::INFINITY
+        };
+        // The steps of `one_term`'s two kinds of term (either dimension:
+        // both have the same).
+        let (v, step) = if va2 <= va {
+            (ONE_THIRD * (4.0 * va - va2), self.step[0][1])
         } else {
             (va, self.step[0][0])
         };
-        v + if TT { step * self.inv_speed[nb] } else { step }
+        self.advance::<TT>(nb, v, step)
     }
 
     /// Asks the cache for the rows around cell `i` that its relaxation
@@ -604,6 +606,25 @@ impl Fmm {
         unsafe { *self.frozen.get_unchecked(i) }
     }
 
+    /// The one-term update of cell `i` from the term `(c, v)` of
+    /// dimension `dim`: `v + dx / (sqrt(c) speed)`, the step looked up.
+    #[inline(always)]
+    fn one_term<const TT: bool>(&self, i: usize, c: f64, v: f64, dim: usize) -> f64 {
+        let step = if c == 1.0 {
+            self.step[dim][0]
+        } else {
+            self.step[dim][1]
+        };
+        self.advance::<TT>(i, v, step)
+    }
+
+    /// `v` plus `step` (of cell size), over the speed of cell `i` for
+    /// travel time.
+    #[inline(always)]
+    fn advance<const TT: bool>(&self, i: usize, v: f64, step: f64) -> f64 {
+        v + if TT { step * self.inv_speed[i] } else { step }
+    }
+
     /// Solves `sum_k w_k c_k (t - v_k)^2 = 1 / speed^2` for the larger root,
     /// `w_k = 1 / dx^2`. One term: closed form `v + dx / (sqrt(c) speed)`. Two
     /// terms: the quadratic with scikit-fmm's operation order; a degenerate
@@ -612,14 +633,7 @@ impl Fmm {
     #[inline(always)]
     fn solve_quadratic<const TT: bool>(&self, i: usize, terms: &[(f64, f64); 2]) -> f64 {
         let [(c0, v0), (c1, v1)] = *terms;
-        let one_term = |c: f64, v: f64, dim: usize| {
-            let step = if c == 1.0 {
-                self.step[dim][0]
-            } else {
-                self.step[dim][1]
-            };
-            v + if TT { step * self.inv_speed[i] } else { step }
-        };
+        let one_term = |c: f64, v: f64, dim: usize| self.one_term::<TT>(i, c, v, dim);
         if c1 == 0.0 {
             return if c0 == 0.0 { 0.0 } else { one_term(c0, v0, 0) };
         }
@@ -694,7 +708,7 @@ impl<const O2: bool, const TT: bool> pulp::WithSimd for March<'_, O2, TT> {
     }
 }
 
-/// The second-order term's weight of the cell past the nearest.
+/// The weight of the cell past the nearest in a second-order term's value.
 const ONE_THIRD: f64 = 1.0 / 3.0;
 
 /// A cell's frozen neighbours two either side, by dimension: see

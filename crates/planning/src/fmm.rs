@@ -633,12 +633,15 @@ impl Fmm {
     #[inline(always)]
     fn solve_quadratic<const TT: bool>(&self, i: usize, terms: &[(f64, f64); 2]) -> f64 {
         let [(c0, v0), (c1, v1)] = *terms;
-        let one_term = |c: f64, v: f64, dim: usize| self.one_term::<TT>(i, c, v, dim);
         if c1 == 0.0 {
-            return if c0 == 0.0 { 0.0 } else { one_term(c0, v0, 0) };
+            return if c0 == 0.0 {
+                0.0
+            } else {
+                self.one_term::<TT>(i, c0, v0, 0)
+            };
         }
         if c0 == 0.0 {
-            return one_term(c1, v1, 1);
+            return self.one_term::<TT>(i, c1, v1, 1);
         }
         let rhs = if TT {
             self.inv_speed[i] * self.inv_speed[i]
@@ -663,7 +666,8 @@ impl Fmm {
         if det > 0.0 || (TT && det == 0.0) {
             (minus_b + det.sqrt()) * inv_2a
         } else if TT {
-            one_term(c0, v0, 0).min(one_term(c1, v1, 1))
+            self.one_term::<TT>(i, c0, v0, 0)
+                .min(self.one_term::<TT>(i, c1, v1, 1))
         } else {
             0.0
         }
